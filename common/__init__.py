@@ -1,0 +1,1 @@
+"""Code shared by every odomlearn service, the offline evaluation and the tests."""

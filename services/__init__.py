@@ -1,0 +1,1 @@
+"""The odomlearn processes: sensor bridge, trainer, inference, metrics, router, launcher."""
