@@ -1,0 +1,77 @@
+"""The Zenoh key layout and the QoS of each key: the wiring of the whole system, in one place.
+
+    <prefix>/<robot>/sensors/fused      FusedSample, 25 Hz (sensor bridge → trainer, inference, metrics)
+    <prefix>/<robot>/model/weights      WeightSnapshot (trainer → inference); the trainer answers `get` too
+    <prefix>/<robot>/odom/corrected     Odometry from the model (wheel fallback before the first snapshot)
+    <prefix>/<robot>/odom/wheel         Odometry, raw wheel baseline
+    <prefix>/<robot>/odom/ekf           Odometry, EKF baseline
+    <prefix>/<robot>/metrics/se         MetricsReport, 1 Hz
+    <prefix>/<robot>/alive/<service>    liveliness tokens
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+import zenoh
+
+DEFAULT_PREFIX = "odomlearn"
+DEFAULT_ROBOT = "jackal"
+ODOM_SOURCES = ("model", "wheel", "ekf")
+_ODOM_KEY = {"model": "corrected", "wheel": "wheel", "ekf": "ekf"}
+# One chunk of a key expression: no '/', no wildcard or special characters, not starting with '@'.
+_CHUNK = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*$")
+
+
+def check_chunk(name: str, what: str = "name") -> str:
+    if not _CHUNK.match(name or ""):
+        raise ValueError(f"{what} {name!r} is not a valid key chunk (letters, digits, _ . -; no / * $ ? # @)")
+    return name
+
+
+@dataclass(frozen=True)
+class Keys:
+    robot: str = DEFAULT_ROBOT
+    prefix: str = DEFAULT_PREFIX
+
+    def __post_init__(self) -> None:
+        for chunk in self.prefix.split("/"):
+            check_chunk(chunk, "prefix chunk")
+        check_chunk(self.robot, "robot")
+
+    @property
+    def base(self) -> str:
+        return f"{self.prefix}/{self.robot}"
+
+    @property
+    def fused(self) -> str:
+        return f"{self.base}/sensors/fused"
+
+    @property
+    def weights(self) -> str:
+        return f"{self.base}/model/weights"
+
+    def odom(self, source: str) -> str:
+        return f"{self.base}/odom/{_ODOM_KEY[source]}"
+
+    @property
+    def corrected(self) -> str:
+        return self.odom("model")
+
+    @property
+    def metrics(self) -> str:
+        return f"{self.base}/metrics/se"
+
+    def alive(self, service: str = "*") -> str:
+        return f"{self.base}/alive/{service}"
+
+
+# QoS per message kind. BLOCK everywhere data must not be lost: DROP silently loses fragmented
+# (large) messages even without congestion, and the trainer and metrics need every sample.
+QOS = {
+    "FusedSample": dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA_HIGH),
+    "WeightSnapshot": dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA),
+    "Odometry": dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA_HIGH),
+    "MetricsReport": dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA_LOW),
+}
