@@ -140,7 +140,8 @@ class Odometry(Message):
 
     SCHEMA: ClassVar[str] = "Odometry"
     robot: str
-    seq: NonNeg  # seq of the FusedSample it was computed from
+    stream: NonNeg = 0  # stream id of the FusedSample it was computed from
+    seq: NonNeg  # seq of that FusedSample
     stamp: NonNeg  # ns, stamp of that sample
     source: Literal["model", "wheel", "ekf"]
     fallback: bool = False  # model stream only: true while no snapshot is loaded (wheel odometry)

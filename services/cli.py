@@ -1,0 +1,50 @@
+"""`odomlearn <command>`: one entry point for every service and tool.
+
+Each command is a module with a ``main(argv)``; this only dispatches, so `odomlearn trainer ...`
+and `python -m services.trainer ...` are the same program.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "router": ("services.router.node", "run a Zenoh router (Python session in router mode)"),
+    "bridge": ("services.sensor_bridge.node", "publish fused samples (simulated Jackal by default)"),
+    "trainer": ("services.trainer.node", "train the model online, publish weight snapshots"),
+    "inference": ("services.inference.node", "publish corrected odometry and the wheel/EKF baselines"),
+    "metrics": ("services.metrics.node", "rolling Segment Error and m-ATE against VIO"),
+    "up": ("services.launcher", "run router + four services under supervisor until interrupted"),
+    "demo": ("services.launcher", "30 simulated minutes, accelerated, then print the metrics table"),
+    "tune-ekf": ("services.tune_ekf", "tune the EKF baseline's noise on simulated training data"),
+}
+ALIASES = {"sensor_bridge": "bridge", "sensor-bridge": "bridge"}
+
+
+def usage() -> str:
+    width = max(map(len, COMMANDS))
+    lines = ["usage: odomlearn <command> [options]   (odomlearn <command> --help for its options)", "",
+             "Online learning of wheel-inertial odometry correction over Zenoh.", "", "commands:"]
+    lines += [f"  {name:<{width}}  {help_}" for name, (_, help_) in COMMANDS.items()]
+    lines += ["", "Every command takes --connect/--listen/--config FILE (zenoh), --robot NAME, --prefix."]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(usage())
+        return 0
+    name = ALIASES.get(argv[0], argv[0])
+    if name not in COMMANDS:
+        print(f"odomlearn: unknown command {argv[0]!r}\n\n{usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[name][0])
+    if name in ("up", "demo"):
+        return module.main(argv[1:], command=name)
+    return module.main(argv[1:])
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,200 @@
+"""The inference service loop.
+
+On start it asks the trainer for the latest snapshot (`get` on the weights key), then follows new
+ones. For every fused sample it publishes three odometries, all integrated open-loop from the first
+VIO pose it sees (the origin if none): the model's (the wheel fallback, flagged, until a snapshot is
+loaded), raw wheel odometry, and the EKF baseline.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import time
+
+import numpy as np
+import torch
+import zenoh
+
+from common import codec, zconf
+from common.channels import DT
+from common.cliutil import parser as base_parser
+from common.ekf import EkfNoise, PlanarEkf
+from common.keys import Keys
+from common.kinematics import wheel_delta
+from common.messages import FusedSample, Odometry, Pose2D, WeightSnapshot
+from common.model import ModelConfig
+from common.node import Counters, Every, Inbox, Publisher, SequenceGuard, install_stop_handlers
+from common.predictor import Predictor
+from common.se2 import compose_scalar, relative
+from common.snapshot import SnapshotError
+from common.windowing import StreamWindow
+
+log = logging.getLogger("odomlearn.inference")
+DEFAULT_TRACK_EFF = 1.5 * 0.37559  # the Jackal controller's wheel_separation_multiplier × track
+DEFAULT_EKF_CONFIG = os.path.join(os.path.dirname(__file__), "..", "..", "deploy", "ekf_jackal.json")
+
+
+def load_ekf_config(path: str | None) -> tuple[EkfNoise, float, float]:
+    """EKF noise, effective track width and gyro bias, as written by `odomlearn tune-ekf`."""
+    if not path or not os.path.exists(path):
+        log.warning("no EKF config at %s: using default noise (untuned)", path)
+        return EkfNoise(), DEFAULT_TRACK_EFF, 0.0
+    with open(path) as f:
+        d = json.load(f)
+    return EkfNoise.from_dict(d["noise"]), float(d.get("track_eff", DEFAULT_TRACK_EFF)), float(d.get("gyro_bias", 0.0))
+
+
+class LatencyLog:
+    """Model latency per sample, kept as a bounded window for the periodic log."""
+
+    def __init__(self, n: int = 2000) -> None:
+        self.buf = np.zeros(n)
+        self.i = 0
+        self.count = 0
+
+    def add(self, seconds: float) -> None:
+        self.buf[self.i] = seconds
+        self.i = (self.i + 1) % len(self.buf)
+        self.count += 1
+
+    def summary(self) -> str:
+        n = min(self.count, len(self.buf))
+        if n == 0:
+            return "no predictions yet"
+        b = self.buf[:n] * 1e3
+        return f"model latency p50 {np.percentile(b, 50):.3f} ms p99 {np.percentile(b, 99):.3f} ms (n={n})"
+
+
+class Inference:
+    def __init__(self, session: zenoh.Session, keys: Keys, *, ekf_noise: EkfNoise | None = None,
+                 track_eff: float = DEFAULT_TRACK_EFF, gyro_bias: float = 0.0,
+                 expected: ModelConfig | None = None, query_timeout: float = 3.0) -> None:
+        self.session, self.keys = session, keys
+        self.expected = expected or ModelConfig()
+        self.ekf_noise, self.track_eff, self.gyro_bias = ekf_noise or EkfNoise(), track_eff, gyro_bias
+        self.counters = Counters()
+        self.guard = SequenceGuard(self.counters, "fused:")
+        self.window = StreamWindow(self.expected.T, self.expected.C)
+        self.predictor: Predictor | None = None
+        self.latency = LatencyLog()
+        self.poses: dict[str, tuple[float, float, float]] | None = None
+        self.ekf: PlanarEkf | None = None
+        self.fused = Inbox(FusedSample, self.counters, "fused", robot=keys.robot)
+        self.snapshots = Inbox(WeightSnapshot, self.counters, "weights", maxsize=8, robot=keys.robot)
+        self.subs = [session.declare_subscriber(keys.fused, self.fused),
+                     session.declare_subscriber(keys.weights, self.snapshots)]
+        self.pubs = {s: Publisher(session, keys.odom(s), Odometry) for s in ("model", "wheel", "ekf")}
+        self.token = session.liveliness().declare_token(keys.alive("inference"))
+        self._log = Every(10.0, self._status)
+        self.fetch_latest(query_timeout)
+
+    # -- snapshots -------------------------------------------------------------------------
+    def fetch_latest(self, timeout: float) -> None:
+        """A late joiner asks the trainer for the latest snapshot instead of waiting for the next."""
+        for reply in self.session.get(self.keys.weights, timeout=timeout):
+            if reply.ok is None:
+                continue
+            s = reply.ok
+            self.snapshots(s)  # same validation path as a published snapshot
+            self.counters.add("weights:from_query")
+        self._load_pending_snapshots()
+
+    def _load_pending_snapshots(self) -> None:
+        for snap in self.snapshots.drain():
+            if self.predictor is not None and snap.version <= self.predictor.version:
+                self.counters.add("weights:stale")
+                continue
+            try:
+                self.predictor = Predictor.from_snapshot(snap, self.expected)
+            except SnapshotError as exc:
+                self.counters.add(f"weights:rejected:{exc.reason}")
+                log.warning("snapshot rejected: %s", exc)
+                continue
+            self.counters.add("weights:loaded")
+            log.info("loaded snapshot v%d (step %d, %d samples)", snap.version, snap.step, snap.samples_seen)
+
+    # -- samples -----------------------------------------------------------------------------
+    def handle(self, s: FusedSample) -> None:
+        u = s.u()
+        w = self.window.push(s.seq, u)
+        zero = (0.0, 0.0, 0.0)
+        if self.poses is None:  # anchor every source at the first VIO pose seen
+            start = (s.label.x, s.label.y, s.label.theta) if s.label_valid else zero
+            self.poses = {k: start for k in ("model", "wheel", "ekf")}
+            self.ekf = PlanarEkf(self.ekf_noise, track_eff=self.track_eff, start=start, gyro_bias=self.gyro_bias)
+            deltas = {k: zero for k in self.poses}
+            cov = None
+        else:
+            d_wheel = wheel_delta(s.v_l, s.v_r, DT, self.track_eff)
+            if self.predictor is not None and w is not None:
+                t0 = time.perf_counter()
+                d_model = tuple(float(v) for v in self.predictor.predict(w))
+                self.latency.add(time.perf_counter() - t0)
+            else:
+                d_model = d_wheel
+            prev_ekf = self.poses["ekf"]
+            pose, cov = self.ekf.step(np.asarray(u), DT)
+            deltas = {"model": d_model, "wheel": d_wheel,
+                      "ekf": tuple(float(v) for v in relative(np.asarray(prev_ekf), pose))}
+            self.poses["model"] = compose_scalar(self.poses["model"], d_model)
+            self.poses["wheel"] = compose_scalar(self.poses["wheel"], d_wheel)
+            self.poses["ekf"] = tuple(float(v) for v in pose)
+        fallback = self.predictor is None
+        version = -1 if fallback else self.predictor.version
+        for src, pose in self.poses.items():
+            d = deltas[src]
+            self.pubs[src].put(Odometry(
+                robot=self.keys.robot, stream=s.stream, seq=s.seq, stamp=s.stamp, source=src,
+                fallback=fallback and src == "model", model_version=version if src == "model" else -1,
+                pose=Pose2D(x=pose[0], y=pose[1], theta=pose[2]), delta=Pose2D(x=d[0], y=d[1], theta=d[2]),
+                covariance=None if (src != "ekf" or cov is None) else [float(v) for v in np.ravel(cov)]))
+        self.counters.add("published")
+
+    def spin_once(self, timeout: float = 0.05) -> None:
+        self._load_pending_snapshots()
+        first = self.fused.get(timeout)
+        msgs = ([first] if first is not None else []) + self.fused.drain(1000)
+        for m in msgs:
+            if self.guard.accept(m.stream, m.seq, m.stamp):
+                self.handle(m)
+        self._log()
+
+    def _status(self) -> None:
+        v = "none (wheel fallback)" if self.predictor is None else f"v{self.predictor.version}"
+        log.info("snapshot %s, %s | %s", v, self.latency.summary(), self.counters)
+
+    def close(self) -> None:
+        self._status()
+        for sub in self.subs:
+            sub.undeclare()
+        self.token.undeclare()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = base_parser("odomlearn inference", "Publish corrected odometry and the wheel/EKF baselines.")
+    p.add_argument("--ekf-config", default=os.environ.get("ODOMLEARN_EKF_CONFIG", DEFAULT_EKF_CONFIG),
+                   help="EKF noise file written by `odomlearn tune-ekf`")
+    p.add_argument("--query-timeout", type=float, default=3.0, help="seconds to wait for the latest snapshot")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 keeps latency steady)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    zconf.setup_logging(args.log_level)
+    torch.set_num_threads(args.threads)
+    stop = install_stop_handlers()
+    noise, track_eff, gyro_bias = load_ekf_config(args.ekf_config)
+    with zenoh.open(zconf.make_config(args)) as session:
+        node = Inference(session, zconf.keys_from(args), ekf_noise=noise, track_eff=track_eff,
+                         gyro_bias=gyro_bias, query_timeout=args.query_timeout)
+        log.info("inference up on %s", node.keys.fused)
+        try:
+            while not stop.is_set():
+                node.spin_once()
+        finally:
+            node.close()
+    return 0

@@ -1,0 +1,199 @@
+"""The metrics service loop.
+
+Joins each odometry stream with the VIO labels by sample sequence number, keeps the last
+--window seconds of joined poses per source for the rolling Segment Error and running sums for
+m-ATE since start (both from common/metrics.py), publishes a MetricsReport at 1 Hz and logs a
+compact table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import logging
+import time
+
+import numpy as np
+import zenoh
+
+from common import metrics, zconf
+from common.cliutil import parser as base_parser
+from common.keys import ODOM_SOURCES, Keys
+from common.messages import FusedSample, MetricsReport, Odometry, SourceMetrics
+from common.node import Counters, Every, Inbox, Publisher, SequenceGuard, install_stop_handlers
+from common.se2 import wrap_scalar
+
+log = logging.getLogger("odomlearn.metrics")
+DEFAULT_LENGTHS = (1.0, 2.0, 4.0)
+PENDING_LIMIT = 5000  # unmatched poses kept waiting for their partner (samples)
+
+
+class SourceTrack:
+    """One odometry source joined with the labels: rolling window and m-ATE sums."""
+
+    def __init__(self) -> None:
+        self.window: collections.deque[tuple[int, tuple, tuple]] = collections.deque()  # (stamp, gt, est)
+        self.sum_xy = 0.0
+        self.sum_th = 0.0
+        self.n = 0
+
+    def add(self, stamp: int, gt: tuple, est: tuple) -> None:
+        self.window.append((stamp, gt, est))
+        self.sum_xy += float(np.hypot(gt[0] - est[0], gt[1] - est[1]))
+        self.sum_th += abs(wrap_scalar(gt[2] - est[2]))
+        self.n += 1
+
+    def trim(self, newest_stamp: int, window_ns: int) -> None:
+        while self.window and self.window[0][0] < newest_stamp - window_ns:
+            self.window.popleft()
+
+    def report(self, lengths) -> SourceMetrics:
+        if not self.window:
+            return SourceMetrics()
+        gt = np.array([w[1] for w in self.window])
+        est = np.array([w[2] for w in self.window])
+        n_seg = sum(len(metrics.segment_errors(gt, est, L)) for L in lengths)
+        se_xy, se_th = metrics.segment_error(gt, est, lengths) if n_seg else (None, None)
+        fin = lambda v: None if v is None or not np.isfinite(v) else float(v)  # noqa: E731
+        return SourceMetrics(se_xy=fin(se_xy), se_theta=fin(se_th), mate_xy=self.sum_xy / self.n,
+                             mate_theta=self.sum_th / self.n, n_window=len(self.window),
+                             n_segments=int(n_seg), n_total=self.n)
+
+
+class Metrics:
+    def __init__(self, session: zenoh.Session, keys: Keys, *, window_s: float = 60.0,
+                 lengths=DEFAULT_LENGTHS, table_every: float = 10.0) -> None:
+        self.keys, self.window_s, self.lengths = keys, window_s, tuple(lengths)
+        self.counters = Counters()
+        self.fused_guard = SequenceGuard(self.counters, "fused:")
+        self.odom_guards = {s: SequenceGuard(self.counters, f"{s}:") for s in ODOM_SOURCES}
+        self.fused = Inbox(FusedSample, self.counters, "fused", robot=keys.robot)
+        self.odom = {s: Inbox(Odometry, self.counters, s, robot=keys.robot) for s in ODOM_SOURCES}
+        self.subs = [session.declare_subscriber(keys.fused, self.fused)]
+        self.subs += [session.declare_subscriber(keys.odom(s), self.odom[s]) for s in ODOM_SOURCES]
+        self.pub = Publisher(session, keys.metrics, MetricsReport)
+        self.token = session.liveliness().declare_token(keys.alive("metrics"))
+        self.report_seq = 0
+        self.last_report: MetricsReport | None = None
+        self.model_version = -1
+        self._table = Every(table_every, self.log_table)
+        self.reset()
+
+    def reset(self) -> None:
+        self.labels: dict[int, tuple] = {}
+        self.pending: dict[str, dict[int, tuple]] = {s: {} for s in ODOM_SOURCES}
+        self.tracks = {s: SourceTrack() for s in ODOM_SOURCES}
+        self.newest_stamp = 0
+        self.newest_seq = -1
+
+    def _join(self, src: str, seq: int) -> None:
+        gt, est = self.labels.get(seq), self.pending[src].get(seq)
+        if gt is not None and est is not None:
+            del self.pending[src][seq]
+            self.tracks[src].add(est[0], gt, est[1])
+
+    def ingest(self) -> int:
+        n = 0
+        for s in self.fused.drain():
+            if s.stream != self.fused_guard.stream and self.fused_guard.stream is not None:
+                self.reset()  # a restarted bridge: old poses would be joined with new labels
+            if not self.fused_guard.accept(s.stream, s.seq, s.stamp):
+                continue
+            n += 1
+            self.newest_stamp, self.newest_seq = s.stamp, s.seq
+            if s.label_valid:
+                self.labels[s.seq] = (s.label.x, s.label.y, s.label.theta)
+                for src in ODOM_SOURCES:
+                    self._join(src, s.seq)
+        for src, inbox in self.odom.items():
+            for o in inbox.drain():
+                if not self.odom_guards[src].accept(o.stream, o.seq, o.stamp):
+                    continue
+                if src == "model" and not o.fallback:
+                    self.model_version = o.model_version
+                self.pending[src][o.seq] = (o.stamp, (o.pose.x, o.pose.y, o.pose.theta))
+                self._join(src, o.seq)
+        # Forget what can no longer be joined, so memory stays bounded on a long run.
+        horizon = self.newest_seq - PENDING_LIMIT
+        for d in (self.labels, *self.pending.values()):
+            for k in [k for k in d if k < horizon]:
+                del d[k]
+        window_ns = int(self.window_s * 1e9)
+        for t in self.tracks.values():
+            t.trim(self.newest_stamp, window_ns)
+        return n
+
+    def report(self) -> MetricsReport:
+        self.report_seq += 1
+        rep = MetricsReport(robot=self.keys.robot, seq=self.report_seq, stamp=self.newest_stamp,
+                            window_s=self.window_s, segment_lengths=list(self.lengths),
+                            sources={s: t.report(self.lengths) for s, t in self.tracks.items()},
+                            model_version=self.model_version)
+        self.last_report = rep
+        return rep
+
+    def publish(self) -> None:
+        self.pub.put(self.report())
+        self._table()
+
+    def log_table(self) -> None:
+        if self.last_report is not None:
+            log.info("\n%s\n%s", format_table(self.last_report), self.counters)
+
+    def close(self) -> None:
+        for sub in self.subs:
+            sub.undeclare()
+        self.token.undeclare()
+
+
+def format_table(rep: MetricsReport) -> str:
+    """A compact table of one report (the demo prints the same)."""
+    f = lambda v, p=3: "   n/a" if v is None else f"{v:6.{p}f}"  # noqa: E731
+    lines = [f"rolling SE over the last {rep.window_s:g} s (segments {', '.join(f'{L:g}' for L in rep.segment_lengths)} m), "
+             f"m-ATE since start; model v{rep.model_version}",
+             f"{'source':<10} {'SE_xy[m]':>9} {'SE_th[rad]':>10} {'mATE_xy[m]':>10} {'mATE_th[rad]':>12} {'segments':>8} {'poses':>7}"]
+    names = {"model": "corrected", "wheel": "wheel", "ekf": "ekf"}
+    for src, m in rep.sources.items():
+        lines.append(f"{names[src]:<10} {f(m.se_xy):>9} {f(m.se_theta):>10} {f(m.mate_xy):>10} "
+                     f"{f(m.mate_theta):>12} {m.n_segments:>8} {m.n_total:>7}")
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = base_parser("odomlearn metrics", "Rolling Segment Error and m-ATE of every odometry source vs VIO.")
+    p.add_argument("--window", type=float, default=60.0, help="rolling window for SE, seconds of sensor time")
+    p.add_argument("--segment-lengths", default=",".join(f"{L:g}" for L in DEFAULT_LENGTHS),
+                   help="comma-separated segment lengths in metres")
+    p.add_argument("--rate", type=float, default=1.0, help="reports per second (wall clock)")
+    p.add_argument("--table-every", type=float, default=10.0, help="seconds between logged tables")
+    return p
+
+
+def parse_lengths(text: str) -> tuple[float, ...]:
+    lengths = tuple(float(v) for v in text.split(",") if v.strip())
+    if not lengths or min(lengths) <= 0:
+        raise argparse.ArgumentTypeError("segment lengths must be positive metres")
+    return lengths
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    zconf.setup_logging(args.log_level)
+    stop = install_stop_handlers()
+    with zenoh.open(zconf.make_config(args)) as session:
+        node = Metrics(session, zconf.keys_from(args), window_s=args.window,
+                       lengths=parse_lengths(args.segment_lengths), table_every=args.table_every)
+        log.info("metrics up on %s", node.keys.base)
+        period = 1.0 / args.rate
+        next_report = time.monotonic() + period
+        try:
+            while not stop.wait(0.02):
+                node.ingest()
+                if time.monotonic() >= next_report:
+                    next_report += period
+                    node.publish()
+        finally:
+            node.ingest()
+            node.log_table()
+            node.close()
+    return 0

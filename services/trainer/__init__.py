@@ -1,0 +1,1 @@
+"""Trainer: learns the odometry correction online from the fused stream, publishes snapshots."""

@@ -1,0 +1,81 @@
+"""The online learner: arrival-order mini-batches, frozen normalisation, learning, checkpoint resume."""
+
+import copy
+
+import numpy as np
+import torch
+
+from common import se2
+from common.messages import FusedSample, Pose2D
+from common.model import ModelConfig
+from common.online import OnlineConfig, OnlineLearner
+from common.snapshot import from_snapshot
+
+
+def kinematic_stream(n: int, seed: int = 0, track: float = 0.56):
+    """Wheel speeds that drive a robot, labels from exact unicycle kinematics: a learnable mapping."""
+    rng = np.random.default_rng(seed)
+    v = np.clip(np.cumsum(rng.normal(0, 0.02, n)), -0.4, 0.4)
+    w = np.clip(np.cumsum(rng.normal(0, 0.05, n)), -1, 1)
+    deltas = np.stack([v * 0.04, np.zeros(n), w * 0.04], axis=1)
+    poses = se2.integrate([0, 0, 0], deltas)[1:]
+    for i in range(n):
+        vl, vr = v[i] - w[i] * track / 2, v[i] + w[i] * track / 2
+        yield FusedSample(robot="r", seq=i, stamp=(i + 1) * 40_000_000, v_l=vl, v_r=vr, ax=0, ay=v[i] * w[i],
+                          az=9.81, wx=0, wy=0, wz=w[i], label=Pose2D(x=poses[i, 0], y=poses[i, 1], theta=poses[i, 2]),
+                          label_valid=bool(i % 97 != 0))
+
+
+def test_learns_in_arrival_order_and_loss_drops():
+    learner = OnlineLearner(ModelConfig(), OnlineConfig(lr=1e-3, warmup=64))
+    losses = []
+    for s in kinematic_stream(4000):
+        learner.add(s)
+        while learner.ready():
+            losses.append(learner.step())
+    assert learner.steps == len(losses) > 100
+    assert np.mean(losses[-20:]) < 0.5 * np.mean(losses[:20])
+    assert learner.norm is not None and len(learner.pending) < 32
+
+
+def test_no_step_before_warmup_and_a_batch():
+    learner = OnlineLearner(ModelConfig(), OnlineConfig(warmup=100))
+    for s in kinematic_stream(60):
+        learner.add(s)
+    assert not learner.ready() and learner.norm is None
+
+
+def test_checkpoint_resumes_exactly(tmp_path):
+    cfg = OnlineConfig(warmup=64)
+    a = OnlineLearner(ModelConfig(), cfg)
+    stream = list(kinematic_stream(1200))
+    for s in stream[:800]:
+        a.add(s)
+        a.train_available()
+    path = str(tmp_path / "t.ckpt")
+    a.save_checkpoint(path, version=3)
+    b = OnlineLearner(ModelConfig(), cfg)
+    assert b.load_checkpoint(path) == 3
+    assert (b.steps, b.samples_seen) == (a.steps, a.samples_seen)
+    # The optimiser state came back too: the same next steps leave the same weights. (Pairs still
+    # waiting for a batch are not checkpointed; hand them over so both continue alike.)
+    b.pending, b.stream = copy.deepcopy(a.pending), copy.deepcopy(a.stream)
+    for learner in (a, b):
+        torch.manual_seed(0)  # dropout masks
+        for s in stream[800:1000]:
+            learner.add(s)
+            learner.train_available()
+    assert a.steps == b.steps > 0
+    for p, q in zip(a.model.parameters(), b.model.parameters()):
+        assert torch.equal(p, q)
+
+
+def test_snapshot_predicts_like_the_learner():
+    learner = OnlineLearner(ModelConfig(), OnlineConfig(warmup=64))
+    for s in kinematic_stream(300):
+        learner.add(s)
+        learner.train_available()
+    model, cfg, norm = from_snapshot(learner.snapshot("r", 1), ModelConfig())
+    x = torch.randn(3, 10, 8)
+    learner.model.eval()
+    assert torch.allclose(model(x), learner.model(x))
