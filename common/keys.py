@@ -7,6 +7,7 @@
     <prefix>/<robot>/odom/ekf           Odometry, EKF baseline
     <prefix>/<robot>/metrics/se         MetricsReport, 1 Hz
     <prefix>/<robot>/alive/<service>    liveliness tokens
+    <prefix>/<robot>/status/<service>   queryable: the service's counters (msgpack map)
 """
 
 from __future__ import annotations
@@ -65,6 +66,10 @@ class Keys:
 
     def alive(self, service: str = "*") -> str:
         return f"{self.base}/alive/{service}"
+
+    def status(self, service: str = "*") -> str:
+        """Queryable: a service's counters (accepted, rejected by reason, ...) as a msgpack map."""
+        return f"{self.base}/status/{service}"
 
 
 # QoS per message kind. BLOCK everywhere data must not be lost: DROP silently loses fragmented

@@ -12,6 +12,8 @@ from dataclasses import asdict, dataclass, fields
 import torch
 from torch import nn
 
+from .prior import PRIORS
+
 
 @dataclass(frozen=True)
 class ModelConfig:
@@ -25,6 +27,9 @@ class ModelConfig:
     dropout: float = 0.1  # before the final dense layer
     hidden: int = 256  # FFNN hidden units per layer
     layers: int = 3  # FFNN hidden layers
+    prior: str = "gyro_wheel"  # what the output corrects (common/prior.py); "none" = the paper's direct δx
+    track_eff: float = 1.5 * 0.37559  # [m] effective track of the wheel prior (Jackal stock calibration)
+    dt: float = 0.04  # [s] sample period of the prior
 
     def to_dict(self) -> dict[str, int | float | str]:
         return asdict(self)
@@ -122,9 +127,17 @@ def build_model(cfg: ModelConfig | None = None, seed: int | None = 0) -> nn.Modu
     cfg = cfg or ModelConfig()
     if cfg.arch not in ARCHITECTURES:
         raise ValueError(f"unknown architecture {cfg.arch!r}; known: {sorted(ARCHITECTURES)}")
+    if cfg.prior not in PRIORS:
+        raise ValueError(f"unknown prior {cfg.prior!r}; known: {PRIORS}")
     if seed is not None:
         torch.manual_seed(seed)
-    return ARCHITECTURES[cfg.arch](cfg)
+    model = ARCHITECTURES[cfg.arch](cfg)
+    if cfg.prior != "none":
+        # Start as the prior exactly: the correction is learned from zero.
+        last = model.head if isinstance(model, OdomNet) else model.net[-1]
+        nn.init.zeros_(last.weight)
+        nn.init.zeros_(last.bias)
+    return model
 
 
 def parameter_count(model: nn.Module) -> int:

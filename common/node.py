@@ -162,3 +162,23 @@ class Every:
         if now >= self.next:
             self.next = now + self.period
             self.fn()
+
+
+class StatusResponder:
+    """Answers `get` on <base>/status/<service> with the service's counters, from the service loop."""
+
+    def __init__(self, session: zenoh.Session, key: str, counters: Counters, extra: Callable[[], dict] | None = None) -> None:
+        import msgpack
+
+        self._pack = msgpack.packb
+        self.key, self.counters, self.extra = key, counters, extra
+        self.queryable = session.declare_queryable(key)
+
+    def poll(self) -> None:
+        while (q := self.queryable.try_recv()) is not None:
+            with q:
+                body = {"counters": self.counters.snapshot(), **(self.extra() if self.extra else {})}
+                q.reply(self.key, self._pack(body), encoding=zenoh.Encoding(codec.MIME).with_schema("Status/v1"))
+
+    def undeclare(self) -> None:
+        self.queryable.undeclare()

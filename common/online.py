@@ -2,7 +2,8 @@
 
 Samples arrive one at a time; labelled windows queue up in arrival order; every full mini-batch of
 32 makes one Adam step on the MAE loss (lr 7e-5, β 0.9/0.999, ε 1e-8). The first ``warmup`` pairs
-also fit the frozen normalisation (common/normalization.py) before the first step.
+also fit the frozen normalisation (common/normalization.py) before the first step. The network
+learns δx − δx_prior (common/prior.py); with prior "none" that is δx itself.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import torch
 from .messages import FusedSample, WeightSnapshot
 from .model import ModelConfig, build_model
 from .normalization import Normalizer
+from .prior import prior_of
 from .snapshot import to_snapshot
 from .windowing import LabelledStream
 
@@ -69,7 +71,7 @@ class OnlineLearner:
         if self.norm is None and len(self.pending) >= self.cfg.warmup:
             w = np.stack([p[0] for p in self.pending])
             t = np.stack([p[1] for p in self.pending])
-            self.norm = Normalizer.fit(w, t)
+            self.norm = Normalizer.fit(w, t - prior_of(self.model_cfg, w))
             log.info("normalisation fitted on %d pairs", len(self.pending))
         return True
 
@@ -81,8 +83,9 @@ class OnlineLearner:
         """One optimiser step on the oldest full mini-batch (arrival order); returns the loss."""
         assert self.ready()
         batch = [self.pending.popleft() for _ in range(self.cfg.batch_size)]
-        x = torch.from_numpy(self.norm.inputs(np.stack([b[0] for b in batch])))
-        y = torch.from_numpy(self.norm.targets(np.stack([b[1] for b in batch])))
+        w = np.stack([b[0] for b in batch])
+        x = torch.from_numpy(self.norm.inputs(w))
+        y = torch.from_numpy(self.norm.targets(np.stack([b[1] for b in batch]) - prior_of(self.model_cfg, w)))
         self.model.train()
         self.opt.zero_grad(set_to_none=True)
         loss = self.loss_fn(self.model(x), y)

@@ -10,6 +10,7 @@ import torch
 
 from .model import ModelConfig
 from .normalization import Normalizer
+from .prior import prior_of
 
 
 class Predictor:
@@ -28,13 +29,14 @@ class Predictor:
     def predict(self, window: np.ndarray) -> np.ndarray:
         """One (T, C) window → (3,) δx."""
         x = torch.from_numpy(self.norm.inputs(window)[None])
-        return self.norm.untarget(self.model(x)[0].numpy().astype(np.float64))
+        return self.norm.untarget(self.model(x)[0].numpy().astype(np.float64)) + prior_of(self.cfg, window)
 
     @torch.inference_mode()
     def predict_batch(self, windows: np.ndarray, batch: int = 4096) -> np.ndarray:
         """(M, T, C) windows → (M, 3) δx, in chunks (offline evaluation)."""
         out = np.empty((len(windows), 3))
         for i in range(0, len(windows), batch):
-            x = torch.from_numpy(self.norm.inputs(windows[i:i + batch]))
-            out[i:i + batch] = self.norm.untarget(self.model(x).numpy().astype(np.float64))
+            w = windows[i:i + batch]
+            x = torch.from_numpy(self.norm.inputs(w))
+            out[i:i + batch] = self.norm.untarget(self.model(x).numpy().astype(np.float64)) + prior_of(self.cfg, w)
         return out

@@ -26,7 +26,7 @@ from common.keys import Keys
 from common.kinematics import wheel_delta
 from common.messages import FusedSample, Odometry, Pose2D, WeightSnapshot
 from common.model import ModelConfig
-from common.node import Counters, Every, Inbox, Publisher, SequenceGuard, install_stop_handlers
+from common.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder, install_stop_handlers
 from common.predictor import Predictor
 from common.se2 import compose_scalar, relative
 from common.snapshot import SnapshotError
@@ -88,7 +88,9 @@ class Inference:
                      session.declare_subscriber(keys.weights, self.snapshots)]
         self.pubs = {s: Publisher(session, keys.odom(s), Odometry) for s in ("model", "wheel", "ekf")}
         self.token = session.liveliness().declare_token(keys.alive("inference"))
-        self._log = Every(10.0, self._status)
+        self.status = StatusResponder(session, keys.status("inference"), self.counters, lambda: {
+            "model_version": -1 if self.predictor is None else self.predictor.version})
+        self._log = Every(10.0, self._log_status)
         self.fetch_latest(query_timeout)
 
     # -- snapshots -------------------------------------------------------------------------
@@ -160,17 +162,17 @@ class Inference:
         for m in msgs:
             if self.guard.accept(m.stream, m.seq, m.stamp):
                 self.handle(m)
+        self.status.poll()
         self._log()
 
-    def _status(self) -> None:
+    def _log_status(self) -> None:
         v = "none (wheel fallback)" if self.predictor is None else f"v{self.predictor.version}"
         log.info("snapshot %s, %s | %s", v, self.latency.summary(), self.counters)
 
     def close(self) -> None:
-        self._status()
-        for sub in self.subs:
-            sub.undeclare()
-        self.token.undeclare()
+        self._log_status()
+        for entity in (*self.subs, self.token, self.status):
+            entity.undeclare()
 
 
 def build_parser() -> argparse.ArgumentParser:

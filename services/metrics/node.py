@@ -20,7 +20,7 @@ from common import metrics, zconf
 from common.cliutil import parser as base_parser
 from common.keys import ODOM_SOURCES, Keys
 from common.messages import FusedSample, MetricsReport, Odometry, SourceMetrics
-from common.node import Counters, Every, Inbox, Publisher, SequenceGuard, install_stop_handlers
+from common.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder, install_stop_handlers
 from common.se2 import wrap_scalar
 
 log = logging.getLogger("odomlearn.metrics")
@@ -73,6 +73,7 @@ class Metrics:
         self.subs += [session.declare_subscriber(keys.odom(s), self.odom[s]) for s in ODOM_SOURCES]
         self.pub = Publisher(session, keys.metrics, MetricsReport)
         self.token = session.liveliness().declare_token(keys.alive("metrics"))
+        self.status = StatusResponder(session, keys.status("metrics"), self.counters)
         self.report_seq = 0
         self.last_report: MetricsReport | None = None
         self.model_version = -1
@@ -118,6 +119,7 @@ class Metrics:
         for d in (self.labels, *self.pending.values()):
             for k in [k for k in d if k < horizon]:
                 del d[k]
+        self.status.poll()
         window_ns = int(self.window_s * 1e9)
         for t in self.tracks.values():
             t.trim(self.newest_stamp, window_ns)
@@ -141,9 +143,8 @@ class Metrics:
             log.info("\n%s\n%s", format_table(self.last_report), self.counters)
 
     def close(self) -> None:
-        for sub in self.subs:
-            sub.undeclare()
-        self.token.undeclare()
+        for entity in (*self.subs, self.token, self.status):
+            entity.undeclare()
 
 
 def format_table(rep: MetricsReport) -> str:

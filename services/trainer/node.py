@@ -19,7 +19,7 @@ from common.cliutil import parser as base_parser
 from common.keys import Keys
 from common.messages import FusedSample, WeightSnapshot
 from common.model import ModelConfig
-from common.node import Counters, Every, Inbox, Publisher, SequenceGuard, install_stop_handlers
+from common.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder, install_stop_handlers
 from common.online import OnlineConfig, OnlineLearner
 
 log = logging.getLogger("odomlearn.trainer")
@@ -46,8 +46,9 @@ class Trainer:
         self.pub = Publisher(session, keys.weights, WeightSnapshot)
         self.queryable = session.declare_queryable(keys.weights)
         self.token = session.liveliness().declare_token(keys.alive("trainer"))
+        self.status = StatusResponder(session, keys.status("trainer"), self.counters, self._status_extra)
         self.last_published_step = learner.steps
-        self._log = Every(10.0, self._status)
+        self._log = Every(10.0, self._log_status)
         self._ckpt = Every(checkpoint_every, self._save)
 
     def _make_snapshot(self) -> None:
@@ -83,10 +84,16 @@ class Trainer:
                 self.publish()
             self.answer_queries()
         self.answer_queries()
+        self.status.poll()
         self._log()
         self._ckpt()
 
-    def _status(self) -> None:
+    def _status_extra(self) -> dict:
+        l = self.learner
+        return {"steps": l.steps, "samples_seen": l.samples_seen, "pairs_seen": l.pairs_seen,
+                "pending": len(l.pending), "loss": l.last_loss, "version": self.version}
+
+    def _log_status(self) -> None:
         l = self.learner
         log.info("step %d, samples %d, pairs %d, pending %d, loss %.4f, snapshot v%d | %s", l.steps,
                  l.samples_seen, l.pairs_seen, len(l.pending), l.last_loss, self.version, self.counters)
@@ -97,8 +104,8 @@ class Trainer:
 
     def close(self) -> None:
         self._save()
-        self._status()
-        for entity in (self.sub, self.queryable, self.token):
+        self._log_status()
+        for entity in (self.sub, self.queryable, self.token, self.status):
             entity.undeclare()
         self.pub.undeclare()
 

@@ -1,0 +1,124 @@
+"""Garbage on every key the services subscribe to: they keep running, count it, and stay finite."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from common import codec
+from common.keys import Keys
+from common.messages import FusedSample, Odometry, Pose2D, WeightSnapshot
+from tests.conftest import wait_for
+from tests.test_system import alive, start_core, status
+
+pytestmark = pytest.mark.integration
+
+
+def good_fused(robot: str) -> dict:
+    return FusedSample(robot=robot, stream=1, seq=10**9, stamp=10**18, v_l=0.1, v_r=0.1, ax=0, ay=0, az=9.8,
+                       wx=0, wy=0, wz=0, label=Pose2D(x=0, y=0, theta=0), label_valid=True).model_dump()
+
+
+def good_odom(robot: str, source: str) -> dict:
+    return Odometry(robot=robot, seq=10**9, stamp=10**18, source=source, pose=Pose2D(x=0, y=0, theta=0),
+                    delta=Pose2D(x=0, y=0, theta=0)).model_dump()
+
+
+def garbage(base: dict, schema: str) -> list[tuple[bytes, str | None]]:
+    """Every kind of bad payload, each with the encoding it is put with."""
+    enc = f"application/msgpack;{schema}/v1"
+    pack = lambda d: msgpack.packb(d, use_bin_type=True)  # noqa: E731
+    missing = dict(base)
+    missing.pop(next(iter(k for k in base if k not in ("robot",))))
+    first_float = next(k for k, v in base.items() if isinstance(v, float))
+    return [
+        (b"this is not msgpack \xc1\xc1", enc),
+        (pack({**base}), "application/msgpack;SomethingElse/v1"),  # wrong schema
+        (pack({**base}), "text/plain"),
+        (pack(missing), enc),
+        (pack({**base, first_float: math.nan}), enc),
+        (pack({**base, first_float: math.inf}), enc),
+        (pack({**base, first_float: -math.inf}), enc),
+        (pack([1.0] * 1000), enc),  # wrong shape: an array, not a map
+        (pack({**base, "robot": 12}), enc),
+        (b"\x00" * (10 * 1024 * 1024), enc),  # 10 MB
+        (pack({"robot": base.get("robot"), "x": [1] * 50}), enc),
+    ]
+
+
+def forged_snapshots(robot: str, good: WeightSnapshot) -> list[bytes]:
+    d = good.model_dump()
+    bad_sum = dict(d, checksum="sha256:" + "0" * 64)
+    t = dict(d["tensors"][0])
+    t["data"] = np.full(len(t["data"]) // 4, np.nan, dtype="<f4").tobytes()
+    nan_weights = dict(d, tensors=[t] + d["tensors"][1:], version=d["version"] + 1000)
+    short = dict(d["tensors"][1])
+    short["data"] = short["data"][:-4]
+    wrong_len = dict(d, tensors=[d["tensors"][0], short] + d["tensors"][2:])
+    arch = dict(d, arch=dict(d["arch"], F=7))
+    return [msgpack.packb(x, use_bin_type=True) for x in (bad_sum, nan_weights, wrong_len, arch)]
+
+
+def test_garbage_everywhere(services, client):
+    keys = Keys(robot=services.robot)
+    robot = services.robot
+    snaps: list[WeightSnapshot] = []
+    sub = client.declare_subscriber(keys.weights, lambda s: snaps.append(
+        codec.decode(s.payload.to_bytes(), str(s.encoding), WeightSnapshot)))
+    raw_fused: list[bytes] = []
+    sub2 = client.declare_subscriber(keys.fused, lambda s: raw_fused.append(s.payload.to_bytes()))
+    start_core(services)
+    wait_for(lambda: {"trainer", "inference", "metrics"} <= alive(client, keys), 60, what="services up")
+    services.start("sensor_bridge", "--duration", "240", "--speed", "12", "--seed", "5")
+    wait_for(lambda: len(snaps) >= 1, 60, what="a first snapshot")
+
+    targets = [(keys.fused, garbage(good_fused(robot), "FusedSample"))]
+    targets += [(keys.odom(s), garbage(good_odom(robot, s), "Odometry")) for s in ("model", "wheel", "ekf")]
+    targets += [(keys.weights, garbage({"robot": robot, "version": 1.5}, "WeightSnapshot")
+                 + [(p, "application/msgpack;WeightSnapshot/v1") for p in forged_snapshots(robot, snaps[-1])])]
+    n_bad = {}
+    for key, payloads in targets:
+        for payload, enc in payloads:
+            client.put(key, payload, encoding=zenoh.Encoding(enc) if enc else None,
+                       congestion_control=zenoh.CongestionControl.BLOCK)
+            time.sleep(0.01)
+        n_bad[key] = len(payloads)
+    # Duplicates and out-of-order samples: replays of old samples of the live stream.
+    for payload in raw_fused[:3]:
+        client.put(keys.fused, payload, encoding=zenoh.Encoding(codec.encoding_for(FusedSample)))
+    time.sleep(1.0)
+
+    def rejected(service: str, prefix: str) -> int:
+        c = status(client, keys, service)["counters"]
+        return sum(v for k, v in c.items() if k.startswith(prefix) and ":rejected:" in k)
+
+    wait_for(lambda: rejected("trainer", "fused") >= n_bad[keys.fused], 20, what="trainer rejections")
+    wait_for(lambda: rejected("inference", "fused") >= n_bad[keys.fused], 20, what="inference fused rejections")
+    wait_for(lambda: rejected("inference", "weights") >= n_bad[keys.weights], 20, what="inference weight rejections")
+    wait_for(lambda: rejected("metrics", "fused") >= n_bad[keys.fused], 20, what="metrics fused rejections")
+    for s in ("model", "wheel", "ekf"):
+        wait_for(lambda: rejected("metrics", s) >= n_bad[keys.odom(s)], 20, what=f"metrics {s} rejections")
+    for service in ("trainer", "inference", "metrics"):
+        c = status(client, keys, service)["counters"]
+        assert c.get("fused:rejected:out_of_order", 0) >= 3, (service, c)
+    inf = status(client, keys, "inference")["counters"]
+    assert inf.get("weights:rejected:bad_checksum", 0) >= 2, inf
+    assert inf.get("fused:rejected:too_large", 0) == 1, inf
+
+    # Everyone is still alive and still working: new snapshots keep coming and stay finite.
+    n = len(snaps)
+    wait_for(lambda: len(snaps) > n + 1, 60, what="training to go on")
+    for name in ("trainer", "inference", "metrics"):
+        assert services.alive(name), services.log(name)[-3000:]
+    for t in snaps[-1].tensors:
+        assert np.isfinite(np.frombuffer(t.data, dtype=t.dtype)).all()
+    assert {"trainer", "inference", "metrics"} <= alive(client, keys)
+    sub.undeclare()
+    sub2.undeclare()
+    codes = services.stop_all()
+    assert all(c == 0 for c in codes.values()), codes

@@ -1,0 +1,110 @@
+"""Integration: router in-process, the four services as real processes, a short accelerated drive."""
+
+from __future__ import annotations
+
+import threading
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from common import codec
+from common.keys import Keys
+from common.messages import FusedSample, MetricsReport, Odometry, WeightSnapshot
+from common.snapshot import from_snapshot
+from tests.conftest import wait_for
+
+pytestmark = pytest.mark.integration
+
+
+class Recorder:
+    """Collects decoded messages of one type from one key (test side)."""
+
+    def __init__(self, session: zenoh.Session, key: str, cls) -> None:
+        self.cls, self.msgs, self.lock = cls, [], threading.Lock()
+        self.sub = session.declare_subscriber(key, self)
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        msg = codec.decode(sample.payload.to_bytes(), str(sample.encoding), self.cls)
+        with self.lock:
+            self.msgs.append(msg)
+
+    def all(self) -> list:
+        with self.lock:
+            return list(self.msgs)
+
+
+def alive(session: zenoh.Session, keys: Keys) -> set[str]:
+    return {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in session.liveliness().get(keys.alive("*"), timeout=1.0)
+            if r.ok is not None}
+
+
+def status(session: zenoh.Session, keys: Keys, service: str) -> dict:
+    for r in session.get(keys.status(service), timeout=3.0):
+        if r.ok is not None:
+            return msgpack.unpackb(r.ok.payload.to_bytes())
+    raise AssertionError(f"{service} did not answer its status query")
+
+
+def start_core(services, trainer_args=()):
+    services.start("trainer", "--publish-every", "5", "--warmup", "64", *trainer_args)
+    services.start("inference")
+    services.start("metrics", "--window", "30", "--segment-lengths", "0.5,1")
+
+
+def test_end_to_end(services, client):
+    keys = Keys(robot=services.robot)
+    fused = Recorder(client, keys.fused, FusedSample)
+    weights = Recorder(client, keys.weights, WeightSnapshot)
+    corrected = Recorder(client, keys.corrected, Odometry)
+    wheel = Recorder(client, keys.odom("wheel"), Odometry)
+    ekf = Recorder(client, keys.odom("ekf"), Odometry)
+    reports = Recorder(client, keys.metrics, MetricsReport)
+    start_core(services)
+    wait_for(lambda: {"trainer", "inference", "metrics"} <= alive(client, keys), 60, what="services up")
+    services.start("sensor_bridge", "--duration", "300", "--speed", "15", "--seed", "3")
+
+    # Fused samples arrive, in order, 25 Hz of sensor time.
+    wait_for(lambda: len(fused.all()) > 100, 30, what="fused samples")
+    seqs = [m.seq for m in fused.all()[:100]]
+    assert seqs == list(range(seqs[0], seqs[0] + 100))
+    assert np.allclose(np.diff([m.stamp for m in fused.all()[:100]]), 40e6, atol=1e3)
+
+    # The weight version increases; snapshots are valid models.
+    wait_for(lambda: len({w.version for w in weights.all()}) >= 3, 60, what="three snapshots")
+    versions = [w.version for w in weights.all()]
+    assert versions == sorted(versions) and len(set(versions)) == len(versions)
+    from_snapshot(weights.all()[-1])
+
+    # Corrected odometry switches from the wheel fallback to the model.
+    wait_for(lambda: any(not o.fallback for o in corrected.all()), 30, what="model odometry")
+    flags = [o.fallback for o in corrected.all()]
+    first_model = flags.index(False)
+    assert first_model > 0 and all(flags[:first_model]) and not any(flags[first_model:])
+    assert all(o.model_version == -1 for o in corrected.all()[:first_model])
+    assert corrected.all()[-1].model_version >= 1
+
+    # An inference service started late gets the latest snapshot by query before its first output.
+    services.stop("inference")
+    n_before = len(corrected.all())
+    late = services.start("inference")
+    wait_for(lambda: len(corrected.all()) > n_before + 5, 60, what="late inference output")
+    first_late = corrected.all()[n_before]
+    assert not first_late.fallback and first_late.model_version >= 1
+    assert late.poll() is None
+    assert status(client, keys, "inference")["counters"].get("weights:from_query", 0) >= 1
+
+    # Metrics reports arrive with all three sources, numbers and all.
+    def full_report():
+        r = reports.all()
+        return r and all(r[-1].sources[s].se_xy is not None for s in ("model", "wheel", "ekf"))
+    wait_for(full_report, 60, what="a report with SE for all three sources")
+    rep = reports.all()[-1]
+    assert set(rep.sources) == {"model", "wheel", "ekf"}
+    for s in rep.sources.values():
+        assert s.n_total > 0 and s.mate_xy is not None and np.isfinite(s.mate_xy)
+    assert len(wheel.all()) > 0 and len(ekf.all()) > 0 and ekf.all()[-1].covariance is not None
+
+    codes = services.stop_all()
+    assert all(c == 0 for c in codes.values()), codes
