@@ -53,3 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     log.info("wrote %s (score %.4f → %.4f)", args.output, out["tuning"].get("default_score", float("nan")),
              out["tuning"].get("best_score", float("nan")))
     return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
