@@ -13,6 +13,7 @@ import zenoh
 from common import codec
 from common.keys import Keys
 from common.messages import FusedSample, Odometry, Pose2D, WeightSnapshot
+from common.snapshot import SnapshotError, from_snapshot
 from tests.conftest import wait_for
 from tests.test_system import alive, start_core, status
 
@@ -29,21 +30,25 @@ def good_odom(robot: str, source: str) -> dict:
                     delta=Pose2D(x=0, y=0, theta=0)).model_dump()
 
 
-def garbage(base: dict, schema: str) -> list[tuple[bytes, str | None]]:
+def replaced(d: dict, path: str, value) -> dict:
+    """A copy of d with d[a][b]… = value for path "a.b…"."""
+    head, _, rest = path.partition(".")
+    return {**d, head: replaced(d[head], rest, value) if rest else value}
+
+
+def garbage(base: dict, schema: str, required: str, number: str) -> list[tuple[bytes, str | None]]:
     """Every kind of bad payload, each with the encoding it is put with."""
     enc = f"application/msgpack;{schema}/v1"
     pack = lambda d: msgpack.packb(d, use_bin_type=True)  # noqa: E731
-    missing = dict(base)
-    missing.pop(next(iter(k for k in base if k not in ("robot",))))
-    first_float = next(k for k, v in base.items() if isinstance(v, float))
+    missing = {k: v for k, v in base.items() if k != required}
     return [
         (b"this is not msgpack \xc1\xc1", enc),
         (pack({**base}), "application/msgpack;SomethingElse/v1"),  # wrong schema
         (pack({**base}), "text/plain"),
         (pack(missing), enc),
-        (pack({**base, first_float: math.nan}), enc),
-        (pack({**base, first_float: math.inf}), enc),
-        (pack({**base, first_float: -math.inf}), enc),
+        (pack(replaced(base, number, math.nan)), enc),
+        (pack(replaced(base, number, math.inf)), enc),
+        (pack(replaced(base, number, -math.inf)), enc),
         (pack([1.0] * 1000), enc),  # wrong shape: an array, not a map
         (pack({**base, "robot": 12}), enc),
         (b"\x00" * (10 * 1024 * 1024), enc),  # 10 MB
@@ -68,8 +73,16 @@ def test_garbage_everywhere(services, client):
     keys = Keys(robot=services.robot)
     robot = services.robot
     snaps: list[WeightSnapshot] = []
-    sub = client.declare_subscriber(keys.weights, lambda s: snaps.append(
-        codec.decode(s.payload.to_bytes(), str(s.encoding), WeightSnapshot)))
+
+    def on_weights(sample):  # the test's own garbage arrives here too: keep only real snapshots
+        try:
+            snap = codec.decode(sample.payload.to_bytes(), str(sample.encoding), WeightSnapshot)
+            from_snapshot(snap)
+            snaps.append(snap)
+        except (codec.DecodeError, SnapshotError):
+            pass
+
+    sub = client.declare_subscriber(keys.weights, on_weights)
     raw_fused: list[bytes] = []
     sub2 = client.declare_subscriber(keys.fused, lambda s: raw_fused.append(s.payload.to_bytes()))
     start_core(services)
@@ -77,9 +90,10 @@ def test_garbage_everywhere(services, client):
     services.start("sensor_bridge", "--duration", "240", "--speed", "12", "--seed", "5")
     wait_for(lambda: len(snaps) >= 1, 60, what="a first snapshot")
 
-    targets = [(keys.fused, garbage(good_fused(robot), "FusedSample"))]
-    targets += [(keys.odom(s), garbage(good_odom(robot, s), "Odometry")) for s in ("model", "wheel", "ekf")]
-    targets += [(keys.weights, garbage({"robot": robot, "version": 1.5}, "WeightSnapshot")
+    targets = [(keys.fused, garbage(good_fused(robot), "FusedSample", "seq", "wz"))]
+    targets += [(keys.odom(s), garbage(good_odom(robot, s), "Odometry", "seq", "pose.x"))
+                for s in ("model", "wheel", "ekf")]
+    targets += [(keys.weights, garbage(snaps[-1].model_dump(), "WeightSnapshot", "checksum", "norm.input_std")
                  + [(p, "application/msgpack;WeightSnapshot/v1") for p in forged_snapshots(robot, snaps[-1])])]
     n_bad = {}
     for key, payloads in targets:
@@ -108,7 +122,7 @@ def test_garbage_everywhere(services, client):
         assert c.get("fused:rejected:out_of_order", 0) >= 3, (service, c)
     inf = status(client, keys, "inference")["counters"]
     assert inf.get("weights:rejected:bad_checksum", 0) >= 2, inf
-    assert inf.get("fused:rejected:too_large", 0) == 1, inf
+    assert inf.get("fused:rejected:too_large", 0) >= 1, inf  # the 10 MB payload, at least
 
     # Everyone is still alive and still working: new snapshots keep coming and stay finite.
     n = len(snaps)

@@ -106,15 +106,16 @@ class Inference:
 
     def _load_pending_snapshots(self) -> None:
         for snap in self.snapshots.drain():
-            if self.predictor is not None and snap.version <= self.predictor.version:
-                self.counters.add("weights:stale")
-                continue
-            try:
-                self.predictor = Predictor.from_snapshot(snap, self.expected)
+            try:  # verify first: a forged snapshot is counted as such even when it looks stale
+                predictor = Predictor.from_snapshot(snap, self.expected)
             except SnapshotError as exc:
                 self.counters.add(f"weights:rejected:{exc.reason}")
                 log.warning("snapshot rejected: %s", exc)
                 continue
+            if self.predictor is not None and snap.version <= self.predictor.version:
+                self.counters.add("weights:stale")
+                continue
+            self.predictor = predictor
             self.counters.add("weights:loaded")
             log.info("loaded snapshot v%d (step %d, %d samples)", snap.version, snap.step, snap.samples_seen)
 
