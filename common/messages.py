@@ -79,6 +79,17 @@ class FusedSample(Message):
         """The 8 model channels in common.channels.CHANNELS order."""
         return (self.v_l, self.v_r, self.ax, self.ay, self.az, self.wx, self.wy, self.wz)
 
+    @classmethod
+    def from_row(cls, robot: str, stream: int, seq: int, stamp: int, u,
+                 label: tuple[float, float, float] | None) -> "FusedSample":
+        """From the 8 channels in CHANNELS order and an optional label pose (None = invalid)."""
+        return cls(robot=robot, stream=stream, seq=seq, stamp=stamp,
+                   v_l=float(u[0]), v_r=float(u[1]), ax=float(u[2]), ay=float(u[3]), az=float(u[4]),
+                   wx=float(u[5]), wy=float(u[6]), wz=float(u[7]),
+                   label=None if label is None else Pose2D(x=float(label[0]), y=float(label[1]),
+                                                           theta=float(label[2])),
+                   label_valid=label is not None)
+
 
 DTYPES = {"<f4": 4, "<f8": 8}
 

@@ -18,6 +18,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "up": ("services.launcher", "run router + four services under supervisor until interrupted"),
     "demo": ("services.launcher", "30 simulated minutes, accelerated, then print the metrics table"),
     "tune-ekf": ("services.tune_ekf", "tune the EKF baseline's noise on simulated training data"),
+    "eval": ("services.evaluation.cli", "reproduce the paper's Table 1 and figures offline (report folder)"),
+    "import": ("services.sensor_bridge.bag_import", "convert a ROS 1/ROS 2 bag to a fused 25 Hz MCAP stream"),
+    "record": ("services.recorder.node", "record the Zenoh streams to MCAP (ROS 2 nav_msgs/Odometry)"),
+    "export": ("services.recorder.export", "export trajectories in TUM format for evo"),
 }
 ALIASES = {"sensor_bridge": "bridge", "sensor-bridge": "bridge"}
 

@@ -17,7 +17,7 @@ import zenoh
 from common import zconf
 from common.cliutil import parser as base_parser
 from common.keys import Keys
-from common.messages import FusedSample, Pose2D
+from common.messages import FusedSample
 from common.node import Counters, Every, Publisher, install_stop_handlers
 
 from .simulator import PROFILES
@@ -36,12 +36,7 @@ class Bridge:
         self.seq = 0
 
     def sample(self, stamp_ns: int, u, label) -> FusedSample:
-        return FusedSample(
-            robot=self.keys.robot, stream=self.stream, seq=self.seq, stamp=stamp_ns,
-            v_l=float(u[0]), v_r=float(u[1]), ax=float(u[2]), ay=float(u[3]), az=float(u[4]),
-            wx=float(u[5]), wy=float(u[6]), wz=float(u[7]),
-            label=None if label is None else Pose2D(x=label[0], y=label[1], theta=label[2]),
-            label_valid=label is not None)
+        return FusedSample.from_row(self.keys.robot, self.stream, self.seq, stamp_ns, u, label)
 
     def run(self, rows: Iterable[Row], speed: float, stop, start_ns: int | None = None) -> None:
         """Publishes rows paced at speed × real time (speed 0: as fast as the subscribers take them)."""
