@@ -60,12 +60,19 @@ class LatencyLog:
         self.i = (self.i + 1) % len(self.buf)
         self.count += 1
 
-    def summary(self) -> str:
+    def percentiles(self) -> dict:
+        """p50/p99 in ms over the window (what the status query and the benchmark read)."""
         n = min(self.count, len(self.buf))
         if n == 0:
-            return "no predictions yet"
+            return {"n": 0, "p50_ms": None, "p99_ms": None}
         b = self.buf[:n] * 1e3
-        return f"model latency p50 {np.percentile(b, 50):.3f} ms p99 {np.percentile(b, 99):.3f} ms (n={n})"
+        return {"n": n, "p50_ms": float(np.percentile(b, 50)), "p99_ms": float(np.percentile(b, 99))}
+
+    def summary(self) -> str:
+        p = self.percentiles()
+        if p["n"] == 0:
+            return "no predictions yet"
+        return f"model latency p50 {p['p50_ms']:.3f} ms p99 {p['p99_ms']:.3f} ms (n={p['n']})"
 
 
 class Inference:
@@ -89,7 +96,8 @@ class Inference:
         self.pubs = {s: Publisher(session, keys.odom(s), Odometry) for s in ("model", "wheel", "ekf")}
         self.token = session.liveliness().declare_token(keys.alive("inference"))
         self.status = StatusResponder(session, keys.status("inference"), self.counters, lambda: {
-            "model_version": -1 if self.predictor is None else self.predictor.version})
+            "model_version": -1 if self.predictor is None else self.predictor.version,
+            "model_latency": self.latency.percentiles()})
         self._log = Every(10.0, self._log_status)
         self.fetch_latest(query_timeout)
 

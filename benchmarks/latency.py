@@ -1,0 +1,196 @@
+"""Latency and throughput of the model, measured side by side in one run. Prints figures; asserts nothing.
+
+1. in-process, through the inference service's own code path (Inference.handle per sample: window,
+   model, prior, wheel and EKF baselines, three Odometry messages published): per-sample model
+   latency and whole-step latency;
+2. one training step on a mini-batch of 32 (OnlineLearner.step, the trainer's code);
+3. offline batch inference throughput (Predictor.predict_batch, the evaluation's code);
+4. the live system: an inference *process* behind a router, fed by the bridge at 25 Hz × speed, its
+   model latency read from its status query (what the service itself measured).
+
+Usage: python benchmarks/latency.py [--samples 5000] [--live-seconds 40] [--speeds 1,10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+
+import msgpack
+import numpy as np
+import torch
+import zenoh
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+from common import codec  # noqa: E402
+from common.fused_io import from_arrays  # noqa: E402
+from common.keys import Keys  # noqa: E402
+from common.messages import WeightSnapshot  # noqa: E402
+from common.model import ModelConfig  # noqa: E402
+from common.online import OnlineConfig, OnlineLearner  # noqa: E402
+from common.predictor import Predictor  # noqa: E402
+from common.windowing import make_windows  # noqa: E402
+from services.inference.node import Inference, load_ekf_config  # noqa: E402
+from services.sensor_bridge.simulator import simulate  # noqa: E402
+
+PAPER_INFERENCE_MS = 4.0  # TFLite float32, i3-4330TE, mean of 100 (paper §3.4)
+PAPER_TRAIN_MS = 25.0  # per batch of 32, i7 12th gen, mean of 100 (paper §3.4)
+
+
+def pct(a) -> str:
+    a = np.asarray(a) * 1e3
+    return f"p50 {np.percentile(a, 50):7.3f} ms   p99 {np.percentile(a, 99):7.3f} ms   mean {a.mean():7.3f} ms"
+
+
+def trained_learner(trace, n_samples: int) -> OnlineLearner:
+    learner = OnlineLearner(ModelConfig(), OnlineConfig())
+    for s in from_arrays(trace.t[:n_samples], trace.u, trace.label, trace.label_valid, robot="bench"):
+        learner.add(s)
+        learner.train_available()
+    return learner
+
+
+def peer_config() -> zenoh.Config:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("listen/endpoints", "[]")
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+def in_process(trace, learner: OnlineLearner, n: int) -> None:
+    snap = learner.snapshot("bench", 1)
+    noise, track_eff, bias = load_ekf_config(os.path.join(ROOT, "deploy", "ekf_jackal.json"))
+    with zenoh.open(peer_config()) as session:
+        node = Inference(session, Keys(robot="bench"), ekf_noise=noise, track_eff=track_eff,
+                         gyro_bias=bias, query_timeout=0.1)
+        node.snapshots.queue.put(snap)
+        node._load_pending_snapshots()
+        samples = list(from_arrays(trace.t[:n], trace.u, trace.label, trace.label_valid, robot="bench", stream=1))
+        steps = []
+        for s in samples:
+            t0 = time.perf_counter()
+            node.handle(s)
+            steps.append(time.perf_counter() - t0)
+        lat = node.latency.buf[: min(node.latency.count, len(node.latency.buf))]
+        node.close()
+    print(f"  model (Predictor.predict inside Inference.handle), last {len(lat)} samples: {pct(lat)}")
+    print(f"  whole step (window + model + wheel + EKF + 3 publishes), {len(steps)} samples:  {pct(steps[200:])}")
+
+
+def training(trace, learner: OnlineLearner, n_steps: int) -> None:
+    fresh = OnlineLearner(ModelConfig(), OnlineConfig())
+    samples = from_arrays(trace.t, trace.u, trace.label, trace.label_valid, robot="bench")
+    times = []
+    for s in samples:
+        fresh.add(s)
+        while fresh.ready():
+            t0 = time.perf_counter()
+            fresh.step()
+            times.append(time.perf_counter() - t0)
+        if len(times) >= n_steps:
+            break
+    print(f"  OnlineLearner.step, batch 32, {len(times)} steps: {pct(times[10:])}")
+
+
+def throughput(trace, learner: OnlineLearner) -> None:
+    p = Predictor(learner.model, learner.model_cfg, learner.norm)
+    w = make_windows(trace.u, 10)
+    p.predict_batch(w[:4096])
+    t0 = time.perf_counter()
+    p.predict_batch(w)
+    dt = time.perf_counter() - t0
+    print(f"  Predictor.predict_batch on {len(w)} windows: {len(w) / dt:,.0f} windows/s ({dt:.2f} s)")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def live(snap: WeightSnapshot, seconds: float, speed: float) -> dict:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    rconf = zenoh.Config()
+    rconf.insert_json5("mode", '"router"')
+    rconf.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    rconf.insert_json5("scouting/multicast/enabled", "false")
+    robot = f"bench{os.getpid()}"
+    keys = Keys(robot=robot)
+    cmd = lambda mod, *a: [sys.executable, "-m", mod, "--connect", endpoint, "--robot", robot, "--log-level", "WARNING", *a]  # noqa: E731
+    procs = []
+    with zenoh.open(rconf) as router:
+        inf = subprocess.Popen(cmd("services.inference", "--query-timeout", "0.5"), cwd=ROOT)
+        procs.append(inf)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if list(router.liveliness().get(keys.alive("inference"), timeout=0.5)):
+                break
+        payload = codec.encode(snap.model_copy(update={"robot": robot}))
+        # re-sign for the new robot name: the checksum covers it
+        from common.snapshot import checksum
+        s2 = snap.model_copy(update={"robot": robot})
+        s2 = s2.model_copy(update={"checksum": checksum(robot, s2.version, s2.step, s2.samples_seen, s2.created,
+                                                        s2.arch, s2.norm.model_dump(), s2.tensors)})
+        payload = codec.encode(s2)
+        router.put(keys.weights, payload, encoding=zenoh.Encoding(codec.encoding_for(WeightSnapshot)),
+                   congestion_control=zenoh.CongestionControl.BLOCK)
+        time.sleep(1.0)
+        bridge = subprocess.Popen(cmd("services.sensor_bridge", "--speed", str(speed), "--duration",
+                                      str(seconds * speed), "--seed", "7"), cwd=ROOT)
+        procs.append(bridge)
+        bridge.wait(seconds + 60)
+        time.sleep(0.5)
+        status = {}
+        for r in router.get(keys.status("inference"), timeout=3.0):
+            if r.ok is not None:
+                status = msgpack.unpackb(r.ok.payload.to_bytes())
+        for p in procs:
+            p.terminate()
+            p.wait(15)
+    return status
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", type=int, default=5000, help="samples for the in-process measurement")
+    ap.add_argument("--train-steps", type=int, default=300)
+    ap.add_argument("--live-seconds", type=float, default=40.0, help="wall seconds per live run (0: skip)")
+    ap.add_argument("--speeds", default="1,10", help="bridge speed factors for the live runs")
+    args = ap.parse_args()
+    torch.set_num_threads(1)  # what the services use: steady latency, no oversubscription
+    print(f"odomlearn latency benchmark — torch {torch.__version__}, {os.cpu_count()} CPUs, 1 torch thread")
+    trace = simulate("teleop", 600, seed=42)
+    learner = trained_learner(trace, 3000)
+    print("\n[1] inference service code path, in-process (paper: 4 ms mean, TFLite on an i3-4330TE)")
+    in_process(trace, learner, args.samples)
+    print("\n[2] training (paper: 25 ms per batch of 32, i7 12th gen)")
+    training(trace, learner, args.train_steps)
+    print("\n[3] offline batch inference")
+    throughput(trace, learner)
+    if args.live_seconds > 0:
+        print("\n[4] live: inference process behind a router, model latency from its status query")
+        snap = learner.snapshot("bench", 1)
+        for speed in [float(v) for v in args.speeds.split(",")]:
+            st = live(snap, args.live_seconds, speed)
+            lat = st.get("model_latency", {})
+            c = st.get("counters", {})
+            if lat.get("n"):
+                print(f"  {25 * speed:5.0f} Hz ({speed:g}× real time): model p50 {lat['p50_ms']:.3f} ms   "
+                      f"p99 {lat['p99_ms']:.3f} ms over the last {lat['n']} samples; "
+                      f"{c.get('published', 0)} samples published")
+            else:
+                print(f"  {25 * speed:5.0f} Hz: no status from the inference service: {st}")
+    print(f"\npaper, for comparison: {PAPER_INFERENCE_MS} ms mean inference, {PAPER_TRAIN_MS} ms per training batch")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
