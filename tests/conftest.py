@@ -36,11 +36,13 @@ def router():
     del session
 
 
-def client_config(endpoint: str) -> zenoh.Config:
+def client_config(endpoint: str, wait_for_router: bool = False) -> zenoh.Config:
     conf = zenoh.Config()
     conf.insert_json5("mode", '"client"')
     conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    if wait_for_router:  # the router is another process that may not listen yet
+        conf.insert_json5("connect/timeout_ms", "-1")
     return conf
 
 
