@@ -173,7 +173,8 @@ class Fused:
 def clean(t: np.ndarray, values: np.ndarray, name: str) -> tuple[np.ndarray, np.ndarray, StreamStats]:
     """Sorted by stamp, without duplicates, conflicts or non-finite rows; with the counts."""
     t = np.asarray(t, dtype=np.int64).reshape(-1)
-    values = np.asarray(values, dtype=np.float64).reshape(len(t), -1)
+    values = np.asarray(values, dtype=np.float64)
+    values = values.reshape(len(t), -1) if values.size else values.reshape(0, values.shape[-1] if values.ndim > 1 else 1)
     st = StreamStats(name, received=len(t))
     if len(t) == 0:
         return t, values, st

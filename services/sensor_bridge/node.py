@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import logging
 import secrets
+import sys
 import time
 from typing import Iterable
 
@@ -21,7 +22,8 @@ from common.messages import FusedSample
 from common.node import Counters, Every, Publisher, install_stop_handlers
 
 from .simulator import PROFILES
-from .sources import Row, sim_rows
+from .bags import BagError
+from .sources import Row, bag_source, mcap_source, sim_rows
 
 log = logging.getLogger("odomlearn.bridge")
 
@@ -65,7 +67,14 @@ class Bridge:
 
 def build_parser() -> argparse.ArgumentParser:
     p = base_parser("odomlearn bridge", "Publish fused wheel + IMU (+ VIO label) samples at 25 Hz.")
-    p.add_argument("--source", choices=("sim",), default="sim", help="sample source")
+    p.add_argument("--source", choices=("sim", "bag", "mcap"), default="sim",
+                   help="sim: the simulated Jackal; bag: replay a ROS 1/ROS 2 bag (PATH); "
+                        "mcap: replay a fused MCAP stream (PATH, from odomlearn import/record)")
+    p.add_argument("path", nargs="?", metavar="PATH", help="bag folder/file (--source bag) or fused MCAP (--source mcap)")
+    p.add_argument("--topic-map", metavar="FILE",
+                   help="--source bag: YAML/TOML topic map (default: print the proposed map and use it if complete)")
+    p.add_argument("--stamps", choices=("bag", "now"), default="bag",
+                   help="--source bag/mcap: keep the recording's sensor time, or shift it to start now")
     p.add_argument("--profile", choices=PROFILES, default="teleop", help="simulated drive profile")
     p.add_argument("--seed", type=int, default=0, help="simulator seed")
     p.add_argument("--duration", type=float, default=None,
@@ -74,17 +83,43 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _keep_seq(bridge: Bridge, items):
+    """Rows of a recording with the bridge's seq set to each sample's grid index first: samples
+    the fusion skipped stay visible downstream as seq gaps (Bridge.run numbers rows otherwise)."""
+    for seq, row in items:
+        bridge.seq = seq
+        yield row
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     zconf.setup_logging(args.log_level)
+    start_ns, recorded = None, None
+    if args.source == "sim":
+        if args.path:
+            parser.error("PATH is only for --source bag or --source mcap")
+        rows = sim_rows(args.profile, args.seed, args.duration)
+    else:
+        if not args.path:
+            parser.error(f"--source {args.source} needs a PATH")
+        try:
+            recorded = bag_source(args.path, args.topic_map) if args.source == "bag" else mcap_source(args.path)
+        except BagError as exc:
+            print(f"odomlearn bridge: error: {exc}", file=sys.stderr)
+            return 2
+        start_ns = recorded.start_ns if args.stamps == "bag" else None
     stop = install_stop_handlers()
-    rows = sim_rows(args.profile, args.seed, args.duration)
     with zenoh.open(zconf.make_config(args)) as session:
         bridge = Bridge(session, zconf.keys_from(args))
-        log.info("bridge up: %s profile %r seed %d at %gx on %s", args.source, args.profile, args.seed,
-                 args.speed, bridge.keys.fused)
+        if recorded is not None:
+            log.info("bridge up: replaying %s at %gx on %s", recorded.description, args.speed, bridge.keys.fused)
+            rows = _keep_seq(bridge, recorded.rows(args.duration))
+        else:
+            log.info("bridge up: %s profile %r seed %d at %gx on %s", args.source, args.profile, args.seed,
+                     args.speed, bridge.keys.fused)
         try:
-            bridge.run(rows, args.speed, stop)
+            bridge.run(rows, args.speed, stop, start_ns=start_ns)
             # Let the last samples leave before the session closes.
             stop.wait(0.5)
         finally:

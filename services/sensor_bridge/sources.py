@@ -25,3 +25,65 @@ def sim_rows(profile: str = "teleop", seed: int = 0, duration_s: float | None = 
         for i in range(len(trace.t)):
             lab = tuple(float(v) for v in trace.label[i]) if trace.label_valid[i] else None
             yield float(trace.t[i]), trace.u[i], lab
+
+
+class RecordedSource:
+    """A finite recording on the 25 Hz grid: (seq, row) pairs, seq the grid index of the sample.
+
+    Skipped samples (sensor gaps) leave holes in seq; the bridge publishes those numbers unchanged
+    so that downstream services count the gap instead of seeing invented data.
+    """
+
+    def __init__(self, items: list[tuple[int, Row]], start_ns: int, description: str) -> None:
+        self.items, self.start_ns, self.description = items, start_ns, description
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def rows(self, duration_s: float | None = None) -> Iterator[tuple[int, Row]]:
+        for seq, row in self.items:
+            if duration_s is not None and row[0] > duration_s + 1e-9:
+                break
+            yield seq, row
+
+
+def bag_source(path: str, topic_map: str | None, out=None) -> RecordedSource:
+    """A ROS 1/ROS 2 bag fused to 25 Hz (bags.BagError on any problem). Without a topic map the
+    proposal is printed to out (YAML) and used when complete."""
+    import sys
+
+    from . import bags
+    from .bag_import import import_bag
+    from .fusion import log_summary
+
+    with bags.open_bag(path) as bag:
+        tm = bags.resolve_topic_map(bag, topic_map, out or sys.stdout, "odomlearn bridge")
+    fused, stats, desc = import_bag(path, tm)
+    for line in stats.lines():
+        log.info("%s", line)
+    log_summary(fused.summary, log)
+    if len(fused) == 0:
+        raise bags.BagError(f"{path}: no sample could be fused (see the gaps above)")
+    return RecordedSource(list(fused.rows()), fused.summary.grid_start_ns, desc)
+
+
+def mcap_source(path: str) -> RecordedSource:
+    """A fused MCAP stream (odomlearn import, or the fused channel of odomlearn record)."""
+    from common.fused_io import read_fused
+
+    from .bags import BagError
+
+    try:
+        samples = list(read_fused(path))
+    except (OSError, ValueError) as exc:
+        raise BagError(f"{path}: {exc}") from None
+    except Exception as exc:  # the mcap reader raises its own types on corrupt files
+        raise BagError(f"{path}: not a readable fused MCAP file: {' '.join(str(exc).split())[:200]}") from None
+    if not samples:
+        raise BagError(f"{path}: no fused samples on /odomlearn/fused")
+    start, seq0 = samples[0].stamp, samples[0].seq
+    items = []
+    for s in samples:
+        lab = (s.label.x, s.label.y, s.label.theta) if s.label_valid and s.label is not None else None
+        items.append((s.seq - seq0, ((s.stamp - start) * 1e-9, np.array(s.u()), lab)))
+    return RecordedSource(items, start, f"{path} ({len(samples)} fused samples)")
