@@ -182,3 +182,25 @@ class StatusResponder:
 
     def undeclare(self) -> None:
         self.queryable.undeclare()
+
+
+def run_node(args, make_node: Callable[[zenoh.Session], "object"], threads: int | None = None) -> int:
+    """The lifecycle every subscriber service shares: logging, stop signals, the session in a
+    `with`, node.spin_once() until SIGINT/SIGTERM, node.close() in `finally`."""
+    from . import zconf
+
+    zconf.setup_logging(args.log_level)
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)  # 1 thread per service: two cores, several processes
+    stop = install_stop_handlers()
+    with zenoh.open(zconf.make_config(args)) as session:
+        node = make_node(session)
+        log.info("%s up on %s", type(node).__name__.lower(), node.keys.base)
+        try:
+            while not stop.is_set():
+                node.spin_once()
+        finally:
+            node.close()
+    return 0

@@ -15,10 +15,9 @@ import os
 import time
 
 import numpy as np
-import torch
 import zenoh
 
-from common import codec, zconf
+from common import zconf
 from common.channels import DT
 from common.cliutil import parser as base_parser
 from common.ekf import EkfNoise, PlanarEkf
@@ -26,7 +25,7 @@ from common.keys import Keys
 from common.kinematics import wheel_delta
 from common.messages import FusedSample, Odometry, Pose2D, WeightSnapshot
 from common.model import ModelConfig
-from common.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder, install_stop_handlers
+from common.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder, run_node
 from common.predictor import Predictor
 from common.se2 import compose_scalar, relative
 from common.snapshot import SnapshotError
@@ -195,17 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    zconf.setup_logging(args.log_level)
-    torch.set_num_threads(args.threads)
-    stop = install_stop_handlers()
     noise, track_eff, gyro_bias = load_ekf_config(args.ekf_config)
-    with zenoh.open(zconf.make_config(args)) as session:
-        node = Inference(session, zconf.keys_from(args), ekf_noise=noise, track_eff=track_eff,
-                         gyro_bias=gyro_bias, query_timeout=args.query_timeout)
-        log.info("inference up on %s", node.keys.fused)
-        try:
-            while not stop.is_set():
-                node.spin_once()
-        finally:
-            node.close()
-    return 0
+    return run_node(args, lambda session: Inference(
+        session, zconf.keys_from(args), ekf_noise=noise, track_eff=track_eff, gyro_bias=gyro_bias,
+        query_timeout=args.query_timeout), threads=args.threads)

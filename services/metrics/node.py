@@ -20,7 +20,7 @@ from common import metrics, zconf
 from common.cliutil import parser as base_parser
 from common.keys import ODOM_SOURCES, Keys
 from common.messages import FusedSample, MetricsReport, Odometry, SourceMetrics
-from common.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder, install_stop_handlers
+from common.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder, run_node
 from common.se2 import wrap_scalar
 
 log = logging.getLogger("odomlearn.metrics")
@@ -62,7 +62,7 @@ class SourceTrack:
 
 class Metrics:
     def __init__(self, session: zenoh.Session, keys: Keys, *, window_s: float = 60.0,
-                 lengths=DEFAULT_LENGTHS, table_every: float = 10.0) -> None:
+                 lengths=DEFAULT_LENGTHS, table_every: float = 10.0, rate: float = 1.0) -> None:
         self.keys, self.window_s, self.lengths = keys, window_s, tuple(lengths)
         self.counters = Counters()
         self.fused_guard = SequenceGuard(self.counters, "fused:")
@@ -78,6 +78,7 @@ class Metrics:
         self.last_report: MetricsReport | None = None
         self.model_version = -1
         self._table = Every(table_every, self.log_table)
+        self._publish = Every(1.0 / rate, self.publish)
         self.reset()
 
     def reset(self) -> None:
@@ -142,7 +143,14 @@ class Metrics:
         if self.last_report is not None:
             log.info("\n%s\n%s", format_table(self.last_report), self.counters)
 
+    def spin_once(self, period: float = 0.02) -> None:
+        time.sleep(period)  # metrics are not latency-critical: batch whatever arrived
+        self.ingest()
+        self._publish()
+
     def close(self) -> None:
+        self.ingest()
+        self.log_table()
         for entity in (*self.subs, self.token, self.status):
             entity.undeclare()
 
@@ -179,22 +187,6 @@ def parse_lengths(text: str) -> tuple[float, ...]:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    zconf.setup_logging(args.log_level)
-    stop = install_stop_handlers()
-    with zenoh.open(zconf.make_config(args)) as session:
-        node = Metrics(session, zconf.keys_from(args), window_s=args.window,
-                       lengths=parse_lengths(args.segment_lengths), table_every=args.table_every)
-        log.info("metrics up on %s", node.keys.base)
-        period = 1.0 / args.rate
-        next_report = time.monotonic() + period
-        try:
-            while not stop.wait(0.02):
-                node.ingest()
-                if time.monotonic() >= next_report:
-                    next_report += period
-                    node.publish()
-        finally:
-            node.ingest()
-            node.log_table()
-            node.close()
-    return 0
+    return run_node(args, lambda session: Metrics(
+        session, zconf.keys_from(args), window_s=args.window, lengths=parse_lengths(args.segment_lengths),
+        table_every=args.table_every, rate=args.rate))

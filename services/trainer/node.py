@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import torch
 import zenoh
 
 from common import codec, zconf
@@ -19,7 +18,7 @@ from common.cliutil import parser as base_parser
 from common.keys import Keys
 from common.messages import FusedSample, WeightSnapshot
 from common.model import ModelConfig
-from common.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder, install_stop_handlers
+from common.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder, run_node
 from common.online import OnlineConfig, OnlineLearner
 
 log = logging.getLogger("odomlearn.trainer")
@@ -126,18 +125,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    zconf.setup_logging(args.log_level)
-    torch.set_num_threads(args.threads)
-    stop = install_stop_handlers()
     learner = OnlineLearner(ModelConfig(), OnlineConfig(batch_size=args.batch_size, lr=args.lr,
                                                         warmup=args.warmup, seed=args.seed))
-    with zenoh.open(zconf.make_config(args)) as session:
-        node = Trainer(session, zconf.keys_from(args), learner, publish_every=args.publish_every,
-                       checkpoint=args.checkpoint, checkpoint_every=args.checkpoint_every)
-        log.info("trainer up on %s", node.keys.fused)
-        try:
-            while not stop.is_set():
-                node.spin_once()
-        finally:
-            node.close()
-    return 0
+    return run_node(args, lambda session: Trainer(
+        session, zconf.keys_from(args), learner, publish_every=args.publish_every,
+        checkpoint=args.checkpoint, checkpoint_every=args.checkpoint_every), threads=args.threads)
