@@ -46,6 +46,10 @@ def make_config(args: argparse.Namespace) -> zenoh.Config:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
+    auth = {k: os.environ[v] for k, v in (("user", "ODOMLEARN_ZENOH_USER"), ("password", "ODOMLEARN_ZENOH_PASSWORD"),
+                                          ("dictionary_file", "ODOMLEARN_ZENOH_DICTIONARY")) if os.environ.get(v)}
+    if auth:  # secrets come from the environment, never from a file in the repo
+        conf.insert_json5("transport/auth/usrpwd", json.dumps(auth))
     if not args.config:
         # No multicast scouting: parallel test runs on one host must never find each other.
         conf.insert_json5("scouting/multicast/enabled", "false")
