@@ -118,8 +118,8 @@ class Metrics:
         # Forget what can no longer be joined, so memory stays bounded on a long run.
         horizon = self.newest_seq - PENDING_LIMIT
         for d in (self.labels, *self.pending.values()):
-            for k in [k for k in d if k < horizon]:
-                del d[k]
+            while d and (oldest := next(iter(d))) < horizon:  # dicts keep arrival (= seq) order
+                del d[oldest]
         self.status.poll()
         window_ns = int(self.window_s * 1e9)
         for t in self.tracks.values():
