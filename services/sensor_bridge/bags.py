@@ -381,7 +381,7 @@ def open_bag(path: str | Path) -> Bag:
     except BagError:
         raise
     except Exception as exc:
-        raise BagError(f"{p}: cannot read the bag: {_one_line(exc)}") from None
+        raise BagError(f"{p}: cannot read the bag (corrupt or truncated?): {_one_line(exc)}") from None
 
 
 def _open(p: Path) -> Bag:
