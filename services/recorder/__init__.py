@@ -1,0 +1,1 @@
+"""The recorder: Zenoh streams → MCAP (`odomlearn record`), and trajectories out (`odomlearn export`)."""

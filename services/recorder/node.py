@@ -1,0 +1,133 @@
+"""`odomlearn record -o out.mcap`: the fused stream and the three odometries into one MCAP file.
+
+Subscribes to <prefix>/<robot>/sensors/fused and odom/{corrected,wheel,ekf}; every payload is
+decoded and validated by common/codec (through Inbox) and checked for order (SequenceGuard), like
+in every service. The file is written by services/recorder/ros2.RecordingWriter: the fused samples
+in the common/fused_io format, the odometries as ROS 2 nav_msgs/msg/Odometry (ros2msg + cdr) on
+/odomlearn/odom/{corrected,wheel,ekf}, so Foxglove and `ros2 bag info` open it.
+
+Log and publish times are the samples' sensor stamps (not the receive time): a recording of a bag
+replay (with `bridge --stamps bag`) lines up with the bag itself in Foxglove.
+
+SIGINT/SIGTERM: drain what has arrived, write the summary and footer, exit 0. A crash loses at most
+the chunk being filled (--chunk-size, 256 KiB ≈ 4 s at 25 Hz); `odomlearn export` and
+`mcap recover` read such a file up to its last complete chunk.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+import time
+
+import zenoh
+
+from common import zconf
+from common.cliutil import parser as base_parser
+from common.messages import FusedSample, Odometry
+from common.node import Counters, Every, Inbox, SequenceGuard, StatusResponder, install_stop_handlers
+
+from .ros2 import TOPICS, RecordingWriter
+
+log = logging.getLogger("odomlearn.recorder")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = base_parser("odomlearn record", "Record the fused stream and the corrected/wheel/EKF odometry to MCAP.")
+    p.add_argument("-o", "--output", required=True,
+                   help="NAME.mcap: one MCAP file (overwritten); any other NAME: a rosbag2 folder "
+                        "NAME/NAME_0.mcap + metadata.yaml, for ros2 bag and rosbags")
+    p.add_argument("--chunk-size", type=int, default=256, metavar="KIB",
+                   help="MCAP chunk size in KiB: a crash loses at most the chunk being filled")
+    p.add_argument("--fused", choices=("jsonschema", "schemaless", "off"), default=None,
+                   help="fused channel: with its JSON Schema (common/fused_io format; default for a .mcap "
+                        "file), without a schema record (default for a folder: rosbags refuses JSON Schema), "
+                        "or not recorded")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (wall clock)")
+    return p
+
+
+class Recorder:
+    def __init__(self, session: zenoh.Session, keys, writer: RecordingWriter) -> None:
+        self.keys, self.writer = keys, writer
+        self.counters = Counters()
+        self.fused = Inbox(FusedSample, self.counters, name="fused", robot=keys.robot)
+        self.odom = {src: Inbox(Odometry, self.counters, name=f"odom/{src}", robot=keys.robot) for src in TOPICS}
+        self.guards = {"fused": SequenceGuard(self.counters, "fused:"),
+                       **{src: SequenceGuard(self.counters, f"odom/{src}:") for src in TOPICS}}
+        self.subs = [session.declare_subscriber(keys.fused, self.fused)]
+        self.subs += [session.declare_subscriber(keys.odom(src), self.odom[src]) for src in TOPICS]
+        self.token = session.liveliness().declare_token(keys.alive("recorder"))
+        self.status = StatusResponder(session, keys.status("recorder"), self.counters,
+                                      extra=lambda: {"written": dict(self.writer.counts), "path": self.writer.path})
+
+    def drain(self) -> int:
+        n = 0
+        for s in self.fused.drain():
+            if self.guards["fused"].accept(s.stream, s.seq, s.stamp):
+                self.writer.write_fused(s)
+                n += 1
+        for src, inbox in self.odom.items():
+            for o in inbox.drain():
+                if o.source != src:  # an Odometry of another source on this key: not ours to record
+                    self.counters.add(f"odom/{src}:rejected:wrong_source")
+                    continue
+                if self.guards[src].accept(o.stream, o.seq, o.stamp):
+                    self.writer.write_odometry(o)
+                    n += 1
+        if n:
+            self.writer.flush()  # finished chunks reach the OS: a crash loses only the open chunk
+        return n
+
+    def close(self) -> None:
+        for sub in self.subs:
+            sub.undeclare()
+        self.status.undeclare()
+        self.token.undeclare()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    zconf.setup_logging(args.log_level)
+    stop = install_stop_handlers()
+    keys = zconf.keys_from(args)
+    out_dir = os.path.dirname(os.path.abspath(args.output))
+    if not os.path.isdir(out_dir):
+        print(f"odomlearn record: error: directory {out_dir} does not exist", file=sys.stderr)
+        return 2
+    meta = {"robot": keys.robot, "prefix": keys.prefix, "started_ns": str(time.time_ns()),
+            "keys": ", ".join([keys.fused] + [keys.odom(s) for s in TOPICS])}
+    try:
+        writer = RecordingWriter(args.output, chunk_size=args.chunk_size * 1024, fused=args.fused, metadata=meta)
+    except OSError as exc:
+        print(f"odomlearn record: error: {exc}", file=sys.stderr)
+        return 2
+    deadline = None if args.duration is None else time.monotonic() + args.duration
+    rec = None
+    try:
+        with zenoh.open(zconf.make_config(args)) as session:
+            rec = Recorder(session, keys, writer)
+            log.info("recording %s/{sensors/fused,odom/*} to %s (fused channel: %s)", keys.base, writer.path,
+                     writer.fused_mode)
+            report = Every(10.0, lambda: log.info("written %s | %s", writer.counts, rec.counters))
+            try:
+                while not stop.wait(0.1):
+                    rec.drain()
+                    rec.status.poll()
+                    report()
+                    if deadline is not None and time.monotonic() >= deadline:
+                        break
+                time.sleep(0.2)  # samples already queued in Zenoh still reach the inboxes
+                rec.drain()
+            finally:
+                rec.close()
+    finally:
+        writer.close()
+    log.info("closed %s: %s | %s", args.output, writer.counts, rec.counters if rec else "")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
