@@ -1,0 +1,40 @@
+# odomlearn topic map: which topic of a bag is which sensor (docs/bags.md).
+# Use with:  odomlearn import BAG --topic-map this.yaml -o fused.mcap
+#            odomlearn bridge --source bag BAG --topic-map this.yaml
+# `odomlearn import BAG --propose` writes one of these for your bag. TOML works too (same keys).
+# These values are those of a Clearpath Jackal with a RealSense T265 (and of the example bag from
+# `odomlearn import --make-example-bag`).
+
+imu:
+  topic: /imu/data                # sensor_msgs/msg/Imu (specific force, gravity reads +9.81 on "up")
+  # Orientation of the IMU in base_link, i.e. the static tf base_link -> imu_link (the URDF joint's
+  # rpy): v_base = R v_imu. One of:
+  #   rpy_deg: [roll, pitch, yaw]   degrees, R = Rz(yaw) Ry(pitch) Rx(roll)
+  #   rpy: [roll, pitch, yaw]       radians
+  #   quaternion: [x, y, z, w]
+  rotation: {rpy_deg: [180, 0, 90]}   # mounted upside down and turned 90° (the example bag)
+
+wheels:
+  topic: /joint_states            # sensor_msgs/msg/JointState, or nav_msgs/msg/Odometry (type: odometry)
+  type: joint_state
+  radius: 0.098                   # m, nominal wheel radius: ground speed = joint velocity × radius
+  # Two or four wheels; velocities are averaged per side. sign -1 for a joint that turns backwards
+  # when the robot drives forward (a mirrored motor).
+  joints:
+    - {name: front_left_wheel_joint, side: left, sign: 1}
+    - {name: rear_left_wheel_joint, side: left, sign: 1}
+    - {name: front_right_wheel_joint, side: right, sign: -1}
+    - {name: rear_right_wheel_joint, side: right, sign: -1}
+  # With type: odometry the twist (v, ω) gives v_l,r = v ∓ ω·track/2, using the effective track of
+  # the controller that published it (Jackal: wheel_separation_multiplier 1.5 × 0.37559 m):
+  # track: 0.563385
+
+labels:                           # optional: inference runs without, training and metrics need labels
+  topic: /vio/pose                # nav_msgs/msg/Odometry, geometry_msgs/msg/PoseStamped or PoseWithCovarianceStamped
+  extrinsic: [0.15, 0.0, 0.0]     # pose of the label sensor in base_link: x [m], y [m], yaw [deg]
+
+fusion:
+  label_gap_s: 0.2                # labels further apart than this are invalid in between (never bridged)
+  wheel_gap_s: 0.2                # wheel messages further apart than this: the samples in between are skipped
+
+stamps: header                    # header stamps (sensor time); "receive" for drivers that leave them empty
