@@ -197,12 +197,16 @@ def main(argv: list[str] | None = None) -> int:
     trajs: dict[str, dict[str, np.ndarray]] = {}
     seg_b: dict[str, list[np.ndarray]] = {m: [] for m in traj_fns}
     tum_files: dict[str, dict[str, str]] = {}
+    drift = {"methods": {m: {} for m in run_methods}, "types": {s.name: s.test_type for s in tests},
+             "gyro_bias": {s.name: report.gyro_bias_of(s.data) for s in tests},
+             "train_gyro_bias": report.gyro_bias_of(train.data)}
     for seq in tqdm(tests, desc="evaluate", unit="seq", disable=not progress):
         trajs[seq.name] = {}
         for m in run_methods:
             est = traj_fns[m](seq.data)
             trajs[seq.name][m] = est
-            _, gt, e = report.evaluation_pairs(seq.data, est)
+            idx_m, gt, e = report.evaluation_pairs(seq.data, est)
+            drift["methods"][m][seq.name] = report.heading_drift(seq.data.t[idx_m], gt, e)
             v = report.sequence_metrics(gt, e, lengths)
             results.append(report.SeqResult(seq.name, seq.test_type, m, seq.duration, **v))
             if seq.test_type == "B":
@@ -282,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
                    "label_valid": float(s.data.valid.mean())} for s in tests],
         "methods": run_methods, "fitted": fitted, "timings": timings, "curve_every": curve_every,
         "curve_subset": [s.name for s in subset], "figure_sequence": fig_seq.name, "figures": figures,
-        "cut": cut, "evo": evo, "max_epochs": max_epochs, "patience": args.patience,
+        "cut": cut, "evo": evo, "drift": drift, "max_epochs": max_epochs, "patience": args.patience,
         "online_cfg": asdict(online_cfg), "batch_cfg": asdict(batch_cfg), "threads": args.threads,
         "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, {args.threads} thread(s)",
         "curves": curves, "curve_references": references,

@@ -17,6 +17,7 @@ import numpy as np
 
 from common import metrics
 from common.fused_io import FusedArrays
+from common.se2 import wrap
 
 from .methods import METHODS, PAPER_METHODS, start_index
 
@@ -80,6 +81,24 @@ def sequence_metrics(gt: np.ndarray, est: np.ndarray, lengths: Sequence[float]) 
     mate_xy, mate_th = metrics.mate(gt, est)
     se_xy, se_th = metrics.segment_error(gt, est, lengths)
     return {"mate_xy": mate_xy, "mate_th": mate_th, "se_xy": se_xy, "se_th": se_th}
+
+
+def heading_drift(t: np.ndarray, gt: np.ndarray, est: np.ndarray) -> float:
+    """Signed heading drift of an estimate [rad/s]: least-squares slope of the unwrapped heading
+    error θ_est − θ_VIO against time (a gyro bias shows up here one to one)."""
+    if len(t) < 2:
+        return float("nan")
+    err = np.unwrap(np.asarray(wrap(est[:, 2] - gt[:, 2]), dtype=float))
+    return float(np.polyfit(np.asarray(t, dtype=float) - t[0], err, 1)[0])
+
+
+def gyro_bias_of(data: FusedArrays) -> float:
+    """The sequence's effective gyro bias [rad/s]: mean of wz − VIO yaw rate over consecutive valid labels."""
+    ok = data.valid[1:] & data.valid[:-1]
+    if not ok.any():
+        return float("nan")
+    rate = np.asarray(wrap(np.diff(data.label[:, 2])), dtype=float) / np.diff(data.t)
+    return float(np.mean((data.u[1:, 7] - rate)[ok]))
 
 
 def mean_std(values: Iterable[float]) -> tuple[float, float]:
@@ -205,6 +224,33 @@ def improvements_table(agg: dict[str, dict[str, dict]]) -> str:
     return "\n".join(lines)
 
 
+def ranking(agg_group: dict[str, dict], key: str) -> str:
+    order = sorted((m for m in agg_group if math.isfinite(agg_group[m][key][0])), key=lambda m: agg_group[m][key][0])
+    return " < ".join(f"{METHODS.get(m, m)} {agg_group[m][key][0]:.3f}" for m in order)
+
+
+def drift_table(drifts: dict[str, dict[str, float]], seq_types: dict[str, str], bias: dict[str, float],
+                train_bias: float | None) -> str:
+    """Signed heading drift [mrad/s] per group, mean ± std over sequences, with the sequences' gyro bias."""
+    groups = [g for g in dict.fromkeys(seq_types.values())] + [OVERALL]
+    lines = ["| | " + " | ".join(groups) + " |", "|---|" + "---|" * len(groups)]
+
+    def row(name: str, per_seq: dict[str, float]) -> str:
+        cells = []
+        for g in groups:
+            ms = mean_std(1e3 * v for s, v in per_seq.items() if g == OVERALL or seq_types[s] == g)
+            cells.append(f"{ms[0]:+.2f} ± {ms[1]:.2f}".replace("-", "−") if math.isfinite(ms[0]) else "n/a")
+        return f"| {name} | " + " | ".join(cells) + " |"
+
+    lines.append(row("gyro bias of the test sequences (wz − VIO yaw rate)", bias))
+    for m in _ordered(drifts):
+        lines.append(row(METHODS.get(m, m), drifts[m]))
+    if train_bias is not None and math.isfinite(train_bias):
+        lines.append(f"\nGyro bias of the training stream (wz − VIO yaw rate): {1e3 * train_bias:+.2f} mrad/s."
+                     .replace("-", "−"))
+    return "\n".join(lines)
+
+
 def per_sequence_csv(results: Sequence[SeqResult], path: str) -> None:
     with open(path, "w") as f:
         f.write("sequence,test_type,method,duration_s," + ",".join(METRIC_KEYS) + "\n")
@@ -315,6 +361,27 @@ def render_markdown(ctx: dict, agg: dict[str, dict[str, dict]]) -> str:
     w("")
     w(side_by_side(agg))
     w("")
+    if OVERALL in agg:
+        w("## Rankings (Overall means, lower is better)")
+        w("")
+        for k, h in zip(METRIC_KEYS, METRIC_HEADERS):
+            w(f"- {h}: {ranking(agg[OVERALL], k)}")
+        w("")
+    if ctx.get("drift"):
+        d = ctx["drift"]
+        w("## Heading drift (diagnostic)")
+        w("")
+        w("Signed heading drift of each method [mrad/s]: the least-squares slope of θ_est − θ_VIO against time, "
+          "mean ± std over sequences. The first row is each test sequence's own gyro bias (mean of wz − VIO yaw "
+          "rate): integrating the raw gyro (the prior) drifts by exactly that. In the simulator every run draws "
+          "its own turn-on gyro bias (docs/simulator.md), so a bias learned on the training stream does not carry "
+          "over to a test sequence.")
+        w("")
+        w(drift_table(d["methods"], d["types"], d["gyro_bias"], d.get("train_gyro_bias")))
+        if "ekf" in fitted:
+            w(f"The EKF subtracts the bias tune_ekf estimated on the training stream, "
+              f"{1e3 * fitted['ekf']['gyro_bias']:+.2f} mrad/s.".replace("-", "−"))
+        w("")
     w("## Figures")
     w("")
     fig = ctx["figures"]
