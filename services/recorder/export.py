@@ -58,6 +58,11 @@ def iter_messages(path: str | Path) -> Iterator[tuple[str, str, str, int, bytes]
                         path, " ".join(str(exc).split())[:120] or type(exc).__name__, n)
 
 
+def tum_stamp(ns: int) -> str:
+    """Seconds with 9 decimals from integer ns, exactly (a float of 1.7e18 ns keeps only ~0.2 µs)."""
+    return f"{ns // 1_000_000_000}.{ns % 1_000_000_000:09d}"
+
+
 def tum_name(topic: str) -> str:
     if topic == FUSED_TOPIC:
         return "vio.tum"
@@ -80,14 +85,14 @@ def export(path: str | Path, out_dir: str | Path) -> dict[str, int]:
             if s.label_valid and s.label is not None:
                 qx, qy, qz, qw = yaw_quaternion(s.label.theta)
                 lines.setdefault(tum_name(topic), []).append(
-                    (s.stamp, f"{s.stamp * 1e-9:.9f} {s.label.x:.6f} {s.label.y:.6f} 0.000000 "
+                    (s.stamp, f"{tum_stamp(s.stamp)} {s.label.x:.6f} {s.label.y:.6f} 0.000000 "
                               f"{qx:.9f} {qy:.9f} {qz:.9f} {qw:.9f}"))
         elif schema == ODOMETRY_TYPE and enc == "cdr":
             m = deserialize_odometry(data)
             t = int(m.header.stamp.sec) * 1_000_000_000 + int(m.header.stamp.nanosec)
             p, q = m.pose.pose.position, m.pose.pose.orientation
             lines.setdefault(tum_name(topic), []).append(
-                (t, f"{t * 1e-9:.9f} {p.x:.6f} {p.y:.6f} {p.z:.6f} {q.x:.9f} {q.y:.9f} {q.z:.9f} {q.w:.9f}"))
+                (t, f"{tum_stamp(t)} {p.x:.6f} {p.y:.6f} {p.z:.6f} {q.x:.9f} {q.y:.9f} {q.z:.9f} {q.w:.9f}"))
     if not lines:
         raise ExportError(f"{path}: no nav_msgs/msg/Odometry channel and no valid label on {FUSED_TOPIC}")
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -247,7 +247,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write a simulated Jackal bag with real-robot quirks to PATH and exit")
     g.add_argument("--example-format", choices=tuple(LABEL_TOPICS), default="mcap",
                    help="mcap / db3: ROS 2 bag folder; bag: ROS 1 file")
-    g.add_argument("--example-duration", type=float, default=60.0, help="seconds of driving")
+    g.add_argument("--example-duration", type=float, default=300.0, help="seconds of driving")
     g.add_argument("--example-seed", type=int, default=0, help="simulator seed")
     return p
 
@@ -271,7 +271,7 @@ def _run(args) -> int:
             raise BagError(f"{dest} exists already, not overwriting")
         ex = make_example_bag(dest, args.example_format, args.example_duration, args.example_seed)
         print(f"wrote {dest}: {args.example_duration:g} s of simulated Jackal driving ({args.example_format}); "
-              f"its true topic map:")
+              f"the true topic map (compare with --propose):")
         print(yaml.safe_dump(ex.topic_map, sort_keys=False, default_flow_style=None).rstrip())
         return 0
     if not args.path:

@@ -59,9 +59,10 @@ def bag_source(path: str, topic_map: str | None, out=None) -> RecordedSource:
     with bags.open_bag(path) as bag:
         tm = bags.resolve_topic_map(bag, topic_map, out or sys.stdout, "odomlearn bridge")
     fused, stats, desc = import_bag(path, tm)
+    blog = logging.getLogger("odomlearn.bridge")
     for line in stats.lines():
-        log.info("%s", line)
-    log_summary(fused.summary, log)
+        blog.info("%s", line)
+    log_summary(fused.summary, blog)
     if len(fused) == 0:
         raise bags.BagError(f"{path}: no sample could be fused (see the gaps above)")
     return RecordedSource(list(fused.rows()), fused.summary.grid_start_ns, desc)
