@@ -111,6 +111,8 @@ def test_export_tum(tmp_path):
         write_some(w)
     written = export.export(path, tmp_path / "tum")
     assert written == {"odom_corrected.tum": 100, "odom_ekf.tum": 100, "odom_wheel.tum": 100, "vio.tum": 90}
+    lines = (tmp_path / "tum" / "odom_ekf.tum").read_text().splitlines()
+    assert lines[1].startswith("1700000000.040000000 ")  # exact ns, not a float of 1.7e18
     rows = np.loadtxt(tmp_path / "tum" / "odom_ekf.tum")
     assert rows.shape == (100, 8)
     assert rows[0, 0] == pytest.approx(E * 1e-9) and np.allclose(np.diff(rows[:, 0]), 0.04, atol=1e-6)
