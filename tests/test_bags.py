@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 import shutil
 import sqlite3
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -149,6 +150,35 @@ def test_proposal_reports_what_is_missing(tmp_path):
     assert not prop.complete
     assert any(m.startswith("wheels") for m in prop.missing) and any(m.startswith("labels") for m in prop.missing)
     assert "# MISSING: wheels" in prop.yaml() and "/chatter" in prop.yaml()
+
+
+class _TopicsOnly(bags.Bag):
+    """A bag with topics and types but no messages: what the proposal makes of names alone."""
+
+    kind = "test"
+
+    def __init__(self, topics: dict[str, str]) -> None:
+        super().__init__(Path("names-only"))
+        self.topics = {t: bags.TopicInfo(typ, 100) for t, typ in topics.items()}
+
+    def _iter(self, topics):
+        return iter(())
+
+
+@pytest.mark.parametrize("topics,wheels,labels", [
+    ({"/joint_states": bags.JOINT_STATE_TYPE, "/odom": bags.ODOMETRY_TYPE, "/camera/odom/sample": bags.ODOMETRY_TYPE},
+     "/joint_states", "/camera/odom/sample"),
+    ({"/odom": bags.ODOMETRY_TYPE, "/odometry/filtered": bags.ODOMETRY_TYPE, "/vrpn/robot/pose": bags.POSE_TYPES[0]},
+     "/odom", "/vrpn/robot/pose"),
+    ({"/jackal_velocity_controller/odom": bags.ODOMETRY_TYPE, "/vio/odom": bags.ODOMETRY_TYPE}, "/jackal_velocity_controller/odom", "/vio/odom"),
+    ({"/odom": bags.ODOMETRY_TYPE}, "/odom", None),
+])
+def test_proposal_from_topic_names(topics, wheels, labels):
+    prop = bags.propose(_TopicsOnly({"/imu/data_raw": bags.IMU_TYPE, "/imu/data": bags.IMU_TYPE, **topics}))
+    assert prop.data["wheels"]["topic"] == wheels
+    assert prop.data.get("labels", {}).get("topic") == labels
+    assert prop.data["imu"]["topic"] == "/imu/data"
+    assert any(m.startswith("labels") for m in prop.missing) == (labels is None)
 
 
 def run_import(capsys, *argv):

@@ -570,7 +570,7 @@ _LABEL_WORDS = ("vio", "visual", "vision", "camera", "t265", "tracking", "mocap"
                 "qualisys", "slam", "ground_truth", "groundtruth", "gt", "zed", "realsense", "orb", "okvis",
                 "rovio", "svo", "mavros")
 _NOT_LABEL_WORDS = ("filtered", "ekf", "ukf", "wheel", "velocity_controller", "diff_drive", "cmd", "odomlearn")
-_WHEEL_WORDS = ("wheel", "velocity_controller", "diff_drive", "drive", "base", "encoder")
+_WHEEL_WORDS = ("wheel", "velocity_controller", "diff_drive", "drive", "base", "encoder", "odom")
 
 
 def _words(topic: str) -> set[str]:
@@ -693,7 +693,9 @@ def propose(bag: Bag, window_s: float = 60.0) -> Proposal:
                  and not _has(t, ("filtered", "ekf", "ukf"))]
         if cands:
             wheel_topic, wheel_kind = sorted(cands, key=lambda t: (not _has(t, ("wheel", "velocity_controller")), t))[0], "odometry"
-    label_cands = [t for t in odoms + poses if t != wheel_topic and not _has(t, _NOT_LABEL_WORDS)]
+    # A bare .../odom without a VIO/mocap word is, by REP-105 convention, wheel odometry.
+    label_cands = [t for t in odoms + poses if t != wheel_topic and not _has(t, _NOT_LABEL_WORDS)
+                   and not (t.rstrip("/").endswith("/odom") and not _has(t, _LABEL_WORDS))]
     label_cands.sort(key=lambda t: (not _has(t, _LABEL_WORDS), topics[t].msgtype != ODOMETRY_TYPE, t))
     label_topic = label_cands[0] if label_cands else None
 
