@@ -184,6 +184,34 @@ class StatusResponder:
         self.queryable.undeclare()
 
 
+def open_session(conf: zenoh.Config, stop: threading.Event, what: str = "the router") -> zenoh.Session | None:
+    """zenoh.open, but interruptible: a client waiting for its router blocks inside zenoh.open, where
+    Python cannot run signal handlers, so the open runs in a helper thread while this one watches
+    the stop event. Returns None if stopped first."""
+    box: dict = {}
+    done = threading.Event()
+
+    def _open() -> None:
+        try:
+            box["session"] = zenoh.open(conf)
+        except Exception as exc:  # handed to the caller's thread
+            box["error"] = exc
+        done.set()
+
+    threading.Thread(target=_open, name="zenoh-open", daemon=True).start()
+    waited = 0.0
+    while not done.wait(0.2):
+        waited += 0.2
+        if stop.is_set():
+            log.info("stopped while waiting for %s", what)
+            return None
+        if abs(waited % 10.0) < 0.1:
+            log.info("waiting for %s (%.0f s)", what, waited)
+    if "error" in box:
+        raise box["error"]
+    return box["session"]
+
+
 def run_node(args, make_node: Callable[[zenoh.Session], "object"], threads: int | None = None) -> int:
     """The lifecycle every subscriber service shares: logging, stop signals, the session in a
     `with`, node.spin_once() until SIGINT/SIGTERM, node.close() in `finally`."""
@@ -195,7 +223,10 @@ def run_node(args, make_node: Callable[[zenoh.Session], "object"], threads: int 
 
         torch.set_num_threads(threads)  # 1 thread per service: two cores, several processes
     stop = install_stop_handlers()
-    with zenoh.open(zconf.make_config(args)) as session:
+    session = open_session(zconf.make_config(args), stop)
+    if session is None:
+        return 0
+    with session:
         node = make_node(session)
         log.info("%s up on %s", type(node).__name__.lower(), node.keys.base)
         try:

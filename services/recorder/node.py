@@ -27,7 +27,7 @@ import zenoh
 from common import zconf
 from common.cliutil import parser as base_parser
 from common.messages import FusedSample, Odometry
-from common.node import Counters, Every, Inbox, SequenceGuard, StatusResponder, install_stop_handlers
+from common.node import Counters, Every, Inbox, SequenceGuard, StatusResponder, install_stop_handlers, open_session
 
 from .ros2 import TOPICS, RecordingWriter
 
@@ -107,7 +107,10 @@ def main(argv: list[str] | None = None) -> int:
     deadline = None if args.duration is None else time.monotonic() + args.duration
     rec = None
     try:
-        with zenoh.open(zconf.make_config(args)) as session:
+        session = open_session(zconf.make_config(args), stop)
+        if session is None:
+            return 0
+        with session:
             rec = Recorder(session, keys, writer)
             log.info("recording %s/{sensors/fused,odom/*} to %s (fused channel: %s)", keys.base, writer.path,
                      writer.fused_mode)

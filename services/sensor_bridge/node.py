@@ -19,7 +19,7 @@ from common import zconf
 from common.cliutil import parser as base_parser
 from common.keys import Keys
 from common.messages import FusedSample
-from common.node import Counters, Every, Publisher, install_stop_handlers
+from common.node import Counters, Every, Publisher, install_stop_handlers, open_session
 
 from .simulator import PROFILES
 from .bags import BagError
@@ -110,7 +110,10 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         start_ns = recorded.start_ns if args.stamps == "bag" else None
     stop = install_stop_handlers()
-    with zenoh.open(zconf.make_config(args)) as session:
+    session = open_session(zconf.make_config(args), stop)
+    if session is None:
+        return 0
+    with session:
         bridge = Bridge(session, zconf.keys_from(args))
         if recorded is not None:
             log.info("bridge up: replaying %s at %gx on %s", recorded.description, args.speed, bridge.keys.fused)

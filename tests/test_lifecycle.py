@@ -1,0 +1,28 @@
+"""A service waiting for a router that is not there still stops cleanly on SIGTERM."""
+
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from tests.conftest import ROOT, _free_port
+
+pytestmark = pytest.mark.integration
+
+
+@pytest.mark.parametrize("service", ["trainer", "inference", "metrics", "sensor_bridge"])
+def test_sigterm_while_waiting_for_the_router(service, tmp_path):
+    port = _free_port()  # nothing listens there
+    log = open(tmp_path / "log", "w")
+    p = subprocess.Popen([sys.executable, "-m", f"services.{service}", "--connect", f"tcp/127.0.0.1:{port}"],
+                         cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    time.sleep(3.0)
+    assert p.poll() is None, (tmp_path / "log").read_text()
+    p.send_signal(signal.SIGTERM)
+    try:
+        assert p.wait(10) == 0
+    finally:
+        p.kill()
+    assert "stopped while waiting for the router" in (tmp_path / "log").read_text()
