@@ -31,7 +31,7 @@ def usage() -> str:
     lines = ["usage: odomlearn <command> [options]   (odomlearn <command> --help for its options)", "",
              "Online learning of wheel-inertial odometry correction over Zenoh.", "", "commands:"]
     lines += [f"  {name:<{width}}  {help_}" for name, (_, help_) in COMMANDS.items()]
-    lines += ["", "Every command takes --connect/--listen/--config FILE (zenoh), --robot NAME, --prefix."]
+    lines += ["", "Every networked command takes --connect/--listen/--config FILE (zenoh), --robot NAME, --prefix."]
     return "\n".join(lines)
 
 
