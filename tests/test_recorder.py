@@ -111,7 +111,7 @@ def test_export_tum(tmp_path):
         write_some(w)
     written = export.export(path, tmp_path / "tum")
     assert written == {"odom_corrected.tum": 100, "odom_ekf.tum": 100, "odom_wheel.tum": 100, "vio.tum": 90}
-    lines = (tmp_path / "tum" / "odom_ekf.tum").read_text().splitlines()
+    lines = [ln for ln in (tmp_path / "tum" / "odom_ekf.tum").read_text().splitlines() if not ln.startswith("#")]
     assert lines[1].startswith("1700000000.040000000 ")  # exact ns, not a float of 1.7e18
     rows = np.loadtxt(tmp_path / "tum" / "odom_ekf.tum")
     assert rows.shape == (100, 8)

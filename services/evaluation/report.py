@@ -15,7 +15,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from common import metrics
+from common import metrics, tum
 from common.fused_io import FusedArrays
 from common.se2 import wrap
 
@@ -262,21 +262,9 @@ def per_sequence_csv(results: Sequence[SeqResult], path: str) -> None:
 # ---------------------------------------------------------------------------------------------
 # TUM export (timestamp x y z qx qy qz qw), what evo_ape / evo_rpe read.
 
-def tum_lines(t: np.ndarray, poses: np.ndarray) -> list[str]:
-    half = 0.5 * np.asarray(poses[:, 2], dtype=float)
-    qz, qw = np.sin(half), np.cos(half)
-    return [f"{ti:.6f} {x:.6f} {y:.6f} 0 0 0 {z:.9f} {w:.9f}"
-            for ti, x, y, z, w in zip(np.asarray(t, dtype=float), poses[:, 0], poses[:, 1], qz, qw)]
-
-
 def write_tum(path: str, t: np.ndarray, poses: np.ndarray, comment: str = "") -> None:
-    """Planar poses (x, y, θ) as a TUM trajectory: z = 0, quaternion of the yaw about z."""
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path, "w") as f:
-        if comment:
-            f.write(f"# {comment}\n")
-        f.write("# timestamp x y z qx qy qz qw\n")
-        f.write("\n".join(tum_lines(t, poses)) + "\n")
+    """Planar poses (x, y, θ) at times t [s] as a TUM trajectory (common/tum.py)."""
+    tum.write_tum(path, tum.planar_rows(tum.seconds_to_ns(t), poses), comment)
 
 
 def export_sequence_tum(folder: str, data: FusedArrays, trajectories: dict[str, np.ndarray]) -> dict[str, str]:

@@ -24,7 +24,9 @@ from mcap.reader import NonSeekingReader, make_reader
 from common.fused_io import FUSED_TOPIC
 from common.messages import FusedSample
 
-from .ros2 import ODOMETRY_TYPE, deserialize_odometry, yaw_quaternion
+from common.tum import tum_row, write_tum, yaw_quaternion
+
+from .ros2 import ODOMETRY_TYPE, deserialize_odometry
 
 log = logging.getLogger("odomlearn.export")
 
@@ -58,11 +60,6 @@ def iter_messages(path: str | Path) -> Iterator[tuple[str, str, str, int, bytes]
                         path, " ".join(str(exc).split())[:120] or type(exc).__name__, n)
 
 
-def tum_stamp(ns: int) -> str:
-    """Seconds with 9 decimals from integer ns, exactly (a float of 1.7e18 ns keeps only ~0.2 µs)."""
-    return f"{ns // 1_000_000_000}.{ns % 1_000_000_000:09d}"
-
-
 def tum_name(topic: str) -> str:
     if topic == FUSED_TOPIC:
         return "vio.tum"
@@ -83,24 +80,21 @@ def export(path: str | Path, out_dir: str | Path) -> dict[str, int]:
         if topic == FUSED_TOPIC and enc == "json":
             s = FusedSample.model_validate_json(data)
             if s.label_valid and s.label is not None:
-                qx, qy, qz, qw = yaw_quaternion(s.label.theta)
                 lines.setdefault(tum_name(topic), []).append(
-                    (s.stamp, f"{tum_stamp(s.stamp)} {s.label.x:.6f} {s.label.y:.6f} 0.000000 "
-                              f"{qx:.9f} {qy:.9f} {qz:.9f} {qw:.9f}"))
+                    (s.stamp, tum_row(s.stamp, s.label.x, s.label.y, 0.0, *yaw_quaternion(s.label.theta))))
         elif schema == ODOMETRY_TYPE and enc == "cdr":
             m = deserialize_odometry(data)
             t = int(m.header.stamp.sec) * 1_000_000_000 + int(m.header.stamp.nanosec)
             p, q = m.pose.pose.position, m.pose.pose.orientation
             lines.setdefault(tum_name(topic), []).append(
-                (t, f"{tum_stamp(t)} {p.x:.6f} {p.y:.6f} {p.z:.6f} {q.x:.9f} {q.y:.9f} {q.z:.9f} {q.w:.9f}"))
+                (t, tum_row(t, p.x, p.y, p.z, q.x, q.y, q.z, q.w)))
     if not lines:
         raise ExportError(f"{path}: no nav_msgs/msg/Odometry channel and no valid label on {FUSED_TOPIC}")
     out_dir.mkdir(parents=True, exist_ok=True)
     written = {}
     for name, rows in sorted(lines.items()):
         rows.sort(key=lambda r: r[0])  # evo wants increasing stamps
-        (out_dir / name).write_text("".join(r[1] + "\n" for r in rows))
-        written[name] = len(rows)
+        written[name] = write_tum(str(out_dir / name), (r[1] for r in rows), f"{name[:-4]} from {path.name}")
     return written
 
 

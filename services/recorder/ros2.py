@@ -27,6 +27,7 @@ import numpy as np
 import yaml
 from mcap.writer import CompressionType, Writer
 
+from common.tum import yaw_quaternion
 from common.channels import DT
 from common.fused_io import FUSED_TOPIC, METADATA_NAME, SCHEMA_NAME
 from common.messages import FusedSample, Odometry
@@ -69,10 +70,6 @@ def typestore():
 def msgdef(typename: str = ODOMETRY_TYPE) -> str:
     """The concatenated .msg definition text of a type and its dependencies."""
     return typestore().generate_msgdef(typename, ros_version=2)[0]
-
-
-def yaw_quaternion(theta: float) -> tuple[float, float, float, float]:
-    return 0.0, 0.0, math.sin(0.5 * theta), math.cos(0.5 * theta)
 
 
 def quaternion_yaw(x: float, y: float, z: float, w: float) -> float:
