@@ -6,7 +6,10 @@
 2. one training step on a mini-batch of 32 (OnlineLearner.step, the trainer's code);
 3. offline batch inference throughput (Predictor.predict_batch, the evaluation's code);
 4. the live system: an inference *process* behind a router, fed by the bridge at 25 Hz × speed, its
-   model latency read from its status query (what the service itself measured).
+   model latency read from its status query (what the service itself measured);
+5. a control without Zenoh or the service: the bare forward pass in a loop that sleeps 40 ms between
+   calls, timing the first and the second call after each wake-up. On this VM the first call after
+   an idle period is several times slower than the next one, whatever code runs.
 
 Usage: python benchmarks/latency.py [--samples 5000] [--live-seconds 40] [--speeds 1,10]
 """
@@ -110,6 +113,21 @@ def throughput(trace, learner: OnlineLearner) -> None:
     print(f"  Predictor.predict_batch on {len(w)} windows: {len(w) / dt:,.0f} windows/s ({dt:.2f} s)")
 
 
+def wake_control(learner: OnlineLearner, n: int = 300) -> None:
+    x = torch.zeros(1, 10, 8)
+    first, second = [], []
+    learner.model.eval()
+    with torch.inference_mode():
+        for _ in range(n):
+            time.sleep(0.04)
+            for out in (first, second):
+                t0 = time.perf_counter()
+                learner.model(x)
+                out.append(time.perf_counter() - t0)
+    print(f"  first call after waking:  {pct(first[10:])}")
+    print(f"  second call after waking: {pct(second[10:])}")
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -188,6 +206,8 @@ def main() -> int:
                       f"{c.get('published', 0)} samples published")
             else:
                 print(f"  {25 * speed:5.0f} Hz: no status from the inference service: {st}")
+    print("\n[5] control: bare model forward, paced by time.sleep(0.04), no Zenoh, no service")
+    wake_control(learner)
     print(f"\npaper, for comparison: {PAPER_INFERENCE_MS} ms mean inference, {PAPER_TRAIN_MS} ms per training batch")
     return 0
 
