@@ -199,14 +199,16 @@ def open_session(conf: zenoh.Config, stop: threading.Event, what: str = "the rou
         done.set()
 
     threading.Thread(target=_open, name="zenoh-open", daemon=True).start()
-    waited = 0.0
+    if not done.wait(0.5):
+        log.info("connecting to %s …", what)
+    start = next_log = time.monotonic()
     while not done.wait(0.2):
-        waited += 0.2
         if stop.is_set():
             log.info("stopped while waiting for %s", what)
             return None
-        if abs(waited % 10.0) < 0.1:
-            log.info("waiting for %s (%.0f s)", what, waited)
+        if time.monotonic() >= next_log + 10.0:
+            next_log = time.monotonic()
+            log.info("still waiting for %s (%.0f s)", what, next_log - start)
     if "error" in box:
         raise box["error"]
     return box["session"]

@@ -18,8 +18,11 @@ def test_sigterm_while_waiting_for_the_router(service, tmp_path):
     log = open(tmp_path / "log", "w")
     p = subprocess.Popen([sys.executable, "-m", f"services.{service}", "--connect", f"tcp/127.0.0.1:{port}"],
                          cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
-    time.sleep(3.0)
-    assert p.poll() is None, (tmp_path / "log").read_text()
+    # SIGTERM only once the service is up and waiting (a cold start imports torch for seconds)
+    deadline = time.monotonic() + 60
+    while "connecting to the router" not in (tmp_path / "log").read_text():
+        assert p.poll() is None and time.monotonic() < deadline, (tmp_path / "log").read_text()
+        time.sleep(0.1)
     p.send_signal(signal.SIGTERM)
     try:
         assert p.wait(10) == 0
