@@ -3,8 +3,7 @@
 RATE_HZ = 25.0
 DT = 1.0 / RATE_HZ  # 40 ms between fused samples (the paper's δt)
 
-# Order of the C = 8 model input channels (paper eq. 2), REP-103 base frame (x forward, y left, z up).
+# Order of the C = 8 model input channels (paper eq. 2), REP-103 base frame (x forward, y left, z up);
+# units m/s (wheels), m/s² (accelerometer), rad/s (gyro).
 CHANNELS = ("v_l", "v_r", "ax", "ay", "az", "wx", "wy", "wz")
 N_CHANNELS = len(CHANNELS)
-UNITS = {"v_l": "m/s", "v_r": "m/s", "ax": "m/s^2", "ay": "m/s^2", "az": "m/s^2",
-         "wx": "rad/s", "wy": "rad/s", "wz": "rad/s"}

@@ -185,8 +185,3 @@ class MetricsReport(Message):
     segment_lengths: Annotated[list[Annotated[float, Field(gt=0, le=1e5)]], Field(min_length=1, max_length=32)]
     sources: dict[Literal["model", "wheel", "ekf"], SourceMetrics]
     model_version: int = Field(default=-1, ge=-1)
-
-
-MESSAGE_TYPES: dict[str, type[Message]] = {
-    cls.SCHEMA: cls for cls in (FusedSample, WeightSnapshot, Odometry, MetricsReport)
-}
