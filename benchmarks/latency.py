@@ -24,7 +24,6 @@ import subprocess
 import sys
 import time
 
-import msgpack
 import numpy as np
 import torch
 import zenoh
@@ -37,6 +36,7 @@ from common.fused_io import from_arrays  # noqa: E402
 from common.keys import Keys  # noqa: E402
 from common.messages import WeightSnapshot  # noqa: E402
 from common.model import ModelConfig  # noqa: E402
+from common.node import alive_services, query_status  # noqa: E402
 from common.online import OnlineConfig, OnlineLearner  # noqa: E402
 from common.predictor import Predictor  # noqa: E402
 from common.windowing import make_windows  # noqa: E402
@@ -134,7 +134,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def live(snap: WeightSnapshot, seconds: float, speed: float) -> dict:
+def live(learner: OnlineLearner, seconds: float, speed: float) -> dict:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     rconf = zenoh.Config()
     rconf.insert_json5("mode", '"router"')
@@ -145,20 +145,13 @@ def live(snap: WeightSnapshot, seconds: float, speed: float) -> dict:
     cmd = lambda mod, *a: [sys.executable, "-m", mod, "--connect", endpoint, "--robot", robot, "--log-level", "WARNING", *a]  # noqa: E731
     procs = []
     with zenoh.open(rconf) as router:
-        inf = subprocess.Popen(cmd("services.inference", "--query-timeout", "0.5"), cwd=ROOT)
-        procs.append(inf)
+        procs.append(subprocess.Popen(cmd("services.inference", "--query-timeout", "0.5"), cwd=ROOT))
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            if list(router.liveliness().get(keys.alive("inference"), timeout=0.5)):
-                break
-        payload = codec.encode(snap.model_copy(update={"robot": robot}))
-        # re-sign for the new robot name: the checksum covers it
-        from common.snapshot import checksum
-        s2 = snap.model_copy(update={"robot": robot})
-        s2 = s2.model_copy(update={"checksum": checksum(robot, s2.version, s2.step, s2.samples_seen, s2.created,
-                                                        s2.arch, s2.norm.model_dump(), s2.tensors)})
-        payload = codec.encode(s2)
-        router.put(keys.weights, payload, encoding=zenoh.Encoding(codec.encoding_for(WeightSnapshot)),
+        while "inference" not in alive_services(router, keys) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        # The snapshot names the robot (and the checksum covers it), so make it for this one.
+        router.put(keys.weights, codec.encode(learner.snapshot(robot, 1)),
+                   encoding=zenoh.Encoding(codec.encoding_for(WeightSnapshot)),
                    congestion_control=zenoh.CongestionControl.BLOCK)
         time.sleep(1.0)
         bridge = subprocess.Popen(cmd("services.sensor_bridge", "--speed", str(speed), "--duration",
@@ -166,10 +159,7 @@ def live(snap: WeightSnapshot, seconds: float, speed: float) -> dict:
         procs.append(bridge)
         bridge.wait(seconds + 60)
         time.sleep(0.5)
-        status = {}
-        for r in router.get(keys.status("inference"), timeout=3.0):
-            if r.ok is not None:
-                status = msgpack.unpackb(r.ok.payload.to_bytes())
+        status = query_status(router, keys, "inference") or {}
         for p in procs:
             p.terminate()
             p.wait(15)
@@ -195,9 +185,8 @@ def main() -> int:
     throughput(trace, learner)
     if args.live_seconds > 0:
         print("\n[4] live: inference process behind a router, model latency from its status query")
-        snap = learner.snapshot("bench", 1)
         for speed in [float(v) for v in args.speeds.split(",")]:
-            st = live(snap, args.live_seconds, speed)
+            st = live(learner, args.live_seconds, speed)
             lat = st.get("model_latency", {})
             c = st.get("counters", {})
             if lat.get("n"):

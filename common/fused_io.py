@@ -28,6 +28,22 @@ SCHEMA_NAME = "odomlearn.FusedSample"
 METADATA_NAME = "odomlearn"
 
 
+def register_fused_channel(writer: Writer, with_schema: bool = True) -> int:
+    """The fused channel on an MCAP writer (this file's FusedWriter, or a recorder's multi-topic file).
+
+    without a schema: JSON messages with schema id 0, for readers that reject JSON Schema (rosbags).
+    """
+    schema = 0
+    if with_schema:
+        schema = writer.register_schema(SCHEMA_NAME, "jsonschema", json.dumps(FusedSample.model_json_schema()).encode())
+    return writer.register_channel(FUSED_TOPIC, "json", schema, metadata={"schema_version": FusedSample.schema_id()})
+
+
+def add_fused(writer: Writer, channel: int, s: FusedSample) -> None:
+    writer.add_message(channel, log_time=s.stamp, publish_time=s.stamp, sequence=s.seq % 2**32,
+                       data=s.model_dump_json().encode())
+
+
 class FusedWriter:
     """Appends FusedSamples to an MCAP file; use as a context manager."""
 
@@ -35,16 +51,13 @@ class FusedWriter:
         self._f = open(path, "wb")
         self._w = Writer(self._f, compression=CompressionType.ZSTD)
         self._w.start(profile="", library="odomlearn")
-        schema = self._w.register_schema(SCHEMA_NAME, "jsonschema",
-                                         json.dumps(FusedSample.model_json_schema()).encode())
-        self._ch = self._w.register_channel(FUSED_TOPIC, "json", schema, metadata={"schema_version": FusedSample.schema_id()})
+        self._ch = register_fused_channel(self._w)
         if metadata:
             self._w.add_metadata(METADATA_NAME, {k: str(v) for k, v in metadata.items()})
         self.count = 0
 
     def write(self, s: FusedSample) -> None:
-        self._w.add_message(self._ch, log_time=s.stamp, publish_time=s.stamp, sequence=s.seq % 2**32,
-                            data=s.model_dump_json().encode())
+        add_fused(self._w, self._ch, s)
         self.count += 1
 
     def close(self) -> None:

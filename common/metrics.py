@@ -84,12 +84,20 @@ def segment_error(gt, est, lengths: Sequence[float]) -> tuple[float, float]:
 
     Lengths without any segment (trajectory too short) are skipped; (nan, nan) if none has one.
     """
+    se_xy, se_th, _ = segment_error_count(gt, est, lengths)
+    return se_xy, se_th
+
+
+def segment_error_count(gt, est, lengths: Sequence[float]) -> tuple[float, float, int]:
+    """segment_error() and the number of segments it averaged (all lengths together)."""
     per_length = []
+    n = 0
     for length in lengths:
         e = segment_errors(gt, est, float(length))
         if len(e):
             per_length.append(e.mean(axis=0))
+            n += len(e)
     if not per_length:
-        return float("nan"), float("nan")
+        return float("nan"), float("nan"), 0
     m = np.mean(per_length, axis=0)
-    return float(m[0]), float(m[1])
+    return float(m[0]), float(m[1]), n

@@ -147,6 +147,10 @@ class Publisher:
         assert isinstance(msg, self.cls)
         self._pub.put(codec.encode(msg))
 
+    def put_encoded(self, payload: bytes) -> None:
+        """A payload already made by codec.encode (the trainer keeps its snapshot's bytes for queries)."""
+        self._pub.put(payload)
+
     def undeclare(self) -> None:
         self._pub.undeclare()
 
@@ -237,3 +241,21 @@ def run_node(args, make_node: Callable[[zenoh.Session], "object"], threads: int 
         finally:
             node.close()
     return 0
+
+
+# -- client side: what the launcher, the tests and the benchmark ask of running services --------
+
+def alive_services(session: zenoh.Session, keys, timeout: float = 1.0) -> set[str]:
+    """Names of the services whose liveliness token <base>/alive/<name> is declared now."""
+    return {str(r.ok.key_expr).rsplit("/", 1)[-1]
+            for r in session.liveliness().get(keys.alive("*"), timeout=timeout) if r.ok is not None}
+
+
+def query_status(session: zenoh.Session, keys, service: str, timeout: float = 3.0) -> dict | None:
+    """A service's StatusResponder answer ({"counters": {...}, ...}), or None if it did not answer."""
+    import msgpack
+
+    for r in session.get(keys.status(service), timeout=timeout):
+        if r.ok is not None:
+            return msgpack.unpackb(r.ok.payload.to_bytes())
+    return None

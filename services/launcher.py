@@ -25,7 +25,7 @@ from common import codec, zconf
 from common.cliutil import parser as base_parser
 from common.keys import Keys
 from common.messages import MetricsReport
-from common.node import install_stop_handlers
+from common.node import alive_services, install_stop_handlers
 from services.metrics.node import format_table
 
 log = logging.getLogger("odomlearn.launcher")
@@ -70,9 +70,7 @@ class Supervisor:
 def wait_alive(session: zenoh.Session, keys: Keys, names, timeout: float, stop: threading.Event) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline and not stop.is_set():
-        alive = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in session.liveliness().get(keys.alive("*"), timeout=1.0)
-                 if r.ok is not None}
-        if set(names) <= alive:
+        if set(names) <= alive_services(session, keys):
             return True
         stop.wait(0.3)
     return False

@@ -9,11 +9,11 @@ import subprocess
 import sys
 import time
 
-import msgpack
 import pytest
 import zenoh
 
 from common.keys import Keys
+from common.node import query_status
 from tests.conftest import ROOT, _free_port, client_config, wait_for
 
 pytestmark = pytest.mark.integration
@@ -38,13 +38,6 @@ def test_demo_prints_the_table(tmp_path):
     assert stopped[-1] == ("router", "0") and all(code == "0" for _, code in stopped), log
 
 
-def status(session, keys, service):
-    for r in session.get(keys.status(service), timeout=3.0):
-        if r.ok is not None:
-            return msgpack.unpackb(r.ok.payload.to_bytes())
-    return None
-
-
 def test_up_restarts_a_killed_trainer_which_resumes(tmp_path):
     port = _free_port()
     run_dir = tmp_path / "run"
@@ -56,7 +49,7 @@ def test_up_restarts_a_killed_trainer_which_resumes(tmp_path):
     keys = Keys(robot=robot)
     try:
         with zenoh.open(client_config(f"tcp/127.0.0.1:{port}", wait_for_router=True)) as s:
-            before = wait_for(lambda: (st := status(s, keys, "trainer")) and st["steps"] >= 30 and st, 120,
+            before = wait_for(lambda: (st := query_status(s, keys, "trainer")) and st["steps"] >= 30 and st, 120,
                               what="trainer steps")
             time.sleep(1.5)  # let a checkpoint land
             pid = int((run_dir / "supervisord.pid").read_text())
@@ -68,7 +61,7 @@ def test_up_restarts_a_killed_trainer_which_resumes(tmp_path):
             assert trainer_pid != pid
             os.kill(trainer_pid, signal.SIGKILL)
             # supervisor restarts it; the new process resumes from the checkpoint, not from zero
-            after = wait_for(lambda: (st := status(s, keys, "trainer")) and st.get("steps", 0) > 0 and
+            after = wait_for(lambda: (st := query_status(s, keys, "trainer")) and st.get("steps", 0) > 0 and
                              st["counters"].get("fused:accepted", 10**9) < before["counters"]["fused:accepted"] and st,
                              60, what="a restarted trainer")
             assert after["steps"] >= before["steps"] and after["version"] >= before["version"]

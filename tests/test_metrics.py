@@ -128,3 +128,16 @@ def test_segment_errors_fast_on_100k_poses():
     elapsed = time.perf_counter() - t0
     assert len(e) > 90_000
     assert elapsed < 0.3  # typically ~0.02 s; the bound leaves room for a loaded CI machine
+
+
+
+def test_segment_error_count_agrees_with_segment_errors():
+    from common.metrics import segment_error_count
+
+    rng = np.random.default_rng(4)
+    gt = integrate([0, 0, 0], np.column_stack([np.full(300, 0.05), np.zeros(300), rng.normal(0, 0.02, 300)]))
+    est = integrate([0, 0, 0], np.column_stack([np.full(300, 0.051), np.zeros(300), rng.normal(0, 0.02, 300)]))
+    xy, th, n = segment_error_count(gt, est, [1.0, 2.0])
+    assert n == len(segment_errors(gt, est, 1.0)) + len(segment_errors(gt, est, 2.0)) > 0
+    assert (xy, th) == segment_error(gt, est, [1.0, 2.0])
+    assert segment_error_count(gt[:3], est[:3], [100.0])[2] == 0

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import threading
 
-import msgpack
 import numpy as np
 import pytest
 import zenoh
@@ -12,6 +11,7 @@ import zenoh
 from common import codec
 from common.keys import Keys
 from common.messages import FusedSample, MetricsReport, Odometry, WeightSnapshot
+from common.node import alive_services, query_status
 from common.snapshot import from_snapshot
 from tests.conftest import wait_for
 
@@ -36,15 +36,13 @@ class Recorder:
 
 
 def alive(session: zenoh.Session, keys: Keys) -> set[str]:
-    return {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in session.liveliness().get(keys.alive("*"), timeout=1.0)
-            if r.ok is not None}
+    return alive_services(session, keys)
 
 
 def status(session: zenoh.Session, keys: Keys, service: str) -> dict:
-    for r in session.get(keys.status(service), timeout=3.0):
-        if r.ok is not None:
-            return msgpack.unpackb(r.ok.payload.to_bytes())
-    raise AssertionError(f"{service} did not answer its status query")
+    st = query_status(session, keys, service)
+    assert st is not None, f"{service} did not answer its status query"
+    return st
 
 
 def start_core(services, trainer_args=()):

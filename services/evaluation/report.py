@@ -379,7 +379,7 @@ def render_markdown(ctx: dict, agg: dict[str, dict[str, dict]]) -> str:
     w("")
     w(f"![trajectories]({fig['trajectories']})")
     w("")
-    w(f"**Absolute position and orientation error over time** on the same sequence (paper Fig. 6).")
+    w("**Absolute position and orientation error over time** on the same sequence (paper Fig. 6).")
     w("")
     w(f"![errors]({fig['errors']})")
     w("")

@@ -52,8 +52,7 @@ class SourceTrack:
             return SourceMetrics()
         gt = np.array([w[1] for w in self.window])
         est = np.array([w[2] for w in self.window])
-        n_seg = sum(len(metrics.segment_errors(gt, est, L)) for L in lengths)
-        se_xy, se_th = metrics.segment_error(gt, est, lengths) if n_seg else (None, None)
+        se_xy, se_th, n_seg = metrics.segment_error_count(gt, est, lengths)
         fin = lambda v: None if v is None or not np.isfinite(v) else float(v)  # noqa: E731
         return SourceMetrics(se_xy=fin(se_xy), se_theta=fin(se_th), mate_xy=self.sum_xy / self.n,
                              mate_theta=self.sum_th / self.n, n_window=len(self.window),

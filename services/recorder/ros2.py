@@ -18,7 +18,6 @@ read_fused() all accept.
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Literal
@@ -27,10 +26,10 @@ import numpy as np
 import yaml
 from mcap.writer import CompressionType, Writer
 
-from common.tum import yaw_quaternion
 from common.channels import DT
-from common.fused_io import FUSED_TOPIC, METADATA_NAME, SCHEMA_NAME
+from common.fused_io import METADATA_NAME, add_fused, register_fused_channel
 from common.messages import FusedSample, Odometry
+from common.tum import yaw_quaternion
 
 ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
 TOPICS = {"model": "/odomlearn/odom/corrected", "wheel": "/odomlearn/odom/wheel", "ekf": "/odomlearn/odom/ekf"}
@@ -153,13 +152,8 @@ class RecordingWriter:
         # Profile ros2: what ros2 bag record writes, and what rosbags requires to open the file.
         self._w.start(profile="ros2", library="odomlearn record")
         self._fused_ch = None
-        if fused != "off":
-            schema_id = 0  # schemaless: JSON messages without a schema record (see module docstring)
-            if fused == "jsonschema":
-                schema_id = self._w.register_schema(SCHEMA_NAME, "jsonschema",
-                                                    json.dumps(FusedSample.model_json_schema()).encode())
-            self._fused_ch = self._w.register_channel(FUSED_TOPIC, "json", schema_id,
-                                                      metadata={"schema_version": FusedSample.schema_id()})
+        if fused != "off":  # schemaless: JSON messages without a schema record (see module docstring)
+            self._fused_ch = register_fused_channel(self._w, with_schema=fused == "jsonschema")
         odom_schema = self._w.register_schema(ODOMETRY_TYPE, "ros2msg", msgdef(ODOMETRY_TYPE).encode())
         self._odom_ch = {src: self._w.register_channel(topic, "cdr", odom_schema,
                                                        metadata={"offered_qos_profiles": QOS_PROFILE})
@@ -177,8 +171,7 @@ class RecordingWriter:
     def write_fused(self, s: FusedSample) -> None:
         if self._fused_ch is None:
             return
-        self._w.add_message(self._fused_ch, log_time=s.stamp, publish_time=s.stamp, sequence=s.seq % 2**32,
-                            data=s.model_dump_json().encode())
+        add_fused(self._w, self._fused_ch, s)
         self.counts["fused"] += 1
         self._times(s.stamp)
 

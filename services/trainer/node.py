@@ -33,7 +33,7 @@ class Trainer:
         self.counters = Counters()
         self.guard = SequenceGuard(self.counters, "fused:")
         self.version = 0
-        self.latest: tuple[bytes, WeightSnapshot] | None = None
+        self.latest: bytes | None = None  # the newest snapshot, encoded once for publishing and queries
         if checkpoint and os.path.exists(checkpoint):
             self.version = learner.load_checkpoint(checkpoint)
             log.info("resumed from %s: step %d, %d samples seen, snapshot v%d", checkpoint,
@@ -51,13 +51,12 @@ class Trainer:
         self._ckpt = Every(checkpoint_every, self._save)
 
     def _make_snapshot(self) -> None:
-        snap = self.learner.snapshot(self.keys.robot, self.version)
-        self.latest = (codec.encode(snap), snap)
+        self.latest = codec.encode(self.learner.snapshot(self.keys.robot, self.version))
 
     def publish(self) -> None:
         self.version += 1
         self._make_snapshot()
-        self.pub.put(self.latest[1])
+        self.pub.put_encoded(self.latest)
         self.last_published_step = self.learner.steps
         self.counters.add("snapshots_published")
 
@@ -65,7 +64,7 @@ class Trainer:
         while (q := self.queryable.try_recv()) is not None:
             with q:  # dropping the query ends the caller's get at once
                 if self.latest is not None:
-                    q.reply(self.keys.weights, self.latest[0],
+                    q.reply(self.keys.weights, self.latest,
                             encoding=zenoh.Encoding(codec.MIME).with_schema(WeightSnapshot.schema_id()))
                 self.counters.add("queries_answered")
 
