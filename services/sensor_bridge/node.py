@@ -35,30 +35,31 @@ class Bridge:
         self.pub = Publisher(session, keys.fused, FusedSample)
         self.token = session.liveliness().declare_token(keys.alive("sensor_bridge"))
         self.counters = Counters()
-        self.seq = 0
+        self.published = 0
 
-    def sample(self, stamp_ns: int, u, label) -> FusedSample:
-        return FusedSample.from_row(self.keys.robot, self.stream, self.seq, stamp_ns, u, label)
-
-    def run(self, rows: Iterable[Row], speed: float, stop, start_ns: int | None = None) -> None:
-        """Publishes rows paced at speed × real time (speed 0: as fast as the subscribers take them)."""
+    def run(self, items: Iterable[tuple[int, Row]], speed: float, stop, start_ns: int | None = None) -> None:
+        """Publishes (seq, row) items paced at speed × real time (speed 0: as fast as the subscribers
+        take them). seq is the sample's index on the 25 Hz grid: a recording's skipped samples stay
+        visible downstream as seq gaps instead of being renumbered away."""
         start_ns = time.time_ns() if start_ns is None else start_ns
         t0 = time.monotonic()
         status = Every(10.0, lambda: log.info("published %d samples (%.0f s of data) | %s",
-                                              self.seq, t, self.counters))
+                                              self.published, t, self.counters))
         t = 0.0
-        for t, u, label in rows:
+        for seq, (t, u, label) in items:
             if stop.is_set():
                 break
             if speed > 0:
                 delay = t0 + t / speed - time.monotonic()
                 if delay > 0 and stop.wait(delay):
                     break
-            self.pub.put(self.sample(start_ns + int(round(t * 1e9)), u, label))
+            self.pub.put(FusedSample.from_row(self.keys.robot, self.stream, seq, start_ns + int(round(t * 1e9)),
+                                              u, label))
             self.counters.add("published")
-            self.seq += 1
+            self.published += 1
             status()
-        log.info("source finished: %d samples, %.1f s of data in %.1f s", self.seq, t, time.monotonic() - t0)
+        log.info("source finished: %d samples, %.1f s of data in %.1f s", self.published, t,
+                 time.monotonic() - t0)
 
     def close(self) -> None:
         self.token.undeclare()
@@ -83,14 +84,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _keep_seq(bridge: Bridge, items):
-    """Rows of a recording with the bridge's seq set to each sample's grid index first: samples
-    the fusion skipped stay visible downstream as seq gaps (Bridge.run numbers rows otherwise)."""
-    for seq, row in items:
-        bridge.seq = seq
-        yield row
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -99,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.source == "sim":
         if args.path:
             parser.error("PATH is only for --source bag or --source mcap")
-        rows = sim_rows(args.profile, args.seed, args.duration)
+        items = enumerate(sim_rows(args.profile, args.seed, args.duration))
     else:
         if not args.path:
             parser.error(f"--source {args.source} needs a PATH")
@@ -117,12 +110,12 @@ def main(argv: list[str] | None = None) -> int:
         bridge = Bridge(session, zconf.keys_from(args))
         if recorded is not None:
             log.info("bridge up: replaying %s at %gx on %s", recorded.description, args.speed, bridge.keys.fused)
-            rows = _keep_seq(bridge, recorded.rows(args.duration))
+            items = recorded.rows(args.duration)
         else:
             log.info("bridge up: %s profile %r seed %d at %gx on %s", args.source, args.profile, args.seed,
                      args.speed, bridge.keys.fused)
         try:
-            bridge.run(rows, args.speed, stop, start_ns=start_ns)
+            bridge.run(items, args.speed, stop, start_ns=start_ns)
             # Let the last samples leave before the session closes.
             stop.wait(0.5)
         finally:
