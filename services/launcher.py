@@ -155,10 +155,13 @@ def run_demo(session, keys: Keys, sup: Supervisor, reports: list[MetricsReport],
     while not stop.wait(1.0):
         n = reports[-1].sources["wheel"].n_total if reports else 0
         bar.update(max(0, n - bar.n))
-        state = sup.ctl("status", "bridge")
-        if bridge_done_at is None and ("EXITED" in state or "FATAL" in state):
-            bridge_done_at = time.monotonic()
-            log.info("bridge finished: %s", state)
+        # The bridge's liveliness token is a cheap in-process check; supervisorctl (a whole Python
+        # process) is asked only once the token is gone, to tell "finished" from "restarting".
+        if bridge_done_at is None and "sensor_bridge" not in alive_services(session, keys):
+            state = sup.ctl("status", "bridge")
+            if "EXITED" in state or "FATAL" in state:
+                bridge_done_at = time.monotonic()
+                log.info("bridge finished: %s", state)
         if bridge_done_at is not None and (n == last_n or time.monotonic() - bridge_done_at > 30):
             break  # the pipeline has drained
         last_n = n
