@@ -87,9 +87,12 @@ def test_end_to_end(services, client):
     services.stop("inference")
     n_before = len(corrected.all())
     late = services.start("inference")
-    wait_for(lambda: len(corrected.all()) > n_before + 5, 60, what="late inference output")
-    first_late = corrected.all()[n_before]
-    assert not first_late.fallback and first_late.model_version >= 1
+    wait_for(lambda: len(corrected.all()) > n_before + 30, 60, what="late inference output")
+    late_out = corrected.all()[n_before:]
+    # Its very first output already carries the queried snapshot's version; once its window has
+    # filled (T = 10 samples) every step is the model's.
+    assert late_out[0].model_version >= 1
+    assert all(o.fallback for o in late_out[:10]) and not any(o.fallback for o in late_out[10:])
     assert late.poll() is None
     assert status(client, keys, "inference")["counters"].get("weights:from_query", 0) >= 1
 

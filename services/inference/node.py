@@ -137,9 +137,11 @@ class Inference:
             self.ekf = PlanarEkf(self.ekf_noise, track_eff=self.track_eff, start=start, gyro_bias=self.gyro_bias)
             deltas = {k: zero for k in self.poses}
             cov = None
+            used_model = False
         else:
             d_wheel = wheel_delta(s.v_l, s.v_r, DT, self.track_eff)
-            if self.predictor is not None and w is not None:
+            used_model = self.predictor is not None and w is not None
+            if used_model:
                 t0 = time.perf_counter()
                 d_model = tuple(float(v) for v in self.predictor.predict(w))
                 self.latency.add(time.perf_counter() - t0)
@@ -152,8 +154,10 @@ class Inference:
             self.poses["model"] = compose_scalar(self.poses["model"], d_model)
             self.poses["wheel"] = compose_scalar(self.poses["wheel"], d_wheel)
             self.poses["ekf"] = tuple(float(v) for v in pose)
-        fallback = self.predictor is None
-        version = -1 if fallback else self.predictor.version
+        # Flag every step whose δ came from the wheels: no snapshot yet, or the window still filling
+        # (at start or after a lost sample).
+        fallback = not used_model
+        version = -1 if self.predictor is None else self.predictor.version
         for src, pose in self.poses.items():
             d = deltas[src]
             self.pubs[src].put(Odometry(
