@@ -89,10 +89,10 @@ def test_end_to_end(services, client):
     late = services.start("inference")
     wait_for(lambda: len(corrected.all()) > n_before + 30, 60, what="late inference output")
     late_out = corrected.all()[n_before:]
-    # Its very first output already carries the queried snapshot's version; once its window has
-    # filled (T = 10 samples) every step is the model's.
+    # Its very first output already carries the queried snapshot's version; from the 10th sample on
+    # (its window of T = 10 is full) every step is the model's.
     assert late_out[0].model_version >= 1
-    assert all(o.fallback for o in late_out[:10]) and not any(o.fallback for o in late_out[10:])
+    assert all(o.fallback for o in late_out[:9]) and not any(o.fallback for o in late_out[9:])
     assert late.poll() is None
     assert status(client, keys, "inference")["counters"].get("weights:from_query", 0) >= 1
 
