@@ -31,17 +31,17 @@ import zenoh
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-from common import codec  # noqa: E402
-from common.fused_io import from_arrays  # noqa: E402
-from common.keys import Keys  # noqa: E402
-from common.messages import WeightSnapshot  # noqa: E402
-from common.model import ModelConfig  # noqa: E402
-from common.node import alive_services, query_status  # noqa: E402
-from common.online import OnlineConfig, OnlineLearner  # noqa: E402
-from common.predictor import Predictor  # noqa: E402
-from common.windowing import make_windows  # noqa: E402
-from services.inference.node import Inference, load_ekf_config  # noqa: E402
-from services.sensor_bridge.simulator import simulate  # noqa: E402
+from odomlearn.common.wire import codec  # noqa: E402
+from odomlearn.common.io.fused import from_arrays  # noqa: E402
+from odomlearn.common.wire.keys import Keys  # noqa: E402
+from odomlearn.common.wire.messages import WeightSnapshot  # noqa: E402
+from odomlearn.common.learning.model import ModelConfig  # noqa: E402
+from odomlearn.common.runtime.node import alive_services, query_status  # noqa: E402
+from odomlearn.common.learning.online import OnlineConfig, OnlineLearner  # noqa: E402
+from odomlearn.common.learning.predictor import Predictor  # noqa: E402
+from odomlearn.common.learning.windowing import make_windows  # noqa: E402
+from odomlearn.services.inference.node import Inference, load_ekf_config  # noqa: E402
+from odomlearn.common.sim.simulator import simulate  # noqa: E402
 
 PAPER_INFERENCE_MS = 4.0  # TFLite float32, i3-4330TE, mean of 100 (paper §3.4)
 PAPER_TRAIN_MS = 25.0  # per batch of 32, i7 12th gen, mean of 100 (paper §3.4)
@@ -145,7 +145,7 @@ def live(learner: OnlineLearner, seconds: float, speed: float) -> dict:
     cmd = lambda mod, *a: [sys.executable, "-m", mod, "--connect", endpoint, "--robot", robot, "--log-level", "WARNING", *a]  # noqa: E731
     procs = []
     with zenoh.open(rconf) as router:
-        procs.append(subprocess.Popen(cmd("services.inference", "--query-timeout", "0.5"), cwd=ROOT))
+        procs.append(subprocess.Popen(cmd("odomlearn.services.inference", "--query-timeout", "0.5"), cwd=ROOT))
         deadline = time.monotonic() + 60
         while "inference" not in alive_services(router, keys) and time.monotonic() < deadline:
             time.sleep(0.2)
@@ -154,7 +154,7 @@ def live(learner: OnlineLearner, seconds: float, speed: float) -> dict:
                    encoding=zenoh.Encoding(codec.encoding_for(WeightSnapshot)),
                    congestion_control=zenoh.CongestionControl.BLOCK)
         time.sleep(1.0)
-        bridge = subprocess.Popen(cmd("services.sensor_bridge", "--speed", str(speed), "--duration",
+        bridge = subprocess.Popen(cmd("odomlearn.services.sensor_bridge", "--speed", str(speed), "--duration",
                                       str(seconds * speed), "--seed", "7"), cwd=ROOT)
         procs.append(bridge)
         bridge.wait(seconds + 60)

@@ -61,7 +61,7 @@ class Services:
 
     def start(self, name: str, *args: str, module: str | None = None) -> subprocess.Popen:
         log = open(self.log_dir / f"{name}.log", "w")
-        cmd = [sys.executable, "-m", module or f"services.{name}", "--connect", self.endpoint,
+        cmd = [sys.executable, "-m", module or f"odomlearn.services.{name}", "--connect", self.endpoint,
                "--robot", self.robot, *args]
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         p = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env)

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import zenoh
 
-from common import codec
-from common.keys import Keys
-from common.messages import FusedSample, Odometry, Pose2D, WeightSnapshot
-from common.snapshot import SnapshotError, from_snapshot
+from odomlearn.common.wire import codec
+from odomlearn.common.wire.keys import Keys
+from odomlearn.common.wire.messages import FusedSample, Odometry, Pose2D, WeightSnapshot
+from odomlearn.common.learning.snapshot import SnapshotError, from_snapshot
 from tests.conftest import wait_for
 from tests.test_system import alive, start_core, status
 

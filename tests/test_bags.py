@@ -1,5 +1,5 @@
 """Real bag formats in: ROS 1 .bag, ROS 2 .db3 and .mcap made from the simulator with real-robot
-quirks (services/sensor_bridge/bag_import.make_example_bag), imported and compared per sample with
+quirks (common/sim/example_bag.py), imported and compared per sample with
 the simulator's own 25 Hz stream; topic-map proposal; errors on bad bags and maps."""
 
 from __future__ import annotations
@@ -13,10 +13,12 @@ import numpy as np
 import pytest
 import yaml
 
-from common import se2
-from common.fused_io import read_fused, read_metadata, to_arrays
-from services.sensor_bridge import bag_import, bags
-from services.sensor_bridge.bag_import import EPOCH_NS, import_bag, make_example_bag
+from odomlearn.common.odometry import se2
+from odomlearn.common.io.fused import read_fused, read_metadata, to_arrays
+from odomlearn.tools import bag_import
+from odomlearn.common.io import bags
+from odomlearn.common.io.bags import import_bag
+from odomlearn.common.sim.example_bag import EPOCH_NS, make_example_bag
 
 DURATION = 40.0
 # Tolerances of the import against the simulator's own 25 Hz stream: about 2× the worst case

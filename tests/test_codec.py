@@ -6,11 +6,11 @@ import msgpack
 import numpy as np
 import pytest
 
-from common import codec
-from common.messages import FusedSample, MetricsReport, Odometry, Pose2D, SourceMetrics, WeightSnapshot
-from common.model import ModelConfig, build_model
-from common.normalization import Normalizer
-from common.snapshot import SnapshotError, from_snapshot, to_snapshot
+from odomlearn.common.wire import codec
+from odomlearn.common.wire.messages import FusedSample, MetricsReport, Odometry, Pose2D, SourceMetrics, WeightSnapshot
+from odomlearn.common.learning.model import ModelConfig, build_model
+from odomlearn.common.learning.normalization import Normalizer
+from odomlearn.common.learning.snapshot import SnapshotError, from_snapshot, to_snapshot
 
 
 def fused(**kw) -> FusedSample:

@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from common.channels import DT
-from common.ekf import DEFAULT_TRACK_EFF, EkfNoise, PlanarEkf, _run_batch, run_ekf, tune_ekf
-from common.metrics import mate
-from common.se2 import integrate, wrap
+from odomlearn.common.wire.channels import DT
+from odomlearn.common.odometry.ekf import DEFAULT_TRACK_EFF, EkfNoise, PlanarEkf, _run_batch, run_ekf, tune_ekf
+from odomlearn.common.odometry.metrics import mate
+from odomlearn.common.odometry.se2 import integrate, wrap
 
 
 def _samples(v, w, n, track=DEFAULT_TRACK_EFF, gyro_bias=0.0):

@@ -9,15 +9,16 @@ import re
 import numpy as np
 import pytest
 
-from common.fused_io import from_arrays, write_fused
-from services.evaluation import datasets, report
-from services.evaluation.methods import METHODS, integrate_from_start, padded_windows
-from services.evaluation.report import OVERALL, SeqResult, aggregate, mean_std, table1
+from odomlearn.common.io.fused import from_arrays, write_fused
+from odomlearn.tools.evaluation import datasets
+from odomlearn.tools.evaluation import report
+from odomlearn.tools.evaluation.methods import METHODS, integrate_from_start, padded_windows
+from odomlearn.tools.evaluation.report import OVERALL, SeqResult, aggregate, mean_std, table1
 
 
 @pytest.fixture(scope="module")
 def quick_report(tmp_path_factory):
-    from services.evaluation.cli import main
+    from odomlearn.tools.evaluation.cli import main
 
     out = tmp_path_factory.mktemp("eval")
     assert main(["--quick", "--out", str(out), "--no-progress", "--log-level", "WARNING"]) == 0

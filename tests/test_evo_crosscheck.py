@@ -1,4 +1,4 @@
-"""Our metrics (common/metrics.py) against evo's APE and RPE, an independent implementation.
+"""Our metrics (common/odometry/metrics.py) against evo's APE and RPE, an independent implementation.
 
 - m-ATE vs evo APE (no alignment: both trajectories start at the same pose): equal to 1e-6, in
   memory and through the TUM files the evaluation exports (6 decimals → ≤ 7e-7 m of rounding).
@@ -32,11 +32,12 @@ from evo.core import metrics as em  # noqa: E402
 from evo.core import sync  # noqa: E402
 from evo.tools import file_interface  # noqa: E402
 
-from common import metrics, se2  # noqa: E402
-from services.evaluation import evo_check  # noqa: E402
-from services.evaluation.methods import ekf_trajectory, fit_ekf, wheel_trajectory  # noqa: E402
-from services.evaluation.report import evaluation_pairs, write_tum  # noqa: E402
-from services.sensor_bridge.simulator import simulate  # noqa: E402
+from odomlearn.common.odometry import metrics  # noqa: E402
+from odomlearn.common.odometry import se2  # noqa: E402
+from odomlearn.tools.evaluation import evo_check  # noqa: E402
+from odomlearn.tools.evaluation.methods import ekf_trajectory, fit_ekf, wheel_trajectory  # noqa: E402
+from odomlearn.tools.evaluation.report import evaluation_pairs, write_tum  # noqa: E402
+from odomlearn.common.sim.simulator import simulate  # noqa: E402
 
 SE_REL_TOL = 0.03
 
@@ -84,7 +85,7 @@ def test_se_equals_evo_rpe_when_both_rules_pick_the_same_end():
 
 def _sim_case(profile: str, seed: int):
     tr = simulate(profile, 90, seed=seed)
-    from common.fused_io import FusedArrays
+    from odomlearn.common.io.fused import FusedArrays
 
     data = FusedArrays(t=tr.t, u=tr.u, label=tr.label, valid=tr.label_valid, seq=np.arange(len(tr.t)))
     _, gt, est = evaluation_pairs(data, wheel_trajectory(data))
@@ -111,7 +112,7 @@ def test_exported_tum_files_give_our_mate_in_evo(tmp_path):
     data, t, gt, _ = _sim_case("infinite", 3)
     n = len(data.t)
     train = simulate("teleop", 240, seed=1000)
-    from common.fused_io import FusedArrays
+    from odomlearn.common.io.fused import FusedArrays
 
     ekf = fit_ekf(FusedArrays(t=train.t, u=train.u, label=train.label, valid=train.label_valid,
                               seq=np.arange(len(train.t))))

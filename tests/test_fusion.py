@@ -1,4 +1,4 @@
-"""Fusion of asynchronous streams onto the 25 Hz grid (services/sensor_bridge/fusion.py, docs/bags.md)."""
+"""Fusion of asynchronous streams onto the 25 Hz grid (common/io/fusion.py, docs/bags.md)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from common import se2
-from services.sensor_bridge.fusion import GRID_NS, FusionConfig, FusionError, Streams, clean, fuse
+from odomlearn.common.odometry import se2
+from odomlearn.common.io.fusion import GRID_NS, FusionConfig, FusionError, Streams, clean, fuse
 
 E = 1_700_000_000 * 10**9  # a multiple of 40 ms
 S = 10**9

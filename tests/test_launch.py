@@ -12,8 +12,8 @@ import time
 import pytest
 import zenoh
 
-from common.keys import Keys
-from common.node import query_status
+from odomlearn.common.wire.keys import Keys
+from odomlearn.common.runtime.node import query_status
 from tests.conftest import ROOT, _free_port, client_config, wait_for
 
 pytestmark = pytest.mark.integration
@@ -21,7 +21,7 @@ pytestmark = pytest.mark.integration
 
 def test_demo_prints_the_table(tmp_path):
     run_dir = tmp_path / "run"
-    r = subprocess.run([sys.executable, "-m", "services.cli", "demo", "--duration", "90", "--speed", "15",
+    r = subprocess.run([sys.executable, "-m", "odomlearn.tools.cli", "demo", "--duration", "90", "--speed", "15",
                         "--run-dir", str(run_dir), "--trainer-args", "--publish-every 5 --warmup 64"],
                        cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stdout + r.stderr
@@ -42,7 +42,7 @@ def test_up_restarts_a_killed_trainer_which_resumes(tmp_path):
     port = _free_port()
     run_dir = tmp_path / "run"
     robot = "launch"
-    up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--port", str(port), "--robot", robot,
+    up = subprocess.Popen([sys.executable, "-m", "odomlearn.tools.cli", "up", "--port", str(port), "--robot", robot,
                            "--run-dir", str(run_dir), "--speed", "10", "--duration", "600",
                            "--trainer-args", "--publish-every 5 --warmup 64 --checkpoint-every 0.5"],
                           cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
@@ -56,7 +56,7 @@ def test_up_restarts_a_killed_trainer_which_resumes(tmp_path):
             ctl = subprocess.run([sys.executable.replace("python", "supervisorctl"), "-c",
                                   os.path.join(ROOT, "deploy", "supervisord.conf"), "pid", "trainer"],
                                  capture_output=True, text=True, env=dict(os.environ, ODOMLEARN_RUN_DIR=str(run_dir),
-                                                                          ODOMLEARN_ROOT=str(ROOT)))
+                                                                          ))
             trainer_pid = int(ctl.stdout.strip())
             assert trainer_pid != pid
             os.kill(trainer_pid, signal.SIGKILL)

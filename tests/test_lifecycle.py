@@ -16,7 +16,7 @@ pytestmark = pytest.mark.integration
 def test_sigterm_while_waiting_for_the_router(service, tmp_path):
     port = _free_port()  # nothing listens there
     log = open(tmp_path / "log", "w")
-    p = subprocess.Popen([sys.executable, "-m", f"services.{service}", "--connect", f"tcp/127.0.0.1:{port}"],
+    p = subprocess.Popen([sys.executable, "-m", f"odomlearn.services.{service}", "--connect", f"tcp/127.0.0.1:{port}"],
                          cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
     # SIGTERM only once the service is up and waiting (a cold start imports torch for seconds)
     deadline = time.monotonic() + 60

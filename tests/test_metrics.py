@@ -6,8 +6,8 @@ import time
 import numpy as np
 import pytest
 
-from common.metrics import absolute_errors, mate, path_length, segment_error, segment_errors
-from common.se2 import integrate, relative
+from odomlearn.common.odometry.metrics import absolute_errors, mate, path_length, segment_error, segment_errors
+from odomlearn.common.odometry.se2 import integrate, relative
 
 
 def _line(n, step=1.0, scale=1.0):
@@ -132,7 +132,7 @@ def test_segment_errors_fast_on_100k_poses():
 
 
 def test_segment_error_count_agrees_with_segment_errors():
-    from common.metrics import segment_error_count
+    from odomlearn.common.odometry.metrics import segment_error_count
 
     rng = np.random.default_rng(4)
     gt = integrate([0, 0, 0], np.column_stack([np.full(300, 0.05), np.zeros(300), rng.normal(0, 0.02, 300)]))

@@ -2,7 +2,7 @@
 
 import torch
 
-from common.model import ModelConfig, build_model, parameter_count
+from odomlearn.common.learning.model import ModelConfig, build_model, parameter_count
 
 
 def test_output_shape_and_parameter_count():

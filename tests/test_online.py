@@ -5,11 +5,11 @@ import copy
 import numpy as np
 import torch
 
-from common import se2
-from common.messages import FusedSample, Pose2D
-from common.model import ModelConfig
-from common.online import OnlineConfig, OnlineLearner
-from common.snapshot import from_snapshot
+from odomlearn.common.odometry import se2
+from odomlearn.common.wire.messages import FusedSample, Pose2D
+from odomlearn.common.learning.model import ModelConfig
+from odomlearn.common.learning.online import OnlineConfig, OnlineLearner
+from odomlearn.common.learning.snapshot import from_snapshot
 
 
 def kinematic_stream(n: int, seed: int = 0, track: float = 0.56):

@@ -15,13 +15,16 @@ import yaml
 import zenoh
 from mcap.reader import make_reader
 
-from common.fused_io import FUSED_TOPIC, SCHEMA_NAME, read_fused
-from common.keys import Keys
-from common.messages import FusedSample, Odometry, Pose2D
-from services.recorder import export, ros2
-from services.recorder.ros2 import ODOMETRY_TYPE, TOPICS, RecordingWriter
-from services.sensor_bridge import bags
-from services.sensor_bridge.bag_import import import_bag, make_example_bag
+from odomlearn.common.io.fused import FUSED_TOPIC, SCHEMA_NAME, read_fused
+from odomlearn.common.wire.keys import Keys
+from odomlearn.common.wire.messages import FusedSample, Odometry, Pose2D
+from odomlearn.tools import export
+from odomlearn.common.ros2 import msgs as ros2
+from odomlearn.common.io.recording import RecordingWriter
+from odomlearn.common.ros2.msgs import ODOMETRY_TYPE, TOPICS
+from odomlearn.common.io import bags
+from odomlearn.common.io.bags import import_bag
+from odomlearn.common.sim.example_bag import make_example_bag
 from tests.conftest import wait_for
 
 E = 1_700_000_000 * 10**9
@@ -169,9 +172,9 @@ def test_bag_replay_through_the_system_is_recorded(services, client, tmp_path):
     keys = Keys(robot=services.robot)
 
     services.start("inference")
-    services.start("rec_file", "-o", str(tmp_path / "run.mcap"), module="services.recorder")
-    services.start("rec_dir", "-o", str(tmp_path / "run_bag"), module="services.recorder")
-    services.start("rec_killed", "-o", str(tmp_path / "killed.mcap"), "--chunk-size", "16", module="services.recorder")
+    services.start("rec_file", "-o", str(tmp_path / "run.mcap"), module="odomlearn.services.recorder")
+    services.start("rec_dir", "-o", str(tmp_path / "run_bag"), module="odomlearn.services.recorder")
+    services.start("rec_killed", "-o", str(tmp_path / "killed.mcap"), "--chunk-size", "16", module="odomlearn.services.recorder")
     wait_for(lambda: len(status_replies(client, keys, "recorder")) == 3, 60, what="three recorders")
     wait_for(lambda: status_replies(client, keys, "inference"), 60, what="inference up")
     time.sleep(0.5)

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from common.se2 import (compose, compose_scalar, from_matrix, integrate, inverse, matrix, relative, wrap,
+from odomlearn.common.odometry.se2 import (compose, compose_scalar, from_matrix, integrate, inverse, matrix, relative, wrap,
                         wrap_scalar)
 
 

@@ -1,4 +1,4 @@
-"""Tests of the Jackal simulator (services/sensor_bridge/simulator.py) and common/kinematics.py."""
+"""Tests of the Jackal simulator (common/sim/) and common/odometry/kinematics.py."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ import time
 import numpy as np
 import pytest
 
-from common import se2
-from common.channels import CHANNELS, DT
-from common.kinematics import wheel_delta, wheel_deltas
-from services.sensor_bridge.simulator import (PROFILES, SIMULATOR_VERSION, JackalParams, JackalSimulator,
+from odomlearn.common.odometry import se2
+from odomlearn.common.wire.channels import CHANNELS, DT
+from odomlearn.common.odometry.kinematics import wheel_delta, wheel_deltas
+from odomlearn.common.sim.simulator import (PROFILES, SIMULATOR_VERSION, JackalParams, JackalSimulator,
                                               SimTrace, odometry_end_error, simulate, wheel_odometry)
 
 P = JackalParams()
@@ -208,7 +208,7 @@ def test_wheel_odometry_drifts_decimetres_not_metres():
 def test_odometry_drift_comes_from_slip_not_noise():
     # Without the skid-steer effects and radius error the same sensors give near-perfect odometry.
     from dataclasses import replace
-    from services.sensor_bridge.simulator import TILES
+    from odomlearn.common.sim.simulator import TILES
     ideal = replace(P, wheel_radius_true=P.wheel_radius_nominal, wheel_radius_asymmetry=0.0, spin_chi_gain=0.0,
                     floor_patches=(), floor_default=replace(TILES, lateral_skid=0.0, x_icr=0.0,
                                                             slip_stiffness=1e6))

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from common import codec
-from common.keys import Keys
-from common.messages import FusedSample, MetricsReport, Odometry, WeightSnapshot
-from common.node import alive_services, query_status
-from common.snapshot import from_snapshot
+from odomlearn.common.wire import codec
+from odomlearn.common.wire.keys import Keys
+from odomlearn.common.wire.messages import FusedSample, MetricsReport, Odometry, WeightSnapshot
+from odomlearn.common.runtime.node import alive_services, query_status
+from odomlearn.common.learning.snapshot import from_snapshot
 from tests.conftest import wait_for
 
 pytestmark = pytest.mark.integration

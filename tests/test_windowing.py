@@ -2,9 +2,9 @@
 
 import numpy as np
 
-from common import se2
-from common.messages import FusedSample, Pose2D
-from common.windowing import LabelledStream, make_targets, make_windows, training_pairs
+from odomlearn.common.odometry import se2
+from odomlearn.common.wire.messages import FusedSample, Pose2D
+from odomlearn.common.learning.windowing import LabelledStream, make_targets, make_windows, training_pairs
 
 
 def test_target_is_motion_in_previous_robot_frame():

@@ -1,3 +1,3 @@
-from .node import main
+from odomlearn.services.inference.node import main
 
 raise SystemExit(main())

@@ -17,23 +17,25 @@ import time
 import numpy as np
 import zenoh
 
-from common import zconf
-from common.channels import DT
-from common.cliutil import parser as base_parser
-from common.ekf import EkfNoise, PlanarEkf
-from common.keys import Keys
-from common.kinematics import wheel_delta
-from common.messages import FusedSample, Odometry, Pose2D, WeightSnapshot
-from common.model import ModelConfig
-from common.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder, run_node
-from common.predictor import Predictor
-from common.se2 import compose_scalar, relative
-from common.snapshot import SnapshotError
-from common.windowing import StreamWindow
+from odomlearn import deploy
+
+from odomlearn.common.runtime import zconf
+from odomlearn.common.wire.channels import DT
+from odomlearn.common.runtime.cli import parser as base_parser
+from odomlearn.common.odometry.ekf import EkfNoise, PlanarEkf
+from odomlearn.common.wire.keys import Keys
+from odomlearn.common.odometry.kinematics import wheel_delta
+from odomlearn.common.wire.messages import FusedSample, Odometry, Pose2D, WeightSnapshot
+from odomlearn.common.learning.model import ModelConfig
+from odomlearn.common.runtime.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder, run_node
+from odomlearn.common.learning.predictor import Predictor
+from odomlearn.common.odometry.se2 import compose_scalar, relative
+from odomlearn.common.learning.snapshot import SnapshotError
+from odomlearn.common.learning.windowing import StreamWindow
 
 log = logging.getLogger("odomlearn.inference")
 DEFAULT_TRACK_EFF = 1.5 * 0.37559  # the Jackal controller's wheel_separation_multiplier × track
-DEFAULT_EKF_CONFIG = os.path.join(os.path.dirname(__file__), "..", "..", "deploy", "ekf_jackal.json")
+DEFAULT_EKF_CONFIG = deploy.path("ekf_jackal.json")
 
 
 def load_ekf_config(path: str | None) -> tuple[EkfNoise, float, float]:

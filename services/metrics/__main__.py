@@ -1,3 +1,3 @@
-from .node import main
+from odomlearn.services.metrics.node import main
 
 raise SystemExit(main())

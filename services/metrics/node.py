@@ -16,12 +16,13 @@ import time
 import numpy as np
 import zenoh
 
-from common import metrics, zconf
-from common.cliutil import parser as base_parser
-from common.keys import ODOM_SOURCES, Keys
-from common.messages import FusedSample, MetricsReport, Odometry, SourceMetrics
-from common.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder, run_node
-from common.se2 import wrap_scalar
+from odomlearn.common.odometry import metrics
+from odomlearn.common.runtime import zconf
+from odomlearn.common.runtime.cli import parser as base_parser
+from odomlearn.common.wire.keys import ODOM_SOURCES, Keys
+from odomlearn.common.wire.messages import FusedSample, MetricsReport, Odometry, SourceMetrics
+from odomlearn.common.runtime.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder, run_node
+from odomlearn.common.odometry.se2 import wrap_scalar
 
 log = logging.getLogger("odomlearn.metrics")
 DEFAULT_LENGTHS = (1.0, 2.0, 4.0)

@@ -1,3 +1,3 @@
-from .node import main
+from odomlearn.services.recorder.node import main
 
 raise SystemExit(main())

@@ -24,12 +24,13 @@ import time
 
 import zenoh
 
-from common import zconf
-from common.cliutil import parser as base_parser
-from common.messages import FusedSample, Odometry
-from common.node import Counters, Every, Inbox, SequenceGuard, StatusResponder, install_stop_handlers, open_session
+from odomlearn.common.runtime import zconf
+from odomlearn.common.runtime.cli import parser as base_parser
+from odomlearn.common.wire.messages import FusedSample, Odometry
+from odomlearn.common.runtime.node import Counters, Every, Inbox, SequenceGuard, StatusResponder, install_stop_handlers, open_session
 
-from .ros2 import TOPICS, RecordingWriter
+from odomlearn.common.io.recording import RecordingWriter
+from odomlearn.common.ros2.msgs import TOPICS
 
 log = logging.getLogger("odomlearn.recorder")
 

@@ -1,3 +1,3 @@
-from .node import main
+from odomlearn.services.router.node import main
 
 raise SystemExit(main())

@@ -7,9 +7,9 @@ import logging
 
 import zenoh
 
-from common import zconf
-from common.cliutil import parser as base_parser
-from common.node import install_stop_handlers
+from odomlearn.common.runtime import zconf
+from odomlearn.common.runtime.cli import parser as base_parser
+from odomlearn.common.runtime.node import install_stop_handlers
 
 log = logging.getLogger("odomlearn.router")
 

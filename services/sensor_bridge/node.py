@@ -15,15 +15,15 @@ from typing import Iterable
 
 import zenoh
 
-from common import zconf
-from common.cliutil import parser as base_parser
-from common.keys import Keys
-from common.messages import FusedSample
-from common.node import Counters, Every, Publisher, install_stop_handlers, open_session
+from odomlearn.common.runtime import zconf
+from odomlearn.common.runtime.cli import parser as base_parser
+from odomlearn.common.wire.keys import Keys
+from odomlearn.common.wire.messages import FusedSample
+from odomlearn.common.runtime.node import Counters, Every, Publisher, install_stop_handlers, open_session
 
-from .simulator import PROFILES
-from .bags import BagError
-from .sources import Row, bag_source, mcap_source, sim_rows
+from odomlearn.common.sim.simulator import PROFILES
+from odomlearn.common.io.bags import BagError
+from odomlearn.common.io.sources import Row, bag_source, mcap_source, sim_rows
 
 log = logging.getLogger("odomlearn.bridge")
 

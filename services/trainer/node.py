@@ -13,13 +13,14 @@ import logging
 import os
 import zenoh
 
-from common import codec, zconf
-from common.cliutil import parser as base_parser
-from common.keys import Keys
-from common.messages import FusedSample, WeightSnapshot
-from common.model import ModelConfig
-from common.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder, run_node
-from common.online import OnlineConfig, OnlineLearner
+from odomlearn.common.wire import codec
+from odomlearn.common.runtime import zconf
+from odomlearn.common.runtime.cli import parser as base_parser
+from odomlearn.common.wire.keys import Keys
+from odomlearn.common.wire.messages import FusedSample, WeightSnapshot
+from odomlearn.common.learning.model import ModelConfig
+from odomlearn.common.runtime.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder, run_node
+from odomlearn.common.learning.online import OnlineConfig, OnlineLearner
 
 log = logging.getLogger("odomlearn.trainer")
 

@@ -1,0 +1,90 @@
+"""Where fused samples come from: each source yields rows (t [s], u[8], label (x, y, θ) | None)."""
+
+from __future__ import annotations
+
+import logging
+from typing import Iterator
+
+import numpy as np
+
+from odomlearn.common.sim.simulator import JackalSimulator
+
+log = logging.getLogger(__name__)
+Row = tuple[float, np.ndarray, tuple[float, float, float] | None]
+
+
+def sim_rows(profile: str = "teleop", seed: int = 0, duration_s: float | None = None,
+             chunk_s: float = 60.0) -> Iterator[Row]:
+    """The simulated Jackal, generated a chunk at a time (forever when duration_s is None)."""
+    sim = JackalSimulator(profile=profile, seed=seed)
+    done = 0.0
+    while duration_s is None or done < duration_s - 1e-9:
+        n = chunk_s if duration_s is None else min(chunk_s, duration_s - done)
+        trace = sim.run(n)
+        done += n
+        for i in range(len(trace.t)):
+            lab = tuple(float(v) for v in trace.label[i]) if trace.label_valid[i] else None
+            yield float(trace.t[i]), trace.u[i], lab
+
+
+class RecordedSource:
+    """A finite recording on the 25 Hz grid: (seq, row) pairs, seq the grid index of the sample.
+
+    Skipped samples (sensor gaps) leave holes in seq; the bridge publishes those numbers unchanged
+    so that downstream services count the gap instead of seeing invented data.
+    """
+
+    def __init__(self, items: list[tuple[int, Row]], start_ns: int, description: str) -> None:
+        self.items, self.start_ns, self.description = items, start_ns, description
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def rows(self, duration_s: float | None = None) -> Iterator[tuple[int, Row]]:
+        for seq, row in self.items:
+            if duration_s is not None and row[0] > duration_s + 1e-9:
+                break
+            yield seq, row
+
+
+def bag_source(path: str, topic_map: str | None, out=None) -> RecordedSource:
+    """A ROS 1/ROS 2 bag fused to 25 Hz (bags.BagError on any problem). Without a topic map the
+    proposal is printed to out (YAML) and used when complete."""
+    import sys
+
+    from odomlearn.common.io import bags
+    from odomlearn.common.io.bags import import_bag
+    from odomlearn.common.io.fusion import log_summary
+
+    with bags.open_bag(path) as bag:
+        tm = bags.resolve_topic_map(bag, topic_map, out or sys.stdout, "odomlearn bridge")
+    fused, stats, desc = import_bag(path, tm)
+    blog = logging.getLogger("odomlearn.bridge")
+    for line in stats.lines():
+        blog.info("%s", line)
+    log_summary(fused.summary, blog)
+    if len(fused) == 0:
+        raise bags.BagError(f"{path}: no sample could be fused (see the gaps above)")
+    return RecordedSource(list(fused.rows()), fused.summary.grid_start_ns, desc)
+
+
+def mcap_source(path: str) -> RecordedSource:
+    """A fused MCAP stream (odomlearn import, or the fused channel of odomlearn record)."""
+    from odomlearn.common.io.fused import read_fused
+
+    from odomlearn.common.io.bags import BagError
+
+    try:
+        samples = list(read_fused(path))
+    except (OSError, ValueError) as exc:
+        raise BagError(f"{path}: {exc}") from None
+    except Exception as exc:  # the mcap reader raises its own types on corrupt files
+        raise BagError(f"{path}: not a readable fused MCAP file: {' '.join(str(exc).split())[:200]}") from None
+    if not samples:
+        raise BagError(f"{path}: no fused samples on /odomlearn/fused")
+    start, seq0 = samples[0].stamp, samples[0].seq
+    items = []
+    for s in samples:
+        lab = (s.label.x, s.label.y, s.label.theta) if s.label_valid and s.label is not None else None
+        items.append((s.seq - seq0, ((s.stamp - start) * 1e-9, np.array(s.u()), lab)))
+    return RecordedSource(items, start, f"{path} ({len(samples)} fused samples)")

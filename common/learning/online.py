@@ -1,0 +1,140 @@
+"""The paper's online learning loop, shared by the trainer service and the offline evaluation.
+
+Samples arrive one at a time; labelled windows queue up in arrival order; every full mini-batch of
+32 makes one Adam step on the MAE loss (lr 7e-5, β 0.9/0.999, ε 1e-8). The first ``warmup`` pairs
+also fit the frozen normalisation (common/normalization.py) before the first step. The network
+learns δx − δx_prior (common/prior.py); with prior "none" that is δx itself.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import os
+import tempfile
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+
+from odomlearn.common.wire.messages import FusedSample, WeightSnapshot
+from odomlearn.common.learning.model import ModelConfig, build_model
+from odomlearn.common.learning.normalization import Normalizer
+from odomlearn.common.learning.prior import prior_of
+from odomlearn.common.learning.snapshot import to_snapshot
+from odomlearn.common.learning.windowing import LabelledStream
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class OnlineConfig:
+    batch_size: int = 32
+    lr: float = 7e-5
+    beta1: float = 0.9
+    beta2: float = 0.999
+    eps: float = 1e-8
+    warmup: int = 256  # labelled pairs used to fit the normalisation before training starts
+    seed: int = 0
+    max_pending: int = 50_000  # pairs kept waiting when training lags; the oldest are dropped
+
+
+class OnlineLearner:
+    def __init__(self, model_cfg: ModelConfig | None = None, cfg: OnlineConfig | None = None) -> None:
+        self.model_cfg = model_cfg or ModelConfig()
+        self.cfg = cfg or OnlineConfig()
+        self.model = build_model(self.model_cfg, seed=self.cfg.seed)
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=self.cfg.lr,
+                                    betas=(self.cfg.beta1, self.cfg.beta2), eps=self.cfg.eps)
+        self.loss_fn = torch.nn.L1Loss()
+        self.stream = LabelledStream(self.model_cfg.T)
+        self.pending: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque()
+        self.norm: Normalizer | None = None
+        self.steps = 0
+        self.samples_seen = 0  # samples offered
+        self.pairs_seen = 0  # labelled windows offered
+        self.dropped = 0  # pairs dropped because training lagged
+        self.last_loss = float("nan")
+
+    # -- data in ---------------------------------------------------------------------------
+    def add(self, sample: FusedSample) -> bool:
+        """Offers one validated, in-order sample; returns True if it produced a training pair."""
+        self.samples_seen += 1
+        pair = self.stream.push(sample)
+        if pair is None:
+            return False
+        self.pairs_seen += 1
+        self.pending.append(pair)
+        if len(self.pending) > self.cfg.max_pending:
+            self.pending.popleft()
+            self.dropped += 1
+        if self.norm is None and len(self.pending) >= self.cfg.warmup:
+            w = np.stack([p[0] for p in self.pending])
+            t = np.stack([p[1] for p in self.pending])
+            self.norm = Normalizer.fit(w, t - prior_of(self.model_cfg, w))
+            log.info("normalisation fitted on %d pairs", len(self.pending))
+        return True
+
+    def ready(self) -> bool:
+        return self.norm is not None and len(self.pending) >= self.cfg.batch_size
+
+    # -- learning ----------------------------------------------------------------------------
+    def step(self) -> float:
+        """One optimiser step on the oldest full mini-batch (arrival order); returns the loss."""
+        assert self.ready()
+        batch = [self.pending.popleft() for _ in range(self.cfg.batch_size)]
+        w = np.stack([b[0] for b in batch])
+        x = torch.from_numpy(self.norm.inputs(w))
+        y = torch.from_numpy(self.norm.targets(np.stack([b[1] for b in batch]) - prior_of(self.model_cfg, w)))
+        self.model.train()
+        self.opt.zero_grad(set_to_none=True)
+        loss = self.loss_fn(self.model(x), y)
+        loss.backward()
+        self.opt.step()
+        self.steps += 1
+        self.last_loss = float(loss.detach())
+        return self.last_loss
+
+    def train_available(self, max_steps: int | None = None) -> int:
+        n = 0
+        while self.ready() and (max_steps is None or n < max_steps):
+            self.step()
+            n += 1
+        return n
+
+    def snapshot(self, robot: str, version: int) -> WeightSnapshot:
+        assert self.norm is not None, "no normalisation yet: nothing has been learned"
+        self.model.eval()
+        return to_snapshot(self.model, self.model_cfg, self.norm, robot=robot, version=version,
+                           step=self.steps, samples_seen=self.samples_seen)
+
+    # -- checkpoints (local disk, written by us: torch.load(weights_only=True) only) -----------
+    def save_checkpoint(self, path: str, version: int) -> None:
+        state = {
+            "model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
+            "model_cfg": self.model_cfg.to_dict(), "online_cfg": asdict(self.cfg),
+            "norm": None if self.norm is None else self.norm.to_message().model_dump(),
+            "steps": self.steps, "samples_seen": self.samples_seen, "pairs_seen": self.pairs_seen,
+            "version": version,
+        }
+        d = os.path.dirname(os.path.abspath(path))
+        os.makedirs(d, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=d, suffix=".tmp")
+        os.close(fd)
+        torch.save(state, tmp)
+        os.replace(tmp, path)  # atomic: a crash mid-write never leaves a torn checkpoint
+
+    def load_checkpoint(self, path: str) -> int:
+        """Restores model, optimiser, normalisation and counters; returns the snapshot version."""
+        from odomlearn.common.wire.messages import Normalization
+
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        cfg = ModelConfig.from_dict(state["model_cfg"])
+        if cfg != self.model_cfg:
+            raise ValueError(f"checkpoint {path} has architecture {cfg}, expected {self.model_cfg}")
+        self.model.load_state_dict(state["model"])
+        self.opt.load_state_dict(state["optimizer"])
+        self.norm = None if state["norm"] is None else Normalizer.from_message(Normalization(**state["norm"]))
+        self.steps, self.samples_seen = int(state["steps"]), int(state["samples_seen"])
+        self.pairs_seen = int(state["pairs_seen"])
+        return int(state["version"])

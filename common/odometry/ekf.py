@@ -1,0 +1,490 @@
+"""Planar EKF baseline of the robot_localization kind (see ../shared/notes/metrics-and-baselines.md).
+
+Model: the 2D subset of robot_localization's 15-state omnidirectional constant-acceleration model,
+state s = (x, y, θ, vx, vy, ω, ax) with the velocities and the acceleration in the body frame:
+
+    x' = x + cosθ·(vx·dt + ½·ax·dt²) − sinθ·vy·dt
+    y' = y + sinθ·(vx·dt + ½·ax·dt²) + cosθ·vy·dt
+    θ' = wrap(θ + ω·dt),  vx' = vx + ax·dt,  vy' = vy,  ω' = ω,  ax' = ax
+
+(ay is dropped: the robot is non-holonomic and vy is pinned by the vy = 0 pseudo-measurement.)
+Prediction P ← F P Fᵀ + dt·Q with F the Jacobian; initial covariance 1e-9·I as robot_localization.
+
+Measurements of one 25 Hz sample are fused in one stacked linear update z = H s in Joseph form,
+P ← (I − K H) P (I − K H)ᵀ + K R Kᵀ, R diagonal (equal to sequential scalar updates, with fewer
+numpy calls); innovations of angle states are wrapped; optional Mahalanobis gating tests each
+scalar measurement against the predicted covariance and fuses only the accepted ones:
+
+    wheel twist  vx = (v_l + v_r)/2,  vy = 0 (pseudo),  ω = (v_r − v_l)/track_eff
+    IMU gyro     ω = wz − gyro_bias
+    IMU accel    ax (planar robot, gravity on +z, so ax is the body x acceleration); optional
+
+The core works on a batch of independent filters (leading axis B) so that tuning can run all its
+evaluation windows in parallel; PlanarEkf is the B = 1 case of the same code.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any
+
+import numpy as np
+
+from odomlearn.common.wire.channels import DT
+from odomlearn.common.odometry.se2 import relative, wrap
+
+log = logging.getLogger(__name__)
+
+__all__ = ["EkfNoise", "PlanarEkf", "run_ekf", "tune_ekf", "DEFAULT_TRACK_EFF", "STATE"]
+
+DEFAULT_TRACK_EFF = 1.5 * 0.37559  # Jackal track × Clearpath's wheel_separation_multiplier (jackal.md)
+STATE = ("x", "y", "theta", "vx", "vy", "vyaw", "ax")
+_X, _Y, _TH, _VX, _VY, _W, _AX = range(7)
+_N = 7
+_P0 = 1e-9  # robot_localization's initial_estimate_covariance default
+_I = np.eye(_N)
+
+# Channel indices in the fused sample (common/channels.py: v_l, v_r, ax, ay, az, wx, wy, wz).
+_C_VL, _C_VR, _C_AX, _C_WZ = 0, 1, 2, 7
+
+
+@dataclass
+class EkfNoise:
+    """Process noise diagonal (per second; multiplied by dt) and measurement variances.
+
+    Process defaults are robot_localization's; wheel twist variances are the Jackal
+    diff_drive_controller's twist_covariance_diagonal (vx, vy 1e-3, vyaw 0.03). The gyro and
+    accelerometer defaults are plausible MEMS values. A measurement variance of None means the
+    quantity is not fused.
+    """
+
+    q_x: float = 0.05
+    q_y: float = 0.05
+    q_yaw: float = 0.06
+    q_vx: float = 0.025
+    q_vy: float = 0.025
+    q_vyaw: float = 0.02
+    q_ax: float = 0.01
+    r_wheel_vx: float | None = 1e-3
+    r_wheel_vy: float | None = 1e-3
+    r_wheel_vyaw: float | None = 0.03
+    r_gyro_vyaw: float | None = 1e-4
+    r_accel_ax: float | None = 1e-2
+
+    def q_diag(self) -> np.ndarray:
+        return np.array([self.q_x, self.q_y, self.q_yaw, self.q_vx, self.q_vy, self.q_vyaw, self.q_ax])
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "EkfNoise":
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:  # a typo in a config file must not silently fall back to a default
+            raise ValueError(f"unknown EkfNoise keys: {sorted(unknown)}")
+        return cls(**{k: (None if v is None else float(v)) for k, v in d.items()})
+
+
+# --------------------------------------------------------------------------------------------
+# Batched core: s (B, 7), P (B, 7, 7), all filters share dt and noise.
+
+
+# Entries of F that depend on the state, as flat indices into the 7×7 matrix.
+_F_FLAT = np.array([_X * _N + _TH, _Y * _N + _TH, _X * _N + _VX, _X * _N + _VY, _Y * _N + _VX,
+                    _Y * _N + _VY, _X * _N + _AX, _Y * _N + _AX])
+_F_BASE: dict[float, np.ndarray] = {}
+
+
+def _f_base(dt: float) -> np.ndarray:
+    """The state-independent part of F (identity plus the dt couplings), cached per dt."""
+    base = _F_BASE.get(dt)
+    if base is None:
+        base = _I.copy()
+        base[_TH, _W] = dt
+        base[_VX, _AX] = dt
+        _F_BASE[dt] = base = base.reshape(-1)
+    return base
+
+
+def _predict(s: np.ndarray, P: np.ndarray, dt: float, Q_dt: np.ndarray) -> None:
+    """In place: s ← f(s), P ← F P Fᵀ + dt·Q (Q_dt is the 7×7 matrix dt·diag(q)).
+
+    Written to keep the number of numpy calls small: at B = 1 the cost is call overhead.
+    """
+    B = len(s)
+    th, vx, vy, ax = s[:, _TH], s[:, _VX], s[:, _VY], s[:, _AX]
+    c, sn = np.cos(th), np.sin(th)
+    half_dt2 = 0.5 * dt * dt
+    fwd = vx * dt + half_dt2 * ax  # body-frame displacement over dt
+    lat = vy * dt
+    cf, sf, cl, sl = c * fwd, sn * fwd, c * lat, sn * lat
+    cdt, sdt = c * dt, sn * dt
+    F = np.empty((B, _N * _N))
+    F[:] = _f_base(dt)
+    F[:, _F_FLAT] = np.array([-sf - cl, cf - sl, cdt, -sdt, sdt, cdt, half_dt2 * c, half_dt2 * sn]).T
+    F = F.reshape(B, _N, _N)
+    s[:, _X] += cf - sl
+    s[:, _Y] += sf + cl
+    th = th + s[:, _W] * dt
+    # Cheap wrap to (-π, π]: the angle moves by |ω·dt| ≪ 2π per step.
+    th[th > np.pi] -= 2.0 * np.pi
+    th[th <= -np.pi] += 2.0 * np.pi
+    s[:, _TH] = th
+    s[:, _VX] += ax * dt
+    P[:] = F @ P @ F.transpose(0, 2, 1) + Q_dt
+
+
+class _Fused:
+    """The fused measurement set of one noise configuration: z = H s + noise, R diagonal."""
+
+    def __init__(self, noise: EkfNoise, track_eff: float, gyro_bias: float):
+        spec = [(_VX, noise.r_wheel_vx, "wheel_vx"), (_VY, noise.r_wheel_vy, "wheel_vy"),
+                (_W, noise.r_wheel_vyaw, "wheel_vyaw"), (_W, noise.r_gyro_vyaw, "gyro_vyaw"),
+                (_AX, noise.r_accel_ax, "accel_ax")]
+        self.all_names = [name for _, _, name in spec]
+        self.used_list = [r is not None for _, r, _ in spec]
+        self.used = np.array(self.used_list)
+        self.idx = np.array([j for j, r, _ in spec if r is not None], dtype=int)
+        self.r = np.array([r for _, r, _ in spec if r is not None], dtype=float)
+        self.names = [name for _, r, name in spec if r is not None]
+        self.H = _I[self.idx]
+        self.R = np.diag(self.r)
+        self.track_eff = float(track_eff)
+        self.gyro_bias = float(gyro_bias)
+
+    def z(self, u: np.ndarray) -> np.ndarray:
+        """Measurement vectors (..., m) of samples u (..., 8)."""
+        v_l, v_r = u[..., _C_VL], u[..., _C_VR]
+        all_z = np.array([0.5 * (v_l + v_r), np.zeros_like(v_l), (v_r - v_l) / self.track_eff,
+                          u[..., _C_WZ] - self.gyro_bias, u[..., _C_AX]])
+        return np.moveaxis(all_z[self.used], 0, -1)
+
+    def z_one(self, u) -> np.ndarray:
+        """z() of one sample as (1, m), in plain floats: the per-step hot path of PlanarEkf."""
+        v_l, v_r = float(u[_C_VL]), float(u[_C_VR])
+        all_z = (0.5 * (v_l + v_r), 0.0, (v_r - v_l) / self.track_eff,
+                 float(u[_C_WZ]) - self.gyro_bias, float(u[_C_AX]))
+        return np.array([[v for v, used in zip(all_z, self.used_list) if used]])
+
+
+def _update(s: np.ndarray, P: np.ndarray, z: np.ndarray, idx: np.ndarray, H: np.ndarray,
+            R: np.ndarray) -> None:
+    """Stacked linear update z = H s (H selects states idx), Joseph form, in place.
+
+    K = P Hᵀ S⁻¹, P ← (I − K H) P (I − K H)ᵀ + K R Kᵀ.
+    """
+    if len(idx) == 0:
+        return
+    nu = z - s[:, idx]
+    if np.any(idx == _TH):  # angle innovations are wrapped
+        nu[:, idx == _TH] = wrap(nu[:, idx == _TH])
+    PHt = P[:, :, idx]  # P Hᵀ
+    S = PHt[:, idx, :] + R
+    K = PHt @ np.linalg.inv(S)
+    s += (K @ nu[:, :, None])[:, :, 0]
+    A = _I - K @ H
+    KR = K * np.diagonal(R)  # K R with R diagonal
+    P[:] = A @ P @ A.transpose(0, 2, 1) + KR @ K.transpose(0, 2, 1)
+
+
+def _initial(starts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    starts = np.asarray(starts, dtype=float).reshape(-1, 3)
+    s = np.zeros((len(starts), _N))
+    s[:, :3] = starts
+    s[:, _TH] = wrap(s[:, _TH])
+    P = np.broadcast_to(_P0 * _I, (len(starts), _N, _N)).copy()
+    return s, P
+
+
+# --------------------------------------------------------------------------------------------
+
+
+class PlanarEkf:
+    """One planar EKF; step() = predict by dt + fuse one 8-channel sample.
+
+    gate: Mahalanobis threshold in standard deviations (|ν|/√S > gate rejects the scalar
+    measurement), None = no gating (robot_localization's default). Rejections are counted in
+    `rejected` by measurement name.
+    """
+
+    def __init__(self, noise: EkfNoise | None = None, track_eff: float = DEFAULT_TRACK_EFF,
+                 start=(0.0, 0.0, 0.0), gyro_bias: float = 0.0, gate: float | None = None):
+        self.noise = noise if noise is not None else EkfNoise()
+        self.track_eff = float(track_eff)
+        self.gyro_bias = float(gyro_bias)
+        self.gate = gate
+        self.rejected: dict[str, int] = {}
+        self._dt_cache: tuple[float, np.ndarray] | None = None
+        self._fused = _Fused(self.noise, self.track_eff, self.gyro_bias)
+        self.reset(start)
+
+    def reset(self, start=(0.0, 0.0, 0.0)) -> None:
+        """Pose ← start, velocities ← 0, covariance ← 1e-9·I."""
+        self._s, self._P = _initial(np.asarray(start, dtype=float))
+
+    def _q_dt(self, dt: float) -> np.ndarray:
+        if self._dt_cache is None or self._dt_cache[0] != dt:
+            self._dt_cache = (dt, np.diag(self.noise.q_diag() * dt))
+        return self._dt_cache[1]
+
+    def step(self, u, dt: float = DT) -> tuple[np.ndarray, np.ndarray]:
+        _predict(self._s, self._P, dt, self._q_dt(dt))
+        f = self._fused
+        z = f.z_one(u)
+        if self.gate is None:
+            _update(self._s, self._P, z, f.idx, f.H, f.R)
+        else:
+            # Per-scalar Mahalanobis test against the predicted covariance; fuse the accepted ones.
+            nu = z[0] - self._s[0, f.idx]
+            S = self._P[0, f.idx, f.idx] + f.r
+            ok = nu * nu <= self.gate * self.gate * S
+            for i in np.nonzero(~ok)[0]:
+                self.rejected[f.names[i]] = self.rejected.get(f.names[i], 0) + 1
+            _update(self._s, self._P, z[:, ok], f.idx[ok], f.H[ok], f.R[np.ix_(ok, ok)])
+        # Joseph form keeps P symmetric in exact arithmetic; remove rounding asymmetry each step.
+        self._P[0] = 0.5 * (self._P[0] + self._P[0].T)
+        return self.pose, self.covariance
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self._s[0, :3].copy()
+
+    @property
+    def covariance(self) -> np.ndarray:
+        return self._P[0, :3, :3].copy()
+
+    @property
+    def state(self) -> np.ndarray:
+        """Full state (x, y, θ, vx, vy, ω, ax)."""
+        return self._s[0].copy()
+
+    @property
+    def full_covariance(self) -> np.ndarray:
+        return self._P[0].copy()
+
+
+def run_ekf(u, noise: EkfNoise | None = None, start=(0.0, 0.0, 0.0), track_eff: float = DEFAULT_TRACK_EFF,
+            gyro_bias: float = 0.0, dt: float = DT, gate: float | None = None) -> np.ndarray:
+    """Run one filter over samples u (N, 8); returns the pose after each sample, (N, 3)."""
+    u = np.asarray(u, dtype=float).reshape(-1, 8)
+    ekf = PlanarEkf(noise, track_eff=track_eff, start=start, gyro_bias=gyro_bias, gate=gate)
+    out = np.empty((len(u), 3))
+    for n in range(len(u)):
+        out[n] = ekf.step(u[n], dt)[0]
+    return out
+
+
+def _run_batch(u_win: np.ndarray, starts: np.ndarray, v0: np.ndarray, noise: EkfNoise, track_eff: float,
+               gyro_bias: float, dt: float) -> np.ndarray:
+    """Run B independent filters; u_win (B, T, 8), starts (B, 3), v0 (B, 4) initial (vx, vy, ω, ax).
+
+    Returns poses (B, T, 3) after each sample. Same arithmetic as PlanarEkf, batched over B.
+    """
+    B, T, _ = u_win.shape
+    s, P = _initial(starts)
+    s[:, 3:] = v0
+    q_dt = np.diag(noise.q_diag() * dt)
+    out = np.empty((B, T, 3))
+    f = _Fused(noise, track_eff, gyro_bias)
+    z = f.z(u_win)
+    for t in range(T):
+        _predict(s, P, dt, q_dt)
+        _update(s, P, z[:, t], f.idx, f.H, f.R)
+        P[:] = 0.5 * (P + P.transpose(0, 2, 1))
+        out[:, t] = s[:, :3]
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Tuning on training data.
+
+
+def _label_rates(labels: np.ndarray, valid: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Body-frame label twist (vx, vy, ω) of sample n from poses n-1 → n, and its validity (N,)."""
+    rates = np.zeros((len(labels), 3))
+    ok = np.zeros(len(labels), dtype=bool)
+    if len(labels) > 1:
+        rates[1:] = relative(labels[:-1], labels[1:]) / dt
+        ok[1:] = valid[1:] & valid[:-1]
+    return rates, ok
+
+
+def _windows(valid: np.ndarray, win: int, min_len: int) -> list[tuple[int, int]]:
+    """(start, length) of consecutive windows inside runs of valid labels.
+
+    A window starting at label index s covers samples s+1 … s+length (pose s is the start pose).
+    """
+    out = []
+    n = len(valid)
+    i = 0
+    while i < n:
+        if not valid[i]:
+            i += 1
+            continue
+        j = i
+        while j + 1 < n and valid[j + 1]:
+            j += 1
+        s = i
+        while j - s >= min_len:
+            length = min(win, j - s)
+            out.append((s, length))
+            s += length
+        i = j + 1
+    return out
+
+
+def _score(u, labels, windows, v0, noise, track_eff, gyro_bias, dt, heading_weight) -> float:
+    """Mean over windows of (m-ATE_xy + heading_weight·m-ATE_θ) of the open-loop EKF."""
+    T = max(length for _, length in windows)
+    starts = np.array([s for s, _ in windows])
+    lengths = np.array([length for _, length in windows])
+    idx = np.minimum(starts[:, None] + 1 + np.arange(T)[None, :], len(u) - 1)
+    mask = np.arange(T)[None, :] < lengths[:, None]
+    est = _run_batch(u[idx], labels[starts], v0, noise, track_eff, gyro_bias, dt)
+    gt = labels[idx]
+    d = gt - est
+    e_xy = np.hypot(d[..., 0], d[..., 1])
+    e_th = np.abs(wrap(d[..., 2]))
+    per_window = ((e_xy + heading_weight * e_th) * mask).sum(axis=1) / lengths
+    return float(per_window.mean())
+
+
+def tune_ekf(u, labels, valid=None, track_eff: float = DEFAULT_TRACK_EFF, segment_s: float = 60.0,
+             dt: float = DT, heading_weight: float = 1.0, passes: int = 2,
+             factors: tuple[float, ...] = (0.1, 0.3, 3.0, 10.0)) -> tuple[EkfNoise, dict[str, Any]]:
+    """Tune the EKF noise on TRAINING data (never on test sets).
+
+    u (N, 8) samples, labels (N, 3) label poses at the same instants (sample n's motion is the
+    label motion n-1 → n), valid (N,) label validity.
+
+    1. Gyro bias = mean(wz − label yaw rate) over still periods (wheels and label at rest) if there
+       are ≥ 2 s of them, else over all valid samples.
+    2. Measurement variances from residuals against the label twist: wheel vx, vy = 0, wheel ω,
+       gyro ω (after bias), accelerometer ax (vs. the derivative of the label vx).
+    3. Coordinate search over log-scale factors of four groups — velocity process noise
+       (q_vx, q_vy, q_vyaw, q_ax), wheel variances, gyro variance, accelerometer variance (with
+       "not fused" as a candidate) — minimising the mean (m-ATE_xy + heading_weight·m-ATE_θ) of the
+       EKF run open-loop over consecutive windows of `segment_s` seconds, each starting from the
+       label pose with the velocity state set from that sample's wheel and gyro readings.
+
+    Returns (noise, report); report["gyro_bias"] is the bias to pass to PlanarEkf/run_ekf, and the
+    returned noise never scores worse than the defaults (they are candidates too).
+    """
+    t0 = time.perf_counter()
+    u = np.asarray(u, dtype=float).reshape(-1, 8)
+    labels = np.asarray(labels, dtype=float).reshape(-1, 3)
+    if len(labels) != len(u):
+        raise ValueError("u and labels must have the same length")
+    valid = np.ones(len(u), dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
+    valid = valid & np.all(np.isfinite(labels), axis=1) & np.all(np.isfinite(u), axis=1)
+
+    rates, ok = _label_rates(labels, valid, dt)
+    if ok.sum() < 10:
+        raise ValueError("too few valid label samples to tune the EKF")
+    v_l, v_r, wz, ax = u[:, _C_VL], u[:, _C_VR], u[:, _C_WZ], u[:, _C_AX]
+
+    # 1. Gyro bias.
+    still = ok & (np.abs(v_l) < 1e-3) & (np.abs(v_r) < 1e-3) & (np.abs(rates[:, 2]) < 0.02)
+    use = still if still.sum() >= int(2.0 / dt) else ok
+    gyro_bias = float(np.mean(wz[use] - rates[use, 2]))
+
+    # 2. Measurement variances (floored: a perfect simulated sensor must not give a zero variance).
+    def var(x):
+        return max(float(np.mean(x ** 2)), 1e-8)
+
+    wheel_vx = 0.5 * (v_l + v_r)
+    wheel_w = (v_r - v_l) / track_eff
+    ax_ok = ok.copy()
+    ax_ok[1:] &= ok[:-1]
+    label_ax = np.zeros(len(u))
+    label_ax[1:] = np.diff(rates[:, 0]) / dt
+    r_est = {
+        "r_wheel_vx": var((wheel_vx - rates[:, 0])[ok]),
+        "r_wheel_vy": var(rates[ok, 1]),
+        "r_wheel_vyaw": var((wheel_w - rates[:, 2])[ok]),
+        "r_gyro_vyaw": var((wz - gyro_bias - rates[:, 2])[ok]),
+        "r_accel_ax": var((ax - label_ax)[ax_ok]) if ax_ok.any() else 1e-2,
+    }
+    # Least-squares effective track, for information only (the caller chooses track_eff).
+    dv = (v_r - v_l)[ok]
+    w_l = rates[ok, 2]
+    track_lsq = float(np.dot(dv, dv) / np.dot(dv, w_l)) if abs(np.dot(dv, w_l)) > 1e-9 else float("nan")
+
+    # 3. Windows and initial velocity states.
+    win = max(1, int(round(segment_s / dt)))
+    windows = _windows(valid, win, min_len=max(1, win // 4))
+    if not windows:
+        windows = _windows(valid, win, min_len=1)
+    if not windows:
+        raise ValueError("no valid label window to tune the EKF on")
+    st = np.array([s for s, _ in windows])
+    v0 = np.stack([wheel_vx[st], np.zeros(len(st)), wz[st] - gyro_bias, np.zeros(len(st))], axis=1)
+
+    tried: list[dict[str, Any]] = []
+
+    def evaluate(noise: EkfNoise, bias: float, label: str) -> float:
+        score = _score(u, labels, windows, v0, noise, track_eff, bias, dt, heading_weight)
+        tried.append({"label": label, "gyro_bias": bias, "score": score, "noise": noise.to_dict()})
+        return score
+
+    default = EkfNoise()
+    default_score = evaluate(default, 0.0, "default, no bias")
+    default_bias_score = evaluate(default, gyro_bias, "default, estimated bias")
+
+    base = replace(default, **r_est)
+    q_vel = np.array([default.q_vx, default.q_vy, default.q_vyaw, default.q_ax])
+
+    def make(k: dict[str, float | None]) -> EkfNoise:
+        qv = [float(q) for q in q_vel * k["q"]]
+        return replace(base, q_vx=qv[0], q_vy=qv[1], q_vyaw=qv[2], q_ax=qv[3],
+                       r_wheel_vx=base.r_wheel_vx * k["wheel"], r_wheel_vy=base.r_wheel_vy * k["wheel"],
+                       r_wheel_vyaw=base.r_wheel_vyaw * k["wheel"],
+                       r_gyro_vyaw=base.r_gyro_vyaw * k["gyro"],
+                       r_accel_ax=None if k["accel"] is None else base.r_accel_ax * k["accel"])
+
+    k_best: dict[str, float | None] = {"q": 1.0, "wheel": 1.0, "gyro": 1.0, "accel": 1.0}
+    best_score = evaluate(make(k_best), gyro_bias, "estimated variances")
+    step_factors = tuple(factors)
+    for p in range(passes):
+        for name in ("gyro", "wheel", "q", "accel"):
+            cur = k_best[name]
+            cands: list[float | None] = [] if cur is None else [cur * f for f in step_factors]
+            if name == "accel":
+                cands.append(None if cur is not None else 1.0)
+            for c in cands:
+                k = dict(k_best, **{name: c})
+                sc = evaluate(make(k), gyro_bias, f"pass {p}: {name}={c}")
+                if sc < best_score:
+                    best_score, k_best = sc, k
+        step_factors = tuple(float(np.sqrt(f)) for f in step_factors)  # refine around the optimum
+
+    best_noise, best_bias = make(k_best), gyro_bias
+    for cand_noise, cand_bias, cand_score in ((default, 0.0, default_score),
+                                              (default, gyro_bias, default_bias_score)):
+        if cand_score < best_score:  # the defaults win: keep them rather than a worse tuned set
+            best_noise, best_bias, best_score = cand_noise, cand_bias, cand_score
+
+    report = {
+        "gyro_bias": best_bias,
+        "gyro_bias_estimate": gyro_bias,
+        "gyro_bias_from_still": bool(use is still),
+        "variances_from_data": r_est,
+        "track_eff": float(track_eff),
+        "track_eff_lsq": track_lsq,
+        "scale_factors": k_best,
+        "default_score": default_score,
+        "default_with_bias_score": default_bias_score,
+        "best_score": best_score,
+        "score": f"mean over windows of m-ATE_xy + {heading_weight}·m-ATE_theta",
+        "n_windows": len(windows),
+        "segment_s": segment_s,
+        "n_evaluations": len(tried),
+        "tried": tried,
+        "seconds": time.perf_counter() - t0,
+    }
+    log.info("EKF tuned on %d windows in %.1f s: score %.4f (default %.4f), gyro bias %.5f rad/s",
+             len(windows), report["seconds"], best_score, default_score, best_bias)
+    return best_noise, report

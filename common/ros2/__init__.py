@@ -1,0 +1,1 @@
+"""ROS 2 at the edges: nav_msgs/sensor_msgs as CDR (rosbags), without ROS installed."""

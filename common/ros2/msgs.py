@@ -1,0 +1,104 @@
+"""ROS 2 messages without ROS: nav_msgs/msg/Odometry from our Odometry, as CDR (rosbags), with its
+ros2msg definition text and the QoS metadata a ros2 recording carries.
+
+The .msg definition is the type's text followed by each dependency as ``====…\\nMSG: pkg/Type\\n<text>``
+(rosbags' generate_msgdef produces exactly this layout, without comments), which is what
+`ros2 bag record -s mcap` stores as a ``ros2msg`` schema.
+"""
+
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from odomlearn.common.wire.channels import DT
+from odomlearn.common.wire.messages import Odometry
+from odomlearn.common.io.tum import yaw_quaternion
+
+ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
+TOPICS = {"model": "/odomlearn/odom/corrected", "wheel": "/odomlearn/odom/wheel", "ekf": "/odomlearn/odom/ekf"}
+# The QoS a default rclcpp publisher offers (reliable, volatile, keep-last), as ros2 bag record
+# (Humble) serialises it into each channel's metadata.
+QOS_PROFILE = """- history: 3
+  depth: 0
+  reliability: 1
+  durability: 2
+  deadline:
+    sec: 9223372036
+    nsec: 854775807
+  lifespan:
+    sec: 9223372036
+    nsec: 854775807
+  liveliness: 1
+  liveliness_lease_duration:
+    sec: 9223372036
+    nsec: 854775807
+  avoid_ros_namespace_conventions: false"""
+# (x, y, θ) of the planar 3×3 covariance → (x, y, yaw) rows/columns of ROS's 6×6 (x y z roll pitch yaw).
+_COV_INDEX = (0, 1, 5)
+
+_store = None
+
+
+def typestore():
+    """ROS 2 Humble types from rosbags (loaded once, on first use)."""
+    global _store
+    if _store is None:
+        from rosbags.typesys import Stores, get_typestore
+
+        _store = get_typestore(Stores.ROS2_HUMBLE)
+    return _store
+
+
+def msgdef(typename: str = ODOMETRY_TYPE) -> str:
+    """The concatenated .msg definition text of a type and its dependencies."""
+    return typestore().generate_msgdef(typename, ros_version=2)[0]
+
+
+def quaternion_yaw(x: float, y: float, z: float, w: float) -> float:
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def pose_covariance(cov3: list[float] | None) -> np.ndarray:
+    """The 6×6 row-major pose covariance; the planar (x, y, θ) block placed at x, y, yaw; zero elsewhere
+    (z, roll and pitch are not estimated)."""
+    out = np.zeros(36)
+    if cov3 is not None:
+        for i, a in enumerate(_COV_INDEX):
+            for j, b in enumerate(_COV_INDEX):
+                out[a * 6 + b] = cov3[i * 3 + j]
+    return out
+
+
+def odometry_msg(o: Odometry, dt: float = DT):
+    """A rosbags nav_msgs/msg/Odometry: pose in frame_id (odom), twist in child_frame_id (base_link)
+    from this step's increment over the 40 ms sample period."""
+    T = typestore().types
+    qx, qy, qz, qw = yaw_quaternion(o.pose.theta)
+    return T[ODOMETRY_TYPE](
+        header=T["std_msgs/msg/Header"](
+            stamp=T["builtin_interfaces/msg/Time"](sec=o.stamp // 1_000_000_000, nanosec=o.stamp % 1_000_000_000),
+            frame_id=o.frame_id),
+        child_frame_id=o.child_frame_id,
+        pose=T["geometry_msgs/msg/PoseWithCovariance"](
+            pose=T["geometry_msgs/msg/Pose"](
+                position=T["geometry_msgs/msg/Point"](x=o.pose.x, y=o.pose.y, z=0.0),
+                orientation=T["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw)),
+            covariance=pose_covariance(o.covariance)),
+        twist=T["geometry_msgs/msg/TwistWithCovariance"](
+            twist=T["geometry_msgs/msg/Twist"](
+                linear=T["geometry_msgs/msg/Vector3"](x=o.delta.x / dt, y=o.delta.y / dt, z=0.0),
+                angular=T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=o.delta.theta / dt)),
+            covariance=np.zeros(36)))
+
+
+def serialize_odometry(o: Odometry) -> bytes:
+    return bytes(typestore().serialize_cdr(odometry_msg(o), ODOMETRY_TYPE))
+
+
+def deserialize_odometry(data: bytes):
+    return typestore().deserialize_cdr(data, ODOMETRY_TYPE)
+
+

@@ -1,0 +1,1 @@
+"""What every Zenoh process shares: flags → zenoh.Config, logging, inboxes, counters, the node lifecycle."""

@@ -1,0 +1,74 @@
+"""Command-line flags → zenoh.Config, shared by every odomlearn command (zenoh-python examples style)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+
+import zenoh
+
+from odomlearn.common.wire.keys import DEFAULT_PREFIX, DEFAULT_ROBOT, Keys
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+log = logging.getLogger(__name__)
+
+
+def add_common_args(parser: argparse.ArgumentParser, default_mode: str = "client") -> None:
+    g = parser.add_argument_group("zenoh")
+    g.add_argument("--mode", "-m", choices=("client", "peer", "router"), default=default_mode,
+                   help=f"zenoh session mode (default: {default_mode})")
+    g.add_argument("--connect", "-e", action="append", default=None, metavar="ENDPOINT",
+                   help=f"endpoint to connect to, repeatable (default for clients: {DEFAULT_ENDPOINT})")
+    g.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT",
+                   help="endpoint to listen on, repeatable (default for routers: " + DEFAULT_ENDPOINT + ")")
+    g.add_argument("--config", "-c", default=os.environ.get("ODOMLEARN_ZENOH_CONFIG"), metavar="FILE",
+                   help="zenoh JSON5 config file; flags override it (env ODOMLEARN_ZENOH_CONFIG)")
+    g = parser.add_argument_group("odomlearn")
+    g.add_argument("--robot", default=os.environ.get("ODOMLEARN_ROBOT", DEFAULT_ROBOT),
+                   help=f"robot name in every key (default: {DEFAULT_ROBOT}, env ODOMLEARN_ROBOT)")
+    g.add_argument("--prefix", default=os.environ.get("ODOMLEARN_PREFIX", DEFAULT_PREFIX),
+                   help=f"key prefix (default: {DEFAULT_PREFIX})")
+    g.add_argument("--log-level", default=os.environ.get("ODOMLEARN_LOG", "INFO"),
+                   choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="logging level (default: INFO)")
+
+
+def make_config(args: argparse.Namespace) -> zenoh.Config:
+    conf = zenoh.Config.from_file(args.config) if args.config else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(args.mode))
+    connect, listen = args.connect, args.listen
+    if connect is None and args.mode == "client" and not args.config:
+        connect = [DEFAULT_ENDPOINT]
+    if listen is None and args.mode == "router" and not args.config:
+        listen = [DEFAULT_ENDPOINT]
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    auth = {k: os.environ[v] for k, v in (("user", "ODOMLEARN_ZENOH_USER"), ("password", "ODOMLEARN_ZENOH_PASSWORD"),
+                                          ("dictionary_file", "ODOMLEARN_ZENOH_DICTIONARY")) if os.environ.get(v)}
+    if auth:  # secrets come from the environment, never from a file in the repo
+        conf.insert_json5("transport/auth/usrpwd", json.dumps(auth))
+    if not args.config:
+        # No multicast scouting: parallel test runs on one host must never find each other.
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        if args.mode == "client":
+            # Retry forever: a service may start before its router (else it fails within ~10 ms).
+            conf.insert_json5("connect/timeout_ms", "-1")
+            conf.insert_json5("connect/exit_on_failure", "false")
+    return conf
+
+
+def keys_from(args: argparse.Namespace) -> Keys:
+    return Keys(robot=args.robot, prefix=args.prefix)
+
+
+def setup_logging(level: str = "INFO") -> None:
+    logging.basicConfig(level=getattr(logging, level, logging.INFO),
+                        format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
+    # zenoh's own Rust log goes through RUST_LOG; keep it quiet unless asked.
+    try:
+        zenoh.init_log_from_env_or("error")
+    except Exception:  # already initialised
+        pass

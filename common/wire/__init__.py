@@ -1,0 +1,1 @@
+"""What crosses the network: key layout and QoS, message models, the msgpack codec."""

@@ -1,0 +1,102 @@
+"""`odomlearn import`: a ROS 1 / ROS 2 bag → a fused 25 Hz MCAP stream (common/io/fused.py format).
+
+    odomlearn import BAG --propose > topic_map.yaml     # proposed mapping, what is missing
+    odomlearn import BAG --topic-map topic_map.yaml -o fused.mcap
+    odomlearn import --make-example-bag example_bag     # a simulated Jackal bag with real quirks
+
+Without --topic-map the proposal is printed (YAML on stdout) and used when it is complete.
+A bad bag or map ends with one line on stderr and exit code 2. See docs/bags.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+import yaml
+
+from odomlearn.common.io import bags
+from odomlearn.common.io.bags import BagError, import_bag
+from odomlearn.common.io.fused import FusedWriter
+from odomlearn.common.io.fusion import log_summary
+from odomlearn.common.sim.example_bag import LABEL_TOPICS, make_example_bag
+from odomlearn.common.wire.channels import DT
+
+log = logging.getLogger("odomlearn.import")
+
+
+# ----------------------------------------------------------------------------------------------
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="odomlearn import", description=__doc__.splitlines()[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("path", nargs="?", help="ROS 2 bag folder, .mcap/.db3 file, or ROS 1 .bag file")
+    p.add_argument("-o", "--output", help="fused MCAP file to write")
+    p.add_argument("--topic-map", metavar="FILE", help="YAML or TOML topic map (default: the proposal)")
+    p.add_argument("--propose", action="store_true", help="print the proposed topic map (YAML) and exit")
+    p.add_argument("--robot", default="jackal", help="robot name in the samples")
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    g = p.add_argument_group("example bag")
+    g.add_argument("--make-example-bag", metavar="PATH",
+                   help="write a simulated Jackal bag with real-robot quirks to PATH and exit")
+    g.add_argument("--example-format", choices=tuple(LABEL_TOPICS), default="mcap",
+                   help="mcap / db3: ROS 2 bag folder; bag: ROS 1 file")
+    g.add_argument("--example-duration", type=float, default=300.0, help="seconds of driving")
+    g.add_argument("--example-seed", type=int, default=0, help="simulator seed")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=getattr(logging, args.log_level), format="%(levelname)-7s %(name)s: %(message)s")
+    try:
+        return _run(args)
+    except BagError as exc:
+        print(f"odomlearn import: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _run(args) -> int:
+    if args.make_example_bag:
+        dest = Path(args.make_example_bag)
+        if args.example_format == "bag" and dest.suffix != ".bag":
+            dest = dest.with_suffix(".bag")
+        if dest.exists():
+            raise BagError(f"{dest} exists already, not overwriting")
+        ex = make_example_bag(dest, args.example_format, args.example_duration, args.example_seed)
+        print(f"wrote {dest}: {args.example_duration:g} s of simulated Jackal driving ({args.example_format}); "
+              f"the true topic map (compare with --propose):")
+        print(yaml.safe_dump(ex.topic_map, sort_keys=False, default_flow_style=None).rstrip())
+        return 0
+    if not args.path:
+        raise BagError("give a bag PATH (or --make-example-bag PATH)")
+    if not args.propose and not args.output:
+        raise BagError("give -o OUTPUT.mcap (or --propose to only print the proposed topic map)")
+    with bags.open_bag(args.path) as bag:
+        if args.propose:
+            prop = bags.propose(bag)
+            sys.stdout.write(prop.yaml())
+            for m in prop.missing:
+                print(f"odomlearn import: missing: {m}", file=sys.stderr)
+            return 0 if prop.complete and not prop.blocking else 2
+        tm = bags.resolve_topic_map(bag, args.topic_map, sys.stdout, "odomlearn import")
+    fused, stats, desc = import_bag(args.path, tm)
+    for line in stats.lines():
+        log.info("%s", line)
+    log_summary(fused.summary, log)
+    if len(fused) == 0:
+        raise BagError(f"{args.path}: no sample could be fused (see the gaps above)")
+    meta = {"source": str(args.path), "bag": desc, "topic_map": yaml.safe_dump(tm.model_dump(mode="json"), sort_keys=False),
+            **fused.summary.as_dict()}
+    with FusedWriter(args.output, metadata=meta) as w:
+        for s in fused.samples(args.robot):
+            w.write(s)
+    print(f"wrote {args.output}: {len(fused)} samples ({fused.summary.n_grid * DT:.1f} s on the 25 Hz grid), "
+          f"{int(fused.valid.sum())} with a valid label")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

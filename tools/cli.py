@@ -1,0 +1,54 @@
+"""`odomlearn <command>`: one entry point for every service and tool.
+
+Each command is a module with a ``main(argv)``; this only dispatches, so `odomlearn trainer ...`
+and `python -m odomlearn.services.trainer ...` are the same program.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "router": ("odomlearn.services.router.node", "run a Zenoh router (Python session in router mode)"),
+    "bridge": ("odomlearn.services.sensor_bridge.node", "publish fused samples (simulated Jackal by default)"),
+    "trainer": ("odomlearn.services.trainer.node", "train the model online, publish weight snapshots"),
+    "inference": ("odomlearn.services.inference.node", "publish corrected odometry and the wheel/EKF baselines"),
+    "metrics": ("odomlearn.services.metrics.node", "rolling Segment Error and m-ATE against VIO"),
+    "up": ("odomlearn.tools.launcher", "run router + four services under supervisor until interrupted"),
+    "demo": ("odomlearn.tools.launcher", "30 simulated minutes, accelerated, then print the metrics table"),
+    "tune-ekf": ("odomlearn.tools.tune_ekf", "tune the EKF baseline's noise on simulated training data"),
+    "eval": ("odomlearn.tools.evaluation.cli", "reproduce the paper's Table 1 and figures offline (report folder)"),
+    "import": ("odomlearn.tools.bag_import", "convert a ROS 1/ROS 2 bag to a fused 25 Hz MCAP stream"),
+    "record": ("odomlearn.services.recorder.node", "record the Zenoh streams to MCAP (ROS 2 nav_msgs/Odometry)"),
+    "export": ("odomlearn.tools.export", "export trajectories in TUM format for evo"),
+}
+ALIASES = {"sensor_bridge": "bridge", "sensor-bridge": "bridge"}
+
+
+def usage() -> str:
+    width = max(map(len, COMMANDS))
+    lines = ["usage: odomlearn <command> [options]   (odomlearn <command> --help for its options)", "",
+             "Online learning of wheel-inertial odometry correction over Zenoh.", "", "commands:"]
+    lines += [f"  {name:<{width}}  {help_}" for name, (_, help_) in COMMANDS.items()]
+    lines += ["", "Every networked command takes --connect/--listen/--config FILE (zenoh), --robot NAME, --prefix."]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(usage())
+        return 0
+    name = ALIASES.get(argv[0], argv[0])
+    if name not in COMMANDS:
+        print(f"odomlearn: unknown command {argv[0]!r}\n\n{usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[name][0])
+    if name in ("up", "demo"):
+        return module.main(argv[1:], command=name)
+    return module.main(argv[1:])
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

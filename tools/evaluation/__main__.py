@@ -1,0 +1,3 @@
+from odomlearn.tools.evaluation.cli import main
+
+raise SystemExit(main())
