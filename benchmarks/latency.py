@@ -36,11 +36,14 @@ from odomlearn.common.io.fused import from_arrays  # noqa: E402
 from odomlearn.common.wire.keys import Keys  # noqa: E402
 from odomlearn.common.wire.messages import WeightSnapshot  # noqa: E402
 from odomlearn.common.learning.model import ModelConfig  # noqa: E402
-from odomlearn.common.runtime.node import alive_services, query_status  # noqa: E402
+from odomlearn.common.runtime.client import alive_services, query_status  # noqa: E402
 from odomlearn.common.learning.online import OnlineConfig, OnlineLearner  # noqa: E402
 from odomlearn.common.learning.predictor import Predictor  # noqa: E402
 from odomlearn.common.learning.windowing import make_windows  # noqa: E402
-from odomlearn.services.inference.node import Inference, load_ekf_config  # noqa: E402
+from odomlearn.common.odometry.ekf import load_ekf_config  # noqa: E402
+from odomlearn.common.odometry.robot import default_robot  # noqa: E402
+from odomlearn.common.runtime import zconf  # noqa: E402
+from odomlearn.services.inference.node import Inference  # noqa: E402
 from odomlearn.common.sim.simulator import simulate  # noqa: E402
 
 PAPER_INFERENCE_MS = 4.0  # TFLite float32, i3-4330TE, mean of 100 (paper §3.4)
@@ -60,20 +63,12 @@ def trained_learner(trace, n_samples: int) -> OnlineLearner:
     return learner
 
 
-def peer_config() -> zenoh.Config:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("listen/endpoints", "[]")
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return conf
-
-
 def in_process(trace, learner: OnlineLearner, n: int) -> None:
     snap = learner.snapshot("bench", 1)
-    noise, track_eff, bias = load_ekf_config(os.path.join(ROOT, "deploy", "ekf_jackal.json"))
-    with zenoh.open(peer_config()) as session:
-        node = Inference(session, Keys(robot="bench"), ekf_noise=noise, track_eff=track_eff,
-                         gyro_bias=bias, query_timeout=0.1)
+    robot = default_robot()
+    noise, bias = load_ekf_config(robot.ekf_path())
+    with zenoh.open(zconf.config("peer", listen=[])) as session:
+        node = Inference(session, Keys(robot="bench"), robot, ekf_noise=noise, gyro_bias=bias, query_timeout=0.1)
         node.snapshots.queue.put(snap)
         node._load_pending_snapshots()
         samples = list(from_arrays(trace.t[:n], trace.u, trace.label, trace.label_valid, robot="bench", stream=1))
@@ -136,10 +131,7 @@ def free_port() -> int:
 
 def live(learner: OnlineLearner, seconds: float, speed: float) -> dict:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    rconf = zenoh.Config()
-    rconf.insert_json5("mode", '"router"')
-    rconf.insert_json5("listen/endpoints", json.dumps([endpoint]))
-    rconf.insert_json5("scouting/multicast/enabled", "false")
+    rconf = zconf.config("router", listen=[endpoint])
     robot = f"bench{os.getpid()}"
     keys = Keys(robot=robot)
     cmd = lambda mod, *a: [sys.executable, "-m", mod, "--connect", endpoint, "--robot", robot, "--log-level", "WARNING", *a]  # noqa: E731

@@ -14,6 +14,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from odomlearn.common.runtime import zconf
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -27,23 +29,14 @@ def _free_port() -> int:
 def router():
     """A router session inside the test process; yields its endpoint."""
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"router"')
-    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    with zenoh.open(conf) as session:
+    with zenoh.open(zconf.config("router", listen=[endpoint])) as session:
         yield endpoint
     del session
 
 
 def client_config(endpoint: str, wait_for_router: bool = False) -> zenoh.Config:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    if wait_for_router:  # the router is another process that may not listen yet
-        conf.insert_json5("connect/timeout_ms", "-1")
-    return conf
+    """wait_for_router: the router is another process that may not listen yet."""
+    return zconf.config("client", connect=[endpoint], wait_for_router=wait_for_router)
 
 
 @pytest.fixture

@@ -18,7 +18,11 @@ from odomlearn.common.io.fused import read_fused, read_metadata, to_arrays
 from odomlearn.tools import bag_import
 from odomlearn.common.io import bags
 from odomlearn.common.io.bags import import_bag
+from odomlearn.common.odometry.robot import default_robot
+from odomlearn.common.odometry import rotations
 from odomlearn.common.sim.example_bag import EPOCH_NS, make_example_bag
+
+JACKAL = default_robot()
 
 DURATION = 40.0
 # Tolerances of the import against the simulator's own 25 Hz stream: about 2× the worst case
@@ -56,7 +60,7 @@ def compare(fused, ex):
 @pytest.mark.parametrize("fmt", ["bag", "db3", "mcap"])
 def test_import_matches_simulator(example, fmt):
     ex = example[fmt]
-    fused, stats, desc = import_bag(ex.path, bags.parse_topic_map(ex.topic_map))
+    fused, stats, desc = import_bag(ex.path, bags.parse_topic_map(ex.topic_map), JACKAL)
     assert ("ROS 1" if fmt == "bag" else "ROS 2") in desc
     du, dl, i = compare(fused, ex)
     assert np.all(du.max(axis=0) < TOL_U), du.max(axis=0)
@@ -83,7 +87,7 @@ def test_header_stamps_not_receive_times(example):
     """The example's labels arrive 20–40 ms late: receive times would shift them visibly."""
     ex = example["mcap"]
     tm = dict(ex.topic_map, stamps="receive")
-    fused, _, _ = import_bag(ex.path, bags.parse_topic_map(tm))
+    fused, _, _ = import_bag(ex.path, bags.parse_topic_map(tm), JACKAL)
     _du, dl, _ = compare(fused, ex)
     assert dl[:, :2].max() > 1.5 * TOL_LABEL[0]  # ≈ 30 ms × 0.4 m/s
 
@@ -92,7 +96,7 @@ def test_wheel_odometry_twist_as_wheel_source(example):
     ex = example["db3"]
     tm = dict(ex.topic_map, wheels={"topic": "/jackal_velocity_controller/odom", "type": "odometry",
                                     "track": 1.5 * 0.37559})
-    fused, _, _ = import_bag(ex.path, bags.parse_topic_map(tm))
+    fused, _, _ = import_bag(ex.path, bags.parse_topic_map(tm), JACKAL)
     du, _, _ = compare(fused, ex)
     assert np.all(du[:, :2].max(axis=0) < TOL_U[:2])
 
@@ -106,7 +110,7 @@ def test_single_files_without_metadata(example, tmp_path):
         shutil.copy(src, dst)
         with bags.open_bag(dst) as bag:
             assert "file" in bag.kind and bag.topics["/imu/data"].count == DURATION * 200
-        fused, _, _ = import_bag(dst, bags.parse_topic_map(ex.topic_map))
+        fused, _, _ = import_bag(dst, bags.parse_topic_map(ex.topic_map), JACKAL)
         du, _, _ = compare(fused, ex)
         assert np.all(du.max(axis=0) < TOL_U)
 
@@ -115,7 +119,7 @@ def test_single_files_without_metadata(example, tmp_path):
 def test_proposal_finds_topics_joints_signs_and_mount(example, fmt):
     ex = example[fmt]
     with bags.open_bag(ex.path) as bag:
-        prop = bags.propose(bag)
+        prop = bags.propose(bag, JACKAL)
     assert prop.missing == [] and prop.complete
     text = prop.yaml()
     tm = bags.parse_topic_map(yaml.safe_load(text))  # the printed YAML is a ready-to-save map
@@ -148,7 +152,7 @@ def test_proposal_reports_what_is_missing(tmp_path):
             w.write(c, 10**9 + k * 5_000_000, ts.serialize_cdr(m, "sensor_msgs/msg/Imu"))
             w.write(c2, 10**9 + k * 5_000_000, ts.serialize_cdr(T["std_msgs/msg/String"](data="hi"), "std_msgs/msg/String"))
     with bags.open_bag(path) as bag:
-        prop = bags.propose(bag)
+        prop = bags.propose(bag, JACKAL)
     assert not prop.complete
     assert any(m.startswith("wheels") for m in prop.missing) and any(m.startswith("labels") for m in prop.missing)
     assert "# MISSING: wheels" in prop.yaml() and "/chatter" in prop.yaml()
@@ -176,7 +180,7 @@ class _TopicsOnly(bags.Bag):
     ({"/odom": bags.ODOMETRY_TYPE}, "/odom", None),
 ])
 def test_proposal_from_topic_names(topics, wheels, labels):
-    prop = bags.propose(_TopicsOnly({"/imu/data_raw": bags.IMU_TYPE, "/imu/data": bags.IMU_TYPE, **topics}))
+    prop = bags.propose(_TopicsOnly({"/imu/data_raw": bags.IMU_TYPE, "/imu/data": bags.IMU_TYPE, **topics}), JACKAL)
     assert prop.data["wheels"]["topic"] == wheels
     assert prop.data.get("labels", {}).get("topic") == labels
     assert prop.data["imu"]["topic"] == "/imu/data"
@@ -215,7 +219,7 @@ def test_cli_import_and_propose(example, tmp_path, capsys):
 
 def test_topic_map_toml_and_quaternion(example, tmp_path):
     # rpy (180°, 0, 90°) = Rz(90°)·Rx(180°) = q_z(90°) ⊗ q_x(180°) = (x, y, z, w) = (√½, √½, 0, 0)
-    R = bags.rpy_matrix(math.pi, 0, math.pi / 2)
+    R = rotations.rpy_matrix(math.pi, 0, math.pi / 2)
     qx = qy = math.sqrt(0.5)
     ex = example["bag"]
     joints = "\n".join(f'[[wheels.joints]]\nname = "{j["name"]}"\nside = "{j["side"]}"\nsign = {j["sign"]}'
@@ -237,7 +241,7 @@ extrinsic = [0.15, 0.0, 0.0]
     p.write_text(toml)
     tm = bags.load_topic_map(p)
     np.testing.assert_allclose(tm.imu.rotation.matrix(), R, atol=1e-12)
-    fused, _, _ = import_bag(ex.path, tm)
+    fused, _, _ = import_bag(ex.path, tm, JACKAL)
     du, _, _ = compare(fused, ex)
     assert np.all(du.max(axis=0) < TOL_U)
 

@@ -6,12 +6,16 @@ import numpy as np
 import pytest
 
 from odomlearn.common.wire.channels import DT
-from odomlearn.common.odometry.ekf import DEFAULT_TRACK_EFF, EkfNoise, PlanarEkf, _run_batch, run_ekf, tune_ekf
+from odomlearn.common.odometry.ekf import EkfNoise, PlanarEkf, _run_batch, run_ekf, tune_ekf
+from odomlearn.common.odometry.robot import default_robot
 from odomlearn.common.odometry.metrics import mate
 from odomlearn.common.odometry.se2 import integrate, wrap
 
 
-def _samples(v, w, n, track=DEFAULT_TRACK_EFF, gyro_bias=0.0):
+TRACK = default_robot().track_eff
+
+
+def _samples(v, w, n, track=TRACK, gyro_bias=0.0):
     """n fused samples of a robot with constant speed v and yaw rate w, wheels consistent with w."""
     u = np.zeros((n, 8))
     u[:, 0] = v - w * track / 2
@@ -39,7 +43,7 @@ def _synthetic(n, seed=0, track_true=0.62, bias=0.01):
 
 def test_straight_line():
     n = 250  # 10 s
-    poses = run_ekf(_samples(0.3, 0.0, n))
+    poses = run_ekf(_samples(0.3, 0.0, n), None, TRACK)
     t = n * DT
     # The filter starts at rest, so the velocity converges over the first samples: allow a lag of
     # up to two samples of travel, then the per-step advance must be exactly 0.3·dt.
@@ -52,7 +56,7 @@ def test_circle_closes_and_radius():
     n = 300
     w = 2 * math.pi / (n * DT)  # exactly one revolution in n samples
     v = 0.3
-    poses = run_ekf(_samples(v, w, n))
+    poses = run_ekf(_samples(v, w, n), None, TRACK)
     # Start-up lag of about one sample of motion at most; no drift.
     assert np.hypot(*poses[-1, :2]) < 2 * v * DT
     assert abs(float(wrap(poses[-1, 2]))) < 2 * w * DT
@@ -65,7 +69,7 @@ def test_circle_closes_and_radius():
 
 def test_covariance_symmetric_positive_definite():
     rng = np.random.default_rng(1)
-    ekf = PlanarEkf()
+    ekf = PlanarEkf(None, TRACK)
     for u in rng.normal(0, 0.5, (400, 8)):
         _, cov = ekf.step(u)
         P = ekf.full_covariance
@@ -78,7 +82,7 @@ def test_covariance_symmetric_positive_definite():
 
 def test_gating_rejects_absurd_gyro():
     u = _samples(0.3, 0.0, 200)
-    ekf = PlanarEkf(gate=5.0)
+    ekf = PlanarEkf(None, TRACK, gate=5.0)
     for s in u:
         ekf.step(s)
     # Start-up measurements may be gated while the velocity covariance is still tiny; afterwards
@@ -94,7 +98,7 @@ def test_gating_rejects_absurd_gyro():
     assert ekf.rejected.get("gyro_vyaw", 0) == before.get("gyro_vyaw", 0) + 1
     assert abs(ekf.pose[2] - heading) < 1e-3
     # Without gating the same spike turns the robot visibly.
-    free = PlanarEkf()
+    free = PlanarEkf(None, TRACK)
     for s in u:
         free.step(s)
     h0 = free.pose[2]
@@ -106,8 +110,8 @@ def test_gating_rejects_absurd_gyro():
 def test_single_and_batched_paths_agree():
     u, labels = _synthetic(300, seed=2)
     noise = EkfNoise(r_accel_ax=None)
-    single = run_ekf(u, noise, start=labels[0], gyro_bias=0.01)
-    batch = _run_batch(u[None], labels[:1], np.zeros((1, 4)), noise, DEFAULT_TRACK_EFF, 0.01, DT)[0]
+    single = run_ekf(u, noise, TRACK, start=labels[0], gyro_bias=0.01)
+    batch = _run_batch(u[None], labels[:1], np.zeros((1, 4)), noise, TRACK, 0.01, DT)[0]
     np.testing.assert_allclose(single, batch, atol=1e-10)
 
 
@@ -119,7 +123,7 @@ def test_noise_dict_roundtrip():
 
 
 def test_step_returns_pose_and_covariance_copies():
-    ekf = PlanarEkf(start=(1.0, 2.0, 0.5))
+    ekf = PlanarEkf(None, TRACK, start=(1.0, 2.0, 0.5))
     pose, cov = ekf.step(_samples(0.2, 0.1, 1)[0])
     assert pose.shape == (3,) and cov.shape == (3, 3)
     pose[0] = 99.0
@@ -132,13 +136,13 @@ def test_tune_ekf_on_synthetic_data():
     u, labels = _synthetic(1500, seed=3, bias=0.01)  # 60 s
     valid = np.ones(len(u), dtype=bool)
     valid[700:720] = False  # a label dropout splits the windows
-    noise, report = tune_ekf(u, labels, valid, segment_s=15.0)
+    noise, report = tune_ekf(u, labels, valid, TRACK, segment_s=15.0)
     vals = [v for v in noise.to_dict().values() if v is not None]
     assert all(math.isfinite(v) and v > 0 for v in vals)
     assert report["best_score"] <= report["default_score"]
     assert math.isfinite(report["best_score"])
     assert report["gyro_bias_estimate"] == pytest.approx(0.01, abs=2e-3)
     # The tuned filter beats the default one open-loop on the same (training) data.
-    tuned = mate(labels, run_ekf(u, noise, start=labels[0], gyro_bias=report["gyro_bias"]))
-    default = mate(labels, run_ekf(u, start=labels[0]))
+    tuned = mate(labels, run_ekf(u, noise, TRACK, start=labels[0], gyro_bias=report["gyro_bias"]))
+    default = mate(labels, run_ekf(u, None, TRACK, start=labels[0]))
     assert tuned[0] + tuned[1] < default[0] + default[1]

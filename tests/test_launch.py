@@ -13,7 +13,7 @@ import pytest
 import zenoh
 
 from odomlearn.common.wire.keys import Keys
-from odomlearn.common.runtime.node import query_status
+from odomlearn.common.runtime.client import query_status
 from tests.conftest import ROOT, _free_port, client_config, wait_for
 
 pytestmark = pytest.mark.integration

@@ -21,9 +21,11 @@ from odomlearn.common.wire.messages import FusedSample, Odometry, Pose2D
 from odomlearn.tools import export
 from odomlearn.common.ros2 import msgs as ros2
 from odomlearn.common.io.recording import RecordingWriter
+from odomlearn.common.odometry import rotations
 from odomlearn.common.ros2.msgs import ODOMETRY_TYPE, TOPICS
 from odomlearn.common.io import bags
 from odomlearn.common.io.bags import import_bag
+from odomlearn.common.odometry.robot import default_robot
 from odomlearn.common.sim.example_bag import make_example_bag
 from tests.conftest import wait_for
 
@@ -48,7 +50,7 @@ def test_odometry_cdr_roundtrip_and_msgdef():
     assert m.header.stamp.sec * 10**9 + m.header.stamp.nanosec == o.stamp
     p, q = m.pose.pose.position, m.pose.pose.orientation
     assert (p.x, p.y, p.z) == pytest.approx((0.07, -0.14, 0.0))
-    assert ros2.quaternion_yaw(q.x, q.y, q.z, q.w) == pytest.approx(0.3) and q.x == q.y == 0.0
+    assert rotations.quaternion_yaw(q.x, q.y, q.z, q.w) == pytest.approx(0.3) and q.x == q.y == 0.0
     cov = m.pose.covariance.reshape(6, 6)
     assert cov[0, 0] == 1e-4 and cov[1, 1] == 4e-4 and cov[5, 5] == 6e-3 and cov[0, 5] == 3e-6 and cov[5, 1] == 5e-6
     assert cov[2, 2] == cov[3, 3] == cov[4, 4] == 0.0
@@ -167,7 +169,7 @@ def test_bag_replay_through_the_system_is_recorded(services, client, tmp_path):
     ex = make_example_bag(tmp_path / "bag", "mcap", 16.0, seed=4, label_gap_at=8.0)
     tm_file = tmp_path / "topic_map.yaml"
     tm_file.write_text(yaml.safe_dump(ex.topic_map))
-    expected, _, _ = import_bag(ex.path, bags.parse_topic_map(ex.topic_map))
+    expected, _, _ = import_bag(ex.path, bags.parse_topic_map(ex.topic_map), default_robot())
     n = len(expected)
     keys = Keys(robot=services.robot)
 

@@ -8,16 +8,14 @@ import time
 import pytest
 import zenoh
 
+from odomlearn.common.runtime import zconf
 from tests.conftest import ROOT, _free_port
 
 pytestmark = pytest.mark.integration
 
 
 def client(endpoint: str, user: str, password: str) -> zenoh.Session:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf = zconf.config("client", connect=[endpoint], wait_for_router=False)
     conf.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password}))
     return zenoh.open(conf)
 

@@ -10,7 +10,7 @@ import pytest
 
 from odomlearn.common.odometry import se2
 from odomlearn.common.wire.channels import CHANNELS, DT
-from odomlearn.common.odometry.kinematics import wheel_delta, wheel_deltas
+from odomlearn.common.odometry.kinematics import wheel_deltas
 from odomlearn.common.sim.simulator import (PROFILES, SIMULATOR_VERSION, JackalParams, JackalSimulator,
                                               SimTrace, odometry_end_error, simulate, wheel_odometry)
 
@@ -23,23 +23,23 @@ def runs():
     return {prof: simulate(prof, 300.0, seed=1, raw=True) for prof in PROFILES}
 
 
-# --- wheel_delta / wheel_odometry -----------------------------------------------------------
+# --- wheel_deltas / wheel_odometry -----------------------------------------------------------
 
-def test_wheel_delta_is_the_exact_arc():
+def test_wheel_deltas_are_the_exact_arc():
     v_l, v_r, dt, tr = 0.2, 0.35, 0.04, P.track_nominal
     # Fine Euler integration of constant (v, ω) converges to the exact arc.
     v, w = 0.5 * (v_l + v_r), (v_r - v_l) / tr
     n = 100000
     th = np.arange(n) * w * dt / n + 0.5 * w * dt / n
     ref = (np.sum(v * np.cos(th)) * dt / n, np.sum(v * np.sin(th)) * dt / n, w * dt)
-    assert np.allclose(wheel_delta(v_l, v_r, dt, tr), ref, atol=1e-12)
-    # Straight line, spin in place, and the vectorised version.
-    assert wheel_delta(0.3, 0.3, 0.04, tr) == pytest.approx((0.012, 0.0, 0.0))
-    dx, dy, dth = wheel_delta(-0.1, 0.1, 0.04, tr)
+    assert np.allclose(wheel_deltas(v_l, v_r, dt, tr), ref, atol=1e-12)
+    # Straight line, spin in place, and arrays row by row like scalars.
+    assert wheel_deltas(0.3, 0.3, 0.04, tr) == pytest.approx((0.012, 0.0, 0.0))
+    dx, dy, dth = wheel_deltas(-0.1, 0.1, 0.04, tr)
     assert abs(dx) < 1e-15 and abs(dy) < 1e-15 and dth == pytest.approx(0.2 / tr * 0.04)
     vl = np.array([0.2, 0.3, -0.1, 0.0])
     vr = np.array([0.35, 0.3, 0.1, 1e-9])
-    assert np.allclose(wheel_deltas(vl, vr, dt, tr), [wheel_delta(a, b, dt, tr) for a, b in zip(vl, vr)],
+    assert np.allclose(wheel_deltas(vl, vr, dt, tr), [wheel_deltas(a, b, dt, tr) for a, b in zip(vl, vr)],
                        atol=1e-15)
 
 
@@ -209,7 +209,7 @@ def test_odometry_drift_comes_from_slip_not_noise():
     # Without the skid-steer effects and radius error the same sensors give near-perfect odometry.
     from dataclasses import replace
     from odomlearn.common.sim.simulator import TILES
-    ideal = replace(P, wheel_radius_true=P.wheel_radius_nominal, wheel_radius_asymmetry=0.0, spin_chi_gain=0.0,
+    ideal = replace(P, wheel_radius_scale=1.0, wheel_radius_asymmetry=0.0, spin_chi_gain=0.0,
                     floor_patches=(), floor_default=replace(TILES, lateral_skid=0.0, x_icr=0.0,
                                                             slip_stiffness=1e6))
     pos, head = odometry_end_error(simulate("teleop", 60.0, seed=0, params=ideal), ideal)

@@ -11,7 +11,7 @@ import zenoh
 from odomlearn.common.wire import codec
 from odomlearn.common.wire.keys import Keys
 from odomlearn.common.wire.messages import FusedSample, MetricsReport, Odometry, WeightSnapshot
-from odomlearn.common.runtime.node import alive_services, query_status
+from odomlearn.common.runtime.client import alive_services, query_status
 from odomlearn.common.learning.snapshot import from_snapshot
 from tests.conftest import wait_for
 

@@ -18,9 +18,10 @@ from pathlib import Path
 import yaml
 
 from odomlearn.common.io import bags
-from odomlearn.common.io.bags import BagError, import_bag
+from odomlearn.common.io.bags import BagError
 from odomlearn.common.io.fused import FusedWriter
-from odomlearn.common.io.fusion import log_summary
+from odomlearn.common.odometry.robot import RobotDescription
+from odomlearn.common.runtime import cli
 from odomlearn.common.sim.example_bag import LABEL_TOPICS, make_example_bag
 from odomlearn.common.wire.channels import DT
 
@@ -30,14 +31,13 @@ log = logging.getLogger("odomlearn.import")
 # ----------------------------------------------------------------------------------------------
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="odomlearn import", description=__doc__.splitlines()[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = cli.tool_parser("odomlearn import", __doc__.splitlines()[0])
     p.add_argument("path", nargs="?", help="ROS 2 bag folder, .mcap/.db3 file, or ROS 1 .bag file")
     p.add_argument("-o", "--output", help="fused MCAP file to write")
     p.add_argument("--topic-map", metavar="FILE", help="YAML or TOML topic map (default: the proposal)")
     p.add_argument("--propose", action="store_true", help="print the proposed topic map (YAML) and exit")
     p.add_argument("--robot", default="jackal", help="robot name in the samples")
-    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    cli.add_robot_description(p)
     g = p.add_argument_group("example bag")
     g.add_argument("--make-example-bag", metavar="PATH",
                    help="write a simulated Jackal bag with real-robot quirks to PATH and exit")
@@ -49,16 +49,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=getattr(logging, args.log_level), format="%(levelname)-7s %(name)s: %(message)s")
+    args = cli.parse_args(build_parser(), argv)
     try:
-        return _run(args)
+        return _run(args, cli.robot_from(args))
     except BagError as exc:
         print(f"odomlearn import: error: {exc}", file=sys.stderr)
         return 2
 
 
-def _run(args) -> int:
+def _run(args, robot: RobotDescription) -> int:
     if args.make_example_bag:
         dest = Path(args.make_example_bag)
         if args.example_format == "bag" and dest.suffix != ".bag":
@@ -74,20 +73,14 @@ def _run(args) -> int:
         raise BagError("give a bag PATH (or --make-example-bag PATH)")
     if not args.propose and not args.output:
         raise BagError("give -o OUTPUT.mcap (or --propose to only print the proposed topic map)")
-    with bags.open_bag(args.path) as bag:
-        if args.propose:
-            prop = bags.propose(bag)
-            sys.stdout.write(prop.yaml())
-            for m in prop.missing:
-                print(f"odomlearn import: missing: {m}", file=sys.stderr)
-            return 0 if prop.complete and not prop.blocking else 2
-        tm = bags.resolve_topic_map(bag, args.topic_map, sys.stdout, "odomlearn import")
-    fused, stats, desc = import_bag(args.path, tm)
-    for line in stats.lines():
-        log.info("%s", line)
-    log_summary(fused.summary, log)
-    if len(fused) == 0:
-        raise BagError(f"{args.path}: no sample could be fused (see the gaps above)")
+    if args.propose:
+        with bags.open_bag(args.path) as bag:
+            prop = bags.propose(bag, robot)
+        sys.stdout.write(prop.yaml())
+        for m in prop.missing:
+            print(f"odomlearn import: missing: {m}", file=sys.stderr)
+        return 0 if prop.complete and not prop.blocking else 2
+    fused, tm, desc = bags.fuse_bag(args.path, args.topic_map, robot, sys.stdout, "odomlearn import", log)
     meta = {"source": str(args.path), "bag": desc, "topic_map": yaml.safe_dump(tm.model_dump(mode="json"), sort_keys=False),
             **fused.summary.as_dict()}
     with FusedWriter(args.output, metadata=meta) as w:

@@ -24,7 +24,9 @@ from mcap.reader import NonSeekingReader, make_reader
 from odomlearn.common.io.fused import FUSED_TOPIC
 from odomlearn.common.wire.messages import FusedSample
 
-from odomlearn.common.io.tum import tum_row, write_tum, yaw_quaternion
+from odomlearn.common.io.tum import tum_row, write_tum
+from odomlearn.common.runtime import cli
+from odomlearn.common.odometry.rotations import yaw_quaternion
 
 from odomlearn.common.ros2.msgs import ODOMETRY_TYPE, deserialize_odometry
 
@@ -99,17 +101,14 @@ def export(path: str | Path, out_dir: str | Path) -> dict[str, int]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="odomlearn export", description=__doc__.splitlines()[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = cli.tool_parser("odomlearn export", __doc__.splitlines()[0])
     p.add_argument("input", help="MCAP recording (odomlearn record) or fused file (odomlearn import)")
     p.add_argument("-o", "--output", required=True, metavar="DIR", help="directory for the .tum files")
-    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=getattr(logging, args.log_level), format="%(levelname)-7s %(name)s: %(message)s")
+    args = cli.parse_args(build_parser(), argv)
     try:
         written = export(args.input, args.output)
     except (ExportError, OSError) as exc:

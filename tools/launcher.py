@@ -22,24 +22,41 @@ import time
 import zenoh
 
 from odomlearn import deploy
-
+from odomlearn.common.odometry.tables import format_table, verdict
+from odomlearn.common.runtime import cli, zconf
+from odomlearn.common.runtime.client import alive_services, query_status
+from odomlearn.common.runtime.lifecycle import install_stop_handlers
 from odomlearn.common.wire import codec
-from odomlearn.common.runtime import zconf
-from odomlearn.common.runtime.cli import parser as base_parser
+from odomlearn.common.wire.channels import RATE_HZ
 from odomlearn.common.wire.keys import Keys
 from odomlearn.common.wire.messages import MetricsReport
-from odomlearn.common.runtime.node import alive_services, install_stop_handlers
-from odomlearn.services.metrics.node import format_table
 
 log = logging.getLogger("odomlearn.launcher")
 CONF = deploy.path("supervisord.conf")
 SERVICES = ("trainer", "inference", "metrics")
 
 
+DEFAULT_PORT = 7447
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def router_port(requested: int | None) -> int:
+    """The requested port, else 7447 (what the README's client snippet connects to) when it is free,
+    else any free port."""
+    if requested:
+        return requested
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", DEFAULT_PORT))
+            return DEFAULT_PORT
+        except OSError:
+            log.warning("port %d is taken: the router listens on a free port instead", DEFAULT_PORT)
+    return free_port()
 
 
 class Supervisor:
@@ -80,7 +97,7 @@ def wait_alive(session: zenoh.Session, keys: Keys, names, timeout: float, stop: 
 
 def build_parser(command: str) -> argparse.ArgumentParser:
     desc = __doc__.splitlines()[0]
-    p = base_parser(f"odomlearn {command}", desc)
+    p = cli.parser(f"odomlearn {command}", desc)
     p.add_argument("--run-dir", default=None, help="logs, checkpoint and supervisor socket (default: var/<command>-<time>)")
     default_duration = 1800.0 if command == "demo" else None
     p.add_argument("--duration", type=float, default=default_duration,
@@ -88,7 +105,7 @@ def build_parser(command: str) -> argparse.ArgumentParser:
     p.add_argument("--speed", type=float, default=12.0 if command == "demo" else 1.0, help="playback speed factor")
     p.add_argument("--seed", type=int, default=1, help="simulator seed")
     p.add_argument("--profile", default="teleop", help="simulated drive profile")
-    p.add_argument("--port", type=int, default=None, help="router port (demo default: a free one; up: 7447)")
+    p.add_argument("--port", type=int, default=None, help="router port (default: 7447 if free, else a free one)")
     p.add_argument("--bridge-args", default="", help="extra arguments for the bridge")
     p.add_argument("--trainer-args", default="", help="extra arguments for the trainer")
     p.add_argument("--inference-args", default="", help="extra arguments for the inference service")
@@ -97,11 +114,9 @@ def build_parser(command: str) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None, command: str = "up") -> int:
-    args = build_parser(command).parse_args(argv)
-    zconf.setup_logging(args.log_level)
+    args = cli.parse_args(build_parser(command), argv)
     stop = install_stop_handlers()
-    port = args.port or (free_port() if command == "demo" else 7447)
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"tcp/127.0.0.1:{router_port(args.port)}"
     run_dir = os.path.abspath(args.run_dir or os.path.join("var", f"{command}-{time.strftime('%Y%m%d-%H%M%S')}"))
     os.makedirs(run_dir, exist_ok=True)
     bridge_args = f"--profile {args.profile} --seed {args.seed} --speed {args.speed}"
@@ -112,10 +127,11 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
                ODOMLEARN_BRIDGE_ARGS=f"{bridge_args} {args.bridge_args}",
                ODOMLEARN_TRAINER_ARGS=args.trainer_args, ODOMLEARN_INFERENCE_ARGS=args.inference_args,
                ODOMLEARN_METRICS_ARGS=args.metrics_args, ODOMLEARN_PREFIX=args.prefix)
-    log.info("run directory %s, router %s", run_dir, endpoint)
+    log.info("run directory %s", run_dir)
+    print(f"router on {endpoint}: follow the outputs with any Zenoh client in client mode, "
+          f"connect/endpoints [\"{endpoint}\"], e.g. key {Keys(args.robot, args.prefix).corrected}", flush=True)
     sup = Supervisor(run_dir, env)
     keys = zconf.keys_from(args)
-    args.mode, args.connect, args.config = "client", [endpoint], None
     reports: list[MetricsReport] = []
 
     def on_report(sample: zenoh.Sample) -> None:
@@ -126,7 +142,7 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
 
     code = 0
     try:
-        with zenoh.open(zconf.make_config(args)) as session:
+        with zenoh.open(zconf.config("client", connect=[endpoint])) as session:
             sub = session.declare_subscriber(keys.metrics, on_report)
             if not wait_alive(session, keys, SERVICES, 120.0, stop):
                 log.error("services did not come up; see logs in %s", run_dir)
@@ -150,47 +166,47 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
 def run_demo(session, keys: Keys, sup: Supervisor, reports: list[MetricsReport], args, stop) -> int:
     from tqdm import tqdm
 
-    total = int(args.duration * 25)
+    total = int(round(args.duration * RATE_HZ))  # the bridge publishes seq 0 … total − 1
     bar = tqdm(total=total, desc="samples scored", unit="sample", file=sys.stderr, mininterval=2.0)
-    bridge_done_at = None
-    last_n = -1
     while not stop.wait(1.0):
         n = reports[-1].sources["wheel"].n_total if reports else 0
         bar.update(max(0, n - bar.n))
         # The bridge's liveliness token is a cheap in-process check; supervisorctl (a whole Python
         # process) is asked only once the token is gone, to tell "finished" from "restarting".
-        if bridge_done_at is None and "sensor_bridge" not in alive_services(session, keys):
+        if "sensor_bridge" not in alive_services(session, keys):
             state = sup.ctl("status", "bridge")
             if "EXITED" in state or "FATAL" in state:
-                bridge_done_at = time.monotonic()
                 log.info("bridge finished: %s", state)
-        if bridge_done_at is not None and (n == last_n or time.monotonic() - bridge_done_at > 30):
-            break  # the pipeline has drained
-        last_n = n
+                break
     bar.close()
-    if not reports:
+    final = final_report(session, keys, reports, total - 1, stop)
+    if final is None:
         log.error("no metrics report arrived")
         return 1
-    final = reports[-1]
     print()
     print(format_table(final))
     print(verdict(final))
     return 0
 
 
-def verdict(rep: MetricsReport) -> str:
-    m, w, e = (rep.sources[s] for s in ("model", "wheel", "ekf"))
-    lines = []
-    for name, ref in (("raw wheel odometry", w), ("the EKF", e)):
-        parts = []
-        for label, a, b in (("SE_xy", m.se_xy, ref.se_xy), ("SE_θ", m.se_theta, ref.se_theta),
-                            ("m-ATE_xy", m.mate_xy, ref.mate_xy), ("m-ATE_θ", m.mate_theta, ref.mate_theta)):
-            if a is None or b is None or b == 0:
-                parts.append(f"{label} n/a")
-            else:
-                parts.append(f"{label} {100 * (a - b) / b:+.1f}%")
-        lines.append(f"corrected vs {name}: " + ", ".join(parts))
-    return "\n".join(lines)
+def final_report(session, keys: Keys, reports: list[MetricsReport], last_seq: int, stop,
+                 timeout: float = 60.0) -> MetricsReport | None:
+    """The first report made after the metrics service has ingested the last sample of every stream
+    (fused, and each odometry source), so the table scores the whole drive."""
+    deadline = time.monotonic() + timeout
+    after = None
+    while after is None and time.monotonic() < deadline and not stop.wait(0.5):
+        st = query_status(session, keys, "metrics")
+        if st and min(st["last_seq"].values()) >= last_seq:
+            after = st["report_seq"]
+    if after is None:
+        log.warning("metrics did not ingest every stream up to seq %d within %.0f s: the table is the last report",
+                    last_seq, timeout)
+        return reports[-1] if reports else None
+    while time.monotonic() < deadline and not stop.wait(0.2):
+        if reports and reports[-1].seq > after:
+            break
+    return reports[-1] if reports else None
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
 """`odomlearn tune-ekf`: tune the EKF baseline's noise on training data only, write a JSON file.
 
 By default the training data is the simulator's random teleoperation (a seed distinct from every
-test and demo seed); the result is what deploy/ekf_jackal.json holds.
+test and demo seed) with the robot description's calibration; the result is the EKF file the
+description names (deploy/robots/jackal.ekf.json for the Jackal).
 """
 
 from __future__ import annotations
@@ -11,46 +12,48 @@ import json
 import logging
 import time
 
-from odomlearn.common.runtime import zconf
-from odomlearn.common.odometry.ekf import DEFAULT_TRACK_EFF, tune_ekf
+from odomlearn.common.odometry.ekf import tune_ekf
+from odomlearn.common.odometry.robot import RobotDescription
+from odomlearn.common.runtime import cli
 
 log = logging.getLogger("odomlearn.tune_ekf")
 TRAINING_SEED = 1000  # never used by a test sequence or the demo
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="odomlearn tune-ekf", description=__doc__.splitlines()[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("-o", "--output", default="deploy/ekf_jackal.json", help="JSON file to write")
+    p = cli.tool_parser("odomlearn tune-ekf", __doc__.splitlines()[0])
+    p.add_argument("-o", "--output", default=None, help="JSON file to write (default: the robot description's EKF file)")
     p.add_argument("--duration", type=float, default=1800.0, help="seconds of simulated teleoperation")
     p.add_argument("--seed", type=int, default=TRAINING_SEED, help="simulator seed of the training drive")
-    p.add_argument("--track-eff", type=float, default=DEFAULT_TRACK_EFF, help="effective track width [m]")
-    p.add_argument("--log-level", default="INFO")
+    cli.add_robot_description(p)
     return p
 
 
-def tune_to_dict(u, labels, valid, track_eff: float, source: dict) -> dict:
-    noise, report = tune_ekf(u, labels, valid, track_eff=track_eff)
-    return {"noise": noise.to_dict(), "track_eff": track_eff, "gyro_bias": float(report["gyro_bias"]),
+def tune_to_dict(u, labels, valid, robot: RobotDescription, source: dict) -> dict:
+    noise, report = tune_ekf(u, labels, valid, track_eff=robot.track_eff)
+    return {"noise": noise.to_dict(), "gyro_bias": float(report["gyro_bias"]), "robot": robot.name,
             "source": source,
             "tuning": {k: report[k] for k in ("default_score", "best_score", "n_windows", "seconds") if k in report}}
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    zconf.setup_logging(args.log_level)
-    from odomlearn.common.sim.simulator import SIMULATOR_VERSION, simulate
+    args = cli.parse_args(build_parser(), argv)
+    robot = cli.robot_from(args)
+    output = args.output or robot.ekf_path()
+    if output is None:
+        raise SystemExit(f"error: robot description {robot.name} names no EKF file: give -o FILE")
+    from odomlearn.common.sim.simulator import SIMULATOR_VERSION, JackalParams, simulate
 
     t0 = time.monotonic()
-    trace = simulate("teleop", args.duration, seed=args.seed)
+    trace = simulate("teleop", args.duration, seed=args.seed, params=JackalParams(robot=robot))
     log.info("simulated %d samples in %.1f s; tuning", len(trace.t), time.monotonic() - t0)
-    out = tune_to_dict(trace.u, trace.label, trace.label_valid, args.track_eff,
+    out = tune_to_dict(trace.u, trace.label, trace.label_valid, robot,
                        {"kind": "simulator", "profile": "teleop", "seed": args.seed, "duration_s": args.duration,
                         "simulator_version": SIMULATOR_VERSION})
-    with open(args.output, "w") as f:
+    with open(output, "w") as f:
         json.dump(out, f, indent=2)
         f.write("\n")
-    log.info("wrote %s (score %.4f → %.4f)", args.output, out["tuning"].get("default_score", float("nan")),
+    log.info("wrote %s (score %.4f → %.4f)", output, out["tuning"].get("default_score", float("nan")),
              out["tuning"].get("best_score", float("nan")))
     return 0
 

@@ -28,8 +28,11 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from odomlearn.common.odometry import se2
+from odomlearn.common.odometry.kinematics import wheel_speeds
+from odomlearn.common.odometry.robot import RobotDescription
+from odomlearn.common.odometry.rotations import Rotation, matrix_rpy, quaternion_yaw
 
-from odomlearn.common.io.fusion import Fused, FusionConfig, FusionError, Streams, fuse
+from odomlearn.common.io.fusion import Fused, FusionConfig, FusionError, Streams, fuse, log_summary
 
 log = logging.getLogger(__name__)
 
@@ -39,11 +42,6 @@ ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
 POSE_TYPES = ("geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped")
 LABEL_TYPES = (ODOMETRY_TYPE, *POSE_TYPES)
 WHEEL_TYPES = (JOINT_STATE_TYPE, ODOMETRY_TYPE)
-# Jackal defaults (notes/jackal.md): nominal wheel radius, and the effective track of its stock
-# diff-drive controller (wheel_separation_multiplier 1.5 × 0.37559 m), which is what turns its
-# published wheel-odometry twist back into the encoder speeds.
-JACKAL_RADIUS = 0.098
-JACKAL_TRACK = 1.5 * 0.37559
 
 MAGIC_ROS1 = b"#ROSBAG V2.0"
 MAGIC_MCAP = b"\x89MCAP0\r\n"
@@ -55,72 +53,11 @@ class BagError(Exception):
 
 
 # ----------------------------------------------------------------------------------------------
-# Rotations (IMU mount)
-# ----------------------------------------------------------------------------------------------
-
-def rpy_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """R = Rz(yaw) Ry(pitch) Rx(roll): the URDF/tf convention of a joint's rpy."""
-    cr, sr, cp, sp, cy, sy = (math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch),
-                              math.cos(yaw), math.sin(yaw))
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]])
-
-
-def quaternion_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    if n < 1e-9:
-        raise ValueError("zero quaternion")
-    x, y, z, w = x / n, y / n, z / n, w / n
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
-def matrix_rpy(R: np.ndarray) -> tuple[float, float, float]:
-    pitch = math.asin(max(-1.0, min(1.0, -R[2, 0])))
-    if abs(R[2, 0]) < 1 - 1e-9:
-        return math.atan2(R[2, 1], R[2, 2]), pitch, math.atan2(R[1, 0], R[0, 0])
-    return 0.0, pitch, math.atan2(-R[0, 1], R[1, 1])  # gimbal lock: put it all in yaw
-
-
-def quaternion_yaw(x: float, y: float, z: float, w: float) -> float:
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
-# ----------------------------------------------------------------------------------------------
 # The topic map
 # ----------------------------------------------------------------------------------------------
 
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class Rotation(_Model):
-    """IMU frame → base_link: the orientation of the IMU in base_link (the static tf base_link →
-    imu_link, or the URDF joint's rpy), so v_base = R · v_imu. Give exactly one form."""
-
-    rpy_deg: tuple[float, float, float] | None = None
-    rpy: tuple[float, float, float] | None = None  # radians
-    quaternion: tuple[float, float, float, float] | None = None  # x, y, z, w
-
-    @model_validator(mode="after")
-    def _one(self) -> "Rotation":
-        given = [k for k in ("rpy_deg", "rpy", "quaternion") if getattr(self, k) is not None]
-        if len(given) > 1:
-            raise ValueError(f"give one of rpy_deg, rpy, quaternion, not {' and '.join(given)}")
-        if self.quaternion is not None and sum(v * v for v in self.quaternion) < 1e-12:
-            raise ValueError("quaternion is zero")
-        return self
-
-    def matrix(self) -> np.ndarray:
-        if self.quaternion is not None:
-            return quaternion_matrix(*self.quaternion)
-        if self.rpy is not None:
-            return rpy_matrix(*self.rpy)
-        if self.rpy_deg is not None:
-            return rpy_matrix(*(math.radians(v) for v in self.rpy_deg))
-        return np.eye(3)
 
 
 class ImuMap(_Model):
@@ -137,9 +74,12 @@ class Joint(_Model):
 class WheelMap(_Model):
     topic: str
     type: Literal["joint_state", "odometry"] | None = None  # default: from the topic's message type
-    radius: float = Field(JACKAL_RADIUS, gt=0, le=5)  # m, joint_state: ground speed = ω · radius
+    # m, joint_state: ground speed = ω · radius (default: the robot description's nominal radius)
+    radius: float | None = Field(None, gt=0, le=5)
     joints: list[Joint] = []  # joint_state: which joint is which wheel (2 or 4, averaged per side)
-    track: float = Field(JACKAL_TRACK, gt=0, le=20)  # m, odometry: v_l,r = v ∓ ω · track / 2
+    # m, odometry: v_l,r = v ∓ ω · track / 2 (default: the robot description's effective track, i.e.
+    # that of the controller that published the twist)
+    track: float | None = Field(None, gt=0, le=20)
 
     @model_validator(mode="after")
     def _sides(self) -> "WheelMap":
@@ -478,15 +418,17 @@ def check_topics(bag: Bag, tm: TopicMap) -> None:
         raise BagError(f"wheels: {tm.wheels.topic} is a JointState: list the wheel joints (name, side, sign)")
 
 
-def read_streams(bag: Bag, tm: TopicMap) -> tuple[Streams, ExtractStats]:
-    """The IMU (rotated into base_link), wheel speeds and label poses of a bag, with header stamps."""
+def read_streams(bag: Bag, tm: TopicMap, robot: RobotDescription) -> tuple[Streams, ExtractStats]:
+    """The IMU (rotated into base_link), wheel speeds and label poses of a bag, with header stamps.
+    Wheel radius and controller track come from the topic map, else from the robot description."""
     check_topics(bag, tm)
     R = tm.imu.rotation.matrix()
     use_header = tm.stamps == "header"
     wheel_type = bag.topics[tm.wheels.topic].msgtype
     label_type = bag.topics[tm.labels.topic].msgtype if tm.labels else None
-    joints = {j.name: (0 if j.side == "left" else 1, j.sign * tm.wheels.radius) for j in tm.wheels.joints}
-    half_track = 0.5 * tm.wheels.track
+    radius = tm.wheels.radius or robot.wheel_radius * robot.wheel_radius_multiplier
+    track = tm.wheels.track or robot.track_eff
+    joints = {j.name: (0 if j.side == "left" else 1, j.sign * radius) for j in tm.wheels.joints}
     ext = None
     if tm.labels is not None:
         ex, ey, eyaw = tm.labels.extrinsic
@@ -514,7 +456,7 @@ def read_streams(bag: Bag, tm: TopicMap) -> tuple[Streams, ExtractStats]:
             if wheel_type == ODOMETRY_TYPE:
                 v, om = float(msg.twist.twist.linear.x), float(msg.twist.twist.angular.z)
                 wheel_t.append(t)
-                wheel.append((v - om * half_track, v + om * half_track))
+                wheel.append(wheel_speeds(v, om, track))
             else:
                 vel = msg.velocity
                 names = list(msg.name)
@@ -668,7 +610,7 @@ def _side(name: str) -> str | None:
     return None
 
 
-def propose(bag: Bag, window_s: float = 60.0) -> Proposal:
+def propose(bag: Bag, robot: RobotDescription, window_s: float = 60.0) -> Proposal:
     """A topic map from the message types (and the first minute of data for signs and the mount)."""
     topics = bag.topics
     found = [f"{t}  {i.msgtype}  ({i.count} messages)" for t, i in sorted(topics.items())]
@@ -759,21 +701,22 @@ def propose(bag: Bag, window_s: float = 60.0) -> Proposal:
             missing.append(f"wheels: {wheel_topic} carries no joint velocities in the first {window_s:.0f} s")
         elif {j["side"] for j in joints} != {"left", "right"}:
             missing.append("wheels: need at least one left and one right wheel joint")
-        n.append("radius: the nominal wheel radius (Jackal 0.098 m): check")
+        radius = robot.wheel_radius * robot.wheel_radius_multiplier
+        n.append(f"radius: the nominal wheel radius (robot description {robot.name}: {radius:g} m): check")
         notes["wheels"] = n
-        data["wheels"] = {"topic": wheel_topic, "type": "joint_state", "radius": JACKAL_RADIUS, "joints": joints}
+        data["wheels"] = {"topic": wheel_topic, "type": "joint_state", "radius": radius, "joints": joints}
         if joints:
             series = []
             for j in joints:
                 arr = np.array(vel[j["name"]])
-                series.append((arr[:, 0], arr[:, 1] * j["sign"] * JACKAL_RADIUS))
+                series.append((arr[:, 0], arr[:, 1] * j["sign"] * radius))
             ts = series[0][0]
             wheel_fwd = (ts, np.mean([np.interp(ts, s[0], s[1]) for s in series], axis=0))
     else:
         notes["wheels"] = [f"wheels: {wheel_topic} (wheel odometry twist; v_l,r = v ∓ ω·track/2)",
                            "track: the effective track of the controller that published it "
-                           "(Jackal: 1.5 × 0.37559 m): check"]
-        data["wheels"] = {"topic": wheel_topic, "type": "odometry", "track": round(JACKAL_TRACK, 6)}
+                           f"(robot description {robot.name}: {robot.track_eff:g} m): check"]
+        data["wheels"] = {"topic": wheel_topic, "type": "odometry", "track": round(robot.track_eff, 6)}
         msgs = win.get(wheel_topic, [])
         if msgs:
             wheel_fwd = (np.array([s for s, _ in msgs]), np.array([m.twist.twist.linear.x for _, m in msgs]))
@@ -851,11 +794,11 @@ def _propose_rotation(msgs: list[tuple[int, Any]], wheel_fwd) -> tuple[dict, lis
     return {"rpy_deg": [roll, pitch, yaw]}, notes
 
 
-def resolve_topic_map(bag: Bag, topic_map: str | None, out, prog: str) -> TopicMap:
+def resolve_topic_map(bag: Bag, topic_map: str | None, out, prog: str, robot: RobotDescription) -> TopicMap:
     """The given topic map, or the proposed one (printed to out as YAML) when it is complete."""
     if topic_map:
         return load_topic_map(topic_map)
-    prop = propose(bag)
+    prop = propose(bag, robot)
     out.write(prop.yaml())
     out.flush()
     if prop.blocking or not prop.complete:
@@ -868,13 +811,29 @@ def resolve_topic_map(bag: Bag, topic_map: str | None, out, prog: str) -> TopicM
     return prop.topic_map()
 
 
-def import_bag(path: str | Path, topic_map: TopicMap) -> tuple[Fused, ExtractStats, str]:
+def import_bag(path: str | Path, topic_map: TopicMap, robot: RobotDescription) -> tuple[Fused, ExtractStats, str]:
     """Reads and fuses a bag; returns the samples, the extraction counts and the bag description."""
     with open_bag(path) as bag:
-        streams, stats = read_streams(bag, topic_map)
+        streams, stats = read_streams(bag, topic_map, robot)
         desc = bag.describe()
     try:
         fused = fuse(streams, topic_map.fusion_config())
     except FusionError as exc:
         raise BagError(f"{path}: {exc}") from None
     return fused, stats, desc
+
+
+def fuse_bag(path: str | Path, topic_map: str | None, robot: RobotDescription, out, prog: str,
+             logger: logging.Logger = log) -> tuple[Fused, TopicMap, str]:
+    """What `odomlearn import` and `bridge --source bag` share: the topic map (given, or the proposal
+    printed to out and used when complete), the fused samples with their summary logged, and the
+    bag's description. Raises BagError when nothing could be fused."""
+    with open_bag(path) as bag:
+        tm = resolve_topic_map(bag, topic_map, out, prog, robot)
+    fused, stats, desc = import_bag(path, tm, robot)
+    for line in stats.lines():
+        logger.info("%s", line)
+    log_summary(fused.summary, logger)
+    if len(fused) == 0:
+        raise BagError(f"{path}: no sample could be fused (see the gaps above)")
+    return fused, tm, desc

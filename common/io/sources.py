@@ -7,16 +7,18 @@ from typing import Iterator
 
 import numpy as np
 
-from odomlearn.common.sim.simulator import JackalSimulator
+from odomlearn.common.odometry.robot import RobotDescription
+from odomlearn.common.sim.simulator import JackalParams, JackalSimulator
 
 log = logging.getLogger(__name__)
 Row = tuple[float, np.ndarray, tuple[float, float, float] | None]
 
 
-def sim_rows(profile: str = "teleop", seed: int = 0, duration_s: float | None = None,
-             chunk_s: float = 60.0) -> Iterator[Row]:
-    """The simulated Jackal, generated a chunk at a time (forever when duration_s is None)."""
-    sim = JackalSimulator(profile=profile, seed=seed)
+def sim_rows(profile: str = "teleop", seed: int = 0, duration_s: float | None = None, chunk_s: float = 60.0,
+             robot: RobotDescription | None = None) -> Iterator[Row]:
+    """The simulated robot, generated a chunk at a time (forever when duration_s is None); robot gives
+    the simulator's nominal calibration (default: the Jackal's)."""
+    sim = JackalSimulator(profile=profile, seed=seed, params=JackalParams(robot=robot) if robot else None)
     done = 0.0
     while duration_s is None or done < duration_s - 1e-9:
         n = chunk_s if duration_s is None else min(chunk_s, duration_s - done)
@@ -47,24 +49,15 @@ class RecordedSource:
             yield seq, row
 
 
-def bag_source(path: str, topic_map: str | None, out=None) -> RecordedSource:
+def bag_source(path: str, topic_map: str | None, robot: RobotDescription, out=None) -> RecordedSource:
     """A ROS 1/ROS 2 bag fused to 25 Hz (bags.BagError on any problem). Without a topic map the
     proposal is printed to out (YAML) and used when complete."""
     import sys
 
-    from odomlearn.common.io import bags
-    from odomlearn.common.io.bags import import_bag
-    from odomlearn.common.io.fusion import log_summary
+    from odomlearn.common.io.bags import fuse_bag
 
-    with bags.open_bag(path) as bag:
-        tm = bags.resolve_topic_map(bag, topic_map, out or sys.stdout, "odomlearn bridge")
-    fused, stats, desc = import_bag(path, tm)
-    blog = logging.getLogger("odomlearn.bridge")
-    for line in stats.lines():
-        blog.info("%s", line)
-    log_summary(fused.summary, blog)
-    if len(fused) == 0:
-        raise bags.BagError(f"{path}: no sample could be fused (see the gaps above)")
+    fused, _, desc = fuse_bag(path, topic_map, robot, out or sys.stdout, "odomlearn bridge",
+                              logging.getLogger("odomlearn.bridge"))
     return RecordedSource(list(fused.rows()), fused.summary.grid_start_ns, desc)
 
 

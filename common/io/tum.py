@@ -7,20 +7,16 @@ quaternion of their yaw about z.
 
 from __future__ import annotations
 
-import math
 import os
 from typing import Iterable
 
 import numpy as np
 
+from odomlearn.common.odometry.rotations import yaw_quaternion
+
 
 def tum_stamp(ns: int) -> str:
     return f"{ns // 1_000_000_000}.{ns % 1_000_000_000:09d}"
-
-
-def yaw_quaternion(theta: float) -> tuple[float, float, float, float]:
-    """(qx, qy, qz, qw) of a rotation by theta about z."""
-    return 0.0, 0.0, math.sin(0.5 * theta), math.cos(0.5 * theta)
 
 
 def tum_row(ns: int, x: float, y: float, z: float, qx: float, qy: float, qz: float, qw: float) -> str:

@@ -7,12 +7,13 @@ open are explained in docs/model.md.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 
 import torch
 from torch import nn
 
 from odomlearn.common.learning.prior import PRIORS
+from odomlearn.common.odometry.robot import RobotDescription, default_robot
 
 
 @dataclass(frozen=True)
@@ -27,9 +28,15 @@ class ModelConfig:
     dropout: float = 0.1  # before the final dense layer
     hidden: int = 256  # FFNN hidden units per layer
     layers: int = 3  # FFNN hidden layers
-    prior: str = "gyro_wheel"  # what the output corrects (common/prior.py); "none" = the paper's direct δx
-    track_eff: float = 1.5 * 0.37559  # [m] effective track of the wheel prior (Jackal stock calibration)
-    dt: float = 0.04  # [s] sample period of the prior
+    prior: str = "gyro_wheel"  # what the output corrects (common/learning/prior.py); "none" = the paper's direct δx
+    # The robot's effective track [m] and sample period [s], for the prior: from the robot description
+    # (ModelConfig.for_robot); the default is the default robot's. The snapshot carries them.
+    track_eff: float = field(default_factory=lambda: default_robot().track_eff)
+    dt: float = field(default_factory=lambda: default_robot().sample_period)
+
+    @classmethod
+    def for_robot(cls, robot: RobotDescription, **kw) -> "ModelConfig":
+        return cls(track_eff=robot.track_eff, dt=robot.sample_period, **kw)
 
     def to_dict(self) -> dict[str, int | float | str]:
         return asdict(self)

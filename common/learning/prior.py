@@ -14,16 +14,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from odomlearn.common.odometry.kinematics import arc_deltas, wheel_twist
 from odomlearn.common.wire.channels import CHANNELS
 
 PRIORS = ("none", "wheel", "gyro_wheel")
 _VL, _VR, _WZ = CHANNELS.index("v_l"), CHANNELS.index("v_r"), CHANNELS.index("wz")
-
-
-def arc_deltas(dist: np.ndarray, dth: np.ndarray) -> np.ndarray:
-    """(dx, dy, dθ) of a constant-curvature arc of length dist turning by dth (vectorised)."""
-    # sin(θ)/θ = sinc(θ/π); (1 − cos θ)/θ = (θ/2)·sinc(θ/2π)²: both exact and finite at θ = 0.
-    return np.stack([dist * np.sinc(dth / np.pi), dist * 0.5 * dth * np.sinc(dth / (2 * np.pi)) ** 2, dth], axis=-1)
 
 
 def prior_deltas(windows: np.ndarray, prior: str, track_eff: float, dt: float) -> np.ndarray:
@@ -31,14 +26,12 @@ def prior_deltas(windows: np.ndarray, prior: str, track_eff: float, dt: float) -
     last = np.asarray(windows, dtype=np.float64)[..., -1, :]
     if prior == "none":
         return np.zeros(last.shape[:-1] + (3,))
-    dist = 0.5 * (last[..., _VL] + last[..., _VR]) * dt
+    v, w = wheel_twist(last[..., _VL], last[..., _VR], track_eff)
     if prior == "wheel":
-        dth = (last[..., _VR] - last[..., _VL]) / track_eff * dt
-    elif prior == "gyro_wheel":
-        dth = last[..., _WZ] * dt
-    else:
-        raise ValueError(f"unknown prior {prior!r}; known: {PRIORS}")
-    return arc_deltas(dist, dth)
+        return arc_deltas(v * dt, w * dt)
+    if prior == "gyro_wheel":  # the wheels' translation, the gyro's turn
+        return arc_deltas(v * dt, last[..., _WZ] * dt)
+    raise ValueError(f"unknown prior {prior!r}; known: {PRIORS}")
 
 
 def prior_of(cfg, windows: np.ndarray) -> np.ndarray:

@@ -25,7 +25,9 @@ evaluation windows in parallel; PlanarEkf is the B = 1 case of the same code.
 
 from __future__ import annotations
 
+import json
 import logging
+import os
 import time
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
@@ -33,13 +35,13 @@ from typing import Any
 import numpy as np
 
 from odomlearn.common.wire.channels import DT
+from odomlearn.common.odometry.kinematics import wheel_twist
 from odomlearn.common.odometry.se2 import relative, wrap
 
 log = logging.getLogger(__name__)
 
-__all__ = ["EkfNoise", "PlanarEkf", "run_ekf", "tune_ekf", "DEFAULT_TRACK_EFF", "STATE"]
+__all__ = ["EkfNoise", "PlanarEkf", "run_ekf", "tune_ekf", "load_ekf_config", "STATE"]
 
-DEFAULT_TRACK_EFF = 1.5 * 0.37559  # Jackal track × Clearpath's wheel_separation_multiplier (jackal.md)
 STATE = ("x", "y", "theta", "vx", "vy", "vyaw", "ax")
 _X, _Y, _TH, _VX, _VY, _W, _AX = range(7)
 _N = 7
@@ -157,16 +159,14 @@ class _Fused:
 
     def z(self, u: np.ndarray) -> np.ndarray:
         """Measurement vectors (..., m) of samples u (..., 8)."""
-        v_l, v_r = u[..., _C_VL], u[..., _C_VR]
-        all_z = np.array([0.5 * (v_l + v_r), np.zeros_like(v_l), (v_r - v_l) / self.track_eff,
-                          u[..., _C_WZ] - self.gyro_bias, u[..., _C_AX]])
+        v, w = wheel_twist(u[..., _C_VL], u[..., _C_VR], self.track_eff)
+        all_z = np.array([v, np.zeros_like(v), w, u[..., _C_WZ] - self.gyro_bias, u[..., _C_AX]])
         return np.moveaxis(all_z[self.used], 0, -1)
 
     def z_one(self, u) -> np.ndarray:
         """z() of one sample as (1, m), in plain floats: the per-step hot path of PlanarEkf."""
-        v_l, v_r = float(u[_C_VL]), float(u[_C_VR])
-        all_z = (0.5 * (v_l + v_r), 0.0, (v_r - v_l) / self.track_eff,
-                 float(u[_C_WZ]) - self.gyro_bias, float(u[_C_AX]))
+        v, w = wheel_twist(float(u[_C_VL]), float(u[_C_VR]), self.track_eff)
+        all_z = (v, 0.0, w, float(u[_C_WZ]) - self.gyro_bias, float(u[_C_AX]))
         return np.array([[v for v, used in zip(all_z, self.used_list) if used]])
 
 
@@ -210,8 +210,8 @@ class PlanarEkf:
     `rejected` by measurement name.
     """
 
-    def __init__(self, noise: EkfNoise | None = None, track_eff: float = DEFAULT_TRACK_EFF,
-                 start=(0.0, 0.0, 0.0), gyro_bias: float = 0.0, gate: float | None = None):
+    def __init__(self, noise: EkfNoise | None, track_eff: float, start=(0.0, 0.0, 0.0), gyro_bias: float = 0.0,
+                 gate: float | None = None):
         self.noise = noise if noise is not None else EkfNoise()
         self.track_eff = float(track_eff)
         self.gyro_bias = float(gyro_bias)
@@ -266,8 +266,8 @@ class PlanarEkf:
         return self._P[0].copy()
 
 
-def run_ekf(u, noise: EkfNoise | None = None, start=(0.0, 0.0, 0.0), track_eff: float = DEFAULT_TRACK_EFF,
-            gyro_bias: float = 0.0, dt: float = DT, gate: float | None = None) -> np.ndarray:
+def run_ekf(u, noise: EkfNoise | None, track_eff: float, start=(0.0, 0.0, 0.0), gyro_bias: float = 0.0,
+            dt: float = DT, gate: float | None = None) -> np.ndarray:
     """Run one filter over samples u (N, 8); returns the pose after each sample, (N, 3)."""
     u = np.asarray(u, dtype=float).reshape(-1, 8)
     ekf = PlanarEkf(noise, track_eff=track_eff, start=start, gyro_bias=gyro_bias, gate=gate)
@@ -352,7 +352,7 @@ def _score(u, labels, windows, v0, noise, track_eff, gyro_bias, dt, heading_weig
     return float(per_window.mean())
 
 
-def tune_ekf(u, labels, valid=None, track_eff: float = DEFAULT_TRACK_EFF, segment_s: float = 60.0,
+def tune_ekf(u, labels, valid, track_eff: float, segment_s: float = 60.0,
              dt: float = DT, heading_weight: float = 1.0, passes: int = 2,
              factors: tuple[float, ...] = (0.1, 0.3, 3.0, 10.0)) -> tuple[EkfNoise, dict[str, Any]]:
     """Tune the EKF noise on TRAINING data (never on test sets).
@@ -395,8 +395,7 @@ def tune_ekf(u, labels, valid=None, track_eff: float = DEFAULT_TRACK_EFF, segmen
     def var(x):
         return max(float(np.mean(x ** 2)), 1e-8)
 
-    wheel_vx = 0.5 * (v_l + v_r)
-    wheel_w = (v_r - v_l) / track_eff
+    wheel_vx, wheel_w = wheel_twist(v_l, v_r, track_eff)
     ax_ok = ok.copy()
     ax_ok[1:] &= ok[:-1]
     label_ax = np.zeros(len(u))
@@ -488,3 +487,13 @@ def tune_ekf(u, labels, valid=None, track_eff: float = DEFAULT_TRACK_EFF, segmen
     log.info("EKF tuned on %d windows in %.1f s: score %.4f (default %.4f), gyro bias %.5f rad/s",
              len(windows), report["seconds"], best_score, default_score, best_bias)
     return best_noise, report
+
+
+def load_ekf_config(path: str | None) -> tuple[EkfNoise, float]:
+    """EKF noise and gyro bias, as written by `odomlearn tune-ekf` (the robot description names the file)."""
+    if not path or not os.path.exists(path):
+        log.warning("no EKF config at %s: using default noise (untuned)", path)
+        return EkfNoise(), 0.0
+    with open(path) as f:
+        d = json.load(f)
+    return EkfNoise.from_dict(d["noise"]), float(d.get("gyro_bias", 0.0))

@@ -20,7 +20,11 @@ import numpy as np
 
 from odomlearn.common.odometry.se2 import relative, wrap
 
-__all__ = ["mate", "absolute_errors", "segment_errors", "segment_error", "path_length"]
+__all__ = ["mate", "absolute_errors", "segment_errors", "segment_error", "path_length", "DEFAULT_LENGTHS"]
+
+#: Segment lengths [m] of the Segment Error everywhere unless a user asks otherwise: the paper does
+#: not state its lengths; metres-scale segments match its SE values (notes/metrics-and-baselines.md).
+DEFAULT_LENGTHS = (1.0, 2.0, 4.0)
 
 
 def _check(gt, est) -> tuple[np.ndarray, np.ndarray]:

@@ -9,16 +9,17 @@ The .msg definition is the type's text followed by each dependency as ``====…\
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 
 from odomlearn.common.wire.channels import DT
+from odomlearn.common.wire.keys import ODOM_NAMES
 from odomlearn.common.wire.messages import Odometry
-from odomlearn.common.io.tum import yaw_quaternion
+from odomlearn.common.odometry.rotations import yaw_quaternion
 
 ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
-TOPICS = {"model": "/odomlearn/odom/corrected", "wheel": "/odomlearn/odom/wheel", "ekf": "/odomlearn/odom/ekf"}
+# Recording topics of the odometry sources: /odomlearn/odom/corrected, …/wheel, …/ekf.
+TOPICS = {src: f"/odomlearn/odom/{name}" for src, name in ODOM_NAMES.items()}
 # The QoS a default rclcpp publisher offers (reliable, volatile, keep-last), as ros2 bag record
 # (Humble) serialises it into each channel's metadata.
 QOS_PROFILE = """- history: 3
@@ -55,10 +56,6 @@ def typestore():
 def msgdef(typename: str = ODOMETRY_TYPE) -> str:
     """The concatenated .msg definition text of a type and its dependencies."""
     return typestore().generate_msgdef(typename, ros_version=2)[0]
-
-
-def quaternion_yaw(x: float, y: float, z: float, w: float) -> float:
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 def pose_covariance(cov3: list[float] | None) -> np.ndarray:

@@ -9,7 +9,6 @@ from __future__ import annotations
 import collections
 import logging
 import queue
-import signal
 import threading
 import time
 from typing import Callable, Generic, TypeVar
@@ -22,19 +21,6 @@ from odomlearn.common.wire.messages import Message
 
 log = logging.getLogger(__name__)
 M = TypeVar("M", bound=Message)
-
-
-def install_stop_handlers() -> threading.Event:
-    """SIGINT/SIGTERM set the returned event; loops poll it with a timeout (never an untimed wait)."""
-    stop = threading.Event()
-
-    def _handler(signum, _frame):
-        log.info("received %s, stopping", signal.Signals(signum).name)
-        stop.set()
-
-    signal.signal(signal.SIGINT, _handler)
-    signal.signal(signal.SIGTERM, _handler)
-    return stop
 
 
 class Counters:
@@ -186,76 +172,3 @@ class StatusResponder:
 
     def undeclare(self) -> None:
         self.queryable.undeclare()
-
-
-def open_session(conf: zenoh.Config, stop: threading.Event, what: str = "the router") -> zenoh.Session | None:
-    """zenoh.open, but interruptible: a client waiting for its router blocks inside zenoh.open, where
-    Python cannot run signal handlers, so the open runs in a helper thread while this one watches
-    the stop event. Returns None if stopped first."""
-    box: dict = {}
-    done = threading.Event()
-
-    def _open() -> None:
-        try:
-            box["session"] = zenoh.open(conf)
-        except Exception as exc:  # handed to the caller's thread
-            box["error"] = exc
-        done.set()
-
-    threading.Thread(target=_open, name="zenoh-open", daemon=True).start()
-    if not done.wait(0.5):
-        log.info("connecting to %s …", what)
-    start = next_log = time.monotonic()
-    while not done.wait(0.2):
-        if stop.is_set():
-            log.info("stopped while waiting for %s", what)
-            return None
-        if time.monotonic() >= next_log + 10.0:
-            next_log = time.monotonic()
-            log.info("still waiting for %s (%.0f s)", what, next_log - start)
-    if "error" in box:
-        raise box["error"]
-    return box["session"]
-
-
-def run_node(args, make_node: Callable[[zenoh.Session], "object"], threads: int | None = None) -> int:
-    """The lifecycle every subscriber service shares: logging, stop signals, the session in a
-    `with`, node.spin_once() until SIGINT/SIGTERM, node.close() in `finally`."""
-    from odomlearn.common.runtime import zconf
-
-    zconf.setup_logging(args.log_level)
-    if threads is not None:
-        import torch
-
-        torch.set_num_threads(threads)  # 1 thread per service: two cores, several processes
-    stop = install_stop_handlers()
-    session = open_session(zconf.make_config(args), stop)
-    if session is None:
-        return 0
-    with session:
-        node = make_node(session)
-        log.info("%s up on %s", type(node).__name__.lower(), node.keys.base)
-        try:
-            while not stop.is_set():
-                node.spin_once()
-        finally:
-            node.close()
-    return 0
-
-
-# -- client side: what the launcher, the tests and the benchmark ask of running services --------
-
-def alive_services(session: zenoh.Session, keys, timeout: float = 1.0) -> set[str]:
-    """Names of the services whose liveliness token <base>/alive/<name> is declared now."""
-    return {str(r.ok.key_expr).rsplit("/", 1)[-1]
-            for r in session.liveliness().get(keys.alive("*"), timeout=timeout) if r.ok is not None}
-
-
-def query_status(session: zenoh.Session, keys, service: str, timeout: float = 3.0) -> dict | None:
-    """A service's StatusResponder answer ({"counters": {...}, ...}), or None if it did not answer."""
-    import msgpack
-
-    for r in session.get(keys.status(service), timeout=timeout):
-        if r.ok is not None:
-            return msgpack.unpackb(r.ok.payload.to_bytes())
-    return None

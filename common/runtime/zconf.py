@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import os
 
 import zenoh
@@ -12,7 +11,6 @@ import zenoh
 from odomlearn.common.wire.keys import DEFAULT_PREFIX, DEFAULT_ROBOT, Keys
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
-log = logging.getLogger(__name__)
 
 
 def add_common_args(parser: argparse.ArgumentParser, default_mode: str = "client") -> None:
@@ -30,17 +28,20 @@ def add_common_args(parser: argparse.ArgumentParser, default_mode: str = "client
                    help=f"robot name in every key (default: {DEFAULT_ROBOT}, env ODOMLEARN_ROBOT)")
     g.add_argument("--prefix", default=os.environ.get("ODOMLEARN_PREFIX", DEFAULT_PREFIX),
                    help=f"key prefix (default: {DEFAULT_PREFIX})")
-    g.add_argument("--log-level", default=os.environ.get("ODOMLEARN_LOG", "INFO"),
-                   choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="logging level (default: INFO)")
 
 
-def make_config(args: argparse.Namespace) -> zenoh.Config:
-    conf = zenoh.Config.from_file(args.config) if args.config else zenoh.Config()
-    conf.insert_json5("mode", json.dumps(args.mode))
-    connect, listen = args.connect, args.listen
-    if connect is None and args.mode == "client" and not args.config:
+def config(mode: str = "client", *, connect: list[str] | None = None, listen: list[str] | None = None,
+           file: str | None = None, wait_for_router: bool = True) -> zenoh.Config:
+    """A zenoh.Config: every session of odomlearn (services, tools, tests, benchmarks) is built here.
+
+    With a config file, only mode, endpoints and credentials are put on top of it; without one,
+    clients default to tcp/127.0.0.1:7447 and routers listen there.
+    """
+    conf = zenoh.Config.from_file(file) if file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    if connect is None and mode == "client" and not file:
         connect = [DEFAULT_ENDPOINT]
-    if listen is None and args.mode == "router" and not args.config:
+    if listen is None and mode == "router" and not file:
         listen = [DEFAULT_ENDPOINT]
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
@@ -50,25 +51,20 @@ def make_config(args: argparse.Namespace) -> zenoh.Config:
                                           ("dictionary_file", "ODOMLEARN_ZENOH_DICTIONARY")) if os.environ.get(v)}
     if auth:  # secrets come from the environment, never from a file in the repo
         conf.insert_json5("transport/auth/usrpwd", json.dumps(auth))
-    if not args.config:
+    if not file:
         # No multicast scouting: parallel test runs on one host must never find each other.
         conf.insert_json5("scouting/multicast/enabled", "false")
-        if args.mode == "client":
+        if mode == "client" and wait_for_router:
             # Retry forever: a service may start before its router (else it fails within ~10 ms).
             conf.insert_json5("connect/timeout_ms", "-1")
             conf.insert_json5("connect/exit_on_failure", "false")
     return conf
 
 
+def make_config(args: argparse.Namespace) -> zenoh.Config:
+    """config() from a command's --mode/--connect/--listen/--config flags."""
+    return config(args.mode, connect=args.connect, listen=args.listen, file=args.config)
+
+
 def keys_from(args: argparse.Namespace) -> Keys:
     return Keys(robot=args.robot, prefix=args.prefix)
-
-
-def setup_logging(level: str = "INFO") -> None:
-    logging.basicConfig(level=getattr(logging, level, logging.INFO),
-                        format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
-    # zenoh's own Rust log goes through RUST_LOG; keep it quiet unless asked.
-    try:
-        zenoh.init_log_from_env_or("error")
-    except Exception:  # already initialised
-        pass

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from odomlearn.common.io import bags
 from odomlearn.common.odometry import se2
+from odomlearn.common.odometry.rotations import rpy_matrix
 from odomlearn.common.wire.channels import DT
 
 EPOCH_NS = 1_700_000_000 * 10**9  # example bags start here (a multiple of 40 ms)
@@ -87,7 +87,7 @@ def make_example_bag(path: str | Path, fmt: str = "mcap", duration_s: float = 60
         return EPOCH_NS + np.round(np.asarray(t_s) * 1e9).astype(np.int64)
 
     # IMU, 200 Hz, mounted upside down and turned 90°: v_imu = Rᵀ v_base.
-    R = bags.rpy_matrix(*(math.radians(v) for v in EXAMPLE_IMU_RPY_DEG))
+    R = rpy_matrix(*(math.radians(v) for v in EXAMPLE_IMU_RPY_DEG))
     acc_i, gyro_i = raw.imu_acc @ R, raw.imu_gyro @ R  # row-vector form of Rᵀ v
     t_true = to_ns(raw.t)
     imu_stamp = t_true + np.round(rng.normal(0, 0.2e-3, len(t_true)) * 1e9).astype(np.int64)

@@ -36,7 +36,7 @@ from scipy.signal import lfilter
 
 from odomlearn.common.odometry import se2
 from odomlearn.common.wire.channels import DT, N_CHANNELS, RATE_HZ
-from odomlearn.common.odometry.kinematics import wheel_deltas
+from odomlearn.common.odometry.robot import RobotDescription, default_robot
 
 log = logging.getLogger(__name__)
 
@@ -78,12 +78,10 @@ LACQUERED = Floor("lacquered", chi=1.42, slip_stiffness=3.0, mu=0.35, lateral_sk
 class JackalParams:
     """Every parameter of the simulated robot, its sensors and its room (units in the comments)."""
 
-    # --- wheels and track (jackal_description / jackal_control) ---
-    wheel_radius_nominal: float = 0.098      # [m] URDF radius, used by the controller and the encoders
-    wheel_radius_true: float = 0.098 * 1.015  # [m] real rolling radius +1.5 %: tyre wear / pressure
+    # --- wheels and track: the robot description (deploy/robots/jackal.yaml) gives the nominal values ---
+    robot: RobotDescription = field(default_factory=default_robot)
+    wheel_radius_scale: float = 1.015        # [-] real rolling radius / URDF radius (+1.5 %: tyre wear / pressure)
     wheel_radius_asymmetry: float = 0.001    # [-] right radius larger than left by this fraction (uneven load)
-    track_geometric: float = 0.37559         # [m] left–right wheel distance B (URDF)
-    track_multiplier_nominal: float = 1.5    # [-] stock wheel_separation_multiplier, used by wheel odometry
 
     # --- floor and skid-steer slip ---
     floor_default: Floor = TILES             # the floor everywhere outside the patches
@@ -149,9 +147,24 @@ class JackalParams:
         return int(round(self.physics_rate_hz / RATE_HZ))
 
     @property
+    def wheel_radius_nominal(self) -> float:
+        """[m] the radius the controller and the encoders assume (the robot description's)."""
+        return self.robot.wheel_radius * self.robot.wheel_radius_multiplier
+
+    @property
+    def wheel_radius_true(self) -> float:
+        """[m] the real rolling radius."""
+        return self.robot.wheel_radius * self.wheel_radius_scale
+
+    @property
+    def track_geometric(self) -> float:
+        """[m] left–right wheel distance B."""
+        return self.robot.track
+
+    @property
     def track_nominal(self) -> float:
-        """Effective track of the stock calibration [m] (1.5 × 0.37559 m)."""
-        return self.track_multiplier_nominal * self.track_geometric
+        """[m] effective track of the stock calibration (wheel_separation_multiplier × B)."""
+        return self.robot.track_eff
 
     def floors(self) -> tuple[Floor, ...]:
         """All floors, index 0 the default: the indices used in SimTrace.floor."""
@@ -890,27 +903,17 @@ def simulate(profile: str, duration_s: float, seed: int = 0, params: JackalParam
 
 
 def wheel_odometry(u: np.ndarray, params: JackalParams | None = None,
-                   start: Sequence[float] = (0.0, 0.0, 0.0), dt: float = DT) -> np.ndarray:
-    """Raw wheel odometry with the stock calibration, as the Jackal's diff-drive controller computes it.
+                   start: Sequence[float] = (0.0, 0.0, 0.0)) -> np.ndarray:
+    """Raw wheel odometry with the stock calibration, as the robot's diff-drive controller computes it.
 
     u: (N, ≥2) samples whose first two columns are (v_l, v_r) [m/s] (encoder speed × nominal radius).
-    Each sample's increment is common.kinematics.wheel_delta(v_l, v_r, dt, multiplier × track)
-    (exact arc). Returns (N, 3) poses (x, y, θ): pose[i] is the pose after sample i, i.e.
-    pose[i] = pose[i-1] ⊞ δ(u[i]) with pose[-1] = start. With the simulator's timing (u[i] covers
-    (t_{i-1}, t_i]), pose[i] is the estimate at t_i and compares directly with truth[i].
+    Returns (N, 3) poses: pose[i] = pose[i-1] ⊞ δ(u[i]) with pose[-1] = start (common/odometry/se2.integrate
+    of the robot description's wheel_deltas). With the simulator's timing (u[i] covers (t_{i-1}, t_i]),
+    pose[i] is the estimate at t_i and compares directly with truth[i].
     """
     p = params or JackalParams()
     u = np.asarray(u, dtype=float)
-    d = wheel_deltas(u[:, 0], u[:, 1], dt, p.track_nominal)
-    x0, y0, th0 = (float(v) for v in start)
-    th_after = th0 + np.cumsum(d[:, 2])
-    th_before = np.concatenate([[th0], th_after[:-1]])
-    c, s = np.cos(th_before), np.sin(th_before)
-    out = np.empty((len(u), 3))
-    out[:, 0] = x0 + np.cumsum(c * d[:, 0] - s * d[:, 1])
-    out[:, 1] = y0 + np.cumsum(s * d[:, 0] + c * d[:, 1])
-    out[:, 2] = se2.wrap(th_after)
-    return out
+    return se2.integrate(start, p.robot.wheel_deltas(u[:, 0], u[:, 1]))[1:]
 
 
 def odometry_end_error(trace: SimTrace, params: JackalParams | None = None) -> tuple[float, float]:
@@ -933,7 +936,7 @@ def drift_table(profiles: Sequence[str] = PROFILES, seeds: Sequence[int] = (0, 1
     return rows
 
 
-def _main() -> None:  # python -m services.sensor_bridge.simulator: prints the drift table
+def _main() -> None:  # python -m odomlearn.common.sim.simulator: prints the drift table
     import time
     t0 = time.perf_counter()
     for r in drift_table():

@@ -19,8 +19,10 @@ import zenoh
 
 DEFAULT_PREFIX = "odomlearn"
 DEFAULT_ROBOT = "jackal"
-ODOM_SOURCES = ("model", "wheel", "ekf")
-_ODOM_KEY = {"model": "corrected", "wheel": "wheel", "ekf": "ekf"}
+# The odometry sources, in display order: source name (Odometry.source, MetricsReport keys) → the
+# last chunk of its key and its name in tables and ROS topics. The one list of sources.
+ODOM_NAMES = {"model": "corrected", "wheel": "wheel", "ekf": "ekf"}
+ODOM_SOURCES = tuple(ODOM_NAMES)
 # One chunk of a key expression: no '/', no wildcard or special characters, not starting with '@'.
 _CHUNK = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*$")
 
@@ -54,7 +56,7 @@ class Keys:
         return f"{self.base}/model/weights"
 
     def odom(self, source: str) -> str:
-        return f"{self.base}/odom/{_ODOM_KEY[source]}"
+        return f"{self.base}/odom/{ODOM_NAMES[source]}"
 
     @property
     def corrected(self) -> str:

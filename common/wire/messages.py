@@ -13,7 +13,7 @@ from typing import Annotated, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from odomlearn.common.wire.keys import check_chunk
+from odomlearn.common.wire.keys import ODOM_SOURCES, check_chunk
 
 # Generous physical bounds for a ground robot; anything beyond is a broken sensor or a forgery.
 Speed = Annotated[float, Field(ge=-20.0, le=20.0)]  # m/s
@@ -22,6 +22,7 @@ Rate = Annotated[float, Field(ge=-50.0, le=50.0)]  # rad/s
 Coord = Annotated[float, Field(ge=-1e6, le=1e6)]  # m
 Angle = Annotated[float, Field(ge=-10.0, le=10.0)]  # rad; producers send wrapped angles
 NonNeg = Annotated[int, Field(ge=0, le=2**63 - 1)]
+OdomSource = Literal[ODOM_SOURCES]  # type: ignore[valid-type]  # "model", "wheel", "ekf" (keys.ODOM_NAMES)
 Metric = Annotated[float, Field(ge=0.0, le=1e9)] | None  # None while not enough data
 
 
@@ -154,7 +155,7 @@ class Odometry(Message):
     stream: NonNeg = 0  # stream id of the FusedSample it was computed from
     seq: NonNeg  # seq of that FusedSample
     stamp: NonNeg  # ns, stamp of that sample
-    source: Literal["model", "wheel", "ekf"]
+    source: OdomSource
     fallback: bool = False  # model stream only: true while no snapshot is loaded (wheel odometry)
     model_version: int = Field(default=-1, ge=-1)
     pose: Pose2D
@@ -183,5 +184,5 @@ class MetricsReport(Message):
     stamp: NonNeg  # ns, sensor time of the newest sample used
     window_s: Annotated[float, Field(gt=0, le=1e6)]
     segment_lengths: Annotated[list[Annotated[float, Field(gt=0, le=1e5)]], Field(min_length=1, max_length=32)]
-    sources: dict[Literal["model", "wheel", "ekf"], SourceMetrics]
+    sources: dict[OdomSource, SourceMetrics]
     model_version: int = Field(default=-1, ge=-1)

@@ -9,7 +9,6 @@ loaded), raw wheel odometry, and the EKF baseline.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import time
@@ -17,35 +16,21 @@ import time
 import numpy as np
 import zenoh
 
-from odomlearn import deploy
 
-from odomlearn.common.runtime import zconf
-from odomlearn.common.wire.channels import DT
-from odomlearn.common.runtime.cli import parser as base_parser
-from odomlearn.common.odometry.ekf import EkfNoise, PlanarEkf
-from odomlearn.common.wire.keys import Keys
-from odomlearn.common.odometry.kinematics import wheel_delta
+from odomlearn.common.odometry.ekf import EkfNoise, PlanarEkf, load_ekf_config
+from odomlearn.common.odometry.robot import RobotDescription
+from odomlearn.common.runtime import cli, zconf
+from odomlearn.common.runtime.lifecycle import run_node
+from odomlearn.common.wire.keys import ODOM_SOURCES, Keys
 from odomlearn.common.wire.messages import FusedSample, Odometry, Pose2D, WeightSnapshot
 from odomlearn.common.learning.model import ModelConfig
-from odomlearn.common.runtime.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder, run_node
+from odomlearn.common.runtime.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder
 from odomlearn.common.learning.predictor import Predictor
 from odomlearn.common.odometry.se2 import compose_scalar, relative
 from odomlearn.common.learning.snapshot import SnapshotError
 from odomlearn.common.learning.windowing import StreamWindow
 
 log = logging.getLogger("odomlearn.inference")
-DEFAULT_TRACK_EFF = 1.5 * 0.37559  # the Jackal controller's wheel_separation_multiplier × track
-DEFAULT_EKF_CONFIG = deploy.path("ekf_jackal.json")
-
-
-def load_ekf_config(path: str | None) -> tuple[EkfNoise, float, float]:
-    """EKF noise, effective track width and gyro bias, as written by `odomlearn tune-ekf`."""
-    if not path or not os.path.exists(path):
-        log.warning("no EKF config at %s: using default noise (untuned)", path)
-        return EkfNoise(), DEFAULT_TRACK_EFF, 0.0
-    with open(path) as f:
-        d = json.load(f)
-    return EkfNoise.from_dict(d["noise"]), float(d.get("track_eff", DEFAULT_TRACK_EFF)), float(d.get("gyro_bias", 0.0))
 
 
 class LatencyLog:
@@ -77,12 +62,11 @@ class LatencyLog:
 
 
 class Inference:
-    def __init__(self, session: zenoh.Session, keys: Keys, *, ekf_noise: EkfNoise | None = None,
-                 track_eff: float = DEFAULT_TRACK_EFF, gyro_bias: float = 0.0,
-                 expected: ModelConfig | None = None, query_timeout: float = 3.0) -> None:
-        self.session, self.keys = session, keys
-        self.expected = expected or ModelConfig()
-        self.ekf_noise, self.track_eff, self.gyro_bias = ekf_noise or EkfNoise(), track_eff, gyro_bias
+    def __init__(self, session: zenoh.Session, keys: Keys, robot: RobotDescription, *,
+                 ekf_noise: EkfNoise | None = None, gyro_bias: float = 0.0, query_timeout: float = 3.0) -> None:
+        self.session, self.keys, self.robot = session, keys, robot
+        self.expected = ModelConfig.for_robot(robot)  # a snapshot for another robot's prior is refused
+        self.ekf_noise, self.gyro_bias = ekf_noise or EkfNoise(), gyro_bias
         self.counters = Counters()
         self.guard = SequenceGuard(self.counters, "fused:")
         self.window = StreamWindow(self.expected.T, self.expected.C)
@@ -94,7 +78,7 @@ class Inference:
         self.snapshots = Inbox(WeightSnapshot, self.counters, "weights", maxsize=8, robot=keys.robot)
         self.subs = [session.declare_subscriber(keys.fused, self.fused),
                      session.declare_subscriber(keys.weights, self.snapshots)]
-        self.pubs = {s: Publisher(session, keys.odom(s), Odometry) for s in ("model", "wheel", "ekf")}
+        self.pubs = {s: Publisher(session, keys.odom(s), Odometry) for s in ODOM_SOURCES}
         self.token = session.liveliness().declare_token(keys.alive("inference"))
         self.status = StatusResponder(session, keys.status("inference"), self.counters, lambda: {
             "model_version": -1 if self.predictor is None else self.predictor.version,
@@ -135,13 +119,13 @@ class Inference:
         zero = (0.0, 0.0, 0.0)
         if self.poses is None:  # anchor every source at the first VIO pose seen
             start = (s.label.x, s.label.y, s.label.theta) if s.label_valid else zero
-            self.poses = {k: start for k in ("model", "wheel", "ekf")}
-            self.ekf = PlanarEkf(self.ekf_noise, track_eff=self.track_eff, start=start, gyro_bias=self.gyro_bias)
+            self.poses = {k: start for k in ODOM_SOURCES}
+            self.ekf = PlanarEkf(self.ekf_noise, self.robot.track_eff, start=start, gyro_bias=self.gyro_bias)
             deltas = {k: zero for k in self.poses}
             cov = None
             used_model = False
         else:
-            d_wheel = wheel_delta(s.v_l, s.v_r, DT, self.track_eff)
+            d_wheel = tuple(self.robot.wheel_deltas(s.v_l, s.v_r).tolist())
             used_model = self.predictor is not None and w is not None
             if used_model:
                 t0 = time.perf_counter()
@@ -150,7 +134,7 @@ class Inference:
             else:
                 d_model = d_wheel
             prev_ekf = self.poses["ekf"]
-            pose, cov = self.ekf.step(np.asarray(u), DT)
+            pose, cov = self.ekf.step(np.asarray(u), self.robot.sample_period)
             deltas = {"model": d_model, "wheel": d_wheel,
                       "ekf": tuple(float(v) for v in relative(np.asarray(prev_ekf), pose))}
             self.poses["model"] = compose_scalar(self.poses["model"], d_model)
@@ -190,17 +174,19 @@ class Inference:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = base_parser("odomlearn inference", "Publish corrected odometry and the wheel/EKF baselines.")
-    p.add_argument("--ekf-config", default=os.environ.get("ODOMLEARN_EKF_CONFIG", DEFAULT_EKF_CONFIG),
-                   help="EKF noise file written by `odomlearn tune-ekf`")
+    p = cli.parser("odomlearn inference", "Publish corrected odometry and the wheel/EKF baselines.")
+    p.add_argument("--ekf-config", default=os.environ.get("ODOMLEARN_EKF_CONFIG"),
+                   help="EKF noise file written by `odomlearn tune-ekf` (default: the robot description's)")
     p.add_argument("--query-timeout", type=float, default=3.0, help="seconds to wait for the latest snapshot")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 keeps latency steady)")
+    cli.add_robot_description(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    noise, track_eff, gyro_bias = load_ekf_config(args.ekf_config)
+    args = cli.parse_args(build_parser(), argv)
+    robot = cli.robot_from(args)
+    noise, gyro_bias = load_ekf_config(args.ekf_config or robot.ekf_path())
     return run_node(args, lambda session: Inference(
-        session, zconf.keys_from(args), ekf_noise=noise, track_eff=track_eff, gyro_bias=gyro_bias,
+        session, zconf.keys_from(args), robot, ekf_noise=noise, gyro_bias=gyro_bias,
         query_timeout=args.query_timeout), threads=args.threads)

@@ -17,15 +17,16 @@ import numpy as np
 import zenoh
 
 from odomlearn.common.odometry import metrics
-from odomlearn.common.runtime import zconf
-from odomlearn.common.runtime.cli import parser as base_parser
+from odomlearn.common.odometry.metrics import DEFAULT_LENGTHS
+from odomlearn.common.odometry.tables import format_table
+from odomlearn.common.runtime import cli, zconf
+from odomlearn.common.runtime.lifecycle import run_node
 from odomlearn.common.wire.keys import ODOM_SOURCES, Keys
 from odomlearn.common.wire.messages import FusedSample, MetricsReport, Odometry, SourceMetrics
-from odomlearn.common.runtime.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder, run_node
+from odomlearn.common.runtime.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder
 from odomlearn.common.odometry.se2 import wrap_scalar
 
 log = logging.getLogger("odomlearn.metrics")
-DEFAULT_LENGTHS = (1.0, 2.0, 4.0)
 PENDING_LIMIT = 5000  # unmatched poses kept waiting for their partner (samples)
 
 
@@ -73,7 +74,10 @@ class Metrics:
         self.subs += [session.declare_subscriber(keys.odom(s), self.odom[s]) for s in ODOM_SOURCES]
         self.pub = Publisher(session, keys.metrics, MetricsReport)
         self.token = session.liveliness().declare_token(keys.alive("metrics"))
-        self.status = StatusResponder(session, keys.status("metrics"), self.counters)
+        self.status = StatusResponder(session, keys.status("metrics"), self.counters, lambda: {
+            # What has been ingested (a demo waits for the last sample before its final table).
+            "last_seq": {"fused": self.fused_guard.seq, **{s: g.seq for s, g in self.odom_guards.items()}},
+            "report_seq": self.report_seq})
         self.report_seq = 0
         self.last_report: MetricsReport | None = None
         self.model_version = -1
@@ -155,21 +159,8 @@ class Metrics:
             entity.undeclare()
 
 
-def format_table(rep: MetricsReport) -> str:
-    """A compact table of one report (the demo prints the same)."""
-    f = lambda v, p=3: "   n/a" if v is None else f"{v:6.{p}f}"  # noqa: E731
-    lines = [f"rolling SE over the last {rep.window_s:g} s (segments {', '.join(f'{L:g}' for L in rep.segment_lengths)} m), "
-             f"m-ATE since start; model v{rep.model_version}",
-             f"{'source':<10} {'SE_xy[m]':>9} {'SE_th[rad]':>10} {'mATE_xy[m]':>10} {'mATE_th[rad]':>12} {'segments':>8} {'poses':>7}"]
-    names = {"model": "corrected", "wheel": "wheel", "ekf": "ekf"}
-    for src, m in rep.sources.items():
-        lines.append(f"{names[src]:<10} {f(m.se_xy):>9} {f(m.se_theta):>10} {f(m.mate_xy):>10} "
-                     f"{f(m.mate_theta):>12} {m.n_segments:>8} {m.n_total:>7}")
-    return "\n".join(lines)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = base_parser("odomlearn metrics", "Rolling Segment Error and m-ATE of every odometry source vs VIO.")
+    p = cli.parser("odomlearn metrics", "Rolling Segment Error and m-ATE of every odometry source vs VIO.")
     p.add_argument("--window", type=float, default=60.0, help="rolling window for SE, seconds of sensor time")
     p.add_argument("--segment-lengths", default=",".join(f"{L:g}" for L in DEFAULT_LENGTHS),
                    help="comma-separated segment lengths in metres")
@@ -186,7 +177,7 @@ def parse_lengths(text: str) -> tuple[float, ...]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = cli.parse_args(build_parser(), argv)
     return run_node(args, lambda session: Metrics(
         session, zconf.keys_from(args), window_s=args.window, lengths=parse_lengths(args.segment_lengths),
         table_every=args.table_every, rate=args.rate))

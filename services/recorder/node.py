@@ -2,8 +2,8 @@
 
 Subscribes to <prefix>/<robot>/sensors/fused and odom/{corrected,wheel,ekf}; every payload is
 decoded and validated by common/codec (through Inbox) and checked for order (SequenceGuard), like
-in every service. The file is written by services/recorder/ros2.RecordingWriter: the fused samples
-in the common/fused_io format, the odometries as ROS 2 nav_msgs/msg/Odometry (ros2msg + cdr) on
+in every service. The file is written by common/io/recording.RecordingWriter: the fused samples
+in the common/io/fused.py format, the odometries as ROS 2 nav_msgs/msg/Odometry (ros2msg + cdr) on
 /odomlearn/odom/{corrected,wheel,ekf}, so Foxglove and `ros2 bag info` open it.
 
 Log and publish times are the samples' sensor stamps (not the receive time): a recording of a bag
@@ -24,26 +24,26 @@ import time
 
 import zenoh
 
-from odomlearn.common.runtime import zconf
-from odomlearn.common.runtime.cli import parser as base_parser
-from odomlearn.common.wire.messages import FusedSample, Odometry
-from odomlearn.common.runtime.node import Counters, Every, Inbox, SequenceGuard, StatusResponder, install_stop_handlers, open_session
-
 from odomlearn.common.io.recording import RecordingWriter
 from odomlearn.common.ros2.msgs import TOPICS
+from odomlearn.common.runtime import cli, zconf
+from odomlearn.common.runtime.lifecycle import run_node
+from odomlearn.common.runtime.node import Counters, Every, Inbox, SequenceGuard, StatusResponder
+from odomlearn.common.wire.keys import Keys
+from odomlearn.common.wire.messages import FusedSample, Odometry
 
 log = logging.getLogger("odomlearn.recorder")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = base_parser("odomlearn record", "Record the fused stream and the corrected/wheel/EKF odometry to MCAP.")
+    p = cli.parser("odomlearn record", "Record the fused stream and the corrected/wheel/EKF odometry to MCAP.")
     p.add_argument("-o", "--output", required=True,
                    help="NAME.mcap: one MCAP file (overwritten); any other NAME: a rosbag2 folder "
                         "NAME/NAME_0.mcap + metadata.yaml, for ros2 bag and rosbags")
     p.add_argument("--chunk-size", type=int, default=256, metavar="KIB",
                    help="MCAP chunk size in KiB: a crash loses at most the chunk being filled")
     p.add_argument("--fused", choices=("jsonschema", "schemaless", "off"), default=None,
-                   help="fused channel: with its JSON Schema (common/fused_io format; default for a .mcap "
+                   help="fused channel: with its JSON Schema (common/io/fused.py format; default for a .mcap "
                         "file), without a schema record (default for a folder: rosbags refuses JSON Schema), "
                         "or not recorded")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (wall clock)")
@@ -51,8 +51,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 class Recorder:
-    def __init__(self, session: zenoh.Session, keys, writer: RecordingWriter) -> None:
+    def __init__(self, session: zenoh.Session, keys: Keys, writer: RecordingWriter,
+                 duration: float | None = None) -> None:
         self.keys, self.writer = keys, writer
+        self.deadline = None if duration is None else time.monotonic() + duration
+        self._report = Every(10.0, lambda: log.info("written %s | %s", writer.counts, self.counters))
+        log.info("recording %s/{sensors/fused,odom/*} to %s (fused channel: %s)", keys.base, writer.path,
+                 writer.fused_mode)
         self.counters = Counters()
         self.fused = Inbox(FusedSample, self.counters, name="fused", robot=keys.robot)
         self.odom = {src: Inbox(Odometry, self.counters, name=f"odom/{src}", robot=keys.robot) for src in TOPICS}
@@ -82,17 +87,30 @@ class Recorder:
             self.writer.flush()  # finished chunks reach the OS: a crash loses only the open chunk
         return n
 
-    def close(self) -> None:
+    def spin_once(self, period: float = 0.1) -> bool:
+        time.sleep(period)  # batch what arrived: one flush per batch (recording is not latency-critical)
+        self.drain()
+        self.status.poll()
+        self._report()
+        return self.deadline is None or time.monotonic() < self.deadline
+
+    def close(self, quiet: float = 0.1, limit: float = 2.0) -> None:
         for sub in self.subs:
             sub.undeclare()
+        # Samples already queued in Zenoh still reach the inboxes after the undeclare: drain until
+        # nothing has arrived for `quiet` seconds (bounded by `limit`).
+        t_quiet = time.monotonic()
+        while time.monotonic() - t_quiet < quiet and time.monotonic() - t_quiet < limit:
+            if self.drain():
+                t_quiet = time.monotonic()
+            else:
+                time.sleep(0.01)
         self.status.undeclare()
         self.token.undeclare()
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    zconf.setup_logging(args.log_level)
-    stop = install_stop_handlers()
+    args = cli.parse_args(build_parser(), argv)
     keys = zconf.keys_from(args)
     out_dir = os.path.dirname(os.path.abspath(args.output))
     if not os.path.isdir(out_dir):
@@ -105,33 +123,8 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:
         print(f"odomlearn record: error: {exc}", file=sys.stderr)
         return 2
-    deadline = None if args.duration is None else time.monotonic() + args.duration
-    rec = None
     try:
-        session = open_session(zconf.make_config(args), stop)
-        if session is None:
-            return 0
-        with session:
-            rec = Recorder(session, keys, writer)
-            log.info("recording %s/{sensors/fused,odom/*} to %s (fused channel: %s)", keys.base, writer.path,
-                     writer.fused_mode)
-            report = Every(10.0, lambda: log.info("written %s | %s", writer.counts, rec.counters))
-            try:
-                while not stop.wait(0.1):
-                    rec.drain()
-                    rec.status.poll()
-                    report()
-                    if deadline is not None and time.monotonic() >= deadline:
-                        break
-                time.sleep(0.2)  # samples already queued in Zenoh still reach the inboxes
-                rec.drain()
-            finally:
-                rec.close()
+        return run_node(args, lambda session: Recorder(session, keys, writer, args.duration))
     finally:
         writer.close()
-    log.info("closed %s: %s | %s", args.output, writer.counts, rec.counters if rec else "")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+        log.info("closed %s: %s", args.output, writer.counts)

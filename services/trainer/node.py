@@ -14,12 +14,12 @@ import os
 import zenoh
 
 from odomlearn.common.wire import codec
-from odomlearn.common.runtime import zconf
-from odomlearn.common.runtime.cli import parser as base_parser
+from odomlearn.common.runtime import cli, zconf
+from odomlearn.common.runtime.lifecycle import run_node
 from odomlearn.common.wire.keys import Keys
 from odomlearn.common.wire.messages import FusedSample, WeightSnapshot
 from odomlearn.common.learning.model import ModelConfig
-from odomlearn.common.runtime.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder, run_node
+from odomlearn.common.runtime.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder
 from odomlearn.common.learning.online import OnlineConfig, OnlineLearner
 
 log = logging.getLogger("odomlearn.trainer")
@@ -110,7 +110,7 @@ class Trainer:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = base_parser("odomlearn trainer", "Train the odometry model online and publish weight snapshots.")
+    p = cli.parser("odomlearn trainer", "Train the odometry model online and publish weight snapshots.")
     p.add_argument("--publish-every", type=int, default=50, help="optimiser steps between snapshots")
     p.add_argument("--checkpoint", default=os.environ.get("ODOMLEARN_CHECKPOINT"),
                    help="checkpoint file: resumed from at start, written periodically and at exit")
@@ -120,12 +120,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--warmup", type=int, default=OnlineConfig.warmup, help="pairs that fit the normalisation")
     p.add_argument("--seed", type=int, default=0, help="weight initialisation seed")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    cli.add_robot_description(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    learner = OnlineLearner(ModelConfig(), OnlineConfig(batch_size=args.batch_size, lr=args.lr,
+    args = cli.parse_args(build_parser(), argv)
+    learner = OnlineLearner(ModelConfig.for_robot(cli.robot_from(args)), OnlineConfig(batch_size=args.batch_size, lr=args.lr,
                                                         warmup=args.warmup, seed=args.seed))
     return run_node(args, lambda session: Trainer(
         session, zconf.keys_from(args), learner, publish_every=args.publish_every,

@@ -21,22 +21,20 @@ import shlex
 import subprocess
 import sys
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, field
+from typing import Callable
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from odomlearn.common.odometry import metrics
 from odomlearn.common.learning.model import ModelConfig
 from odomlearn.common.learning.online import OnlineConfig
-from odomlearn.services.metrics.node import DEFAULT_LENGTHS
-
-from odomlearn.tools.evaluation import datasets
-from odomlearn.tools.evaluation import evo_check
-from odomlearn.tools.evaluation import methods
-from odomlearn.tools.evaluation import plots
-from odomlearn.tools.evaluation import report
+from odomlearn.common.odometry import metrics
+from odomlearn.common.odometry.metrics import DEFAULT_LENGTHS
+from odomlearn.common.odometry.robot import RobotDescription
+from odomlearn.common.runtime import cli
+from odomlearn.tools.evaluation import datasets, evo_check, methods, plots, report
 from odomlearn.tools.evaluation.methods import METHODS
 
 log = logging.getLogger("odomlearn.eval")
@@ -48,8 +46,7 @@ QUICK_CURVE_EVERY = 1000
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="odomlearn eval", description=__doc__.splitlines()[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = cli.tool_parser("odomlearn eval", __doc__.splitlines()[0])
     p.add_argument("--out", default="eval_report", help="report folder")
     p.add_argument("--data", default=None, help="cache folder for simulated recordings (default OUT/data)")
     p.add_argument("--quick", action="store_true",
@@ -76,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--regenerate", action="store_true", help="simulate again even if the cache is valid")
     p.add_argument("--no-tum", action="store_true", help="do not export TUM trajectories")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.add_argument("--log-level", default="INFO")
+    cli.add_robot_description(p)
     return p
 
 
@@ -94,6 +91,97 @@ def _git_commit() -> str:
         return "unknown"
 
 
+@dataclass
+class Run:
+    """One evaluation run: its settings and what each stage hands to the next."""
+
+    args: argparse.Namespace
+    argv: list[str]
+    robot: RobotDescription
+    out: str
+    lengths: tuple[float, ...]
+    run_methods: list[str]
+    max_epochs: int
+    curve_every: int
+    progress: bool
+    timings: dict[str, float] = field(default_factory=dict)
+    # data
+    train_path: str = ""
+    train: datasets.TrainingStream | None = None
+    tests: list[datasets.TestSequence] = field(default_factory=list)
+    subset: list[datasets.TestSequence] = field(default_factory=list)  # learning-curve sequences
+    fig_seq: datasets.TestSequence | None = None
+    # fitted methods
+    traj_fns: dict[str, Callable] = field(default_factory=dict)
+    fitted: dict[str, dict] = field(default_factory=dict)
+    curves: dict[str, list] = field(default_factory=dict)
+    # results
+    results: list[report.SeqResult] = field(default_factory=list)
+    trajs: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+    seg_b: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    tum_files: dict[str, dict[str, str]] = field(default_factory=dict)
+    drift: dict = field(default_factory=dict)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = cli.parse_args(build_parser(), argv)
+    torch.set_num_threads(max(1, args.threads))
+    t_wall = time.monotonic()
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, ".gitignore"), "w") as f:  # recordings and trajectories stay out of git
+        f.write("data/\ntraj/\n")
+    lengths = tuple(float(v) for v in args.segment_lengths)
+    if any(v <= 0 for v in lengths):
+        raise SystemExit("segment lengths must be positive")
+    run = Run(args=args, argv=argv, robot=cli.robot_from(args), out=args.out, lengths=lengths,
+              run_methods=[m for m in METHODS if m in args.methods],
+              max_epochs=args.max_epochs or (QUICK_MAX_EPOCHS if args.quick else FULL_MAX_EPOCHS),
+              curve_every=args.curve_every if args.curve_every is not None else (
+                  QUICK_CURVE_EVERY if args.quick else FULL_CURVE_EVERY),
+              progress=not args.no_progress)
+    for stage in (load_data, fit_methods, evaluate, make_figures, evo_crosscheck):
+        t0 = time.monotonic()
+        stage(run)
+        run.timings[stage.__name__] = time.monotonic() - t0
+    run.timings["total"] = time.monotonic() - t_wall
+    agg = write_outputs(run)
+    print("\n" + report.table1(agg) + "\n")
+    print(report.improvement_sentence(agg))
+    return 0
+
+
+def load_data(run: Run) -> None:
+    """The training stream and the test sequences (simulated into the cache unless given)."""
+    args, progress = run.args, run.progress
+    data_dir = args.data or os.path.join(run.out, "data")
+    if args.train:
+        run.train_path = args.train
+    else:
+        n = args.train_samples or (datasets.QUICK_TRAIN_SAMPLES if args.quick else datasets.TRAIN_SAMPLES)
+        run.train_path = datasets.ensure_simulated(datasets.training_spec(n, args.train_seed), data_dir,
+                                                   args.regenerate, progress)
+    if args.test:
+        test_paths = datasets.expand_test_paths(args.test)
+    else:
+        specs = datasets.test_specs(datasets.QUICK_TEST_SET if args.quick else datasets.FULL_TEST_SET, args.test_seed)
+        test_paths = [datasets.ensure_simulated(s, os.path.join(data_dir, "test"), args.regenerate, progress)
+                      for s in tqdm(specs, desc="test sequences", unit="seq", disable=not progress)]
+    run.train = datasets.load_training(run.train_path, progress)
+    run.tests = [datasets.load_test(p) for p in tqdm(test_paths, desc="read test set", unit="seq", disable=not progress)]
+    names = [s.name for s in run.tests]
+    if len(set(names)) != len(names):
+        raise SystemExit(f"test sequence names are not unique: {names}")
+    groups = [g for g in report.groups_of([report.SeqResult(s.name, s.test_type, "", 0, 0, 0, 0, 0)
+                                           for s in run.tests]) if g != report.OVERALL]
+    # Learning-curve subset: the first sequence of each test group (fixed before anything is trained).
+    run.subset = [next(s for s in run.tests if s.test_type == g) for g in groups]
+    run.fig_seq = next((s for s in run.tests if s.test_type == "B"), run.tests[0])
+    log.info("training stream %d samples; %d test sequences (%s); curve subset %s", len(run.train.data),
+             len(run.tests), ", ".join(f"{g}: {sum(s.test_type == g for s in run.tests)}" for g in groups),
+             [s.name for s in run.subset])
+
+
 def _subset_metrics(subset, trajectory_fn, lengths) -> dict[str, float]:
     """Mean over the curve subset of the per-sequence metrics of one method."""
     vals = []
@@ -103,209 +191,171 @@ def _subset_metrics(subset, trajectory_fn, lengths) -> dict[str, float]:
     return {k: float(np.nanmean([v[k] for v in vals])) for k in report.METRIC_KEYS}
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO),
-                        format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
-    torch.set_num_threads(max(1, args.threads))
-    t_wall = time.monotonic()
-    progress = not args.no_progress
-    out = args.out
-    os.makedirs(out, exist_ok=True)
-    data_dir = args.data or os.path.join(out, "data")
-    with open(os.path.join(out, ".gitignore"), "w") as f:  # recordings and trajectories stay out of git
-        f.write("data/\ntraj/\n")
-    lengths = tuple(float(v) for v in args.segment_lengths)
-    if any(v <= 0 for v in lengths):
-        raise SystemExit("segment lengths must be positive")
-    max_epochs = args.max_epochs or (QUICK_MAX_EPOCHS if args.quick else FULL_MAX_EPOCHS)
-    curve_every = args.curve_every if args.curve_every is not None else (
-        QUICK_CURVE_EVERY if args.quick else FULL_CURVE_EVERY)
-    run_methods = [m for m in METHODS if m in args.methods]
-    timings: dict[str, float] = {}
+def fit_methods(run: Run) -> None:
+    """Every method, fitted on the training stream only."""
+    assert run.train is not None
+    robot, train, want = run.robot, run.train, run.run_methods
 
-    # ---- data --------------------------------------------------------------------------------
-    t0 = time.monotonic()
-    if args.train:
-        train_path = args.train
-    else:
-        n = args.train_samples or (datasets.QUICK_TRAIN_SAMPLES if args.quick else datasets.TRAIN_SAMPLES)
-        train_path = datasets.ensure_simulated(datasets.training_spec(n, args.train_seed), data_dir,
-                                               args.regenerate, progress)
-    if args.test:
-        test_paths = datasets.expand_test_paths(args.test)
-    else:
-        specs = datasets.test_specs(datasets.QUICK_TEST_SET if args.quick else datasets.FULL_TEST_SET, args.test_seed)
-        test_paths = [datasets.ensure_simulated(s, os.path.join(data_dir, "test"), args.regenerate, progress)
-                      for s in tqdm(specs, desc="test sequences", unit="seq", disable=not progress)]
-    train = datasets.load_training(train_path, progress)
-    tests = [datasets.load_test(p) for p in tqdm(test_paths, desc="read test set", unit="seq", disable=not progress)]
-    names = [s.name for s in tests]
-    if len(set(names)) != len(names):
-        raise SystemExit(f"test sequence names are not unique: {names}")
-    timings["data"] = time.monotonic() - t0
-    groups = [g for g in report.groups_of([report.SeqResult(s.name, s.test_type, "", 0, 0, 0, 0, 0) for s in tests])
-              if g != report.OVERALL]
-    # Learning-curve subset: the first sequence of each test group (fixed before anything is trained).
-    subset = [next(s for s in tests if s.test_type == g) for g in groups]
-    fig_seq = next((s for s in tests if s.test_type == "B"), tests[0])
-    log.info("training stream %d samples; %d test sequences (%s); curve subset %s", len(train.data), len(tests),
-             ", ".join(f"{g}: {sum(s.test_type == g for s in tests)}" for g in groups), [s.name for s in subset])
+    def curve_fn(p):
+        return _subset_metrics(run.subset, lambda d: methods.predictor_trajectory(d, p), run.lengths)
 
-    # ---- fit every method on the training stream only --------------------------------------------
-    traj_fns = {}
-    fitted: dict[str, dict] = {}
-    curves: dict[str, list] = {}
-    curve_fn_for = lambda: (lambda p: _subset_metrics(subset, lambda d: methods.predictor_trajectory(d, p), lengths))  # noqa: E731
-
-    if "wheel" in run_methods:
-        traj_fns["wheel"] = methods.wheel_trajectory
-        fitted["wheel"] = {"track_eff": methods.STOCK_TRACK}
-    if "prior" in run_methods:
-        traj_fns["prior"] = methods.prior_trajectory
-        fitted["prior"] = {"prior": ModelConfig().prior, "track_eff": ModelConfig().track_eff}
-    if "ekf" in run_methods:
+    if "wheel" in want:
+        run.traj_fns["wheel"] = lambda d: methods.wheel_trajectory(d, robot)
+        run.fitted["wheel"] = {"track_eff": robot.track_eff, "robot": robot.name}
+    if "prior" in want:
+        cfg = ModelConfig.for_robot(robot)
+        run.traj_fns["prior"] = lambda d: methods.prior_trajectory(d, cfg)
+        run.fitted["prior"] = {"prior": cfg.prior, "track_eff": cfg.track_eff}
+    if "ekf" in want:
         t0 = time.monotonic()
         log.info("tuning the EKF on the training stream")
-        ekf = methods.fit_ekf(train.data)
-        timings["ekf_tuning"] = time.monotonic() - t0
-        traj_fns["ekf"] = lambda d, e=ekf: methods.ekf_trajectory(d, e)
-        fitted["ekf"] = {"noise": ekf.noise.to_dict(), "gyro_bias": ekf.gyro_bias, "track_eff": ekf.track_eff,
-                         **{k: ekf.report[k] for k in ("default_score", "best_score", "n_windows", "scale_factors",
-                                                        "segment_s", "score")}}
-    online_cfg = OnlineConfig(seed=args.seed)
-    for key, cfg in (("online", ModelConfig()), ("online_noprior", ModelConfig(prior="none"))):
-        if key not in run_methods:
+        ekf = methods.fit_ekf(train.data, robot)
+        run.timings["ekf_tuning"] = time.monotonic() - t0
+        run.traj_fns["ekf"] = lambda d, e=ekf: methods.ekf_trajectory(d, e)
+        run.fitted["ekf"] = {"noise": ekf.noise.to_dict(), "gyro_bias": ekf.gyro_bias, "track_eff": ekf.track_eff,
+                             **{k: ekf.report[k] for k in ("default_score", "best_score", "n_windows",
+                                                           "scale_factors", "segment_s", "score")}}
+    online_cfg = OnlineConfig(seed=run.args.seed)
+    for key, cfg in (("online", ModelConfig.for_robot(robot)), ("online_noprior", ModelConfig.for_robot(robot, prior="none"))):
+        if key not in want:
             continue
-        res = methods.train_online(train.samples, cfg, online_cfg, total=len(train.samples), curve_every=curve_every,
-                                   curve_fn=curve_fn_for() if curve_every else None, desc=METHODS[key],
-                                   progress=progress)
-        timings[f"train_{key}"] = res.seconds
-        traj_fns[key] = lambda d, p=res.predictor: methods.predictor_trajectory(d, p)
-        fitted[key] = {**res.info, "seconds": res.seconds, "arch": cfg.to_dict(),
-                       "ms_per_step": 1e3 * res.seconds / max(1, res.steps)}
-        curves[key] = res.curve
-    batch_cfg = methods.BatchConfig(max_epochs=max_epochs, patience=args.patience, seed=args.seed)
-    for key, cfg in (("batch", ModelConfig()), ("ffnn", ModelConfig(arch="ffnn"))):
-        if key not in run_methods:
+        res = methods.train_online(train.samples, cfg, online_cfg, total=len(train.samples),
+                                   curve_every=run.curve_every, curve_fn=curve_fn if run.curve_every else None,
+                                   desc=METHODS[key], progress=run.progress)
+        run.timings[f"train_{key}"] = res.seconds
+        run.traj_fns[key] = lambda d, p=res.predictor: methods.predictor_trajectory(d, p)
+        run.fitted[key] = {**res.info, "seconds": res.seconds, "arch": cfg.to_dict(),
+                           "ms_per_step": 1e3 * res.seconds / max(1, res.steps)}
+        run.curves[key] = res.curve
+    batch_cfg = methods.BatchConfig(max_epochs=run.max_epochs, patience=run.args.patience, seed=run.args.seed)
+    for key, cfg in (("batch", ModelConfig.for_robot(robot)), ("ffnn", ModelConfig.for_robot(robot, arch="ffnn"))):
+        if key not in want:
             continue
-        res = methods.train_batch(train.data, cfg, batch_cfg, desc=METHODS[key], progress=progress)
-        timings[f"train_{key}"] = res.seconds
-        traj_fns[key] = lambda d, p=res.predictor: methods.predictor_trajectory(d, p)
-        fitted[key] = {**res.info, "seconds": res.seconds, "arch": cfg.to_dict()}
+        res = methods.train_batch(train.data, cfg, batch_cfg, desc=METHODS[key], progress=run.progress)
+        run.timings[f"train_{key}"] = res.seconds
+        run.traj_fns[key] = lambda d, p=res.predictor: methods.predictor_trajectory(d, p)
+        run.fitted[key] = {**res.info, "seconds": res.seconds, "arch": cfg.to_dict()}
+    run.fitted["_configs"] = {"online_cfg": asdict(online_cfg), "batch_cfg": asdict(batch_cfg)}
 
-    # ---- evaluate every method on every test sequence --------------------------------------------
-    t0 = time.monotonic()
-    results: list[report.SeqResult] = []
-    trajs: dict[str, dict[str, np.ndarray]] = {}
-    seg_b: dict[str, list[np.ndarray]] = {m: [] for m in traj_fns}
-    tum_files: dict[str, dict[str, str]] = {}
-    drift = {"methods": {m: {} for m in run_methods}, "types": {s.name: s.test_type for s in tests},
-             "gyro_bias": {s.name: report.gyro_bias_of(s.data) for s in tests},
-             "train_gyro_bias": report.gyro_bias_of(train.data)}
-    for seq in tqdm(tests, desc="evaluate", unit="seq", disable=not progress):
-        trajs[seq.name] = {}
-        for m in run_methods:
-            est = traj_fns[m](seq.data)
-            trajs[seq.name][m] = est
+
+def evaluate(run: Run) -> None:
+    """Every method on every test sequence: metrics, heading drift, B's segment errors, TUM files."""
+    assert run.train is not None
+    run.seg_b = {m: [] for m in run.traj_fns}
+    run.drift = {"methods": {m: {} for m in run.run_methods}, "types": {s.name: s.test_type for s in run.tests},
+                 "gyro_bias": {s.name: report.gyro_bias_of(s.data) for s in run.tests},
+                 "train_gyro_bias": report.gyro_bias_of(run.train.data)}
+    for seq in tqdm(run.tests, desc="evaluate", unit="seq", disable=not run.progress):
+        run.trajs[seq.name] = {}
+        for m in run.run_methods:
+            est = run.traj_fns[m](seq.data)
+            run.trajs[seq.name][m] = est
             idx_m, gt, e = report.evaluation_pairs(seq.data, est)
-            drift["methods"][m][seq.name] = report.heading_drift(seq.data.t[idx_m], gt, e)
-            v = report.sequence_metrics(gt, e, lengths)
-            results.append(report.SeqResult(seq.name, seq.test_type, m, seq.duration, **v))
+            run.drift["methods"][m][seq.name] = report.heading_drift(seq.data.t[idx_m], gt, e)
+            v = report.sequence_metrics(gt, e, run.lengths)
+            run.results.append(report.SeqResult(seq.name, seq.test_type, m, seq.duration, **v))
             if seq.test_type == "B":
-                seg_b[m] += [metrics.segment_errors(gt, e, L) for L in lengths]
-        if not args.no_tum:
-            tum_files[seq.name] = report.export_sequence_tum(os.path.join(out, "traj", seq.name), seq.data,
-                                                             trajs[seq.name])
-    timings["evaluation"] = time.monotonic() - t0
-    agg = report.aggregate(results)
+                run.seg_b[m] += [metrics.segment_errors(gt, e, L) for L in run.lengths]
+        if not run.args.no_tum:
+            run.tum_files[seq.name] = report.export_sequence_tum(os.path.join(run.out, "traj", seq.name), seq.data,
+                                                                 run.trajs[seq.name])
 
-    # ---- figures ---------------------------------------------------------------------------------
-    t0 = time.monotonic()
+
+def make_figures(run: Run) -> None:
+    """The paper's Fig. 4/5/6 and the learning curve."""
+    fig_seq, out, lengths = run.fig_seq, run.out, run.lengths
+    assert fig_seq is not None
     figures: dict[str, str] = {}
-    idx, gt_fig, _ = report.evaluation_pairs(fig_seq.data, next(iter(trajs[fig_seq.name].values())))
-    ests_fig = {m: report.evaluation_pairs(fig_seq.data, trajs[fig_seq.name][m])[2] for m in run_methods}
+    trajs = run.trajs[fig_seq.name]
+    idx, gt_fig, _ = report.evaluation_pairs(fig_seq.data, next(iter(trajs.values())))
+    ests_fig = {m: report.evaluation_pairs(fig_seq.data, trajs[m])[2] for m in run.run_methods}
     figures["trajectories"] = "fig5_trajectories.png"
-    cut = plots.trajectories(os.path.join(out, figures["trajectories"]),
-                             f"{fig_seq.name} ({fig_seq.test_type}, {fig_seq.duration:.0f} s): open-loop estimates vs VIO",
-                             gt_fig, ests_fig)
+    run.fitted["_cut"] = plots.trajectories(
+        os.path.join(out, figures["trajectories"]),
+        f"{fig_seq.name} ({fig_seq.test_type}, {fig_seq.duration:.0f} s): open-loop estimates vs VIO", gt_fig, ests_fig)
     figures["errors"] = "fig6_errors_over_time.png"
     plots.errors_over_time(os.path.join(out, figures["errors"]),
                            f"Absolute errors on {fig_seq.name} (same sequence as the trajectory figure)",
                            fig_seq.data.t[idx], {m: metrics.absolute_errors(gt_fig, e) for m, e in ests_fig.items()})
-    if any(s.test_type == "B" for s in tests):
+    if any(s.test_type == "B" for s in run.tests):
         figures["histograms"] = "fig4_se_histograms_B.png"
         plots.se_histograms(os.path.join(out, figures["histograms"]),
                             f"Segment errors of test B (all sequences, all starts, lengths {', '.join(f'{L:g}' for L in lengths)} m pooled)",
-                            {m: np.concatenate(v) if v else np.zeros((0, 2)) for m, v in seg_b.items()})
+                            {m: np.concatenate(v) if v else np.zeros((0, 2)) for m, v in run.seg_b.items()})
     references = {}
-    if curves:
+    if run.curves:
+        names = {s.name for s in run.subset}
         for m in ("ekf", "batch", "prior", "wheel"):
-            if m in traj_fns:
-                rows = [r for r in results if r.method == m and r.sequence in {s.name for s in subset}]
+            if m in run.traj_fns:
+                rows = [r for r in run.results if r.method == m and r.sequence in names]
                 references[m] = {k: float(np.nanmean([getattr(r, k) for r in rows])) for k in report.METRIC_KEYS}
         figures["learning_curve"] = "learning_curve.png"
         plots.learning_curves(os.path.join(out, figures["learning_curve"]),
-                              f"Online learning: mean error on the curve subset ({', '.join(s.name for s in subset)}) "
-                              f"vs training samples seen (snapshot every {curve_every} samples)", curves, references)
-    timings["figures"] = time.monotonic() - t0
+                              f"Online learning: mean error on the curve subset ({', '.join(s.name for s in run.subset)}) "
+                              f"vs training samples seen (snapshot every {run.curve_every} samples)", run.curves, references)
+    run.fitted["_figures"], run.fitted["_curve_references"] = figures, references
 
-    # ---- evo cross-check on the exported files ----------------------------------------------------
-    t0 = time.monotonic()
-    evo = {"available": evo_check.available() and not args.no_tum}
+
+def evo_crosscheck(run: Run) -> None:
+    """evo's APE on the exported files against our m-ATE (every sequence), RPE on the figure sequence."""
+    evo = {"available": evo_check.available() and not run.args.no_tum}
     if evo["available"]:
-        by_key = {(r.sequence, r.method): r for r in results}
+        by_key = {(r.sequence, r.method): r for r in run.results}
         d_xy, d_th = [], []
-        for seq in tqdm(tests, desc="evo APE check", unit="seq", disable=not progress):
-            f = tum_files[seq.name]
-            for m in run_methods:
+        for seq in tqdm(run.tests, desc="evo APE check", unit="seq", disable=not run.progress):
+            f = run.tum_files[seq.name]
+            for m in run.run_methods:
                 a_xy, a_th = evo_check.ape_files(f["vio"], f[m])
                 d_xy.append(abs(a_xy - by_key[(seq.name, m)].mate_xy))
                 d_th.append(abs(a_th - by_key[(seq.name, m)].mate_th))
         evo["ape_max_abs_diff_xy"], evo["ape_max_abs_diff_th"] = float(max(d_xy)), float(max(d_th))
         rpe = {}
-        f = tum_files[fig_seq.name]
-        for m in run_methods:
-            r = by_key[(fig_seq.name, m)]
-            e_xy, e_th = evo_check.rpe_files(f["vio"], f[m], lengths)
+        assert run.fig_seq is not None
+        f = run.tum_files[run.fig_seq.name]
+        for m in run.run_methods:
+            r = by_key[(run.fig_seq.name, m)]
+            e_xy, e_th = evo_check.rpe_files(f["vio"], f[m], run.lengths)
             rpe[m] = {"evo_se_xy": e_xy, "evo_se_th": e_th, "se_xy": r.se_xy, "se_th": r.se_th}
-        evo["rpe_sequence"], evo["rpe"] = fig_seq.name, rpe
-    timings["evo_check"] = time.monotonic() - t0
-    timings["total"] = time.monotonic() - t_wall
+        evo["rpe_sequence"], evo["rpe"] = run.fig_seq.name, rpe
+    run.fitted["_evo"] = evo
 
-    # ---- write ----------------------------------------------------------------------------------
+
+def write_outputs(run: Run) -> dict:
+    """report.md, results.json, per_sequence.csv; returns the aggregate table."""
     from odomlearn.common.sim.simulator import SIMULATOR_VERSION
 
-    command = "odomlearn eval " + shlex.join(argv)
+    args, out, train, tests = run.args, run.out, run.train, run.tests
+    assert train is not None and run.fig_seq is not None
+    agg = report.aggregate(run.results)
+    extras = {k: run.fitted.pop(k) for k in [k for k in run.fitted if k.startswith("_")]}
     ctx = {
-        "command": command, "argv": argv, "quick": args.quick, "date": datetime.datetime.now().isoformat(timespec="seconds"),
-        "git": _git_commit(), "simulator_version": SIMULATOR_VERSION, "segment_lengths": list(lengths),
+        "command": "odomlearn eval " + shlex.join(run.argv), "argv": run.argv, "quick": args.quick,
+        "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        "git": _git_commit(), "simulator_version": SIMULATOR_VERSION, "segment_lengths": list(run.lengths),
         "seed": args.seed, "train_seed": None if args.train else args.train_seed,
-        "test_seed": None if args.test else args.test_seed, "train_path": train_path, "train_meta": train.meta,
-        "train_samples": len(train.data), "train_valid": int(train.data.valid.sum()),
+        "test_seed": None if args.test else args.test_seed, "train_path": run.train_path, "train_meta": train.meta,
+        "train_samples": len(train.data), "train_valid": int(train.data.valid.sum()), "robot": run.robot.name,
         "tests": [{"name": s.name, "type": s.test_type, "path": s.path, "samples": len(s), "duration": s.duration,
                    "seed": s.meta.get("seed"), "profile": s.meta.get("profile"),
                    "path_length": float(metrics.path_length(s.data.label[s.data.valid])[-1]),
                    "label_valid": float(s.data.valid.mean())} for s in tests],
-        "methods": run_methods, "fitted": fitted, "timings": timings, "curve_every": curve_every,
-        "curve_subset": [s.name for s in subset], "figure_sequence": fig_seq.name, "figures": figures,
-        "cut": cut, "evo": evo, "drift": drift, "max_epochs": max_epochs, "patience": args.patience,
-        "online_cfg": asdict(online_cfg), "batch_cfg": asdict(batch_cfg), "threads": args.threads,
+        "methods": run.run_methods, "fitted": run.fitted, "timings": run.timings, "curve_every": run.curve_every,
+        "curve_subset": [s.name for s in run.subset], "figure_sequence": run.fig_seq.name,
+        "figures": extras.get("_figures", {}), "cut": extras.get("_cut", []), "evo": extras.get("_evo", {}),
+        "drift": run.drift, "max_epochs": run.max_epochs, "patience": args.patience,
+        **extras.get("_configs", {}), "threads": args.threads,
         "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, {args.threads} thread(s)",
-        "curves": curves, "curve_references": references,
-        "aggregate": {g: {m: {k: v for k, v in a.items()} for m, a in by.items()} for g, by in agg.items()},
-        "per_sequence": [r.to_dict() for r in results],
+        "curves": run.curves, "curve_references": extras.get("_curve_references", {}),
+        "aggregate": {g: {m: dict(a) for m, a in by.items()} for g, by in agg.items()},
+        "per_sequence": [r.to_dict() for r in run.results],
     }
-    report.per_sequence_csv(results, os.path.join(out, "per_sequence.csv"))
+    report.per_sequence_csv(run.results, os.path.join(out, "per_sequence.csv"))
     with open(os.path.join(out, "results.json"), "w") as f:
         json.dump(ctx, f, indent=1, default=float)
     with open(os.path.join(out, "report.md"), "w") as f:
         f.write(report.render_markdown(ctx, agg))
-    log.info("report written to %s in %.0f s", os.path.join(out, "report.md"), timings["total"])
-    print("\n" + report.table1(agg) + "\n")
-    print(report.improvement_sentence(agg))
-    return 0
+    log.info("report written to %s in %.0f s", os.path.join(out, "report.md"), run.timings["total"])
+    return agg
 
 
 if __name__ == "__main__":

@@ -4,8 +4,8 @@ Every method starts at the first valid VIO pose of a sequence (index s0) and int
 pose increments over the whole sequence, never corrected by VIO: est[0] = label[s0] and
 est[k] = est[k-1] ⊞ δ(sample s0+k) (common/se2.integrate), so est[k] is the pose at sample s0+k.
 
-- Wheel odometry: common/kinematics.wheel_deltas with the stock track 1.5 × 0.37559 m.
-- EKF: common/ekf.tune_ekf on the training stream, common/ekf.run_ekf on each sequence.
+- Wheel odometry: the robot description's stock wheel odometry (common/odometry/robot.py).
+- EKF: common/odometry/ekf.tune_ekf on the training stream, run_ekf on each sequence.
 - Prior only: the gyro-wheel kinematic prior the network corrects (common/prior.py), no network.
 - Networks (online, batch, FFNN, online without prior): common/predictor.Predictor on the window
   of the last T samples ending at each sample. The first T-1 samples of a sequence have no full
@@ -35,10 +35,9 @@ import torch
 from tqdm import tqdm
 
 from odomlearn.common.odometry import se2
-from odomlearn.common.wire.channels import DT
-from odomlearn.common.odometry.ekf import DEFAULT_TRACK_EFF, EkfNoise, run_ekf, tune_ekf
+from odomlearn.common.odometry.ekf import EkfNoise, run_ekf, tune_ekf
+from odomlearn.common.odometry.robot import RobotDescription
 from odomlearn.common.io.fused import FusedArrays
-from odomlearn.common.odometry.kinematics import wheel_deltas
 from odomlearn.common.wire.messages import FusedSample
 from odomlearn.common.learning.model import ModelConfig, build_model
 from odomlearn.common.learning.normalization import Normalizer
@@ -49,8 +48,6 @@ from odomlearn.common.learning.snapshot import to_snapshot
 from odomlearn.common.learning.windowing import make_windows, training_pairs
 
 log = logging.getLogger("odomlearn.eval.methods")
-
-STOCK_TRACK = 1.5 * 0.37559  # Clearpath's wheel_separation_multiplier × the Jackal's track [m]
 
 #: key → display name, in the order of the report's tables (the paper's four rows first).
 METHODS: dict[str, str] = {
@@ -88,12 +85,11 @@ def padded_windows(u: np.ndarray, T: int) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------
 # Trajectories
 
-def wheel_trajectory(data: FusedArrays, track_eff: float = STOCK_TRACK) -> np.ndarray:
-    return integrate_from_start(data, wheel_deltas(data.u[:, 0], data.u[:, 1], DT, track_eff))
+def wheel_trajectory(data: FusedArrays, robot: RobotDescription) -> np.ndarray:
+    return integrate_from_start(data, robot.wheel_deltas(data.u[:, 0], data.u[:, 1]))
 
 
-def prior_trajectory(data: FusedArrays, cfg: ModelConfig | None = None) -> np.ndarray:
-    cfg = cfg or ModelConfig()
+def prior_trajectory(data: FusedArrays, cfg: ModelConfig) -> np.ndarray:
     return integrate_from_start(data, prior_of(cfg, padded_windows(data.u, cfg.T)))
 
 
@@ -113,15 +109,15 @@ class EkfModel:
     report: dict
 
 
-def fit_ekf(train: FusedArrays, track_eff: float = DEFAULT_TRACK_EFF) -> EkfModel:
-    noise, report = tune_ekf(train.u, train.label, train.valid, track_eff=track_eff)
-    return EkfModel(noise, float(report["gyro_bias"]), track_eff, report)
+def fit_ekf(train: FusedArrays, robot: RobotDescription) -> EkfModel:
+    noise, report = tune_ekf(train.u, train.label, train.valid, track_eff=robot.track_eff)
+    return EkfModel(noise, float(report["gyro_bias"]), robot.track_eff, report)
 
 
 def ekf_trajectory(data: FusedArrays, ekf: EkfModel) -> np.ndarray:
     s0 = start_index(data.valid)
     start = data.label[s0]
-    poses = run_ekf(data.u[s0 + 1:], ekf.noise, start=start, track_eff=ekf.track_eff, gyro_bias=ekf.gyro_bias)
+    poses = run_ekf(data.u[s0 + 1:], ekf.noise, ekf.track_eff, start=start, gyro_bias=ekf.gyro_bias)
     return np.concatenate([start[None, :], poses])
 
 

@@ -419,7 +419,7 @@ def render_markdown(ctx: dict, agg: dict[str, dict[str, dict]]) -> str:
     w("")
     if "wheel" in fitted:
         w(f"- **Wheel odometry (raw)**: common/kinematics.wheel_deltas with the stock effective track "
-          f"{fitted['wheel']['track_eff']:.5f} m (1.5 × 0.37559 m), exact arcs.")
+          f"{fitted['wheel']['track_eff']:.5f} m (robot description {fitted['wheel'].get('robot', 'jackal')}), exact arcs.")
     if "ekf" in fitted:
         e = fitted["ekf"]
         noise = ", ".join(f"{k} {v:.3g}" for k, v in e["noise"].items() if v is not None)
