@@ -17,7 +17,6 @@ Usage: python benchmarks/latency.py [--samples 5000] [--live-seconds 40] [--spee
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import socket
 import subprocess
@@ -31,20 +30,20 @@ import zenoh
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-from odomlearn.common.wire import codec  # noqa: E402
 from odomlearn.common.io.fused import from_arrays  # noqa: E402
-from odomlearn.common.wire.keys import Keys  # noqa: E402
-from odomlearn.common.wire.messages import WeightSnapshot  # noqa: E402
 from odomlearn.common.learning.model import ModelConfig  # noqa: E402
-from odomlearn.common.runtime.client import alive_services, query_status  # noqa: E402
 from odomlearn.common.learning.online import OnlineConfig, OnlineLearner  # noqa: E402
 from odomlearn.common.learning.predictor import Predictor  # noqa: E402
 from odomlearn.common.learning.windowing import make_windows  # noqa: E402
 from odomlearn.common.odometry.ekf import load_ekf_config  # noqa: E402
 from odomlearn.common.odometry.robot import default_robot  # noqa: E402
 from odomlearn.common.runtime import zconf  # noqa: E402
-from odomlearn.services.inference.node import Inference  # noqa: E402
+from odomlearn.common.runtime.client import alive_services, query_status  # noqa: E402
 from odomlearn.common.sim.simulator import simulate  # noqa: E402
+from odomlearn.common.wire import codec  # noqa: E402
+from odomlearn.common.wire.keys import Keys  # noqa: E402
+from odomlearn.common.wire.messages import WeightSnapshot  # noqa: E402
+from odomlearn.services.inference.node import Inference  # noqa: E402
 
 PAPER_INFERENCE_MS = 4.0  # TFLite float32, i3-4330TE, mean of 100 (paper §3.4)
 PAPER_TRAIN_MS = 25.0  # per batch of 32, i7 12th gen, mean of 100 (paper §3.4)
@@ -134,7 +133,10 @@ def live(learner: OnlineLearner, seconds: float, speed: float) -> dict:
     rconf = zconf.config("router", listen=[endpoint])
     robot = f"bench{os.getpid()}"
     keys = Keys(robot=robot)
-    cmd = lambda mod, *a: [sys.executable, "-m", mod, "--connect", endpoint, "--robot", robot, "--log-level", "WARNING", *a]  # noqa: E731
+
+    def cmd(mod: str, *a: str) -> list[str]:
+        return [sys.executable, "-m", mod, "--connect", endpoint, "--robot", robot, "--log-level", "WARNING", *a]
+
     procs = []
     with zenoh.open(rconf) as router:
         procs.append(subprocess.Popen(cmd("odomlearn.services.inference", "--query-timeout", "0.5"), cwd=ROOT))
@@ -142,12 +144,25 @@ def live(learner: OnlineLearner, seconds: float, speed: float) -> dict:
         while "inference" not in alive_services(router, keys) and time.monotonic() < deadline:
             time.sleep(0.2)
         # The snapshot names the robot (and the checksum covers it), so make it for this one.
-        router.put(keys.weights, codec.encode(learner.snapshot(robot, 1)),
-                   encoding=zenoh.Encoding(codec.encoding_for(WeightSnapshot)),
-                   congestion_control=zenoh.CongestionControl.BLOCK)
+        router.put(
+            keys.weights,
+            codec.encode(learner.snapshot(robot, 1)),
+            encoding=zenoh.Encoding(codec.encoding_for(WeightSnapshot)),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
         time.sleep(1.0)
-        bridge = subprocess.Popen(cmd("odomlearn.services.sensor_bridge", "--speed", str(speed), "--duration",
-                                      str(seconds * speed), "--seed", "7"), cwd=ROOT)
+        bridge = subprocess.Popen(
+            cmd(
+                "odomlearn.services.sensor_bridge",
+                "--speed",
+                str(speed),
+                "--duration",
+                str(seconds * speed),
+                "--seed",
+                "7",
+            ),
+            cwd=ROOT,
+        )
         procs.append(bridge)
         bridge.wait(seconds + 60)
         time.sleep(0.5)
@@ -182,9 +197,11 @@ def main() -> int:
             lat = st.get("model_latency", {})
             c = st.get("counters", {})
             if lat.get("n"):
-                print(f"  {25 * speed:5.0f} Hz ({speed:g}× real time): model p50 {lat['p50_ms']:.3f} ms   "
-                      f"p99 {lat['p99_ms']:.3f} ms over the last {lat['n']} samples; "
-                      f"{c.get('published', 0)} samples published")
+                print(
+                    f"  {25 * speed:5.0f} Hz ({speed:g}× real time): model p50 {lat['p50_ms']:.3f} ms   "
+                    f"p99 {lat['p99_ms']:.3f} ms over the last {lat['n']} samples; "
+                    f"{c.get('published', 0)} samples published"
+                )
             else:
                 print(f"  {25 * speed:5.0f} Hz: no status from the inference service: {st}")
     print("\n[5] control: bare model forward, paced by time.sleep(0.04), no Zenoh, no service")

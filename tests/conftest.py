@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import socket
@@ -53,9 +52,17 @@ class Services:
         self.procs: dict[str, subprocess.Popen] = {}
 
     def start(self, name: str, *args: str, module: str | None = None) -> subprocess.Popen:
-        log = open(self.log_dir / f"{name}.log", "w")
-        cmd = [sys.executable, "-m", module or f"odomlearn.services.{name}", "--connect", self.endpoint,
-               "--robot", self.robot, *args]
+        log = open(self.log_dir / f"{name}.log", "w")  # noqa: SIM115 (the child process owns it)
+        cmd = [
+            sys.executable,
+            "-m",
+            module or f"odomlearn.services.{name}",
+            "--connect",
+            self.endpoint,
+            "--robot",
+            self.robot,
+            *args,
+        ]
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         p = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env)
         self.procs[name] = p
@@ -76,7 +83,8 @@ class Services:
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
-                raise AssertionError(f"{name} did not stop on SIGTERM within {timeout} s:\n{self.log(name)[-3000:]}")
+                msg = f"{name} did not stop on SIGTERM within {timeout} s:\n{self.log(name)[-3000:]}"
+                raise AssertionError(msg) from None
         return p.returncode
 
     def stop_all(self) -> dict[str, int]:
@@ -88,7 +96,7 @@ def services(router, tmp_path, request):
     robot = "t" + str(abs(hash(request.node.name)) % 10**6)
     s = Services(router, tmp_path, robot)
     yield s
-    for name, p in s.procs.items():
+    for p in s.procs.values():
         if p.poll() is None:
             p.kill()
             p.wait()

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import zenoh
 
+from odomlearn.common.learning.snapshot import SnapshotError, from_snapshot
 from odomlearn.common.wire import codec
 from odomlearn.common.wire.keys import Keys
 from odomlearn.common.wire.messages import FusedSample, Odometry, Pose2D, WeightSnapshot
-from odomlearn.common.learning.snapshot import SnapshotError, from_snapshot
 from tests.conftest import wait_for
 from tests.test_system import alive, start_core, status
 
@@ -21,13 +21,33 @@ pytestmark = pytest.mark.integration
 
 
 def good_fused(robot: str) -> dict:
-    return FusedSample(robot=robot, stream=1, seq=10**9, stamp=10**18, v_l=0.1, v_r=0.1, ax=0, ay=0, az=9.8,
-                       wx=0, wy=0, wz=0, label=Pose2D(x=0, y=0, theta=0), label_valid=True).model_dump()
+    return FusedSample(
+        robot=robot,
+        stream=1,
+        seq=10**9,
+        stamp=10**18,
+        v_l=0.1,
+        v_r=0.1,
+        ax=0,
+        ay=0,
+        az=9.8,
+        wx=0,
+        wy=0,
+        wz=0,
+        label=Pose2D(x=0, y=0, theta=0),
+        label_valid=True,
+    ).model_dump()
 
 
 def good_odom(robot: str, source: str) -> dict:
-    return Odometry(robot=robot, seq=10**9, stamp=10**18, source=source, pose=Pose2D(x=0, y=0, theta=0),
-                    delta=Pose2D(x=0, y=0, theta=0)).model_dump()
+    return Odometry(
+        robot=robot,
+        seq=10**9,
+        stamp=10**18,
+        source=source,
+        pose=Pose2D(x=0, y=0, theta=0),
+        delta=Pose2D(x=0, y=0, theta=0),
+    ).model_dump()
 
 
 def replaced(d: dict, path: str, value) -> dict:
@@ -91,15 +111,25 @@ def test_garbage_everywhere(services, client):
     wait_for(lambda: len(snaps) >= 1, 60, what="a first snapshot")
 
     targets = [(keys.fused, garbage(good_fused(robot), "FusedSample", "seq", "wz"))]
-    targets += [(keys.odom(s), garbage(good_odom(robot, s), "Odometry", "seq", "pose.x"))
-                for s in ("model", "wheel", "ekf")]
-    targets += [(keys.weights, garbage(snaps[-1].model_dump(), "WeightSnapshot", "checksum", "norm.input_std")
-                 + [(p, "application/msgpack;WeightSnapshot/v1") for p in forged_snapshots(robot, snaps[-1])])]
+    targets += [
+        (keys.odom(s), garbage(good_odom(robot, s), "Odometry", "seq", "pose.x")) for s in ("model", "wheel", "ekf")
+    ]
+    targets += [
+        (
+            keys.weights,
+            garbage(snaps[-1].model_dump(), "WeightSnapshot", "checksum", "norm.input_std")
+            + [(p, "application/msgpack;WeightSnapshot/v1") for p in forged_snapshots(robot, snaps[-1])],
+        )
+    ]
     n_bad = {}
     for key, payloads in targets:
         for payload, enc in payloads:
-            client.put(key, payload, encoding=zenoh.Encoding(enc) if enc else None,
-                       congestion_control=zenoh.CongestionControl.BLOCK)
+            client.put(
+                key,
+                payload,
+                encoding=zenoh.Encoding(enc) if enc else None,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+            )
             time.sleep(0.01)
         n_bad[key] = len(payloads)
     # Duplicates and out-of-order samples: replays of old samples of the live stream.
@@ -116,7 +146,7 @@ def test_garbage_everywhere(services, client):
     wait_for(lambda: rejected("inference", "weights") >= n_bad[keys.weights], 20, what="inference weight rejections")
     wait_for(lambda: rejected("metrics", "fused") >= n_bad[keys.fused], 20, what="metrics fused rejections")
     for s in ("model", "wheel", "ekf"):
-        wait_for(lambda: rejected("metrics", s) >= n_bad[keys.odom(s)], 20, what=f"metrics {s} rejections")
+        wait_for(lambda s=s: rejected("metrics", s) >= n_bad[keys.odom(s)], 20, what=f"metrics {s} rejections")
     for service in ("trainer", "inference", "metrics"):
         c = status(client, keys, service)["counters"]
         assert c.get("fused:rejected:out_of_order", 0) >= 3, (service, c)

@@ -13,14 +13,13 @@ import numpy as np
 import pytest
 import yaml
 
-from odomlearn.common.odometry import se2
-from odomlearn.common.io.fused import read_fused, read_metadata, to_arrays
-from odomlearn.tools import bag_import
 from odomlearn.common.io import bags
 from odomlearn.common.io.bags import import_bag
+from odomlearn.common.io.fused import read_fused, read_metadata, to_arrays
+from odomlearn.common.odometry import rotations, se2
 from odomlearn.common.odometry.robot import default_robot
-from odomlearn.common.odometry import rotations
 from odomlearn.common.sim.example_bag import EPOCH_NS, make_example_bag
+from odomlearn.tools import bag_import
 
 JACKAL = default_robot()
 
@@ -29,7 +28,9 @@ DURATION = 40.0
 # measured over 6 seeds × 60 s (docs/bags.md). They come from the header-stamp jitter (IMU σ 0.2 ms,
 # wheels and labels σ 1 ms) acting on tick-quantised wheel speeds and noisy 200 Hz IMU samples, and
 # from the labels' 30 Hz → 25 Hz interpolation; without jitter u is exact to 1e-12.
-TOL_U = np.array([0.012, 0.012, 0.015, 0.005, 0.010, 0.012, 0.012, 0.003])  # v_l v_r [m/s] ax ay az [m/s²] wx wy wz [rad/s]
+TOL_U = np.array(
+    [0.012, 0.012, 0.015, 0.005, 0.010, 0.012, 0.012, 0.003]
+)  # v_l v_r [m/s] ax ay az [m/s²] wx wy wz [rad/s]
 TOL_LABEL = np.array([0.007, 0.007, 0.006])  # x, y [m], yaw [rad]
 
 
@@ -94,8 +95,9 @@ def test_header_stamps_not_receive_times(example):
 
 def test_wheel_odometry_twist_as_wheel_source(example):
     ex = example["db3"]
-    tm = dict(ex.topic_map, wheels={"topic": "/jackal_velocity_controller/odom", "type": "odometry",
-                                    "track": 1.5 * 0.37559})
+    tm = dict(
+        ex.topic_map, wheels={"topic": "/jackal_velocity_controller/odom", "type": "odometry", "track": 1.5 * 0.37559}
+    )
     fused, _, _ = import_bag(ex.path, bags.parse_topic_map(tm), JACKAL)
     du, _, _ = compare(fused, ex)
     assert np.all(du[:, :2].max(axis=0) < TOL_U[:2])
@@ -126,7 +128,9 @@ def test_proposal_finds_topics_joints_signs_and_mount(example, fmt):
     true = bags.parse_topic_map(ex.topic_map)
     assert tm.imu.topic == "/imu/data" and tm.wheels.topic == "/joint_states"
     assert tm.labels.topic == true.labels.topic  # not the wheel odometry, also an Odometry topic
-    assert {(j.name, j.side, j.sign) for j in tm.wheels.joints} == {(j.name, j.side, j.sign) for j in true.wheels.joints}
+    assert {(j.name, j.side, j.sign) for j in tm.wheels.joints} == {
+        (j.name, j.side, j.sign) for j in true.wheels.joints
+    }
     np.testing.assert_allclose(tm.imu.rotation.matrix(), true.imu.rotation.matrix(), atol=1e-9)
     assert "MISSING" not in text and "/jackal_velocity_controller/odom" in text
 
@@ -144,13 +148,22 @@ def test_proposal_reports_what_is_missing(tmp_path):
         c2 = w.add_connection("/chatter", "std_msgs/msg/String", typestore=ts)
         v = T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=9.81)
         for k in range(100):
-            hdr = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=1, nanosec=k * 5_000_000), frame_id="imu")
-            m = T["sensor_msgs/msg/Imu"](header=hdr, orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
-                                         orientation_covariance=np.zeros(9), angular_velocity=v,
-                                         angular_velocity_covariance=np.zeros(9), linear_acceleration=v,
-                                         linear_acceleration_covariance=np.zeros(9))
+            hdr = T["std_msgs/msg/Header"](
+                stamp=T["builtin_interfaces/msg/Time"](sec=1, nanosec=k * 5_000_000), frame_id="imu"
+            )
+            m = T["sensor_msgs/msg/Imu"](
+                header=hdr,
+                orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+                orientation_covariance=np.zeros(9),
+                angular_velocity=v,
+                angular_velocity_covariance=np.zeros(9),
+                linear_acceleration=v,
+                linear_acceleration_covariance=np.zeros(9),
+            )
             w.write(c, 10**9 + k * 5_000_000, ts.serialize_cdr(m, "sensor_msgs/msg/Imu"))
-            w.write(c2, 10**9 + k * 5_000_000, ts.serialize_cdr(T["std_msgs/msg/String"](data="hi"), "std_msgs/msg/String"))
+            w.write(
+                c2, 10**9 + k * 5_000_000, ts.serialize_cdr(T["std_msgs/msg/String"](data="hi"), "std_msgs/msg/String")
+            )
     with bags.open_bag(path) as bag:
         prop = bags.propose(bag, JACKAL)
     assert not prop.complete
@@ -171,14 +184,35 @@ class _TopicsOnly(bags.Bag):
         return iter(())
 
 
-@pytest.mark.parametrize("topics,wheels,labels", [
-    ({"/joint_states": bags.JOINT_STATE_TYPE, "/odom": bags.ODOMETRY_TYPE, "/camera/odom/sample": bags.ODOMETRY_TYPE},
-     "/joint_states", "/camera/odom/sample"),
-    ({"/odom": bags.ODOMETRY_TYPE, "/odometry/filtered": bags.ODOMETRY_TYPE, "/vrpn/robot/pose": bags.POSE_TYPES[0]},
-     "/odom", "/vrpn/robot/pose"),
-    ({"/jackal_velocity_controller/odom": bags.ODOMETRY_TYPE, "/vio/odom": bags.ODOMETRY_TYPE}, "/jackal_velocity_controller/odom", "/vio/odom"),
-    ({"/odom": bags.ODOMETRY_TYPE}, "/odom", None),
-])
+@pytest.mark.parametrize(
+    "topics,wheels,labels",
+    [
+        (
+            {
+                "/joint_states": bags.JOINT_STATE_TYPE,
+                "/odom": bags.ODOMETRY_TYPE,
+                "/camera/odom/sample": bags.ODOMETRY_TYPE,
+            },
+            "/joint_states",
+            "/camera/odom/sample",
+        ),
+        (
+            {
+                "/odom": bags.ODOMETRY_TYPE,
+                "/odometry/filtered": bags.ODOMETRY_TYPE,
+                "/vrpn/robot/pose": bags.POSE_TYPES[0],
+            },
+            "/odom",
+            "/vrpn/robot/pose",
+        ),
+        (
+            {"/jackal_velocity_controller/odom": bags.ODOMETRY_TYPE, "/vio/odom": bags.ODOMETRY_TYPE},
+            "/jackal_velocity_controller/odom",
+            "/vio/odom",
+        ),
+        ({"/odom": bags.ODOMETRY_TYPE}, "/odom", None),
+    ],
+)
 def test_proposal_from_topic_names(topics, wheels, labels):
     prop = bags.propose(_TopicsOnly({"/imu/data_raw": bags.IMU_TYPE, "/imu/data": bags.IMU_TYPE, **topics}), JACKAL)
     assert prop.data["wheels"]["topic"] == wheels
@@ -206,7 +240,9 @@ def test_cli_import_and_propose(example, tmp_path, capsys):
     dst = tmp_path / "fused.mcap"
     code, out, err = run_import(capsys, str(ex.path), "--topic-map", str(tm_file), "-o", str(dst))
     assert code == 0, err
-    assert out.startswith(f"wrote {dst}: 999 samples")  # grid 0 … 39.92 s: the last wheel stamp jitters to just before 39.96 s
+    assert out.startswith(
+        f"wrote {dst}: 999 samples"
+    )  # grid 0 … 39.92 s: the last wheel stamp jitters to just before 39.96 s
     arr = to_arrays(read_fused(str(dst)))
     assert len(arr) == 999 and arr.valid.sum() > 900
     meta = read_metadata(str(dst))
@@ -222,8 +258,10 @@ def test_topic_map_toml_and_quaternion(example, tmp_path):
     R = rotations.rpy_matrix(math.pi, 0, math.pi / 2)
     qx = qy = math.sqrt(0.5)
     ex = example["bag"]
-    joints = "\n".join(f'[[wheels.joints]]\nname = "{j["name"]}"\nside = "{j["side"]}"\nsign = {j["sign"]}'
-                       for j in ex.topic_map["wheels"]["joints"])
+    joints = "\n".join(
+        f'[[wheels.joints]]\nname = "{j["name"]}"\nside = "{j["side"]}"\nsign = {j["sign"]}'
+        for j in ex.topic_map["wheels"]["joints"]
+    )
     toml = f"""
 [imu]
 topic = "/imu/data"
@@ -246,14 +284,24 @@ extrinsic = [0.15, 0.0, 0.0]
     assert np.all(du.max(axis=0) < TOL_U)
 
 
-@pytest.mark.parametrize("content,match", [
-    ({"imu": {"topic": "/imu/data"}}, "wheels: Field required"),
-    ({"imu": {"topic": "/i", "rotation": {"rpy_deg": [0, 0, 0], "quaternion": [0, 0, 0, 1]}},
-      "wheels": {"topic": "/w"}}, "give one of"),
-    ({"imu": {"topic": "/i"}, "wheels": {"topic": "/w", "joints": [{"name": "a", "side": "left"}]}},
-     "at least one left and one right"),
-    ({"imu": {"topic": "/i"}, "wheels": {"topic": "/w"}, "lables": {"topic": "/l"}}, "lables: Extra inputs"),
-])
+@pytest.mark.parametrize(
+    "content,match",
+    [
+        ({"imu": {"topic": "/imu/data"}}, "wheels: Field required"),
+        (
+            {
+                "imu": {"topic": "/i", "rotation": {"rpy_deg": [0, 0, 0], "quaternion": [0, 0, 0, 1]}},
+                "wheels": {"topic": "/w"},
+            },
+            "give one of",
+        ),
+        (
+            {"imu": {"topic": "/i"}, "wheels": {"topic": "/w", "joints": [{"name": "a", "side": "left"}]}},
+            "at least one left and one right",
+        ),
+        ({"imu": {"topic": "/i"}, "wheels": {"topic": "/w"}, "lables": {"topic": "/l"}}, "lables: Extra inputs"),
+    ],
+)
 def test_bad_topic_maps(tmp_path, content, match):
     p = tmp_path / "m.yaml"
     p.write_text(yaml.safe_dump(content))
@@ -301,13 +349,28 @@ def test_topic_errors_name_the_problem(example, tmp_path, capsys):
     ex = example["db3"]
     cases = [
         (dict(ex.topic_map, imu={"topic": "/imu/nope"}), "imu topic /imu/nope is not in"),
-        (dict(ex.topic_map, imu={"topic": "/joint_states"}), "imu topic /joint_states is sensor_msgs/msg/JointState, expected sensor_msgs/msg/Imu"),
-        (dict(ex.topic_map, wheels=dict(ex.topic_map["wheels"], joints=[{"name": "front_left_wheel", "side": "left"},
-                                                                        {"name": "front_right_wheel_joint", "side": "right"}])),
-         "joint(s) front_left_wheel never appear"),
+        (
+            dict(ex.topic_map, imu={"topic": "/joint_states"}),
+            "imu topic /joint_states is sensor_msgs/msg/JointState, expected sensor_msgs/msg/Imu",
+        ),
+        (
+            dict(
+                ex.topic_map,
+                wheels=dict(
+                    ex.topic_map["wheels"],
+                    joints=[
+                        {"name": "front_left_wheel", "side": "left"},
+                        {"name": "front_right_wheel_joint", "side": "right"},
+                    ],
+                ),
+            ),
+            "joint(s) front_left_wheel never appear",
+        ),
     ]
     for tm, match in cases:
         p = tmp_path / "m.yaml"
         p.write_text(yaml.safe_dump(tm))
-        line = _one_line_error(*run_import(capsys, str(ex.path), "--topic-map", str(p), "-o", str(tmp_path / "o.mcap"))[::2])
+        line = _one_line_error(
+            *run_import(capsys, str(ex.path), "--topic-map", str(p), "-o", str(tmp_path / "o.mcap"))[::2]
+        )
         assert match in line, line

@@ -6,16 +6,30 @@ import msgpack
 import numpy as np
 import pytest
 
-from odomlearn.common.wire import codec
-from odomlearn.common.wire.messages import FusedSample, MetricsReport, Odometry, Pose2D, SourceMetrics, WeightSnapshot
 from odomlearn.common.learning.model import ModelConfig, build_model
 from odomlearn.common.learning.normalization import Normalizer
 from odomlearn.common.learning.snapshot import SnapshotError, from_snapshot, to_snapshot
+from odomlearn.common.wire import codec
+from odomlearn.common.wire.messages import FusedSample, MetricsReport, Odometry, Pose2D, SourceMetrics, WeightSnapshot
 
 
 def fused(**kw) -> FusedSample:
-    base = dict(robot="jackal", stream=7, seq=3, stamp=120_000_000, v_l=0.2, v_r=0.25, ax=0.1, ay=-0.05,
-                az=9.81, wx=0.001, wy=-0.002, wz=0.12, label=Pose2D(x=1.0, y=2.0, theta=0.5), label_valid=True)
+    base = dict(
+        robot="jackal",
+        stream=7,
+        seq=3,
+        stamp=120_000_000,
+        v_l=0.2,
+        v_r=0.25,
+        ax=0.1,
+        ay=-0.05,
+        az=9.81,
+        wx=0.001,
+        wy=-0.002,
+        wz=0.12,
+        label=Pose2D(x=1.0, y=2.0, theta=0.5),
+        label_valid=True,
+    )
     base.update(kw)
     return FusedSample(**base)
 
@@ -32,10 +46,24 @@ def roundtrip(msg):
 
 
 def test_round_trip_every_message():
-    odo = Odometry(robot="jackal", seq=4, stamp=5, source="model", fallback=True, pose=Pose2D(x=1, y=2, theta=3),
-                   delta=Pose2D(x=0.01, y=0, theta=0.002), covariance=[0.0] * 9)
-    rep = MetricsReport(robot="jackal", seq=1, stamp=9, window_s=60, segment_lengths=[1.0, 2.0],
-                        sources={"model": SourceMetrics(se_xy=0.1, n_total=3), "wheel": SourceMetrics()})
+    odo = Odometry(
+        robot="jackal",
+        seq=4,
+        stamp=5,
+        source="model",
+        fallback=True,
+        pose=Pose2D(x=1, y=2, theta=3),
+        delta=Pose2D(x=0.01, y=0, theta=0.002),
+        covariance=[0.0] * 9,
+    )
+    rep = MetricsReport(
+        robot="jackal",
+        seq=1,
+        stamp=9,
+        window_s=60,
+        segment_lengths=[1.0, 2.0],
+        sources={"model": SourceMetrics(se_xy=0.1, n_total=3), "wheel": SourceMetrics()},
+    )
     for msg in (fused(), fused(label=None, label_valid=False), odo, rep, snapshot()):
         assert roundtrip(msg) == msg
 
@@ -47,21 +75,24 @@ def test_payload_is_plain_msgpack_map():
     assert codec.encoding_for(FusedSample) == "application/msgpack;FusedSample/v1"
 
 
-@pytest.mark.parametrize("payload,reason", [
-    (b"\xc1not msgpack", "not_msgpack"),
-    (msgpack.packb([1, 2, 3]), "not_a_map"),
-    (msgpack.packb({"robot": "jackal"}), "invalid"),  # missing fields
-    (msgpack.packb({**fused().model_dump(), "extra": 1}), "invalid"),
-    (msgpack.packb({**fused().model_dump(), "v_l": math.nan}), "invalid"),
-    (msgpack.packb({**fused().model_dump(), "wz": math.inf}), "invalid"),
-    (msgpack.packb({**fused().model_dump(), "ax": 1e12}), "invalid"),
-    (msgpack.packb({**fused().model_dump(), "seq": -1}), "invalid"),
-    (msgpack.packb({**fused().model_dump(), "robot": "a/b"}), "invalid"),
-    (msgpack.packb({**fused().model_dump(), "label": None, "label_valid": True}), "invalid"),
-    (msgpack.packb({**fused().model_dump(), "v_l": "fast"}), "invalid"),
-    (msgpack.ExtType(5, b"x") and msgpack.packb(msgpack.ExtType(5, b"xx")), "not_msgpack"),
-    (b"\x00" * (10 * 1024 * 1024), "too_large"),
-])
+@pytest.mark.parametrize(
+    "payload,reason",
+    [
+        (b"\xc1not msgpack", "not_msgpack"),
+        (msgpack.packb([1, 2, 3]), "not_a_map"),
+        (msgpack.packb({"robot": "jackal"}), "invalid"),  # missing fields
+        (msgpack.packb({**fused().model_dump(), "extra": 1}), "invalid"),
+        (msgpack.packb({**fused().model_dump(), "v_l": math.nan}), "invalid"),
+        (msgpack.packb({**fused().model_dump(), "wz": math.inf}), "invalid"),
+        (msgpack.packb({**fused().model_dump(), "ax": 1e12}), "invalid"),
+        (msgpack.packb({**fused().model_dump(), "seq": -1}), "invalid"),
+        (msgpack.packb({**fused().model_dump(), "robot": "a/b"}), "invalid"),
+        (msgpack.packb({**fused().model_dump(), "label": None, "label_valid": True}), "invalid"),
+        (msgpack.packb({**fused().model_dump(), "v_l": "fast"}), "invalid"),
+        (msgpack.ExtType(5, b"x") and msgpack.packb(msgpack.ExtType(5, b"xx")), "not_msgpack"),
+        (b"\x00" * (10 * 1024 * 1024), "too_large"),
+    ],
+)
 def test_rejections(payload, reason):
     with pytest.raises(codec.DecodeError) as e:
         codec.decode(payload, None, FusedSample)
@@ -79,10 +110,13 @@ def test_wrong_schema_in_encoding():
 def test_snapshot_round_trip_restores_identical_outputs():
     cfg = ModelConfig()
     model = build_model(cfg, seed=3)
-    norm = Normalizer(np.arange(8, dtype=np.float32), np.full(8, 2, np.float32), np.zeros(3, np.float32), np.ones(3, np.float32))
+    norm = Normalizer(
+        np.arange(8, dtype=np.float32), np.full(8, 2, np.float32), np.zeros(3, np.float32), np.ones(3, np.float32)
+    )
     snap = roundtrip(to_snapshot(model, cfg, norm, robot="jackal", version=2, step=5, samples_seen=9))
     loaded, cfg2, norm2 = from_snapshot(snap, cfg)
     import torch
+
     x = torch.randn(4, 10, 8)
     model.eval()
     assert torch.equal(model(x), loaded(x)) and cfg2 == cfg

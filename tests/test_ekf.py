@@ -5,12 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from odomlearn.common.wire.channels import DT
 from odomlearn.common.odometry.ekf import EkfNoise, PlanarEkf, _run_batch, run_ekf, tune_ekf
-from odomlearn.common.odometry.robot import default_robot
 from odomlearn.common.odometry.metrics import mate
+from odomlearn.common.odometry.robot import default_robot
 from odomlearn.common.odometry.se2 import integrate, wrap
-
+from odomlearn.common.wire.channels import DT
 
 TRACK = default_robot().track_eff
 
@@ -62,7 +61,7 @@ def test_circle_closes_and_radius():
     assert abs(float(wrap(poses[-1, 2]))) < 2 * w * DT
     # Least-squares circle fit (Kåsa) after the start-up: x² + y² = a·x + b·y + c.
     p = poses[10:, :2]
-    a, b, c = np.linalg.lstsq(np.column_stack([p, np.ones(len(p))]), (p ** 2).sum(1), rcond=None)[0]
+    a, b, c = np.linalg.lstsq(np.column_stack([p, np.ones(len(p))]), (p**2).sum(1), rcond=None)[0]
     radius = math.sqrt(c + a * a / 4 + b * b / 4)
     assert radius == pytest.approx(v / w, rel=0.01)
 

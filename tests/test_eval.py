@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 
 from odomlearn.common.io.fused import from_arrays, write_fused
-from odomlearn.tools.evaluation import datasets
-from odomlearn.tools.evaluation import report
+from odomlearn.tools.evaluation import datasets, report
 from odomlearn.tools.evaluation.methods import METHODS, integrate_from_start, padded_windows
 from odomlearn.tools.evaluation.report import OVERALL, SeqResult, aggregate, mean_std, table1
 
@@ -54,18 +53,21 @@ def test_quick_run_numbers_and_exports(quick_report):
     seqs = {r["sequence"] for r in rows}
     for s in seqs:
         for m in list(METHODS) + ["vio"]:
-            lines = [ln for ln in (quick_report / "traj" / s / f"{m}.tum").read_text().splitlines()
-                     if not ln.startswith("#")]
+            lines = [
+                ln for ln in (quick_report / "traj" / s / f"{m}.tum").read_text().splitlines() if not ln.startswith("#")
+            ]
             assert len(lines) > 900 and len(lines[0].split(" ")) == 8
     assert (quick_report / ".gitignore").read_text().split() == ["data/", "traj/"]
     assert any((quick_report / "data").glob("*.mcap"))
 
 
 def test_aggregation_mean_std_by_hand():
-    rows = [SeqResult("a1", "A", "ekf", 60, 1.0, 0.1, 0.01, 0.001),
-            SeqResult("a2", "A", "ekf", 90, 2.0, 0.2, 0.03, 0.003),
-            SeqResult("a3", "A", "ekf", 100, 3.0, 0.3, 0.05, 0.005),
-            SeqResult("b1", "B", "ekf", 50, 5.0, 0.5, 0.07, 0.007)]
+    rows = [
+        SeqResult("a1", "A", "ekf", 60, 1.0, 0.1, 0.01, 0.001),
+        SeqResult("a2", "A", "ekf", 90, 2.0, 0.2, 0.03, 0.003),
+        SeqResult("a3", "A", "ekf", 100, 3.0, 0.3, 0.05, 0.005),
+        SeqResult("b1", "B", "ekf", 50, 5.0, 0.5, 0.07, 0.007),
+    ]
     agg = aggregate(rows)
     assert list(agg) == ["A", "B", OVERALL]
     a = agg["A"]["ekf"]
@@ -84,7 +86,10 @@ def test_aggregation_mean_std_by_hand():
 
 
 def test_improvement_against_the_ekf():
-    rows = [SeqResult("s", "A", "ekf", 60, 1.0, 0.5, 0.1, 0.05), SeqResult("s", "A", "online", 60, 0.4, 0.1, 0.08, 0.02)]
+    rows = [
+        SeqResult("s", "A", "ekf", 60, 1.0, 0.5, 0.1, 0.05),
+        SeqResult("s", "A", "online", 60, 0.4, 0.1, 0.08, 0.02),
+    ]
     agg = aggregate(rows)
     assert report.change_vs(agg[OVERALL], "online") == pytest.approx((-60.0, -80.0, -20.0, -60.0))
     assert "−60.0 % on the position and −80.0 % on the orientation" in report.improvement_sentence(agg)

@@ -32,13 +32,15 @@ from evo.core import metrics as em  # noqa: E402
 from evo.core import sync  # noqa: E402
 from evo.tools import file_interface  # noqa: E402
 
-from odomlearn.common.odometry import metrics  # noqa: E402
-from odomlearn.common.odometry import se2  # noqa: E402
+from odomlearn.common.odometry import (
+    metrics,  # noqa: E402
+    se2,  # noqa: E402
+)
+from odomlearn.common.odometry.robot import default_robot  # noqa: E402
+from odomlearn.common.sim.simulator import simulate  # noqa: E402
 from odomlearn.tools.evaluation import evo_check  # noqa: E402
 from odomlearn.tools.evaluation.methods import ekf_trajectory, fit_ekf, wheel_trajectory  # noqa: E402
 from odomlearn.tools.evaluation.report import evaluation_pairs, write_tum  # noqa: E402
-from odomlearn.common.sim.simulator import simulate  # noqa: E402
-from odomlearn.common.odometry.robot import default_robot  # noqa: E402
 
 JACKAL = default_robot()
 
@@ -78,8 +80,9 @@ def test_se_equals_evo_rpe_when_both_rules_pick_the_same_end():
     assert len(ours) == len(gt) - 101  # starts s with s + 101 (1.01 m > 1.006 m) inside the trajectory
     ref_e, est_e = evo_check.trajectory(t, gt), evo_check.trajectory(t, est)
     for j, rel in enumerate((em.PoseRelation.translation_part, em.PoseRelation.rotation_angle_rad)):
-        rpe = em.RPE(rel, delta=L, delta_unit=em.Unit.meters, rel_delta_tol=0.005 / L, all_pairs=True,
-                     pairs_from_reference=True)
+        rpe = em.RPE(
+            rel, delta=L, delta_unit=em.Unit.meters, rel_delta_tol=0.005 / L, all_pairs=True, pairs_from_reference=True
+        )
         rpe.process_data((ref_e, est_e))
         assert len(rpe.error) == len(ours)
         np.testing.assert_allclose(rpe.error, ours[:, j], atol=1e-9)
@@ -117,11 +120,13 @@ def test_exported_tum_files_give_our_mate_in_evo(tmp_path):
     train = simulate("teleop", 240, seed=1000)
     from odomlearn.common.io.fused import FusedArrays
 
-    ekf = fit_ekf(FusedArrays(t=train.t, u=train.u, label=train.label, valid=train.label_valid,
-                              seq=np.arange(len(train.t))), JACKAL)
+    ekf = fit_ekf(
+        FusedArrays(t=train.t, u=train.u, label=train.label, valid=train.label_valid, seq=np.arange(len(train.t))),
+        JACKAL,
+    )
     for name, traj in (("wheel", wheel_trajectory(data, JACKAL)), ("ekf", ekf_trajectory(data, ekf))):
         write_tum(str(tmp_path / "vio.tum"), t, gt)
-        write_tum(str(tmp_path / f"{name}.tum"), data.t[n - len(traj):], traj)
+        write_tum(str(tmp_path / f"{name}.tum"), data.t[n - len(traj) :], traj)
         ref = file_interface.read_tum_trajectory_file(str(tmp_path / "vio.tum"))
         est = file_interface.read_tum_trajectory_file(str(tmp_path / f"{name}.tum"))
         ref, est = sync.associate_trajectories(ref, est, max_diff=0.001)
@@ -132,16 +137,24 @@ def test_exported_tum_files_give_our_mate_in_evo(tmp_path):
         assert abs(xy - a_xy) < 1e-6 and abs(th - a_th) < 1e-6, name
 
 
-@pytest.mark.skipif(shutil.which("evo_ape", path=os.path.dirname(sys.executable)) is None,
-                    reason="evo_ape CLI not installed next to this python")
+@pytest.mark.skipif(
+    shutil.which("evo_ape", path=os.path.dirname(sys.executable)) is None,
+    reason="evo_ape CLI not installed next to this python",
+)
 def test_evo_ape_cli_on_exported_files(tmp_path):
     data, t, gt, est_eval = _sim_case("round", 4)
     traj = wheel_trajectory(data, JACKAL)
     write_tum(str(tmp_path / "vio.tum"), t, gt)
-    write_tum(str(tmp_path / "wheel.tum"), data.t[len(data.t) - len(traj):], traj)
+    write_tum(str(tmp_path / "wheel.tum"), data.t[len(data.t) - len(traj) :], traj)
     exe = os.path.join(os.path.dirname(sys.executable), "evo_ape")
     env = dict(os.environ, HOME=str(tmp_path))  # evo writes ~/.evo/settings.json on first use
-    out = subprocess.run([exe, "tum", str(tmp_path / "vio.tum"), str(tmp_path / "wheel.tum")], env=env,
-                         capture_output=True, text=True, timeout=120, check=True).stdout
+    out = subprocess.run(
+        [exe, "tum", str(tmp_path / "vio.tum"), str(tmp_path / "wheel.tum")],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    ).stdout
     mean = float(next(line.split()[-1] for line in out.splitlines() if line.strip().startswith("mean")))
     assert abs(mean - metrics.mate(gt, est_eval)[0]) < 1e-6

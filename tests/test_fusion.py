@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from odomlearn.common.odometry import se2
 from odomlearn.common.io.fusion import GRID_NS, FusionConfig, FusionError, Streams, clean, fuse
+from odomlearn.common.odometry import se2
 
 E = 1_700_000_000 * 10**9  # a multiple of 40 ms
 S = 10**9
@@ -55,8 +55,9 @@ def test_regular_streams_reproduce_interval_means():
     assert np.abs(err).max() < 2e-4
 
 
-@pytest.mark.parametrize("imu_hz,wheel_hz,label_hz", [(50, 10, 2), (100, 20, 5), (150, 30, 15), (400, 100, 200),
-                                                      (333, 77, 60)])
+@pytest.mark.parametrize(
+    "imu_hz,wheel_hz,label_hz", [(50, 10, 2), (100, 20, 5), (150, 30, 15), (400, 100, 200), (333, 77, 60)]
+)
 def test_rates_and_jitter(imu_hz, wheel_hz, label_hz):
     streams, _ = make(duration=12.0, imu_hz=imu_hz, wheel_hz=wheel_hz, label_hz=label_hz, jitter=0.5e-3, seed=imu_hz)
     cfg = FusionConfig(label_gap_s=max(0.2, 2.5 / label_hz), wheel_gap_s=max(0.2, 2.5 / wheel_hz))

@@ -12,8 +12,8 @@ import time
 import pytest
 import zenoh
 
-from odomlearn.common.wire.keys import Keys
 from odomlearn.common.runtime.client import query_status
+from odomlearn.common.wire.keys import Keys
 from tests.conftest import ROOT, _free_port, client_config, wait_for
 
 pytestmark = pytest.mark.integration
@@ -21,12 +21,33 @@ pytestmark = pytest.mark.integration
 
 def test_demo_prints_the_table(tmp_path):
     run_dir = tmp_path / "run"
-    r = subprocess.run([sys.executable, "-m", "odomlearn.tools.cli", "demo", "--duration", "90", "--speed", "15",
-                        "--run-dir", str(run_dir), "--trainer-args", "--publish-every 5 --warmup 64"],
-                       cwd=ROOT, capture_output=True, text=True, timeout=240)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "odomlearn.tools.cli",
+            "demo",
+            "--duration",
+            "90",
+            "--speed",
+            "15",
+            "--run-dir",
+            str(run_dir),
+            "--trainer-args",
+            "--publish-every 5 --warmup 64",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
-    rows = {m.group(1): m.groups()[1:] for m in re.finditer(
-        r"^(corrected|wheel|ekf)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s+(\d+)\s+(\d+)$", r.stdout, re.M)}
+    rows = {
+        m.group(1): m.groups()[1:]
+        for m in re.finditer(
+            r"^(corrected|wheel|ekf)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s+(\d+)\s+(\d+)$", r.stdout, re.M
+        )
+    }
     assert set(rows) == {"corrected", "wheel", "ekf"}, r.stdout
     assert int(rows["wheel"][-1]) > 0.9 * 90 * 25  # nearly every sample scored (labels drop out briefly)
     assert "corrected vs raw wheel odometry" in r.stdout
@@ -42,28 +63,66 @@ def test_up_restarts_a_killed_trainer_which_resumes(tmp_path):
     port = _free_port()
     run_dir = tmp_path / "run"
     robot = "launch"
-    up = subprocess.Popen([sys.executable, "-m", "odomlearn.tools.cli", "up", "--port", str(port), "--robot", robot,
-                           "--run-dir", str(run_dir), "--speed", "10", "--duration", "600",
-                           "--trainer-args", "--publish-every 5 --warmup 64 --checkpoint-every 0.5"],
-                          cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+    up = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "odomlearn.tools.cli",
+            "up",
+            "--port",
+            str(port),
+            "--robot",
+            robot,
+            "--run-dir",
+            str(run_dir),
+            "--speed",
+            "10",
+            "--duration",
+            "600",
+            "--trainer-args",
+            "--publish-every 5 --warmup 64 --checkpoint-every 0.5",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.STDOUT,
+    )
     keys = Keys(robot=robot)
     try:
         with zenoh.open(client_config(f"tcp/127.0.0.1:{port}", wait_for_router=True)) as s:
-            before = wait_for(lambda: (st := query_status(s, keys, "trainer")) and st["steps"] >= 30 and st, 120,
-                              what="trainer steps")
+            before = wait_for(
+                lambda: (st := query_status(s, keys, "trainer")) and st["steps"] >= 30 and st, 120, what="trainer steps"
+            )
             time.sleep(1.5)  # let a checkpoint land
             pid = int((run_dir / "supervisord.pid").read_text())
-            ctl = subprocess.run([sys.executable.replace("python", "supervisorctl"), "-c",
-                                  os.path.join(ROOT, "deploy", "supervisord.conf"), "pid", "trainer"],
-                                 capture_output=True, text=True, env=dict(os.environ, ODOMLEARN_RUN_DIR=str(run_dir),
-                                                                          ))
+            ctl = subprocess.run(
+                [
+                    sys.executable.replace("python", "supervisorctl"),
+                    "-c",
+                    os.path.join(ROOT, "deploy", "supervisord.conf"),
+                    "pid",
+                    "trainer",
+                ],
+                capture_output=True,
+                text=True,
+                env=dict(
+                    os.environ,
+                    ODOMLEARN_RUN_DIR=str(run_dir),
+                ),
+            )
             trainer_pid = int(ctl.stdout.strip())
             assert trainer_pid != pid
             os.kill(trainer_pid, signal.SIGKILL)
             # supervisor restarts it; the new process resumes from the checkpoint, not from zero
-            after = wait_for(lambda: (st := query_status(s, keys, "trainer")) and st.get("steps", 0) > 0 and
-                             st["counters"].get("fused:accepted", 10**9) < before["counters"]["fused:accepted"] and st,
-                             60, what="a restarted trainer")
+            after = wait_for(
+                lambda: (
+                    (st := query_status(s, keys, "trainer"))
+                    and st.get("steps", 0) > 0
+                    and st["counters"].get("fused:accepted", 10**9) < before["counters"]["fused:accepted"]
+                    and st
+                ),
+                60,
+                what="a restarted trainer",
+            )
             assert after["steps"] >= before["steps"] and after["version"] >= before["version"]
     finally:
         up.send_signal(signal.SIGTERM)

@@ -15,9 +15,13 @@ pytestmark = pytest.mark.integration
 @pytest.mark.parametrize("service", ["trainer", "inference", "metrics", "sensor_bridge"])
 def test_sigterm_while_waiting_for_the_router(service, tmp_path):
     port = _free_port()  # nothing listens there
-    log = open(tmp_path / "log", "w")
-    p = subprocess.Popen([sys.executable, "-m", f"odomlearn.services.{service}", "--connect", f"tcp/127.0.0.1:{port}"],
-                         cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    log = open(tmp_path / "log", "w")  # noqa: SIM115 (the child process owns it)
+    p = subprocess.Popen(
+        [sys.executable, "-m", f"odomlearn.services.{service}", "--connect", f"tcp/127.0.0.1:{port}"],
+        cwd=ROOT,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     # SIGTERM only once the service is up and waiting (a cold start imports torch for seconds)
     deadline = time.monotonic() + 60
     while "connecting to the router" not in (tmp_path / "log").read_text():

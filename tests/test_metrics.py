@@ -24,6 +24,7 @@ def _curvy(n=300, seed=0):
 
 # ------------------------------------------------------------------------------- m-ATE
 
+
 def test_mate_identical_is_zero():
     gt = _curvy()
     assert mate(gt, gt) == (0.0, 0.0)
@@ -58,6 +59,7 @@ def test_mate_rejects_mismatched_and_handles_empty():
 
 
 # ------------------------------------------------------------------------------- Segment Error
+
 
 def test_segment_error_scale_error_by_hand():
     # gt: x = 0, 1, …, 5 (1 m steps); est: x = 0, 1.1, …, 5.5 (10 % scale error).
@@ -115,8 +117,7 @@ def _segment_errors_naive(gt, est, length):
 def test_segment_errors_match_naive_loop(length):
     gt = _curvy(seed=1)
     est = integrate(gt[0], relative(gt[:-1], gt[1:]) * [1.02, 1.0, 0.97])  # same start, drifting
-    np.testing.assert_allclose(segment_errors(gt, est, length), _segment_errors_naive(gt, est, length),
-                               atol=1e-9)
+    np.testing.assert_allclose(segment_errors(gt, est, length), _segment_errors_naive(gt, est, length), atol=1e-9)
 
 
 def test_segment_errors_fast_on_100k_poses():
@@ -128,7 +129,6 @@ def test_segment_errors_fast_on_100k_poses():
     elapsed = time.perf_counter() - t0
     assert len(e) > 90_000
     assert elapsed < 0.3  # typically ~0.02 s; the bound leaves room for a loaded CI machine
-
 
 
 def test_segment_error_count_agrees_with_segment_errors():

@@ -5,11 +5,11 @@ import copy
 import numpy as np
 import torch
 
-from odomlearn.common.odometry import se2
-from odomlearn.common.wire.messages import FusedSample, Pose2D
 from odomlearn.common.learning.model import ModelConfig
 from odomlearn.common.learning.online import OnlineConfig, OnlineLearner
 from odomlearn.common.learning.snapshot import from_snapshot
+from odomlearn.common.odometry import se2
+from odomlearn.common.wire.messages import FusedSample, Pose2D
 
 
 def kinematic_stream(n: int, seed: int = 0, track: float = 0.56):
@@ -21,9 +21,21 @@ def kinematic_stream(n: int, seed: int = 0, track: float = 0.56):
     poses = se2.integrate([0, 0, 0], deltas)[1:]
     for i in range(n):
         vl, vr = v[i] - w[i] * track / 2, v[i] + w[i] * track / 2
-        yield FusedSample(robot="r", seq=i, stamp=(i + 1) * 40_000_000, v_l=vl, v_r=vr, ax=0, ay=v[i] * w[i],
-                          az=9.81, wx=0, wy=0, wz=w[i], label=Pose2D(x=poses[i, 0], y=poses[i, 1], theta=poses[i, 2]),
-                          label_valid=bool(i % 97 != 0))
+        yield FusedSample(
+            robot="r",
+            seq=i,
+            stamp=(i + 1) * 40_000_000,
+            v_l=vl,
+            v_r=vr,
+            ax=0,
+            ay=v[i] * w[i],
+            az=9.81,
+            wx=0,
+            wy=0,
+            wz=w[i],
+            label=Pose2D(x=poses[i, 0], y=poses[i, 1], theta=poses[i, 2]),
+            label_valid=bool(i % 97 != 0),
+        )
 
 
 def test_learns_in_arrival_order_and_loss_drops():

@@ -15,32 +15,40 @@ import yaml
 import zenoh
 from mcap.reader import make_reader
 
+from odomlearn.common.io import bags
+from odomlearn.common.io.bags import import_bag
 from odomlearn.common.io.fused import FUSED_TOPIC, SCHEMA_NAME, read_fused
+from odomlearn.common.io.recording import RecordingWriter
+from odomlearn.common.odometry import rotations
+from odomlearn.common.odometry.robot import default_robot
+from odomlearn.common.ros2 import msgs as ros2
+from odomlearn.common.ros2.msgs import ODOMETRY_TYPE, TOPICS
+from odomlearn.common.sim.example_bag import make_example_bag
 from odomlearn.common.wire.keys import Keys
 from odomlearn.common.wire.messages import FusedSample, Odometry, Pose2D
 from odomlearn.tools import export
-from odomlearn.common.ros2 import msgs as ros2
-from odomlearn.common.io.recording import RecordingWriter
-from odomlearn.common.odometry import rotations
-from odomlearn.common.ros2.msgs import ODOMETRY_TYPE, TOPICS
-from odomlearn.common.io import bags
-from odomlearn.common.io.bags import import_bag
-from odomlearn.common.odometry.robot import default_robot
-from odomlearn.common.sim.example_bag import make_example_bag
 from tests.conftest import wait_for
 
 E = 1_700_000_000 * 10**9
 
 
 def odom(src: str, i: int, theta: float = 0.3) -> Odometry:
-    return Odometry(robot="jackal", stream=5, seq=i, stamp=E + i * 40_000_000, source=src,
-                    pose=Pose2D(x=0.01 * i, y=-0.02 * i, theta=theta), delta=Pose2D(x=0.004, y=0.0001, theta=0.002),
-                    covariance=[1e-4, 2e-5, 3e-6, 2e-5, 4e-4, 5e-6, 3e-6, 5e-6, 6e-3] if src == "ekf" else None)
+    return Odometry(
+        robot="jackal",
+        stream=5,
+        seq=i,
+        stamp=E + i * 40_000_000,
+        source=src,
+        pose=Pose2D(x=0.01 * i, y=-0.02 * i, theta=theta),
+        delta=Pose2D(x=0.004, y=0.0001, theta=0.002),
+        covariance=[1e-4, 2e-5, 3e-6, 2e-5, 4e-4, 5e-6, 3e-6, 5e-6, 6e-3] if src == "ekf" else None,
+    )
 
 
 def fused(i: int) -> FusedSample:
-    return FusedSample.from_row("jackal", 5, i, E + i * 40_000_000, [0.1, 0.2, 0, 0, 9.81, 0, 0, 0.1],
-                                (0.01 * i, 0.0, 0.0) if i % 10 else None)
+    return FusedSample.from_row(
+        "jackal", 5, i, E + i * 40_000_000, [0.1, 0.2, 0, 0, 9.81, 0, 0, 0.1], (0.01 * i, 0.0, 0.0) if i % 10 else None
+    )
 
 
 def test_odometry_cdr_roundtrip_and_msgdef():
@@ -57,8 +65,12 @@ def test_odometry_cdr_roundtrip_and_msgdef():
     assert m.twist.twist.linear.x == pytest.approx(0.1) and m.twist.twist.angular.z == pytest.approx(0.05)
     text = ros2.msgdef(ODOMETRY_TYPE)
     assert text.startswith("std_msgs/Header header\nstring child_frame_id\n")
-    for dep in ("MSG: std_msgs/Header", "MSG: geometry_msgs/PoseWithCovariance", "float64[36] covariance",
-                "MSG: builtin_interfaces/Time"):
+    for dep in (
+        "MSG: std_msgs/Header",
+        "MSG: geometry_msgs/PoseWithCovariance",
+        "float64[36] covariance",
+        "MSG: builtin_interfaces/Time",
+    ):
         assert dep in text
 
 
@@ -153,6 +165,7 @@ def test_export_errors(tmp_path, capsys):
 # Integration: bag → bridge --source bag → inference → record (file, folder, and one killed)
 # ----------------------------------------------------------------------------------------------
 
+
 def status_replies(session, keys: Keys, service: str) -> list[dict]:
     out = []
     # No consolidation: several recorders answer on the same key, and we want every answer.
@@ -176,16 +189,20 @@ def test_bag_replay_through_the_system_is_recorded(services, client, tmp_path):
     services.start("inference")
     services.start("rec_file", "-o", str(tmp_path / "run.mcap"), module="odomlearn.services.recorder")
     services.start("rec_dir", "-o", str(tmp_path / "run_bag"), module="odomlearn.services.recorder")
-    services.start("rec_killed", "-o", str(tmp_path / "killed.mcap"), "--chunk-size", "16", module="odomlearn.services.recorder")
+    services.start(
+        "rec_killed", "-o", str(tmp_path / "killed.mcap"), "--chunk-size", "16", module="odomlearn.services.recorder"
+    )
     wait_for(lambda: len(status_replies(client, keys, "recorder")) == 3, 60, what="three recorders")
     wait_for(lambda: status_replies(client, keys, "inference"), 60, what="inference up")
     time.sleep(0.5)
-    bridge = services.start("sensor_bridge", "--source", "bag", str(ex.path), "--topic-map", str(tm_file),
-                            "--speed", "20")
+    bridge = services.start(
+        "sensor_bridge", "--source", "bag", str(ex.path), "--topic-map", str(tm_file), "--speed", "20"
+    )
 
     def all_written():
         reps = status_replies(client, keys, "recorder")
         return len(reps) == 3 and all(r["written"]["fused"] >= n and r["written"]["model"] >= n for r in reps)
+
     wait_for(all_written, 60, what=f"{n} samples and their odometry in every recording")
     assert bridge.wait(30) == 0, services.log("sensor_bridge")
     assert "replaying" in services.log("sensor_bridge")
@@ -206,7 +223,7 @@ def test_bag_replay_through_the_system_is_recorded(services, client, tmp_path):
     # Corrected, wheel and EKF odometry for every sample, as nav_msgs/Odometry, read by mcap …
     with open(tmp_path / "run.mcap", "rb") as f:
         counts = {}
-        for schema, ch, msg in make_reader(f).iter_messages(topics=list(TOPICS.values())):
+        for schema, ch, _msg in make_reader(f).iter_messages(topics=list(TOPICS.values())):
             assert schema.name == ODOMETRY_TYPE
             counts[ch.topic] = counts.get(ch.topic, 0) + 1
     assert counts == {t: n for t in TOPICS.values()}

@@ -5,8 +5,17 @@ import math
 import numpy as np
 import pytest
 
-from odomlearn.common.odometry.se2 import (compose, compose_scalar, from_matrix, integrate, inverse, matrix, relative, wrap,
-                        wrap_scalar)
+from odomlearn.common.odometry.se2 import (
+    compose,
+    compose_scalar,
+    from_matrix,
+    integrate,
+    inverse,
+    matrix,
+    relative,
+    wrap,
+    wrap_scalar,
+)
 
 
 def _poses(n=50, seed=0):
@@ -45,10 +54,19 @@ def test_compose_broadcasts_single_against_stack():
     np.testing.assert_allclose(compose(a[3], b), np.stack([compose(a[3], bi) for bi in b]))
 
 
-@pytest.mark.parametrize("angle, expected", [
-    (math.pi, math.pi), (-math.pi, math.pi), (3 * math.pi, math.pi), (-3 * math.pi, math.pi),
-    (2 * math.pi, 0.0), (0.5, 0.5), (-0.5, -0.5), (math.pi + 0.25, -math.pi + 0.25),
-])
+@pytest.mark.parametrize(
+    "angle, expected",
+    [
+        (math.pi, math.pi),
+        (-math.pi, math.pi),
+        (3 * math.pi, math.pi),
+        (-3 * math.pi, math.pi),
+        (2 * math.pi, 0.0),
+        (0.5, 0.5),
+        (-0.5, -0.5),
+        (math.pi + 0.25, -math.pi + 0.25),
+    ],
+)
 def test_wrap_edges(angle, expected):
     assert float(wrap(angle)) == pytest.approx(expected, abs=1e-12)
     assert wrap_scalar(angle) == pytest.approx(expected, abs=1e-12)

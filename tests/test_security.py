@@ -21,26 +21,39 @@ def client(endpoint: str, user: str, password: str) -> zenoh.Session:
 
 
 def test_acl_and_auth(tmp_path):
-    creds = {"router": "r-secret", "sensor": "s-secret", "trainer": "t-secret", "inference": "i-secret",
-             "viewer": "v-secret"}
+    creds = {
+        "router": "r-secret",
+        "sensor": "s-secret",
+        "trainer": "t-secret",
+        "inference": "i-secret",
+        "viewer": "v-secret",
+    }
     dictionary = tmp_path / "credentials"
     dictionary.write_text("".join(f"{u}:{p}\n" for u, p in creds.items()))
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     conf = zenoh.Config.from_file(str(ROOT / "deploy" / "zenoh-router-secure.json5"))
     conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("transport/auth/usrpwd", json.dumps(
-        {"user": "router", "password": creds["router"], "dictionary_file": str(dictionary)}))
+    conf.insert_json5(
+        "transport/auth/usrpwd",
+        json.dumps({"user": "router", "password": creds["router"], "dictionary_file": str(dictionary)}),
+    )
     with zenoh.open(conf):
         with pytest.raises(zenoh.ZError):  # a wrong password is refused outright
             client(endpoint, "sensor", "guess").close()
         got: dict[str, list[bytes]] = {"fused": [], "weights": []}
         # (a session's own puts reach its own subscribers locally, so the listener is a separate viewer)
-        with client(endpoint, "viewer", creds["viewer"]) as viewer, \
-                client(endpoint, "inference", creds["inference"]) as inf, \
-                client(endpoint, "sensor", creds["sensor"]) as sensor, \
-                client(endpoint, "trainer", creds["trainer"]) as trainer:
-            viewer.declare_subscriber("odomlearn/jackal/sensors/fused", lambda s: got["fused"].append(s.payload.to_bytes()))
-            viewer.declare_subscriber("odomlearn/jackal/model/weights", lambda s: got["weights"].append(s.payload.to_bytes()))
+        with (
+            client(endpoint, "viewer", creds["viewer"]) as viewer,
+            client(endpoint, "inference", creds["inference"]) as inf,
+            client(endpoint, "sensor", creds["sensor"]) as sensor,
+            client(endpoint, "trainer", creds["trainer"]) as trainer,
+        ):
+            viewer.declare_subscriber(
+                "odomlearn/jackal/sensors/fused", lambda s: got["fused"].append(s.payload.to_bytes())
+            )
+            viewer.declare_subscriber(
+                "odomlearn/jackal/model/weights", lambda s: got["weights"].append(s.payload.to_bytes())
+            )
             time.sleep(0.5)
             sensor.put("odomlearn/jackal/sensors/fused", b"sample")
             sensor.put("odomlearn/jackal/model/weights", b"forged by the sensor")

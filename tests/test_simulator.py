@@ -9,10 +9,18 @@ import numpy as np
 import pytest
 
 from odomlearn.common.odometry import se2
-from odomlearn.common.wire.channels import CHANNELS, DT
 from odomlearn.common.odometry.kinematics import wheel_deltas
-from odomlearn.common.sim.simulator import (PROFILES, SIMULATOR_VERSION, JackalParams, JackalSimulator,
-                                              SimTrace, odometry_end_error, simulate, wheel_odometry)
+from odomlearn.common.sim.simulator import (
+    PROFILES,
+    SIMULATOR_VERSION,
+    JackalParams,
+    JackalSimulator,
+    SimTrace,
+    odometry_end_error,
+    simulate,
+    wheel_odometry,
+)
+from odomlearn.common.wire.channels import CHANNELS, DT
 
 P = JackalParams()
 
@@ -24,6 +32,7 @@ def runs():
 
 
 # --- wheel_deltas / wheel_odometry -----------------------------------------------------------
+
 
 def test_wheel_deltas_are_the_exact_arc():
     v_l, v_r, dt, tr = 0.2, 0.35, 0.04, P.track_nominal
@@ -39,8 +48,7 @@ def test_wheel_deltas_are_the_exact_arc():
     assert abs(dx) < 1e-15 and abs(dy) < 1e-15 and dth == pytest.approx(0.2 / tr * 0.04)
     vl = np.array([0.2, 0.3, -0.1, 0.0])
     vr = np.array([0.35, 0.3, 0.1, 1e-9])
-    assert np.allclose(wheel_deltas(vl, vr, dt, tr), [wheel_deltas(a, b, dt, tr) for a, b in zip(vl, vr)],
-                       atol=1e-15)
+    assert np.allclose(wheel_deltas(vl, vr, dt, tr), [wheel_deltas(a, b, dt, tr) for a, b in zip(vl, vr)], atol=1e-15)
 
 
 def test_wheel_odometry_convention():
@@ -54,6 +62,7 @@ def test_wheel_odometry_convention():
 
 
 # --- reproducibility and chunking -----------------------------------------------------------
+
 
 def test_reproducible_and_seed_dependent():
     a = simulate("teleop", 20.0, seed=3)
@@ -82,6 +91,7 @@ def test_run_continues_across_chunks():
 
 
 # --- every profile ------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("profile", PROFILES)
 def test_profile_runs_in_limits_and_in_room(runs, profile):
@@ -115,6 +125,7 @@ def test_floors_all_visited(runs):
 
 # --- IMU ----------------------------------------------------------------------------------
 
+
 def test_imu_at_rest_reads_gravity_on_plus_z(runs):
     tr = runs["teleop"]
     v = np.abs(tr.raw.twist).reshape(len(tr), -1, 3).max(axis=1)
@@ -124,22 +135,22 @@ def test_imu_at_rest_reads_gravity_on_plus_z(runs):
     assert acc[2] == pytest.approx(P.gravity, abs=0.15)
     assert abs(acc[0]) < 0.15 and abs(acc[1]) < 0.15
     assert np.abs(tr.u[rest, 5:8].mean(axis=0)).max() < 0.01  # gyro: bias only
-    assert tr.u[0, 4] == pytest.approx(P.gravity, abs=0.2)     # sample 0 is at rest too
+    assert tr.u[0, 4] == pytest.approx(P.gravity, abs=0.2)  # sample 0 is at rest too
 
 
 def test_gyro_z_follows_true_yaw_rate(runs):
     for tr in runs.values():
         yaw_rate = np.diff(np.unwrap(tr.truth[:, 2])) / DT  # average over each 40 ms interval
         err = tr.u[1:, 7] - yaw_rate
-        assert abs(err.mean()) < 0.01          # bias (gyro_bias_std = 0.002 rad/s)
-        assert err.std() < 0.005               # white noise averaged over 8 samples
+        assert abs(err.mean()) < 0.01  # bias (gyro_bias_std = 0.002 rad/s)
+        assert err.std() < 0.005  # white noise averaged over 8 samples
         assert np.corrcoef(tr.u[1:, 7], yaw_rate)[0, 1] > 0.99
 
 
 def test_accelerometer_sees_tangential_and_centripetal_acceleration(runs):
     tr = runs["round"]
     vx, vy, w = tr.twist.T
-    cent = (tr.u[1:, 3] - (vx * w)[1:])
+    cent = tr.u[1:, 3] - (vx * w)[1:]
     assert abs(np.median(cent)) < 0.05  # ay ≈ v·ω
     assert np.corrcoef(tr.u[1:, 3], (vx * w)[1:])[0, 1] > 0.8
     tr = runs["irregular"]
@@ -154,10 +165,11 @@ def test_fused_imu_is_the_average_of_the_physics_rate_imu(runs):
     assert len(tr.raw) == k * len(tr)
     assert np.allclose(tr.u[:, 2:5], tr.raw.imu_acc.reshape(-1, k, 3).mean(axis=1))
     assert np.allclose(tr.u[:, 5:8], tr.raw.imu_gyro.reshape(-1, k, 3).mean(axis=1))
-    assert np.array_equal(tr.u[:, 0:2], tr.raw.wheel_speed[k - 1::k])
+    assert np.array_equal(tr.u[:, 0:2], tr.raw.wheel_speed[k - 1 :: k])
 
 
 # --- skid-steer kinematics and odometry drift ----------------------------------------------
+
 
 def test_effective_track_is_wider_than_geometric(runs):
     tr = runs["teleop"]
@@ -165,13 +177,13 @@ def test_effective_track_is_wider_than_geometric(runs):
     w_geo = (tr.u[turning, 1] - tr.u[turning, 0]) / P.track_geometric
     w_true = np.diff(np.unwrap(tr.truth[:, 2]), prepend=0.0)[turning] / DT
     ratio = w_true / w_geo
-    assert np.all(ratio < 0.9)                      # true ω < (v_r − v_l) / B
-    assert 1.35 < 1.0 / np.median(ratio) < 1.75     # χ around 1.5
+    assert np.all(ratio < 0.9)  # true ω < (v_r − v_l) / B
+    assert 1.35 < 1.0 / np.median(ratio) < 1.75  # χ around 1.5
 
 
 def test_longitudinal_slip_under_acceleration_and_braking(runs):
     tr = runs["irregular"]
-    rel = se2.relative(tr.truth[:-1], tr.truth[1:])      # true motion during sample i (i ≥ 1)
+    rel = se2.relative(tr.truth[:-1], tr.truth[1:])  # true motion during sample i (i ≥ 1)
     v_ground = rel[:, 0] / DT
     v_wheel = 0.5 * (tr.u[1:, 0] + tr.u[1:, 1]) * P.wheel_radius_true / P.wheel_radius_nominal
     acc = np.diff(tr.twist[:, 0]) / DT
@@ -180,8 +192,8 @@ def test_longitudinal_slip_under_acceleration_and_braking(runs):
     accel, brake = straight & (acc > 1.0), straight & (acc < -1.0)
     cruise = straight & (np.abs(acc) < 0.05) & (np.abs(tr.twist[1:, 0]) > 0.2)
     assert accel.sum() > 20 and brake.sum() > 20
-    assert np.mean(slip[accel]) > 0.002       # wheels turn faster than the ground moves
-    assert np.mean(slip[brake]) < -0.002      # and slower when braking
+    assert np.mean(slip[accel]) > 0.002  # wheels turn faster than the ground moves
+    assert np.mean(slip[brake]) < -0.002  # and slower when braking
     assert abs(np.mean(slip[cruise])) < 0.001
 
 
@@ -208,15 +220,23 @@ def test_wheel_odometry_drifts_decimetres_not_metres():
 def test_odometry_drift_comes_from_slip_not_noise():
     # Without the skid-steer effects and radius error the same sensors give near-perfect odometry.
     from dataclasses import replace
+
     from odomlearn.common.sim.simulator import TILES
-    ideal = replace(P, wheel_radius_scale=1.0, wheel_radius_asymmetry=0.0, spin_chi_gain=0.0,
-                    floor_patches=(), floor_default=replace(TILES, lateral_skid=0.0, x_icr=0.0,
-                                                            slip_stiffness=1e6))
+
+    ideal = replace(
+        P,
+        wheel_radius_scale=1.0,
+        wheel_radius_asymmetry=0.0,
+        spin_chi_gain=0.0,
+        floor_patches=(),
+        floor_default=replace(TILES, lateral_skid=0.0, x_icr=0.0, slip_stiffness=1e6),
+    )
     pos, head = odometry_end_error(simulate("teleop", 60.0, seed=0, params=ideal), ideal)
     assert pos < 0.05 and head < math.radians(1.0)
 
 
 # --- VIO labels ---------------------------------------------------------------------------
+
 
 def test_vio_drift_below_one_percent_of_distance(runs):
     for tr in runs.values():

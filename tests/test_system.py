@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import zenoh
 
+from odomlearn.common.learning.snapshot import from_snapshot
+from odomlearn.common.runtime.client import alive_services, query_status
 from odomlearn.common.wire import codec
 from odomlearn.common.wire.keys import Keys
 from odomlearn.common.wire.messages import FusedSample, MetricsReport, Odometry, WeightSnapshot
-from odomlearn.common.runtime.client import alive_services, query_status
-from odomlearn.common.learning.snapshot import from_snapshot
 from tests.conftest import wait_for
 
 pytestmark = pytest.mark.integration
@@ -100,6 +100,7 @@ def test_end_to_end(services, client):
     def full_report():
         r = reports.all()
         return r and all(r[-1].sources[s].se_xy is not None for s in ("model", "wheel", "ekf"))
+
     wait_for(full_report, 60, what="a report with SE for all three sources")
     rep = reports.all()[-1]
     assert set(rep.sources) == {"model", "wheel", "ekf"}

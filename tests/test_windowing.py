@@ -2,9 +2,9 @@
 
 import numpy as np
 
+from odomlearn.common.learning.windowing import LabelledStream, make_targets, make_windows, training_pairs
 from odomlearn.common.odometry import se2
 from odomlearn.common.wire.messages import FusedSample, Pose2D
-from odomlearn.common.learning.windowing import LabelledStream, make_targets, make_windows, training_pairs
 
 
 def test_target_is_motion_in_previous_robot_frame():
@@ -43,8 +43,21 @@ def test_invalid_labels_are_skipped():
 def _samples(u, labels, valid, seqs):
     for i, s in enumerate(seqs):
         lab = Pose2D(x=labels[i, 0], y=labels[i, 1], theta=labels[i, 2])
-        yield FusedSample(robot="r", seq=s, stamp=s + 1, v_l=u[i, 0], v_r=u[i, 1], ax=u[i, 2], ay=u[i, 3],
-                          az=u[i, 4], wx=u[i, 5], wy=u[i, 6], wz=u[i, 7], label=lab, label_valid=bool(valid[i]))
+        yield FusedSample(
+            robot="r",
+            seq=s,
+            stamp=s + 1,
+            v_l=u[i, 0],
+            v_r=u[i, 1],
+            ax=u[i, 2],
+            ay=u[i, 3],
+            az=u[i, 4],
+            wx=u[i, 5],
+            wy=u[i, 6],
+            wz=u[i, 7],
+            label=lab,
+            label_valid=bool(valid[i]),
+        )
 
 
 def test_stream_matches_offline_pairs():

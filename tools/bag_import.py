@@ -30,6 +30,7 @@ log = logging.getLogger("odomlearn.import")
 
 # ----------------------------------------------------------------------------------------------
 
+
 def build_parser() -> argparse.ArgumentParser:
     p = cli.tool_parser("odomlearn import", __doc__.splitlines()[0])
     p.add_argument("path", nargs="?", help="ROS 2 bag folder, .mcap/.db3 file, or ROS 1 .bag file")
@@ -39,10 +40,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robot", default="jackal", help="robot name in the samples")
     cli.add_robot_description(p)
     g = p.add_argument_group("example bag")
-    g.add_argument("--make-example-bag", metavar="PATH",
-                   help="write a simulated Jackal bag with real-robot quirks to PATH and exit")
-    g.add_argument("--example-format", choices=tuple(LABEL_TOPICS), default="mcap",
-                   help="mcap / db3: ROS 2 bag folder; bag: ROS 1 file")
+    g.add_argument(
+        "--make-example-bag",
+        metavar="PATH",
+        help="write a simulated Jackal bag with real-robot quirks to PATH and exit",
+    )
+    g.add_argument(
+        "--example-format",
+        choices=tuple(LABEL_TOPICS),
+        default="mcap",
+        help="mcap / db3: ROS 2 bag folder; bag: ROS 1 file",
+    )
     g.add_argument("--example-duration", type=float, default=300.0, help="seconds of driving")
     g.add_argument("--example-seed", type=int, default=0, help="simulator seed")
     return p
@@ -65,8 +73,10 @@ def _run(args, robot: RobotDescription) -> int:
         if dest.exists():
             raise BagError(f"{dest} exists already, not overwriting")
         ex = make_example_bag(dest, args.example_format, args.example_duration, args.example_seed)
-        print(f"wrote {dest}: {args.example_duration:g} s of simulated Jackal driving ({args.example_format}); "
-              f"the true topic map (compare with --propose):")
+        print(
+            f"wrote {dest}: {args.example_duration:g} s of simulated Jackal driving ({args.example_format}); "
+            f"the true topic map (compare with --propose):"
+        )
         print(yaml.safe_dump(ex.topic_map, sort_keys=False, default_flow_style=None).rstrip())
         return 0
     if not args.path:
@@ -81,13 +91,19 @@ def _run(args, robot: RobotDescription) -> int:
             print(f"odomlearn import: missing: {m}", file=sys.stderr)
         return 0 if prop.complete and not prop.blocking else 2
     fused, tm, desc = bags.fuse_bag(args.path, args.topic_map, robot, sys.stdout, "odomlearn import", log)
-    meta = {"source": str(args.path), "bag": desc, "topic_map": yaml.safe_dump(tm.model_dump(mode="json"), sort_keys=False),
-            **fused.summary.as_dict()}
+    meta = {
+        "source": str(args.path),
+        "bag": desc,
+        "topic_map": yaml.safe_dump(tm.model_dump(mode="json"), sort_keys=False),
+        **fused.summary.as_dict(),
+    }
     with FusedWriter(args.output, metadata=meta) as w:
         for s in fused.samples(args.robot):
             w.write(s)
-    print(f"wrote {args.output}: {len(fused)} samples ({fused.summary.n_grid * DT:.1f} s on the 25 Hz grid), "
-          f"{int(fused.valid.sum())} with a valid label")
+    print(
+        f"wrote {args.output}: {len(fused)} samples ({fused.summary.n_grid * DT:.1f} s on the 25 Hz grid), "
+        f"{int(fused.valid.sum())} with a valid label"
+    )
     return 0
 
 

@@ -28,8 +28,13 @@ ALIASES = {"sensor_bridge": "bridge", "sensor-bridge": "bridge"}
 
 def usage() -> str:
     width = max(map(len, COMMANDS))
-    lines = ["usage: odomlearn <command> [options]   (odomlearn <command> --help for its options)", "",
-             "Online learning of wheel-inertial odometry correction over Zenoh.", "", "commands:"]
+    lines = [
+        "usage: odomlearn <command> [options]   (odomlearn <command> --help for its options)",
+        "",
+        "Online learning of wheel-inertial odometry correction over Zenoh.",
+        "",
+        "commands:",
+    ]
     lines += [f"  {name:<{width}}  {help_}" for name, (_, help_) in COMMANDS.items()]
     lines += ["", "Every networked command takes --connect/--listen/--config FILE (zenoh), --robot NAME, --prefix."]
     return "\n".join(lines)

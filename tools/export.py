@@ -16,19 +16,17 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 from mcap.reader import NonSeekingReader, make_reader
 
 from odomlearn.common.io.fused import FUSED_TOPIC
-from odomlearn.common.wire.messages import FusedSample
-
 from odomlearn.common.io.tum import tum_row, write_tum
-from odomlearn.common.runtime import cli
 from odomlearn.common.odometry.rotations import yaw_quaternion
-
 from odomlearn.common.ros2.msgs import ODOMETRY_TYPE, deserialize_odometry
+from odomlearn.common.runtime import cli
+from odomlearn.common.wire.messages import FusedSample
 
 log = logging.getLogger("odomlearn.export")
 
@@ -58,8 +56,12 @@ def iter_messages(path: str | Path) -> Iterator[tuple[str, str, str, int, bytes]
                 n += 1
                 yield ch.topic, schema.name if schema else "", ch.message_encoding, msg.log_time, msg.data
         except Exception as exc:
-            log.warning("%s ends early (%s): read %d messages up to the last complete chunk",
-                        path, " ".join(str(exc).split())[:120] or type(exc).__name__, n)
+            log.warning(
+                "%s ends early (%s): read %d messages up to the last complete chunk",
+                path,
+                " ".join(str(exc).split())[:120] or type(exc).__name__,
+                n,
+            )
 
 
 def tum_name(topic: str) -> str:
@@ -83,13 +85,13 @@ def export(path: str | Path, out_dir: str | Path) -> dict[str, int]:
             s = FusedSample.model_validate_json(data)
             if s.label_valid and s.label is not None:
                 lines.setdefault(tum_name(topic), []).append(
-                    (s.stamp, tum_row(s.stamp, s.label.x, s.label.y, 0.0, *yaw_quaternion(s.label.theta))))
+                    (s.stamp, tum_row(s.stamp, s.label.x, s.label.y, 0.0, *yaw_quaternion(s.label.theta)))
+                )
         elif schema == ODOMETRY_TYPE and enc == "cdr":
             m = deserialize_odometry(data)
             t = int(m.header.stamp.sec) * 1_000_000_000 + int(m.header.stamp.nanosec)
             p, q = m.pose.pose.position, m.pose.pose.orientation
-            lines.setdefault(tum_name(topic), []).append(
-                (t, tum_row(t, p.x, p.y, p.z, q.x, q.y, q.z, q.w)))
+            lines.setdefault(tum_name(topic), []).append((t, tum_row(t, p.x, p.y, p.z, q.x, q.y, q.z, q.w)))
     if not lines:
         raise ExportError(f"{path}: no nav_msgs/msg/Odometry channel and no valid label on {FUSED_TOPIC}")
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -119,7 +121,9 @@ def main(argv: list[str] | None = None) -> int:
     if "vio.tum" in written:
         others = [n for n in written if n != "vio.tum"]
         if others:
-            print(f"compare with evo: evo_ape tum {Path(args.output) / 'vio.tum'} {Path(args.output) / others[0]} --plot")
+            print(
+                f"compare with evo: evo_ape tum {Path(args.output) / 'vio.tum'} {Path(args.output) / others[0]} --plot"
+            )
     return 0
 
 

@@ -68,8 +68,9 @@ class Supervisor:
         if exe is None:
             raise SystemExit("supervisord not found: pip install supervisor (make demo does this)")
         self.exe = exe
-        self.proc = subprocess.Popen([exe, "-c", CONF], env=env, cwd=run_dir,
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+        self.proc = subprocess.Popen(
+            [exe, "-c", CONF], env=env, cwd=run_dir, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT
+        )
 
     def ctl(self, *args: str) -> str:
         ctl = os.path.join(os.path.dirname(self.exe), "supervisorctl")
@@ -98,10 +99,16 @@ def wait_alive(session: zenoh.Session, keys: Keys, names, timeout: float, stop: 
 def build_parser(command: str) -> argparse.ArgumentParser:
     desc = __doc__.splitlines()[0]
     p = cli.parser(f"odomlearn {command}", desc)
-    p.add_argument("--run-dir", default=None, help="logs, checkpoint and supervisor socket (default: var/<command>-<time>)")
+    p.add_argument(
+        "--run-dir", default=None, help="logs, checkpoint and supervisor socket (default: var/<command>-<time>)"
+    )
     default_duration = 1800.0 if command == "demo" else None
-    p.add_argument("--duration", type=float, default=default_duration,
-                   help="seconds of simulated driving (demo: 1800; up: forever)")
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=default_duration,
+        help="seconds of simulated driving (demo: 1800; up: forever)",
+    )
     p.add_argument("--speed", type=float, default=12.0 if command == "demo" else 1.0, help="playback speed factor")
     p.add_argument("--seed", type=int, default=1, help="simulator seed")
     p.add_argument("--profile", default="teleop", help="simulated drive profile")
@@ -122,14 +129,24 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
     bridge_args = f"--profile {args.profile} --seed {args.seed} --speed {args.speed}"
     if args.duration is not None:
         bridge_args += f" --duration {args.duration}"
-    env = dict(os.environ, ODOMLEARN_RUN_DIR=run_dir, ODOMLEARN_PYTHON=sys.executable,
-               ODOMLEARN_ENDPOINT=endpoint, ODOMLEARN_ROBOT=args.robot,
-               ODOMLEARN_BRIDGE_ARGS=f"{bridge_args} {args.bridge_args}",
-               ODOMLEARN_TRAINER_ARGS=args.trainer_args, ODOMLEARN_INFERENCE_ARGS=args.inference_args,
-               ODOMLEARN_METRICS_ARGS=args.metrics_args, ODOMLEARN_PREFIX=args.prefix)
+    env = dict(
+        os.environ,
+        ODOMLEARN_RUN_DIR=run_dir,
+        ODOMLEARN_PYTHON=sys.executable,
+        ODOMLEARN_ENDPOINT=endpoint,
+        ODOMLEARN_ROBOT=args.robot,
+        ODOMLEARN_BRIDGE_ARGS=f"{bridge_args} {args.bridge_args}",
+        ODOMLEARN_TRAINER_ARGS=args.trainer_args,
+        ODOMLEARN_INFERENCE_ARGS=args.inference_args,
+        ODOMLEARN_METRICS_ARGS=args.metrics_args,
+        ODOMLEARN_PREFIX=args.prefix,
+    )
     log.info("run directory %s", run_dir)
-    print(f"router on {endpoint}: follow the outputs with any Zenoh client in client mode, "
-          f"connect/endpoints [\"{endpoint}\"], e.g. key {Keys(args.robot, args.prefix).corrected}", flush=True)
+    print(
+        f"router on {endpoint}: follow the outputs with any Zenoh client in client mode, "
+        f'connect/endpoints ["{endpoint}"], e.g. key {Keys(args.robot, args.prefix).corrected}',
+        flush=True,
+    )
     sup = Supervisor(run_dir, env)
     keys = zconf.keys_from(args)
     reports: list[MetricsReport] = []
@@ -189,8 +206,9 @@ def run_demo(session, keys: Keys, sup: Supervisor, reports: list[MetricsReport],
     return 0
 
 
-def final_report(session, keys: Keys, reports: list[MetricsReport], last_seq: int, stop,
-                 timeout: float = 60.0) -> MetricsReport | None:
+def final_report(
+    session, keys: Keys, reports: list[MetricsReport], last_seq: int, stop, timeout: float = 60.0
+) -> MetricsReport | None:
     """The first report made after the metrics service has ingested the last sample of every stream
     (fused, and each odometry source), so the table scores the whole drive."""
     deadline = time.monotonic() + timeout
@@ -200,8 +218,11 @@ def final_report(session, keys: Keys, reports: list[MetricsReport], last_seq: in
         if st and min(st["last_seq"].values()) >= last_seq:
             after = st["report_seq"]
     if after is None:
-        log.warning("metrics did not ingest every stream up to seq %d within %.0f s: the table is the last report",
-                    last_seq, timeout)
+        log.warning(
+            "metrics did not ingest every stream up to seq %d within %.0f s: the table is the last report",
+            last_seq,
+            timeout,
+        )
         return reports[-1] if reports else None
     while time.monotonic() < deadline and not stop.wait(0.2):
         if reports and reports[-1].seq > after:

@@ -22,7 +22,9 @@ TRAINING_SEED = 1000  # never used by a test sequence or the demo
 
 def build_parser() -> argparse.ArgumentParser:
     p = cli.tool_parser("odomlearn tune-ekf", __doc__.splitlines()[0])
-    p.add_argument("-o", "--output", default=None, help="JSON file to write (default: the robot description's EKF file)")
+    p.add_argument(
+        "-o", "--output", default=None, help="JSON file to write (default: the robot description's EKF file)"
+    )
     p.add_argument("--duration", type=float, default=1800.0, help="seconds of simulated teleoperation")
     p.add_argument("--seed", type=int, default=TRAINING_SEED, help="simulator seed of the training drive")
     cli.add_robot_description(p)
@@ -31,9 +33,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def tune_to_dict(u, labels, valid, robot: RobotDescription, source: dict) -> dict:
     noise, report = tune_ekf(u, labels, valid, track_eff=robot.track_eff)
-    return {"noise": noise.to_dict(), "gyro_bias": float(report["gyro_bias"]), "robot": robot.name,
-            "source": source,
-            "tuning": {k: report[k] for k in ("default_score", "best_score", "n_windows", "seconds") if k in report}}
+    return {
+        "noise": noise.to_dict(),
+        "gyro_bias": float(report["gyro_bias"]),
+        "robot": robot.name,
+        "source": source,
+        "tuning": {k: report[k] for k in ("default_score", "best_score", "n_windows", "seconds") if k in report},
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -47,14 +53,28 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     trace = simulate("teleop", args.duration, seed=args.seed, params=JackalParams(robot=robot))
     log.info("simulated %d samples in %.1f s; tuning", len(trace.t), time.monotonic() - t0)
-    out = tune_to_dict(trace.u, trace.label, trace.label_valid, robot,
-                       {"kind": "simulator", "profile": "teleop", "seed": args.seed, "duration_s": args.duration,
-                        "simulator_version": SIMULATOR_VERSION})
+    out = tune_to_dict(
+        trace.u,
+        trace.label,
+        trace.label_valid,
+        robot,
+        {
+            "kind": "simulator",
+            "profile": "teleop",
+            "seed": args.seed,
+            "duration_s": args.duration,
+            "simulator_version": SIMULATOR_VERSION,
+        },
+    )
     with open(output, "w") as f:
         json.dump(out, f, indent=2)
         f.write("\n")
-    log.info("wrote %s (score %.4f → %.4f)", output, out["tuning"].get("default_score", float("nan")),
-             out["tuning"].get("best_score", float("nan")))
+    log.info(
+        "wrote %s (score %.4f → %.4f)",
+        output,
+        out["tuning"].get("default_score", float("nan")),
+        out["tuning"].get("best_score", float("nan")),
+    )
     return 0
 
 

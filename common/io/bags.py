@@ -14,25 +14,26 @@ Every problem with a bag or a map raises BagError with a one-line message that n
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import re
 import sqlite3
 import tomllib
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Literal
+from typing import Any, Literal
 
 import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from odomlearn.common.io.fusion import Fused, FusionConfig, FusionError, Streams, fuse, log_summary
 from odomlearn.common.odometry import se2
 from odomlearn.common.odometry.kinematics import wheel_speeds
 from odomlearn.common.odometry.robot import RobotDescription
 from odomlearn.common.odometry.rotations import Rotation, matrix_rpy, quaternion_yaw
-
-from odomlearn.common.io.fusion import Fused, FusionConfig, FusionError, Streams, fuse, log_summary
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +56,7 @@ class BagError(Exception):
 # ----------------------------------------------------------------------------------------------
 # The topic map
 # ----------------------------------------------------------------------------------------------
+
 
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -82,7 +84,7 @@ class WheelMap(_Model):
     track: float | None = Field(None, gt=0, le=20)
 
     @model_validator(mode="after")
-    def _sides(self) -> "WheelMap":
+    def _sides(self) -> WheelMap:
         if self.joints:
             sides = {j.side for j in self.joints}
             if sides != {"left", "right"}:
@@ -146,6 +148,7 @@ def load_topic_map(path: str | Path) -> TopicMap:
 # Bags
 # ----------------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class TopicInfo:
     msgtype: str
@@ -176,7 +179,7 @@ class Bag:
     def close(self) -> None:
         pass
 
-    def __enter__(self) -> "Bag":
+    def __enter__(self) -> Bag:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -202,8 +205,9 @@ class _AnyReaderBag(Bag):
         # ROS 2 bags from Foxy/Galactic store no message definitions: fall back to Humble's.
         self._reader = AnyReader(files, default_typestore=get_typestore(Stores.ROS2_HUMBLE))
         self._reader.open()
-        self.topics = {name: TopicInfo(info.msgtype or "?", info.msgcount)
-                       for name, info in self._reader.topics.items()}
+        self.topics = {
+            name: TopicInfo(info.msgtype or "?", info.msgcount) for name, info in self._reader.topics.items()
+        }
 
     def _iter(self, topics):
         conns = [c for c in self._reader.connections if c.topic in topics]
@@ -211,10 +215,8 @@ class _AnyReaderBag(Bag):
             yield conn.topic, t, self._reader.deserialize(raw, conn.msgtype)
 
     def close(self) -> None:
-        try:
+        with contextlib.suppress(Exception):  # already closed after a failed open
             self._reader.close()
-        except Exception:  # already closed after a failed open
-            pass
 
 
 def _typestore_from_defs(defs: list[tuple[str, str, str]]):
@@ -245,12 +247,14 @@ class _McapFileBag(Bag):
         super().__init__(path)
         from mcap.reader import make_reader
 
-        self._f = open(path, "rb")
+        self._f = open(path, "rb")  # noqa: SIM115 (closed in close())
         self._reader = make_reader(self._f)
         summary = self._reader.get_summary()
         if summary is None:
-            raise BagError(f"{path}: MCAP file has no summary (unfinished recording?); "
-                           "run `mcap recover` or `ros2 bag reindex` on it first")
+            raise BagError(
+                f"{path}: MCAP file has no summary (unfinished recording?); "
+                "run `mcap recover` or `ros2 bag reindex` on it first"
+            )
         counts = summary.statistics.channel_message_counts if summary.statistics else {}
         defs, self._types = [], {}
         for cid, ch in summary.channels.items():
@@ -297,7 +301,8 @@ class _Db3FileBag(Bag):
         ids = {self._ids[t][0]: (t, self._ids[t][1]) for t in topics if t in self._ids}
         if not ids:
             return
-        q = f"SELECT topic_id, timestamp, data FROM messages WHERE topic_id IN ({','.join('?' * len(ids))}) ORDER BY timestamp"
+        marks = ",".join("?" * len(ids))
+        q = f"SELECT topic_id, timestamp, data FROM messages WHERE topic_id IN ({marks}) ORDER BY timestamp"
         for tid, t, data in self._db.execute(q, list(ids)):
             topic, typ = ids[tid]
             yield topic, t, self._store.deserialize_cdr(data, typ)
@@ -336,8 +341,10 @@ def _open(p: Path) -> Bag:
             log.warning("%s has no metadata.yaml: reading %s on its own", p, files[0].name)
             return _open_file(files[0])
         if files:
-            raise BagError(f"{p}: {len(files)} storage files but no metadata.yaml; "
-                           "run `ros2 bag reindex` on the folder or pass one file")
+            raise BagError(
+                f"{p}: {len(files)} storage files but no metadata.yaml; "
+                "run `ros2 bag reindex` on the folder or pass one file"
+            )
         raise BagError(f"{p}: not a bag folder (no metadata.yaml, .mcap, .db3 or .bag inside)")
     return _open_file(p)
 
@@ -364,6 +371,7 @@ def _open_file(p: Path) -> Bag:
 # ----------------------------------------------------------------------------------------------
 # Streams out of a bag
 # ----------------------------------------------------------------------------------------------
+
 
 @dataclass
 class ExtractStats:
@@ -435,8 +443,9 @@ def read_streams(bag: Bag, tm: TopicMap, robot: RobotDescription) -> tuple[Strea
         ext = se2.inverse(np.array([ex, ey, math.radians(eyaw)]))
 
     imu_t, imu, wheel_t, wheel, lab_t, lab = [], [], [], [], [], []
-    stats = ExtractStats(messages={"imu": 0, "wheels": 0, "labels": 0},
-                         receive_stamps={"imu": 0, "wheels": 0, "labels": 0})
+    stats = ExtractStats(
+        messages={"imu": 0, "wheels": 0, "labels": 0}, receive_stamps={"imu": 0, "wheels": 0, "labels": 0}
+    )
     seen_joints: set[str] = set()
     no_velocity = 0
     topics = [tm.imu.topic, tm.wheels.topic] + ([tm.labels.topic] if tm.labels else [])
@@ -486,8 +495,10 @@ def read_streams(bag: Bag, tm: TopicMap, robot: RobotDescription) -> tuple[Strea
     if wheel_type == JOINT_STATE_TYPE:
         missing = [n for n in joints if n not in seen_joints]
         if missing:
-            raise BagError(f"wheels: joint(s) {', '.join(missing)} never appear on {tm.wheels.topic}; "
-                           f"its joints are: {', '.join(sorted(seen_joints)) or 'none'}")
+            raise BagError(
+                f"wheels: joint(s) {', '.join(missing)} never appear on {tm.wheels.topic}; "
+                f"its joints are: {', '.join(sorted(seen_joints)) or 'none'}"
+            )
         if no_velocity and not wheel_t:
             raise BagError(f"wheels: the JointState messages on {tm.wheels.topic} carry no velocities")
         if no_velocity:
@@ -497,10 +508,13 @@ def read_streams(bag: Bag, tm: TopicMap, robot: RobotDescription) -> tuple[Strea
     if not wheel_t:
         raise BagError(f"wheels: no usable messages on {tm.wheels.topic}")
     streams = Streams(
-        imu_t=np.array(imu_t, dtype=np.int64), imu=np.array(imu, dtype=np.float64).reshape(-1, 6),
-        wheel_t=np.array(wheel_t, dtype=np.int64), wheel=np.array(wheel, dtype=np.float64).reshape(-1, 2),
+        imu_t=np.array(imu_t, dtype=np.int64),
+        imu=np.array(imu, dtype=np.float64).reshape(-1, 6),
+        wheel_t=np.array(wheel_t, dtype=np.int64),
+        wheel=np.array(wheel, dtype=np.float64).reshape(-1, 2),
         label_t=np.array(lab_t, dtype=np.int64) if tm.labels else None,
-        label=np.array(lab, dtype=np.float64).reshape(-1, 3) if tm.labels else None)
+        label=np.array(lab, dtype=np.float64).reshape(-1, 3) if tm.labels else None,
+    )
     return streams, stats
 
 
@@ -508,9 +522,30 @@ def read_streams(bag: Bag, tm: TopicMap, robot: RobotDescription) -> tuple[Strea
 # A proposed topic map, from the message types and the first minute of data
 # ----------------------------------------------------------------------------------------------
 
-_LABEL_WORDS = ("vio", "visual", "vision", "camera", "t265", "tracking", "mocap", "vrpn", "vicon", "optitrack",
-                "qualisys", "slam", "ground_truth", "groundtruth", "gt", "zed", "realsense", "orb", "okvis",
-                "rovio", "svo", "mavros")
+_LABEL_WORDS = (
+    "vio",
+    "visual",
+    "vision",
+    "camera",
+    "t265",
+    "tracking",
+    "mocap",
+    "vrpn",
+    "vicon",
+    "optitrack",
+    "qualisys",
+    "slam",
+    "ground_truth",
+    "groundtruth",
+    "gt",
+    "zed",
+    "realsense",
+    "orb",
+    "okvis",
+    "rovio",
+    "svo",
+    "mavros",
+)
 _NOT_LABEL_WORDS = ("filtered", "ekf", "ukf", "wheel", "velocity_controller", "diff_drive", "cmd", "odomlearn")
 _WHEEL_WORDS = ("wheel", "velocity_controller", "diff_drive", "drive", "base", "encoder", "odom")
 
@@ -623,7 +658,9 @@ def propose(bag: Bag, robot: RobotDescription, window_s: float = 60.0) -> Propos
             by_type.setdefault(i.msgtype, []).append(t)
 
     imus = sorted(by_type.get(IMU_TYPE, []), key=lambda t: (-topics[t].count, "raw" in t, len(t), t))
-    joint_topics = sorted(by_type.get(JOINT_STATE_TYPE, []), key=lambda t: ("joint_states" not in t, -topics[t].count, t))
+    joint_topics = sorted(
+        by_type.get(JOINT_STATE_TYPE, []), key=lambda t: ("joint_states" not in t, -topics[t].count, t)
+    )
     odoms = by_type.get(ODOMETRY_TYPE, [])
     poses = [t for typ in POSE_TYPES for t in by_type.get(typ, [])]
 
@@ -631,13 +668,24 @@ def propose(bag: Bag, robot: RobotDescription, window_s: float = 60.0) -> Propos
     if joint_topics:
         wheel_topic, wheel_kind = joint_topics[0], "joint_state"
     else:
-        cands = [t for t in odoms if _has(t, _WHEEL_WORDS) and not _has(t, _LABEL_WORDS)
-                 and not _has(t, ("filtered", "ekf", "ukf"))]
+        cands = [
+            t
+            for t in odoms
+            if _has(t, _WHEEL_WORDS) and not _has(t, _LABEL_WORDS) and not _has(t, ("filtered", "ekf", "ukf"))
+        ]
         if cands:
-            wheel_topic, wheel_kind = sorted(cands, key=lambda t: (not _has(t, ("wheel", "velocity_controller")), t))[0], "odometry"
+            wheel_topic, wheel_kind = (
+                sorted(cands, key=lambda t: (not _has(t, ("wheel", "velocity_controller")), t))[0],
+                "odometry",
+            )
     # A bare .../odom without a VIO/mocap word is, by REP-105 convention, wheel odometry.
-    label_cands = [t for t in odoms + poses if t != wheel_topic and not _has(t, _NOT_LABEL_WORDS)
-                   and not (t.rstrip("/").endswith("/odom") and not _has(t, _LABEL_WORDS))]
+    label_cands = [
+        t
+        for t in odoms + poses
+        if t != wheel_topic
+        and not _has(t, _NOT_LABEL_WORDS)
+        and not (t.rstrip("/").endswith("/odom") and not _has(t, _LABEL_WORDS))
+    ]
     label_cands.sort(key=lambda t: (not _has(t, _LABEL_WORDS), topics[t].msgtype != ODOMETRY_TYPE, t))
     label_topic = label_cands[0] if label_cands else None
 
@@ -663,11 +711,13 @@ def propose(bag: Bag, robot: RobotDescription, window_s: float = 60.0) -> Propos
             st = st[order]
             dt = np.diff(st) * 1e-9
             ok = dt > 1e-4
-            fwd = (np.diff(P[:, 0]) * np.cos(P[:-1, 2]) + np.diff(P[:, 1]) * np.sin(P[:-1, 2]))
+            fwd = np.diff(P[:, 0]) * np.cos(P[:-1, 2]) + np.diff(P[:, 1]) * np.sin(P[:-1, 2])
             label_fwd = ((st[:-1] + st[1:])[ok] // 2, fwd[ok] / dt[ok])
     else:
-        missing.append("labels: no nav_msgs/Odometry or PoseStamped/PoseWithCovarianceStamped topic that looks "
-                       "like VIO, a tracking camera or mocap (inference works without; training and metrics need labels)")
+        missing.append(
+            "labels: no nav_msgs/Odometry or PoseStamped/PoseWithCovarianceStamped topic that looks "
+            "like VIO, a tracking camera or mocap (inference works without; training and metrics need labels)"
+        )
 
     wheel_fwd = None  # (stamps, forward speed) for the IMU mount check
     if wheel_topic is None:
@@ -713,9 +763,11 @@ def propose(bag: Bag, robot: RobotDescription, window_s: float = 60.0) -> Propos
             ts = series[0][0]
             wheel_fwd = (ts, np.mean([np.interp(ts, s[0], s[1]) for s in series], axis=0))
     else:
-        notes["wheels"] = [f"wheels: {wheel_topic} (wheel odometry twist; v_l,r = v ∓ ω·track/2)",
-                           "track: the effective track of the controller that published it "
-                           f"(robot description {robot.name}: {robot.track_eff:g} m): check"]
+        notes["wheels"] = [
+            f"wheels: {wheel_topic} (wheel odometry twist; v_l,r = v ∓ ω·track/2)",
+            "track: the effective track of the controller that published it "
+            f"(robot description {robot.name}: {robot.track_eff:g} m): check",
+        ]
         data["wheels"] = {"topic": wheel_topic, "type": "odometry", "track": round(robot.track_eff, 6)}
         msgs = win.get(wheel_topic, [])
         if msgs:
@@ -753,8 +805,10 @@ def _propose_rotation(msgs: list[tuple[int, Any]], wheel_fwd) -> tuple[dict, lis
     acc = np.array([(m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z) for _, m in msgs])
     mean = acc.mean(axis=0)
     g = float(np.linalg.norm(mean))
-    notes = [f"rotation: IMU frame -> base_link (v_base = R v_imu); mean specific force in the IMU frame "
-             f"({mean[0]:+.2f}, {mean[1]:+.2f}, {mean[2]:+.2f}) m/s²"]
+    notes = [
+        f"rotation: IMU frame -> base_link (v_base = R v_imu); mean specific force in the IMU frame "
+        f"({mean[0]:+.2f}, {mean[1]:+.2f}, {mean[2]:+.2f}) m/s²"
+    ]
     if not 8.0 < g < 11.5:
         notes.append(f"check: |mean specific force| is {g:.2f} m/s², not gravity (does the IMU report m/s²?)")
     up = int(np.argmax(np.abs(mean)))
@@ -783,8 +837,10 @@ def _propose_rotation(msgs: list[tuple[int, Any]], wheel_fwd) -> tuple[dict, lis
     x_row = np.zeros(3)
     if best is not None and abs(best_c) > 0.3:
         x_row[best] = math.copysign(1.0, best_c)
-        notes.append(f"forward = IMU {'+' if best_c > 0 else '-'}{'xyz'[best]} (correlation with the wheel "
-                     f"acceleration r={best_c:+.2f})")
+        notes.append(
+            f"forward = IMU {'+' if best_c > 0 else '-'}{'xyz'[best]} (correlation with the wheel "
+            f"acceleration r={best_c:+.2f})"
+        )
     else:
         a = others[0]
         x_row[a] = 1.0
@@ -802,12 +858,18 @@ def resolve_topic_map(bag: Bag, topic_map: str | None, out, prog: str, robot: Ro
     out.write(prop.yaml())
     out.flush()
     if prop.blocking or not prop.complete:
-        raise BagError("no topic map given and the proposal is incomplete: " + "; ".join(prop.blocking[:3])
-                       + " (save the proposal above, fix it and pass --topic-map FILE)")
+        raise BagError(
+            "no topic map given and the proposal is incomplete: "
+            + "; ".join(prop.blocking[:3])
+            + " (save the proposal above, fix it and pass --topic-map FILE)"
+        )
     for m in prop.missing:
         log.warning("%s: missing %s", prog, m)
-    log.warning("%s: no --topic-map given: using the proposed map printed above (save it and pass "
-                "--topic-map FILE to make the mapping explicit)", prog)
+    log.warning(
+        "%s: no --topic-map given: using the proposed map printed above (save it and pass "
+        "--topic-map FILE to make the mapping explicit)",
+        prog,
+    )
     return prop.topic_map()
 
 
@@ -823,8 +885,9 @@ def import_bag(path: str | Path, topic_map: TopicMap, robot: RobotDescription) -
     return fused, stats, desc
 
 
-def fuse_bag(path: str | Path, topic_map: str | None, robot: RobotDescription, out, prog: str,
-             logger: logging.Logger = log) -> tuple[Fused, TopicMap, str]:
+def fuse_bag(
+    path: str | Path, topic_map: str | None, robot: RobotDescription, out, prog: str, logger: logging.Logger = log
+) -> tuple[Fused, TopicMap, str]:
     """What `odomlearn import` and `bridge --source bag` share: the topic map (given, or the proposal
     printed to out and used when complete), the fused samples with their summary logged, and the
     bag's description. Raises BagError when nothing could be fused."""

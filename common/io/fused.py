@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
-from typing import Iterable, Iterator
 
 import numpy as np
 from mcap.reader import make_reader
@@ -40,15 +40,16 @@ def register_fused_channel(writer: Writer, with_schema: bool = True) -> int:
 
 
 def add_fused(writer: Writer, channel: int, s: FusedSample) -> None:
-    writer.add_message(channel, log_time=s.stamp, publish_time=s.stamp, sequence=s.seq % 2**32,
-                       data=s.model_dump_json().encode())
+    writer.add_message(
+        channel, log_time=s.stamp, publish_time=s.stamp, sequence=s.seq % 2**32, data=s.model_dump_json().encode()
+    )
 
 
 class FusedWriter:
     """Appends FusedSamples to an MCAP file; use as a context manager."""
 
     def __init__(self, path: str, metadata: dict[str, str] | None = None) -> None:
-        self._f = open(path, "wb")
+        self._f = open(path, "wb")  # noqa: SIM115 (closed in close())
         self._w = Writer(self._f, compression=CompressionType.ZSTD)
         self._w.start(profile="", library="odomlearn")
         self._ch = register_fused_channel(self._w)
@@ -64,7 +65,7 @@ class FusedWriter:
         self._w.finish()
         self._f.close()
 
-    def __enter__(self) -> "FusedWriter":
+    def __enter__(self) -> FusedWriter:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -128,8 +129,16 @@ def to_arrays(samples: Iterable[FusedSample]) -> FusedArrays:
     return FusedArrays(t=t, u=u, label=label, valid=valid, seq=np.array([s.seq for s in rows], dtype=np.int64))
 
 
-def from_arrays(t: np.ndarray, u: np.ndarray, label: np.ndarray, valid: np.ndarray, *, robot: str = "jackal",
-                stream: int = 0, start_ns: int = 0) -> Iterator[FusedSample]:
+def from_arrays(
+    t: np.ndarray,
+    u: np.ndarray,
+    label: np.ndarray,
+    valid: np.ndarray,
+    *,
+    robot: str = "jackal",
+    stream: int = 0,
+    start_ns: int = 0,
+) -> Iterator[FusedSample]:
     """Samples of a recording held as arrays (e.g. a SimTrace: trace.t, trace.u, trace.label, trace.label_valid)."""
     for i in range(len(t)):
         lab = tuple(label[i]) if valid[i] else None

@@ -28,8 +28,8 @@ interval (common.channels.DT), so everything is resampled onto one grid:
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Iterator
 
 import numpy as np
 
@@ -50,7 +50,7 @@ class FusionError(ValueError):
 class FusionConfig:
     label_gap_s: float = 0.2  # labels further apart than this are not interpolated across
     wheel_gap_s: float = 0.2  # wheel messages further apart than this: the samples between are skipped
-    imu_hold_s: float = DT    # an IMU measurement stands for at most this long before its stamp
+    imu_hold_s: float = DT  # an IMU measurement stands for at most this long before its stamp
 
     def __post_init__(self) -> None:
         for name in ("label_gap_s", "wheel_gap_s", "imu_hold_s"):
@@ -62,12 +62,12 @@ class FusionConfig:
 class Streams:
     """Raw streams in the base frame, stamps in ns (any order, duplicates allowed: fuse() cleans)."""
 
-    imu_t: np.ndarray            # (K,) int64
-    imu: np.ndarray              # (K, 6) ax, ay, az [m/s²], wx, wy, wz [rad/s]
-    wheel_t: np.ndarray          # (L,) int64
-    wheel: np.ndarray            # (L, 2) v_l, v_r [m/s]
+    imu_t: np.ndarray  # (K,) int64
+    imu: np.ndarray  # (K, 6) ax, ay, az [m/s²], wx, wy, wz [rad/s]
+    wheel_t: np.ndarray  # (L,) int64
+    wheel: np.ndarray  # (L, 2) v_l, v_r [m/s]
     label_t: np.ndarray | None = None  # (P,) int64
-    label: np.ndarray | None = None    # (P, 3) x, y, yaw of the label sensor's base pose, any fixed frame
+    label: np.ndarray | None = None  # (P, 3) x, y, yaw of the label sensor's base pose, any fixed frame
 
 
 @dataclass
@@ -75,10 +75,10 @@ class StreamStats:
     name: str
     received: int = 0
     kept: int = 0
-    out_of_order: int = 0   # stamp older than an earlier message's (sorted back into place)
-    duplicates: int = 0     # exact duplicates dropped
-    conflicts: int = 0      # same stamp, different values: later ones dropped
-    non_finite: int = 0     # NaN/inf values dropped
+    out_of_order: int = 0  # stamp older than an earlier message's (sorted back into place)
+    duplicates: int = 0  # exact duplicates dropped
+    conflicts: int = 0  # same stamp, different values: later ones dropped
+    non_finite: int = 0  # NaN/inf values dropped
     median_period_s: float | None = None
     max_gap_s: float | None = None
     first_ns: int | None = None
@@ -88,19 +88,28 @@ class StreamStats:
         if not self.kept:
             return f"{self.name}: {self.received} received, none usable"
         rate = 1.0 / self.median_period_s if self.median_period_s else float("nan")
-        extra = [f"{k.replace('_', '-')} {v}" for k, v in (("out_of_order", self.out_of_order),
-                 ("duplicates", self.duplicates), ("conflicts", self.conflicts),
-                 ("non_finite", self.non_finite)) if v]
-        return (f"{self.name}: {self.kept}/{self.received} messages, {rate:.1f} Hz median, "
-                f"longest gap {self.max_gap_s:.3f} s" + (", " + ", ".join(extra) if extra else ""))
+        extra = [
+            f"{k.replace('_', '-')} {v}"
+            for k, v in (
+                ("out_of_order", self.out_of_order),
+                ("duplicates", self.duplicates),
+                ("conflicts", self.conflicts),
+                ("non_finite", self.non_finite),
+            )
+            if v
+        ]
+        return (
+            f"{self.name}: {self.kept}/{self.received} messages, {rate:.1f} Hz median, "
+            f"longest gap {self.max_gap_s:.3f} s" + (", " + ", ".join(extra) if extra else "")
+        )
 
 
 @dataclass(frozen=True)
 class Gap:
-    kind: str       # "imu" or "wheel" (samples skipped) or "label" (labels invalid)
-    start_ns: int   # first affected grid time
-    end_ns: int     # last affected grid time
-    n: int          # affected grid samples
+    kind: str  # "imu" or "wheel" (samples skipped) or "label" (labels invalid)
+    start_ns: int  # first affected grid time
+    end_ns: int  # last affected grid time
+    n: int  # affected grid samples
 
     @property
     def duration_s(self) -> float:
@@ -118,10 +127,12 @@ class FusionSummary:
     gaps: list[Gap] = field(default_factory=list)
 
     def lines(self, max_gaps: int = 20) -> list[str]:
-        out = [f"grid: {self.n_grid} samples at 25 Hz ({self.n_grid * DT:.1f} s), "
-               f"{self.n_published} published, {self.n_grid - self.n_published} skipped"
-               + (f" ({', '.join(f'{k} gap: {v}' for k, v in sorted(self.skipped.items()))})" if self.skipped else "")
-               + f", {self.n_label_valid} with a valid label"]
+        out = [
+            f"grid: {self.n_grid} samples at 25 Hz ({self.n_grid * DT:.1f} s), "
+            f"{self.n_published} published, {self.n_grid - self.n_published} skipped"
+            + (f" ({', '.join(f'{k} gap: {v}' for k, v in sorted(self.skipped.items()))})" if self.skipped else "")
+            + f", {self.n_label_valid} with a valid label"
+        ]
         out += [s.line() for s in self.streams.values()]
         for g in self.gaps[:max_gaps]:
             t0 = (g.start_ns - self.grid_start_ns) * 1e-9
@@ -133,10 +144,14 @@ class FusionSummary:
 
     def as_dict(self) -> dict[str, str]:
         """Flat strings, for the MCAP metadata record."""
-        d = {"grid_start_ns": str(self.grid_start_ns), "n_grid": str(self.n_grid),
-             "n_published": str(self.n_published), "n_label_valid": str(self.n_label_valid),
-             "skipped": ",".join(f"{k}:{v}" for k, v in sorted(self.skipped.items())),
-             "gaps": str(len(self.gaps))}
+        d = {
+            "grid_start_ns": str(self.grid_start_ns),
+            "n_grid": str(self.n_grid),
+            "n_published": str(self.n_published),
+            "n_label_valid": str(self.n_label_valid),
+            "skipped": ",".join(f"{k}:{v}" for k, v in sorted(self.skipped.items())),
+            "gaps": str(len(self.gaps)),
+        }
         for s in self.streams.values():
             d[f"stream_{s.name}"] = s.line()
         return d
@@ -146,11 +161,11 @@ class FusionSummary:
 class Fused:
     """The published samples of a fused recording (only those not skipped)."""
 
-    stamp_ns: np.ndarray   # (N,) int64, grid times
-    seq: np.ndarray        # (N,) int64, grid index (0 = first grid time): skipped samples leave gaps
-    u: np.ndarray          # (N, 8) CHANNELS order
-    label: np.ndarray      # (N, 3) relative to the first valid label; rows with valid False hold 0
-    valid: np.ndarray      # (N,) bool
+    stamp_ns: np.ndarray  # (N,) int64, grid times
+    seq: np.ndarray  # (N,) int64, grid index (0 = first grid time): skipped samples leave gaps
+    u: np.ndarray  # (N, 8) CHANNELS order
+    label: np.ndarray  # (N, 3) relative to the first valid label; rows with valid False hold 0
+    valid: np.ndarray  # (N,) bool
     summary: FusionSummary
 
     def __len__(self) -> int:
@@ -170,11 +185,14 @@ class Fused:
 
 # ----------------------------------------------------------------------------------------------
 
+
 def clean(t: np.ndarray, values: np.ndarray, name: str) -> tuple[np.ndarray, np.ndarray, StreamStats]:
     """Sorted by stamp, without duplicates, conflicts or non-finite rows; with the counts."""
     t = np.asarray(t, dtype=np.int64).reshape(-1)
     values = np.asarray(values, dtype=np.float64)
-    values = values.reshape(len(t), -1) if values.size else values.reshape(0, values.shape[-1] if values.ndim > 1 else 1)
+    values = (
+        values.reshape(len(t), -1) if values.size else values.reshape(0, values.shape[-1] if values.ndim > 1 else 1)
+    )
     st = StreamStats(name, received=len(t))
     if len(t) == 0:
         return t, values, st
@@ -211,8 +229,9 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist()))
 
 
-def _imu_average(t_ns: np.ndarray, vals: np.ndarray, grid_ns: np.ndarray, origin: int, hold_s: float,
-                 period_s: float) -> tuple[np.ndarray, np.ndarray]:
+def _imu_average(
+    t_ns: np.ndarray, vals: np.ndarray, grid_ns: np.ndarray, origin: int, hold_s: float, period_s: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Mean over (t − DT, t] where each measurement stands for (stamp − P, stamp], P the median
     period (at most hold_s); and which grid intervals hold at least one IMU stamp.
 
@@ -229,8 +248,8 @@ def _imu_average(t_ns: np.ndarray, vals: np.ndarray, grid_ns: np.ndarray, origin
     t = (t_ns - origin) * 1e-9
     edge = (k - 1) * DT
     s = t - P
-    w_in = t - np.maximum(s, edge)       # part of (s, t] inside interval k
-    w_prev = np.maximum(0.0, edge - s)   # part spilling into interval k − 1 (P ≤ DT: never further)
+    w_in = t - np.maximum(s, edge)  # part of (s, t] inside interval k
+    w_prev = np.maximum(0.0, edge - s)  # part spilling into interval k − 1 (P ≤ DT: never further)
     idx = np.concatenate([k, k - 1])
     w = np.concatenate([w_in, w_prev])
     ok = (idx >= 0) & (idx < n) & (w > 0)
@@ -244,8 +263,9 @@ def _imu_average(t_ns: np.ndarray, vals: np.ndarray, grid_ns: np.ndarray, origin
     return avg, good
 
 
-def _interp_bracketed(t_ns: np.ndarray, vals: np.ndarray, grid_ns: np.ndarray, max_gap_s: float
-                      ) -> tuple[np.ndarray, np.ndarray]:
+def _interp_bracketed(
+    t_ns: np.ndarray, vals: np.ndarray, grid_ns: np.ndarray, max_gap_s: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Linear interpolation at grid times between neighbours at most max_gap_s apart."""
     n = len(t_ns)
     out = np.zeros((len(grid_ns), vals.shape[1]))
@@ -278,9 +298,12 @@ def fuse(streams: Streams, config: FusionConfig = FusionConfig()) -> Fused:
         lab_t, lab, st_lab = clean(streams.label_t, lab, "labels")
         summary.streams["labels"] = st_lab
         if st_lab.median_period_s and st_lab.median_period_s > config.label_gap_s:
-            log.warning("labels arrive every %.3f s (median) but label_gap_s is %.3f s: almost every "
-                        "label will be invalid; raise fusion.label_gap_s in the topic map",
-                        st_lab.median_period_s, config.label_gap_s)
+            log.warning(
+                "labels arrive every %.3f s (median) but label_gap_s is %.3f s: almost every "
+                "label will be invalid; raise fusion.label_gap_s in the topic map",
+                st_lab.median_period_s,
+                config.label_gap_s,
+            )
     if len(imu_t) == 0:
         raise FusionError("no usable IMU messages")
     if len(wheel_t) == 0:
@@ -288,8 +311,10 @@ def fuse(streams: Streams, config: FusionConfig = FusionConfig()) -> Fused:
     start, end = max(imu_t[0], wheel_t[0]), min(imu_t[-1], wheel_t[-1])
     n0, n1 = -(-int(start) // GRID_NS), int(end) // GRID_NS
     if n1 < n0:
-        raise FusionError(f"the IMU ({st_imu.first_ns * 1e-9:.3f}–{st_imu.last_ns * 1e-9:.3f} s) and wheel "
-                          f"({st_wheel.first_ns * 1e-9:.3f}–{st_wheel.last_ns * 1e-9:.3f} s) streams do not overlap")
+        raise FusionError(
+            f"the IMU ({st_imu.first_ns * 1e-9:.3f}–{st_imu.last_ns * 1e-9:.3f} s) and wheel "
+            f"({st_wheel.first_ns * 1e-9:.3f}–{st_wheel.last_ns * 1e-9:.3f} s) streams do not overlap"
+        )
     origin = n0 * GRID_NS
     grid = origin + np.arange(n1 - n0 + 1, dtype=np.int64) * GRID_NS
     summary.grid_start_ns, summary.n_grid = int(origin), len(grid)
@@ -314,8 +339,11 @@ def fuse(streams: Streams, config: FusionConfig = FusionConfig()) -> Fused:
         label[label_ok] = se2.relative(first, label[label_ok])
     label[~label_ok] = 0.0
 
-    gaps = [Gap(kind, int(grid[a]), int(grid[b - 1]), b - a)
-            for kind, mask in (("imu", ~imu_ok), ("wheel", ~wheel_ok)) for a, b in _runs(mask)]
+    gaps = [
+        Gap(kind, int(grid[a]), int(grid[b - 1]), b - a)
+        for kind, mask in (("imu", ~imu_ok), ("wheel", ~wheel_ok))
+        for a, b in _runs(mask)
+    ]
     if has_labels:
         # Label gaps only where samples are published (a skipped sample has no label to lose).
         gaps += [Gap("label", int(grid[a]), int(grid[b - 1]), b - a) for a, b in _runs(publish & ~label_ok)]
@@ -328,8 +356,9 @@ def fuse(streams: Streams, config: FusionConfig = FusionConfig()) -> Fused:
     idx = np.flatnonzero(publish)
     summary.n_published = len(idx)
     summary.n_label_valid = int(label_ok.sum())
-    return Fused(stamp_ns=grid[idx], seq=idx.astype(np.int64), u=u[idx], label=label[idx],
-                 valid=label_ok[idx], summary=summary)
+    return Fused(
+        stamp_ns=grid[idx], seq=idx.astype(np.int64), u=u[idx], label=label[idx], valid=label_ok[idx], summary=summary
+    )
 
 
 def log_summary(summary: FusionSummary, logger: logging.Logger = log) -> None:

@@ -25,7 +25,6 @@ from odomlearn.common.io.fused import METADATA_NAME, add_fused, register_fused_c
 from odomlearn.common.ros2.msgs import ODOMETRY_TYPE, QOS_PROFILE, TOPICS, msgdef, serialize_odometry
 from odomlearn.common.wire.messages import FusedSample, Odometry
 
-
 FusedSchema = Literal["jsonschema", "schemaless", "off"]
 
 
@@ -42,8 +41,13 @@ class RecordingWriter:
     each finished chunk to the OS, so a crash loses at most the chunk being filled.
     """
 
-    def __init__(self, output: str, chunk_size: int = 256 * 1024, fused: FusedSchema | None = None,
-                 metadata: dict[str, str] | None = None) -> None:
+    def __init__(
+        self,
+        output: str,
+        chunk_size: int = 256 * 1024,
+        fused: FusedSchema | None = None,
+        metadata: dict[str, str] | None = None,
+    ) -> None:
         out = Path(output)
         self.bag_dir: Path | None = None
         if out.suffix == ".mcap":
@@ -57,7 +61,7 @@ class RecordingWriter:
         if fused is None:
             fused = "jsonschema" if self.bag_dir is None else "schemaless"
         self.fused_mode = fused
-        self._f = open(self.path, "wb")
+        self._f = open(self.path, "wb")  # noqa: SIM115 (closed in close())
         self._w = Writer(self._f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         # Profile ros2: what ros2 bag record writes, and what rosbags requires to open the file.
         self._w.start(profile="ros2", library="odomlearn record")
@@ -65,9 +69,10 @@ class RecordingWriter:
         if fused != "off":  # schemaless: JSON messages without a schema record (see module docstring)
             self._fused_ch = register_fused_channel(self._w, with_schema=fused == "jsonschema")
         odom_schema = self._w.register_schema(ODOMETRY_TYPE, "ros2msg", msgdef(ODOMETRY_TYPE).encode())
-        self._odom_ch = {src: self._w.register_channel(topic, "cdr", odom_schema,
-                                                       metadata={"offered_qos_profiles": QOS_PROFILE})
-                         for src, topic in TOPICS.items()}
+        self._odom_ch = {
+            src: self._w.register_channel(topic, "cdr", odom_schema, metadata={"offered_qos_profiles": QOS_PROFILE})
+            for src, topic in TOPICS.items()
+        }
         if metadata:
             self._w.add_metadata(METADATA_NAME, {k: str(v) for k, v in metadata.items()})
         self.counts = {"fused": 0, **{src: 0 for src in TOPICS}}
@@ -86,8 +91,13 @@ class RecordingWriter:
         self._times(s.stamp)
 
     def write_odometry(self, o: Odometry) -> None:
-        self._w.add_message(self._odom_ch[o.source], log_time=o.stamp, publish_time=o.stamp,
-                            sequence=o.seq % 2**32, data=serialize_odometry(o))
+        self._w.add_message(
+            self._odom_ch[o.source],
+            log_time=o.stamp,
+            publish_time=o.stamp,
+            sequence=o.seq % 2**32,
+            data=serialize_odometry(o),
+        )
         self.counts[o.source] += 1
         self._times(o.stamp)
 
@@ -111,22 +121,40 @@ class RecordingWriter:
         duration = (self._t_max - self._t_min) if self._t_min is not None else 0
         n = sum(self.counts[src] for src in TOPICS)
         info = {
-            "version": 5, "storage_identifier": "mcap", "relative_file_paths": [name],
-            "duration": {"nanoseconds": duration}, "starting_time": {"nanoseconds_since_epoch": start},
+            "version": 5,
+            "storage_identifier": "mcap",
+            "relative_file_paths": [name],
+            "duration": {"nanoseconds": duration},
+            "starting_time": {"nanoseconds_since_epoch": start},
             "message_count": n,
             "topics_with_message_count": [
-                {"topic_metadata": {"name": topic, "type": ODOMETRY_TYPE, "serialization_format": "cdr",
-                                    "offered_qos_profiles": QOS_PROFILE}, "message_count": self.counts[src]}
-                for src, topic in TOPICS.items()],
-            "compression_format": "", "compression_mode": "",
-            "files": [{"path": name, "starting_time": {"nanoseconds_since_epoch": start},
-                       "duration": {"nanoseconds": duration}, "message_count": n}],
+                {
+                    "topic_metadata": {
+                        "name": topic,
+                        "type": ODOMETRY_TYPE,
+                        "serialization_format": "cdr",
+                        "offered_qos_profiles": QOS_PROFILE,
+                    },
+                    "message_count": self.counts[src],
+                }
+                for src, topic in TOPICS.items()
+            ],
+            "compression_format": "",
+            "compression_mode": "",
+            "files": [
+                {
+                    "path": name,
+                    "starting_time": {"nanoseconds_since_epoch": start},
+                    "duration": {"nanoseconds": duration},
+                    "message_count": n,
+                }
+            ],
         }
         tmp = self.bag_dir / "metadata.yaml.tmp"
         tmp.write_text(yaml.safe_dump({"rosbag2_bagfile_information": info}, sort_keys=False))
         tmp.replace(self.bag_dir / "metadata.yaml")
 
-    def __enter__(self) -> "RecordingWriter":
+    def __enter__(self) -> RecordingWriter:
         return self
 
     def __exit__(self, *exc) -> None:

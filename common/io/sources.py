@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import logging
-from typing import Iterator
+from collections.abc import Iterator
 
 import numpy as np
 
@@ -14,8 +14,13 @@ log = logging.getLogger(__name__)
 Row = tuple[float, np.ndarray, tuple[float, float, float] | None]
 
 
-def sim_rows(profile: str = "teleop", seed: int = 0, duration_s: float | None = None, chunk_s: float = 60.0,
-             robot: RobotDescription | None = None) -> Iterator[Row]:
+def sim_rows(
+    profile: str = "teleop",
+    seed: int = 0,
+    duration_s: float | None = None,
+    chunk_s: float = 60.0,
+    robot: RobotDescription | None = None,
+) -> Iterator[Row]:
     """The simulated robot, generated a chunk at a time (forever when duration_s is None); robot gives
     the simulator's nominal calibration (default: the Jackal's)."""
     sim = JackalSimulator(profile=profile, seed=seed, params=JackalParams(robot=robot) if robot else None)
@@ -56,16 +61,16 @@ def bag_source(path: str, topic_map: str | None, robot: RobotDescription, out=No
 
     from odomlearn.common.io.bags import fuse_bag
 
-    fused, _, desc = fuse_bag(path, topic_map, robot, out or sys.stdout, "odomlearn bridge",
-                              logging.getLogger("odomlearn.bridge"))
+    fused, _, desc = fuse_bag(
+        path, topic_map, robot, out or sys.stdout, "odomlearn bridge", logging.getLogger("odomlearn.bridge")
+    )
     return RecordedSource(list(fused.rows()), fused.summary.grid_start_ns, desc)
 
 
 def mcap_source(path: str) -> RecordedSource:
     """A fused MCAP stream (odomlearn import, or the fused channel of odomlearn record)."""
-    from odomlearn.common.io.fused import read_fused
-
     from odomlearn.common.io.bags import BagError
+    from odomlearn.common.io.fused import read_fused
 
     try:
         samples = list(read_fused(path))

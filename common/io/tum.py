@@ -8,7 +8,7 @@ quaternion of their yaw about z.
 from __future__ import annotations
 
 import os
-from typing import Iterable
+from collections.abc import Iterable
 
 import numpy as np
 
@@ -25,8 +25,10 @@ def tum_row(ns: int, x: float, y: float, z: float, qx: float, qy: float, qz: flo
 
 def planar_rows(stamps_ns: Iterable[int], poses: np.ndarray) -> list[str]:
     """Rows for planar poses (N, 3) = (x, y, θ) at integer-ns stamps."""
-    return [tum_row(int(ns), float(x), float(y), 0.0, *yaw_quaternion(float(th)))
-            for ns, (x, y, th) in zip(stamps_ns, np.asarray(poses, dtype=float))]
+    return [
+        tum_row(int(ns), float(x), float(y), 0.0, *yaw_quaternion(float(th)))
+        for ns, (x, y, th) in zip(stamps_ns, np.asarray(poses, dtype=float))
+    ]
 
 
 def seconds_to_ns(t: np.ndarray) -> np.ndarray:

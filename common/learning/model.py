@@ -35,14 +35,14 @@ class ModelConfig:
     dt: float = field(default_factory=lambda: default_robot().sample_period)
 
     @classmethod
-    def for_robot(cls, robot: RobotDescription, **kw) -> "ModelConfig":
+    def for_robot(cls, robot: RobotDescription, **kw) -> ModelConfig:
         return cls(track_eff=robot.track_eff, dt=robot.sample_period, **kw)
 
     def to_dict(self) -> dict[str, int | float | str]:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ModelConfig":
+    def from_dict(cls, d: dict) -> ModelConfig:
         names = {f.name for f in fields(cls)}
         unknown = set(d) - names
         if unknown:
@@ -95,8 +95,9 @@ class OdomNet(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.stem = nn.Conv2d(1, cfg.F, (cfg.K, 1), padding=(cfg.K // 2, 0))
-        self.rrms = nn.Sequential(*[
-            nn.Sequential(Residual(cfg.F, cfg.K, cfg.R), Reduction(cfg.F, cfg.K)) for _ in range(cfg.N)])
+        self.rrms = nn.Sequential(
+            *[nn.Sequential(Residual(cfg.F, cfg.K, cfg.R), Reduction(cfg.F, cfg.K)) for _ in range(cfg.N)]
+        )
         t = cfg.T
         for _ in range(cfg.N):
             t = (t - 1) // 2 + 1  # stride-2 output length with "same"-style padding

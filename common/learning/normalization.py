@@ -28,12 +28,14 @@ class Normalizer:
     target_std: np.ndarray
 
     @classmethod
-    def fit(cls, windows: np.ndarray, targets: np.ndarray) -> "Normalizer":
+    def fit(cls, windows: np.ndarray, targets: np.ndarray) -> Normalizer:
         flat = windows.reshape(-1, windows.shape[-1])
-        return cls(flat.mean(0).astype(np.float32),
-                   np.maximum(flat.std(0), INPUT_STD_FLOOR[: flat.shape[1]]).astype(np.float32),
-                   targets.mean(0).astype(np.float32),
-                   np.maximum(targets.std(0), TARGET_STD_FLOOR).astype(np.float32))
+        return cls(
+            flat.mean(0).astype(np.float32),
+            np.maximum(flat.std(0), INPUT_STD_FLOOR[: flat.shape[1]]).astype(np.float32),
+            targets.mean(0).astype(np.float32),
+            np.maximum(targets.std(0), TARGET_STD_FLOOR).astype(np.float32),
+        )
 
     def inputs(self, windows: np.ndarray) -> np.ndarray:
         return ((windows - self.input_mean) / self.input_std).astype(np.float32)
@@ -45,10 +47,14 @@ class Normalizer:
         return y * self.target_std + self.target_mean
 
     def to_message(self) -> Normalization:
-        return Normalization(input_mean=self.input_mean.tolist(), input_std=self.input_std.tolist(),
-                             target_mean=self.target_mean.tolist(), target_std=self.target_std.tolist())
+        return Normalization(
+            input_mean=self.input_mean.tolist(),
+            input_std=self.input_std.tolist(),
+            target_mean=self.target_mean.tolist(),
+            target_std=self.target_std.tolist(),
+        )
 
     @classmethod
-    def from_message(cls, m: Normalization) -> "Normalizer":
+    def from_message(cls, m: Normalization) -> Normalizer:
         f = lambda v: np.asarray(v, dtype=np.float32)  # noqa: E731
         return cls(f(m.input_mean), f(m.input_std), f(m.target_mean), f(m.target_std))

@@ -17,12 +17,12 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from odomlearn.common.wire.messages import FusedSample, WeightSnapshot
 from odomlearn.common.learning.model import ModelConfig, build_model
 from odomlearn.common.learning.normalization import Normalizer
 from odomlearn.common.learning.prior import prior_of
 from odomlearn.common.learning.snapshot import to_snapshot
 from odomlearn.common.learning.windowing import LabelledStream
+from odomlearn.common.wire.messages import FusedSample, WeightSnapshot
 
 log = logging.getLogger(__name__)
 
@@ -44,8 +44,9 @@ class OnlineLearner:
         self.model_cfg = model_cfg or ModelConfig()
         self.cfg = cfg or OnlineConfig()
         self.model = build_model(self.model_cfg, seed=self.cfg.seed)
-        self.opt = torch.optim.Adam(self.model.parameters(), lr=self.cfg.lr,
-                                    betas=(self.cfg.beta1, self.cfg.beta2), eps=self.cfg.eps)
+        self.opt = torch.optim.Adam(
+            self.model.parameters(), lr=self.cfg.lr, betas=(self.cfg.beta1, self.cfg.beta2), eps=self.cfg.eps
+        )
         self.loss_fn = torch.nn.L1Loss()
         self.stream = LabelledStream(self.model_cfg.T)
         self.pending: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque()
@@ -105,16 +106,27 @@ class OnlineLearner:
     def snapshot(self, robot: str, version: int) -> WeightSnapshot:
         assert self.norm is not None, "no normalisation yet: nothing has been learned"
         self.model.eval()
-        return to_snapshot(self.model, self.model_cfg, self.norm, robot=robot, version=version,
-                           step=self.steps, samples_seen=self.samples_seen)
+        return to_snapshot(
+            self.model,
+            self.model_cfg,
+            self.norm,
+            robot=robot,
+            version=version,
+            step=self.steps,
+            samples_seen=self.samples_seen,
+        )
 
     # -- checkpoints (local disk, written by us: torch.load(weights_only=True) only) -----------
     def save_checkpoint(self, path: str, version: int) -> None:
         state = {
-            "model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
-            "model_cfg": self.model_cfg.to_dict(), "online_cfg": asdict(self.cfg),
+            "model": self.model.state_dict(),
+            "optimizer": self.opt.state_dict(),
+            "model_cfg": self.model_cfg.to_dict(),
+            "online_cfg": asdict(self.cfg),
             "norm": None if self.norm is None else self.norm.to_message().model_dump(),
-            "steps": self.steps, "samples_seen": self.samples_seen, "pairs_seen": self.pairs_seen,
+            "steps": self.steps,
+            "samples_seen": self.samples_seen,
+            "pairs_seen": self.pairs_seen,
             "version": version,
         }
         d = os.path.dirname(os.path.abspath(path))

@@ -19,7 +19,7 @@ class Predictor:
         self.cfg, self.norm, self.version = cfg, norm, version
 
     @classmethod
-    def from_snapshot(cls, snap, expected: ModelConfig | None = None) -> "Predictor":
+    def from_snapshot(cls, snap, expected: ModelConfig | None = None) -> Predictor:
         from odomlearn.common.learning.snapshot import from_snapshot
 
         model, cfg, norm = from_snapshot(snap, expected)
@@ -36,7 +36,7 @@ class Predictor:
         """(M, T, C) windows → (M, 3) δx, in chunks (offline evaluation)."""
         out = np.empty((len(windows), 3))
         for i in range(0, len(windows), batch):
-            w = windows[i:i + batch]
+            w = windows[i : i + batch]
             x = torch.from_numpy(self.norm.inputs(w))
-            out[i:i + batch] = self.norm.untarget(self.model(x).numpy().astype(np.float64)) + prior_of(self.cfg, w)
+            out[i : i + batch] = self.norm.untarget(self.model(x).numpy().astype(np.float64)) + prior_of(self.cfg, w)
         return out

@@ -13,9 +13,9 @@ import time
 import numpy as np
 import torch
 
-from odomlearn.common.wire.messages import Tensor, WeightSnapshot
 from odomlearn.common.learning.model import ModelConfig, build_model
 from odomlearn.common.learning.normalization import Normalizer
+from odomlearn.common.wire.messages import Tensor, WeightSnapshot
 
 
 class SnapshotError(ValueError):
@@ -24,11 +24,13 @@ class SnapshotError(ValueError):
         self.reason = reason
 
 
-def checksum(robot: str, version: int, step: int, samples_seen: int, created: int, arch: dict,
-             norm: dict, tensors: list[Tensor]) -> str:
+def checksum(
+    robot: str, version: int, step: int, samples_seen: int, created: int, arch: dict, norm: dict, tensors: list[Tensor]
+) -> str:
     h = hashlib.sha256()
-    head = dict(robot=robot, version=version, step=step, samples_seen=samples_seen, created=created,
-                arch=arch, norm=norm)
+    head = dict(
+        robot=robot, version=version, step=step, samples_seen=samples_seen, created=created, arch=arch, norm=norm
+    )
     h.update(json.dumps(head, sort_keys=True, separators=(",", ":")).encode())
     for t in tensors:
         h.update(json.dumps([t.name, t.dtype, t.shape]).encode())
@@ -36,24 +38,49 @@ def checksum(robot: str, version: int, step: int, samples_seen: int, created: in
     return "sha256:" + h.hexdigest()
 
 
-def to_snapshot(model: torch.nn.Module, cfg: ModelConfig, norm: Normalizer, *, robot: str,
-                version: int, step: int, samples_seen: int) -> WeightSnapshot:
-    tensors = [Tensor(name=k, dtype="<f4", shape=list(v.shape),
-                      data=v.detach().cpu().numpy().astype("<f4").tobytes())
-               for k, v in model.state_dict().items()]
+def to_snapshot(
+    model: torch.nn.Module,
+    cfg: ModelConfig,
+    norm: Normalizer,
+    *,
+    robot: str,
+    version: int,
+    step: int,
+    samples_seen: int,
+) -> WeightSnapshot:
+    tensors = [
+        Tensor(name=k, dtype="<f4", shape=list(v.shape), data=v.detach().cpu().numpy().astype("<f4").tobytes())
+        for k, v in model.state_dict().items()
+    ]
     arch, nm = cfg.to_dict(), norm.to_message()
     created = time.time_ns()
-    return WeightSnapshot(robot=robot, version=version, step=step, samples_seen=samples_seen,
-                          created=created, arch=arch, norm=nm, tensors=tensors,
-                          checksum=checksum(robot, version, step, samples_seen, created, arch,
-                                            nm.model_dump(), tensors))
+    return WeightSnapshot(
+        robot=robot,
+        version=version,
+        step=step,
+        samples_seen=samples_seen,
+        created=created,
+        arch=arch,
+        norm=nm,
+        tensors=tensors,
+        checksum=checksum(robot, version, step, samples_seen, created, arch, nm.model_dump(), tensors),
+    )
 
 
-def from_snapshot(snap: WeightSnapshot, expected: ModelConfig | None = None
-                  ) -> tuple[torch.nn.Module, ModelConfig, Normalizer]:
+def from_snapshot(
+    snap: WeightSnapshot, expected: ModelConfig | None = None
+) -> tuple[torch.nn.Module, ModelConfig, Normalizer]:
     """Rebuilds the model; raises SnapshotError on a bad checksum, architecture or tensor set."""
-    want = checksum(snap.robot, snap.version, snap.step, snap.samples_seen, snap.created, snap.arch,
-                    snap.norm.model_dump(), snap.tensors)
+    want = checksum(
+        snap.robot,
+        snap.version,
+        snap.step,
+        snap.samples_seen,
+        snap.created,
+        snap.arch,
+        snap.norm.model_dump(),
+        snap.tensors,
+    )
     if want != snap.checksum:
         raise SnapshotError("bad_checksum", f"snapshot v{snap.version}")
     try:
@@ -71,8 +98,10 @@ def from_snapshot(snap: WeightSnapshot, expected: ModelConfig | None = None
     state = model.state_dict()
     given = {t.name: t for t in snap.tensors}
     if set(given) != set(state):
-        raise SnapshotError("tensor_mismatch", f"missing {sorted(set(state) - set(given))[:3]}, "
-                                               f"unexpected {sorted(set(given) - set(state))[:3]}")
+        raise SnapshotError(
+            "tensor_mismatch",
+            f"missing {sorted(set(state) - set(given))[:3]}, unexpected {sorted(set(given) - set(state))[:3]}",
+        )
     new = {}
     for name, ref in state.items():
         t = given[name]

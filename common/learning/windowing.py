@@ -35,13 +35,14 @@ def make_targets(labels: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.
     return deltas, mask
 
 
-def training_pairs(u: np.ndarray, labels: np.ndarray, valid: np.ndarray,
-                   T: int = DEFAULT_T) -> tuple[np.ndarray, np.ndarray]:
+def training_pairs(
+    u: np.ndarray, labels: np.ndarray, valid: np.ndarray, T: int = DEFAULT_T
+) -> tuple[np.ndarray, np.ndarray]:
     """All (window, target) pairs of one continuous recording, in time order."""
     windows = make_windows(u, T)
     deltas, mask = make_targets(labels, valid)
-    keep = mask[T - 1:]
-    return np.ascontiguousarray(windows[keep]), deltas[T - 1:][keep].astype(np.float32)
+    keep = mask[T - 1 :]
+    return np.ascontiguousarray(windows[keep]), deltas[T - 1 :][keep].astype(np.float32)
 
 
 class StreamWindow:

@@ -34,9 +34,9 @@ from typing import Any
 
 import numpy as np
 
-from odomlearn.common.wire.channels import DT
 from odomlearn.common.odometry.kinematics import wheel_twist
 from odomlearn.common.odometry.se2 import relative, wrap
+from odomlearn.common.wire.channels import DT
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +82,7 @@ class EkfNoise:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "EkfNoise":
+    def from_dict(cls, d: dict) -> EkfNoise:
         known = {f.name for f in fields(cls)}
         unknown = set(d) - known
         if unknown:  # a typo in a config file must not silently fall back to a default
@@ -95,8 +95,18 @@ class EkfNoise:
 
 
 # Entries of F that depend on the state, as flat indices into the 7×7 matrix.
-_F_FLAT = np.array([_X * _N + _TH, _Y * _N + _TH, _X * _N + _VX, _X * _N + _VY, _Y * _N + _VX,
-                    _Y * _N + _VY, _X * _N + _AX, _Y * _N + _AX])
+_F_FLAT = np.array(
+    [
+        _X * _N + _TH,
+        _Y * _N + _TH,
+        _X * _N + _VX,
+        _X * _N + _VY,
+        _Y * _N + _VX,
+        _Y * _N + _VY,
+        _X * _N + _AX,
+        _Y * _N + _AX,
+    ]
+)
 _F_BASE: dict[float, np.ndarray] = {}
 
 
@@ -143,9 +153,13 @@ class _Fused:
     """The fused measurement set of one noise configuration: z = H s + noise, R diagonal."""
 
     def __init__(self, noise: EkfNoise, track_eff: float, gyro_bias: float):
-        spec = [(_VX, noise.r_wheel_vx, "wheel_vx"), (_VY, noise.r_wheel_vy, "wheel_vy"),
-                (_W, noise.r_wheel_vyaw, "wheel_vyaw"), (_W, noise.r_gyro_vyaw, "gyro_vyaw"),
-                (_AX, noise.r_accel_ax, "accel_ax")]
+        spec = [
+            (_VX, noise.r_wheel_vx, "wheel_vx"),
+            (_VY, noise.r_wheel_vy, "wheel_vy"),
+            (_W, noise.r_wheel_vyaw, "wheel_vyaw"),
+            (_W, noise.r_gyro_vyaw, "gyro_vyaw"),
+            (_AX, noise.r_accel_ax, "accel_ax"),
+        ]
         self.all_names = [name for _, _, name in spec]
         self.used_list = [r is not None for _, r, _ in spec]
         self.used = np.array(self.used_list)
@@ -170,8 +184,7 @@ class _Fused:
         return np.array([[v for v, used in zip(all_z, self.used_list) if used]])
 
 
-def _update(s: np.ndarray, P: np.ndarray, z: np.ndarray, idx: np.ndarray, H: np.ndarray,
-            R: np.ndarray) -> None:
+def _update(s: np.ndarray, P: np.ndarray, z: np.ndarray, idx: np.ndarray, H: np.ndarray, R: np.ndarray) -> None:
     """Stacked linear update z = H s (H selects states idx), Joseph form, in place.
 
     K = P Hᵀ S⁻¹, P ← (I − K H) P (I − K H)ᵀ + K R Kᵀ.
@@ -210,8 +223,14 @@ class PlanarEkf:
     `rejected` by measurement name.
     """
 
-    def __init__(self, noise: EkfNoise | None, track_eff: float, start=(0.0, 0.0, 0.0), gyro_bias: float = 0.0,
-                 gate: float | None = None):
+    def __init__(
+        self,
+        noise: EkfNoise | None,
+        track_eff: float,
+        start=(0.0, 0.0, 0.0),
+        gyro_bias: float = 0.0,
+        gate: float | None = None,
+    ):
         self.noise = noise if noise is not None else EkfNoise()
         self.track_eff = float(track_eff)
         self.gyro_bias = float(gyro_bias)
@@ -266,8 +285,15 @@ class PlanarEkf:
         return self._P[0].copy()
 
 
-def run_ekf(u, noise: EkfNoise | None, track_eff: float, start=(0.0, 0.0, 0.0), gyro_bias: float = 0.0,
-            dt: float = DT, gate: float | None = None) -> np.ndarray:
+def run_ekf(
+    u,
+    noise: EkfNoise | None,
+    track_eff: float,
+    start=(0.0, 0.0, 0.0),
+    gyro_bias: float = 0.0,
+    dt: float = DT,
+    gate: float | None = None,
+) -> np.ndarray:
     """Run one filter over samples u (N, 8); returns the pose after each sample, (N, 3)."""
     u = np.asarray(u, dtype=float).reshape(-1, 8)
     ekf = PlanarEkf(noise, track_eff=track_eff, start=start, gyro_bias=gyro_bias, gate=gate)
@@ -277,8 +303,15 @@ def run_ekf(u, noise: EkfNoise | None, track_eff: float, start=(0.0, 0.0, 0.0), 
     return out
 
 
-def _run_batch(u_win: np.ndarray, starts: np.ndarray, v0: np.ndarray, noise: EkfNoise, track_eff: float,
-               gyro_bias: float, dt: float) -> np.ndarray:
+def _run_batch(
+    u_win: np.ndarray,
+    starts: np.ndarray,
+    v0: np.ndarray,
+    noise: EkfNoise,
+    track_eff: float,
+    gyro_bias: float,
+    dt: float,
+) -> np.ndarray:
     """Run B independent filters; u_win (B, T, 8), starts (B, 3), v0 (B, 4) initial (vx, vy, ω, ax).
 
     Returns poses (B, T, 3) after each sample. Same arithmetic as PlanarEkf, batched over B.
@@ -352,9 +385,17 @@ def _score(u, labels, windows, v0, noise, track_eff, gyro_bias, dt, heading_weig
     return float(per_window.mean())
 
 
-def tune_ekf(u, labels, valid, track_eff: float, segment_s: float = 60.0,
-             dt: float = DT, heading_weight: float = 1.0, passes: int = 2,
-             factors: tuple[float, ...] = (0.1, 0.3, 3.0, 10.0)) -> tuple[EkfNoise, dict[str, Any]]:
+def tune_ekf(
+    u,
+    labels,
+    valid,
+    track_eff: float,
+    segment_s: float = 60.0,
+    dt: float = DT,
+    heading_weight: float = 1.0,
+    passes: int = 2,
+    factors: tuple[float, ...] = (0.1, 0.3, 3.0, 10.0),
+) -> tuple[EkfNoise, dict[str, Any]]:
     """Tune the EKF noise on TRAINING data (never on test sets).
 
     u (N, 8) samples, labels (N, 3) label poses at the same instants (sample n's motion is the
@@ -393,7 +434,7 @@ def tune_ekf(u, labels, valid, track_eff: float, segment_s: float = 60.0,
 
     # 2. Measurement variances (floored: a perfect simulated sensor must not give a zero variance).
     def var(x):
-        return max(float(np.mean(x ** 2)), 1e-8)
+        return max(float(np.mean(x**2)), 1e-8)
 
     wheel_vx, wheel_w = wheel_twist(v_l, v_r, track_eff)
     ax_ok = ok.copy()
@@ -438,11 +479,18 @@ def tune_ekf(u, labels, valid, track_eff: float, segment_s: float = 60.0,
 
     def make(k: dict[str, float | None]) -> EkfNoise:
         qv = [float(q) for q in q_vel * k["q"]]
-        return replace(base, q_vx=qv[0], q_vy=qv[1], q_vyaw=qv[2], q_ax=qv[3],
-                       r_wheel_vx=base.r_wheel_vx * k["wheel"], r_wheel_vy=base.r_wheel_vy * k["wheel"],
-                       r_wheel_vyaw=base.r_wheel_vyaw * k["wheel"],
-                       r_gyro_vyaw=base.r_gyro_vyaw * k["gyro"],
-                       r_accel_ax=None if k["accel"] is None else base.r_accel_ax * k["accel"])
+        return replace(
+            base,
+            q_vx=qv[0],
+            q_vy=qv[1],
+            q_vyaw=qv[2],
+            q_ax=qv[3],
+            r_wheel_vx=base.r_wheel_vx * k["wheel"],
+            r_wheel_vy=base.r_wheel_vy * k["wheel"],
+            r_wheel_vyaw=base.r_wheel_vyaw * k["wheel"],
+            r_gyro_vyaw=base.r_gyro_vyaw * k["gyro"],
+            r_accel_ax=None if k["accel"] is None else base.r_accel_ax * k["accel"],
+        )
 
     k_best: dict[str, float | None] = {"q": 1.0, "wheel": 1.0, "gyro": 1.0, "accel": 1.0}
     best_score = evaluate(make(k_best), gyro_bias, "estimated variances")
@@ -461,8 +509,7 @@ def tune_ekf(u, labels, valid, track_eff: float, segment_s: float = 60.0,
         step_factors = tuple(float(np.sqrt(f)) for f in step_factors)  # refine around the optimum
 
     best_noise, best_bias = make(k_best), gyro_bias
-    for cand_noise, cand_bias, cand_score in ((default, 0.0, default_score),
-                                              (default, gyro_bias, default_bias_score)):
+    for cand_noise, cand_bias, cand_score in ((default, 0.0, default_score), (default, gyro_bias, default_bias_score)):
         if cand_score < best_score:  # the defaults win: keep them rather than a worse tuned set
             best_noise, best_bias, best_score = cand_noise, cand_bias, cand_score
 
@@ -484,8 +531,14 @@ def tune_ekf(u, labels, valid, track_eff: float, segment_s: float = 60.0,
         "tried": tried,
         "seconds": time.perf_counter() - t0,
     }
-    log.info("EKF tuned on %d windows in %.1f s: score %.4f (default %.4f), gyro bias %.5f rad/s",
-             len(windows), report["seconds"], best_score, default_score, best_bias)
+    log.info(
+        "EKF tuned on %d windows in %.1f s: score %.4f (default %.4f), gyro bias %.5f rad/s",
+        len(windows),
+        report["seconds"],
+        best_score,
+        default_score,
+        best_bias,
+    )
     return best_noise, report
 
 

@@ -22,8 +22,7 @@ def arc_deltas(dist, dth) -> np.ndarray:
     dist = np.asarray(dist, dtype=float)
     dth = np.asarray(dth, dtype=float)
     # sin(θ)/θ = sinc(θ/π); (1 − cos θ)/θ = 2 sin²(θ/2)/θ = (θ/2)·sinc(θ/2π)²: exact and finite at θ = 0.
-    return np.stack([dist * np.sinc(dth / np.pi), dist * 0.5 * dth * np.sinc(dth / (2.0 * np.pi)) ** 2, dth],
-                    axis=-1)
+    return np.stack([dist * np.sinc(dth / np.pi), dist * 0.5 * dth * np.sinc(dth / (2.0 * np.pi)) ** 2, dth], axis=-1)
 
 
 def wheel_twist(v_l, v_r, track_eff: float):

@@ -14,7 +14,7 @@ Callers pass aligned poses only (same length, same time stamps, invalid samples 
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

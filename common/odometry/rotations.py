@@ -14,11 +14,21 @@ from pydantic import BaseModel, ConfigDict, model_validator
 
 def rpy_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
     """R = Rz(yaw) Ry(pitch) Rx(roll): the URDF/tf convention of a joint's rpy."""
-    cr, sr, cp, sp, cy, sy = (math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch),
-                              math.cos(yaw), math.sin(yaw))
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]])
+    cr, sr, cp, sp, cy, sy = (
+        math.cos(roll),
+        math.sin(roll),
+        math.cos(pitch),
+        math.sin(pitch),
+        math.cos(yaw),
+        math.sin(yaw),
+    )
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
 
 
 def quaternion_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
@@ -26,9 +36,13 @@ def quaternion_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
     if n < 1e-9:
         raise ValueError("zero quaternion")
     x, y, z, w = x / n, y / n, z / n, w / n
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def matrix_rpy(R: np.ndarray) -> tuple[float, float, float]:
@@ -58,7 +72,7 @@ class Rotation(BaseModel):
     quaternion: tuple[float, float, float, float] | None = None  # x, y, z, w
 
     @model_validator(mode="after")
-    def _one(self) -> "Rotation":
+    def _one(self) -> Rotation:
         given = [k for k in ("rpy_deg", "rpy", "quaternion") if getattr(self, k) is not None]
         if len(given) > 1:
             raise ValueError(f"give one of rpy_deg, rpy, quaternion, not {' and '.join(given)}")

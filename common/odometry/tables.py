@@ -9,12 +9,17 @@ from odomlearn.common.wire.messages import MetricsReport
 def format_table(rep: MetricsReport) -> str:
     """A compact table of one report (the demo prints the same)."""
     f = lambda v, p=3: "   n/a" if v is None else f"{v:6.{p}f}"  # noqa: E731
-    lines = [f"rolling SE over the last {rep.window_s:g} s (segments {', '.join(f'{L:g}' for L in rep.segment_lengths)} m), "
-             f"m-ATE since start; model v{rep.model_version}",
-             f"{'source':<10} {'SE_xy[m]':>9} {'SE_th[rad]':>10} {'mATE_xy[m]':>10} {'mATE_th[rad]':>12} {'segments':>8} {'poses':>7}"]
+    lines = [
+        f"rolling SE over the last {rep.window_s:g} s (segments {', '.join(f'{L:g}' for L in rep.segment_lengths)} m), "
+        f"m-ATE since start; model v{rep.model_version}",
+        f"{'source':<10} {'SE_xy[m]':>9} {'SE_th[rad]':>10} {'mATE_xy[m]':>10} {'mATE_th[rad]':>12} "
+        f"{'segments':>8} {'poses':>7}",
+    ]
     for src, m in rep.sources.items():
-        lines.append(f"{ODOM_NAMES[src]:<10} {f(m.se_xy):>9} {f(m.se_theta):>10} {f(m.mate_xy):>10} "
-                     f"{f(m.mate_theta):>12} {m.n_segments:>8} {m.n_total:>7}")
+        lines.append(
+            f"{ODOM_NAMES[src]:<10} {f(m.se_xy):>9} {f(m.se_theta):>10} {f(m.mate_xy):>10} "
+            f"{f(m.mate_theta):>12} {m.n_segments:>8} {m.n_total:>7}"
+        )
     return "\n".join(lines)
 
 
@@ -23,8 +28,12 @@ def verdict(rep: MetricsReport) -> str:
     lines = []
     for name, ref in (("raw wheel odometry", w), ("the EKF", e)):
         parts = []
-        for label, a, b in (("SE_xy", m.se_xy, ref.se_xy), ("SE_θ", m.se_theta, ref.se_theta),
-                            ("m-ATE_xy", m.mate_xy, ref.mate_xy), ("m-ATE_θ", m.mate_theta, ref.mate_theta)):
+        for label, a, b in (
+            ("SE_xy", m.se_xy, ref.se_xy),
+            ("SE_θ", m.se_theta, ref.se_theta),
+            ("m-ATE_xy", m.mate_xy, ref.mate_xy),
+            ("m-ATE_θ", m.mate_theta, ref.mate_theta),
+        ):
             if a is None or b is None or b == 0:
                 parts.append(f"{label} n/a")
             else:

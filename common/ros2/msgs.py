@@ -6,16 +6,14 @@ The .msg definition is the type's text followed by each dependency as ``====…\
 `ros2 bag record -s mcap` stores as a ``ros2msg`` schema.
 """
 
-
 from __future__ import annotations
-
 
 import numpy as np
 
+from odomlearn.common.odometry.rotations import yaw_quaternion
 from odomlearn.common.wire.channels import DT
 from odomlearn.common.wire.keys import ODOM_NAMES
 from odomlearn.common.wire.messages import Odometry
-from odomlearn.common.odometry.rotations import yaw_quaternion
 
 ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
 # Recording topics of the odometry sources: /odomlearn/odom/corrected, …/wheel, …/ekf.
@@ -77,18 +75,24 @@ def odometry_msg(o: Odometry, dt: float = DT):
     return T[ODOMETRY_TYPE](
         header=T["std_msgs/msg/Header"](
             stamp=T["builtin_interfaces/msg/Time"](sec=o.stamp // 1_000_000_000, nanosec=o.stamp % 1_000_000_000),
-            frame_id=o.frame_id),
+            frame_id=o.frame_id,
+        ),
         child_frame_id=o.child_frame_id,
         pose=T["geometry_msgs/msg/PoseWithCovariance"](
             pose=T["geometry_msgs/msg/Pose"](
                 position=T["geometry_msgs/msg/Point"](x=o.pose.x, y=o.pose.y, z=0.0),
-                orientation=T["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw)),
-            covariance=pose_covariance(o.covariance)),
+                orientation=T["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw),
+            ),
+            covariance=pose_covariance(o.covariance),
+        ),
         twist=T["geometry_msgs/msg/TwistWithCovariance"](
             twist=T["geometry_msgs/msg/Twist"](
                 linear=T["geometry_msgs/msg/Vector3"](x=o.delta.x / dt, y=o.delta.y / dt, z=0.0),
-                angular=T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=o.delta.theta / dt)),
-            covariance=np.zeros(36)))
+                angular=T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=o.delta.theta / dt),
+            ),
+            covariance=np.zeros(36),
+        ),
+    )
 
 
 def serialize_odometry(o: Odometry) -> bytes:
@@ -97,5 +101,3 @@ def serialize_odometry(o: Odometry) -> bytes:
 
 def deserialize_odometry(data: bytes):
     return typestore().deserialize_cdr(data, ODOMETRY_TYPE)
-
-

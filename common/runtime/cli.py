@@ -16,10 +16,15 @@ LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 
 def tool_parser(prog: str, description: str) -> argparse.ArgumentParser:
     """A command's parser with --log-level (env ODOMLEARN_LOG); offline tools start from this."""
-    p = argparse.ArgumentParser(prog=prog, description=description,
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--log-level", default=os.environ.get("ODOMLEARN_LOG", "INFO"), choices=LOG_LEVELS,
-                   help="logging level (env ODOMLEARN_LOG)")
+    p = argparse.ArgumentParser(
+        prog=prog, description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
+    p.add_argument(
+        "--log-level",
+        default=os.environ.get("ODOMLEARN_LOG", "INFO"),
+        choices=LOG_LEVELS,
+        help="logging level (env ODOMLEARN_LOG)",
+    )
     return p
 
 
@@ -38,8 +43,9 @@ def parse_args(p: argparse.ArgumentParser, argv: list[str] | None) -> argparse.N
 
 
 def setup_logging(level: str = "INFO") -> None:
-    logging.basicConfig(level=getattr(logging, level, logging.INFO),
-                        format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=getattr(logging, level, logging.INFO), format="%(asctime)s %(levelname)-7s %(name)s: %(message)s"
+    )
     try:  # zenoh's own Rust log goes through RUST_LOG; keep it quiet unless asked.
         import zenoh
 
@@ -49,10 +55,13 @@ def setup_logging(level: str = "INFO") -> None:
 
 
 def add_robot_description(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--robot-description", metavar="NAME|FILE",
-                   default=os.environ.get("ODOMLEARN_ROBOT_DESCRIPTION", DEFAULT_ROBOT_DESCRIPTION),
-                   help="robot geometry and stock calibration: a deploy/robots name or a YAML file "
-                        "(env ODOMLEARN_ROBOT_DESCRIPTION)")
+    p.add_argument(
+        "--robot-description",
+        metavar="NAME|FILE",
+        default=os.environ.get("ODOMLEARN_ROBOT_DESCRIPTION", DEFAULT_ROBOT_DESCRIPTION),
+        help="robot geometry and stock calibration: a deploy/robots name or a YAML file "
+        "(env ODOMLEARN_ROBOT_DESCRIPTION)",
+    )
 
 
 def robot_from(args: argparse.Namespace) -> RobotDescription:
@@ -61,6 +70,11 @@ def robot_from(args: argparse.Namespace) -> RobotDescription:
         robot = load_robot(args.robot_description)
     except RobotError as exc:
         raise SystemExit(f"error: {exc}") from None
-    log.info("robot description %s (%s): effective track %.4f m, wheel radius %.4f m", robot.name, robot.path,
-             robot.track_eff, robot.wheel_radius)
+    log.info(
+        "robot description %s (%s): effective track %.4f m, wheel radius %.4f m",
+        robot.name,
+        robot.path,
+        robot.track_eff,
+        robot.wheel_radius,
+    )
     return robot

@@ -7,8 +7,11 @@ import zenoh
 
 def alive_services(session: zenoh.Session, keys, timeout: float = 1.0) -> set[str]:
     """Names of the services whose liveliness token <base>/alive/<name> is declared now."""
-    return {str(r.ok.key_expr).rsplit("/", 1)[-1]
-            for r in session.liveliness().get(keys.alive("*"), timeout=timeout) if r.ok is not None}
+    return {
+        str(r.ok.key_expr).rsplit("/", 1)[-1]
+        for r in session.liveliness().get(keys.alive("*"), timeout=timeout)
+        if r.ok is not None
+    }
 
 
 def query_status(session: zenoh.Session, keys, service: str, timeout: float = 3.0) -> dict | None:

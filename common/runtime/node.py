@@ -11,7 +11,8 @@ import logging
 import queue
 import threading
 import time
-from typing import Callable, Generic, TypeVar
+from collections.abc import Callable
+from typing import Generic, TypeVar
 
 import zenoh
 
@@ -79,8 +80,14 @@ class SequenceGuard:
 class Inbox(Generic[M]):
     """A subscriber callback that validates payloads into a queue of messages of one type."""
 
-    def __init__(self, cls: type[M], counters: Counters, name: str | None = None,
-                 maxsize: int = 200_000, robot: str | None = None) -> None:
+    def __init__(
+        self,
+        cls: type[M],
+        counters: Counters,
+        name: str | None = None,
+        maxsize: int = 200_000,
+        robot: str | None = None,
+    ) -> None:
         self.cls = cls
         self.counters = counters
         self.name = name or cls.SCHEMA
@@ -127,7 +134,8 @@ class Publisher:
     def __init__(self, session: zenoh.Session, key: str, cls: type[Message]) -> None:
         self.cls = cls
         self._pub = session.declare_publisher(
-            key, encoding=zenoh.Encoding(codec.MIME).with_schema(cls.schema_id()), **QOS[cls.SCHEMA])
+            key, encoding=zenoh.Encoding(codec.MIME).with_schema(cls.schema_id()), **QOS[cls.SCHEMA]
+        )
 
     def put(self, msg: Message) -> None:
         assert isinstance(msg, self.cls)
@@ -157,7 +165,9 @@ class Every:
 class StatusResponder:
     """Answers `get` on <base>/status/<service> with the service's counters, from the service loop."""
 
-    def __init__(self, session: zenoh.Session, key: str, counters: Counters, extra: Callable[[], dict] | None = None) -> None:
+    def __init__(
+        self, session: zenoh.Session, key: str, counters: Counters, extra: Callable[[], dict] | None = None
+    ) -> None:
         import msgpack
 
         self._pack = msgpack.packb

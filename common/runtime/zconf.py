@@ -15,23 +15,57 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 def add_common_args(parser: argparse.ArgumentParser, default_mode: str = "client") -> None:
     g = parser.add_argument_group("zenoh")
-    g.add_argument("--mode", "-m", choices=("client", "peer", "router"), default=default_mode,
-                   help=f"zenoh session mode (default: {default_mode})")
-    g.add_argument("--connect", "-e", action="append", default=None, metavar="ENDPOINT",
-                   help=f"endpoint to connect to, repeatable (default for clients: {DEFAULT_ENDPOINT})")
-    g.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT",
-                   help="endpoint to listen on, repeatable (default for routers: " + DEFAULT_ENDPOINT + ")")
-    g.add_argument("--config", "-c", default=os.environ.get("ODOMLEARN_ZENOH_CONFIG"), metavar="FILE",
-                   help="zenoh JSON5 config file; flags override it (env ODOMLEARN_ZENOH_CONFIG)")
+    g.add_argument(
+        "--mode",
+        "-m",
+        choices=("client", "peer", "router"),
+        default=default_mode,
+        help=f"zenoh session mode (default: {default_mode})",
+    )
+    g.add_argument(
+        "--connect",
+        "-e",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help=f"endpoint to connect to, repeatable (default for clients: {DEFAULT_ENDPOINT})",
+    )
+    g.add_argument(
+        "--listen",
+        "-l",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="endpoint to listen on, repeatable (default for routers: " + DEFAULT_ENDPOINT + ")",
+    )
+    g.add_argument(
+        "--config",
+        "-c",
+        default=os.environ.get("ODOMLEARN_ZENOH_CONFIG"),
+        metavar="FILE",
+        help="zenoh JSON5 config file; flags override it (env ODOMLEARN_ZENOH_CONFIG)",
+    )
     g = parser.add_argument_group("odomlearn")
-    g.add_argument("--robot", default=os.environ.get("ODOMLEARN_ROBOT", DEFAULT_ROBOT),
-                   help=f"robot name in every key (default: {DEFAULT_ROBOT}, env ODOMLEARN_ROBOT)")
-    g.add_argument("--prefix", default=os.environ.get("ODOMLEARN_PREFIX", DEFAULT_PREFIX),
-                   help=f"key prefix (default: {DEFAULT_PREFIX})")
+    g.add_argument(
+        "--robot",
+        default=os.environ.get("ODOMLEARN_ROBOT", DEFAULT_ROBOT),
+        help=f"robot name in every key (default: {DEFAULT_ROBOT}, env ODOMLEARN_ROBOT)",
+    )
+    g.add_argument(
+        "--prefix",
+        default=os.environ.get("ODOMLEARN_PREFIX", DEFAULT_PREFIX),
+        help=f"key prefix (default: {DEFAULT_PREFIX})",
+    )
 
 
-def config(mode: str = "client", *, connect: list[str] | None = None, listen: list[str] | None = None,
-           file: str | None = None, wait_for_router: bool = True) -> zenoh.Config:
+def config(
+    mode: str = "client",
+    *,
+    connect: list[str] | None = None,
+    listen: list[str] | None = None,
+    file: str | None = None,
+    wait_for_router: bool = True,
+) -> zenoh.Config:
     """A zenoh.Config: every session of odomlearn (services, tools, tests, benchmarks) is built here.
 
     With a config file, only mode, endpoints and credentials are put on top of it; without one,
@@ -47,8 +81,15 @@ def config(mode: str = "client", *, connect: list[str] | None = None, listen: li
         conf.insert_json5("connect/endpoints", json.dumps(connect))
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
-    auth = {k: os.environ[v] for k, v in (("user", "ODOMLEARN_ZENOH_USER"), ("password", "ODOMLEARN_ZENOH_PASSWORD"),
-                                          ("dictionary_file", "ODOMLEARN_ZENOH_DICTIONARY")) if os.environ.get(v)}
+    auth = {
+        k: os.environ[v]
+        for k, v in (
+            ("user", "ODOMLEARN_ZENOH_USER"),
+            ("password", "ODOMLEARN_ZENOH_PASSWORD"),
+            ("dictionary_file", "ODOMLEARN_ZENOH_DICTIONARY"),
+        )
+        if os.environ.get(v)
+    }
     if auth:  # secrets come from the environment, never from a file in the repo
         conf.insert_json5("transport/auth/usrpwd", json.dumps(auth))
     if not file:

@@ -25,28 +25,37 @@ JOINTS = ("front_left_wheel_joint", "rear_left_wheel_joint", "front_right_wheel_
 EXAMPLE_IMU_RPY_DEG = (180.0, 0.0, 90.0)
 EXAMPLE_LABEL_EXTRINSIC = (0.15, 0.0, 0.0)  # camera pose in base_link: x, y [m], yaw [deg]
 EXAMPLE_WORLD = (3.0, -2.0, 2.6)  # the camera's world frame is not the start pose
-LABEL_TOPICS = {"bag": ("/t265/odom/sample", "nav_msgs/msg/Odometry"),
-                "db3": ("/vrpn/jackal/pose", "geometry_msgs/msg/PoseStamped"),
-                "mcap": ("/vio/pose", "geometry_msgs/msg/PoseWithCovarianceStamped")}
+LABEL_TOPICS = {
+    "bag": ("/t265/odom/sample", "nav_msgs/msg/Odometry"),
+    "db3": ("/vrpn/jackal/pose", "geometry_msgs/msg/PoseStamped"),
+    "mcap": ("/vio/pose", "geometry_msgs/msg/PoseWithCovarianceStamped"),
+}
 
 
 @dataclass
 class ExampleBag:
     path: Path
-    trace: object            # the SimTrace (25 Hz u, label, label_valid, truth) it was made from
-    epoch_ns: int            # sim time 0 in bag time
-    topic_map: dict          # the true mapping, as plain topic-map data
+    trace: object  # the SimTrace (25 Hz u, label, label_valid, truth) it was made from
+    epoch_ns: int  # sim time 0 in bag time
+    topic_map: dict  # the true mapping, as plain topic-map data
     label_gap: tuple[float, float]  # the injected label gap [s, sim time]
 
 
 def _interp_pose(t_src: np.ndarray, pose: np.ndarray, t: np.ndarray) -> np.ndarray:
     yaw = np.unwrap(pose[:, 2])
-    return np.stack([np.interp(t, t_src, pose[:, 0]), np.interp(t, t_src, pose[:, 1]),
-                     se2.wrap(np.interp(t, t_src, yaw))], axis=1)
+    return np.stack(
+        [np.interp(t, t_src, pose[:, 0]), np.interp(t, t_src, pose[:, 1]), se2.wrap(np.interp(t, t_src, yaw))], axis=1
+    )
 
 
-def make_example_bag(path: str | Path, fmt: str = "mcap", duration_s: float = 60.0, seed: int = 0,
-                     profile: str = "teleop", label_gap_at: float | None = None) -> ExampleBag:
+def make_example_bag(
+    path: str | Path,
+    fmt: str = "mcap",
+    duration_s: float = 60.0,
+    seed: int = 0,
+    profile: str = "teleop",
+    label_gap_at: float | None = None,
+) -> ExampleBag:
     """Writes a simulated Jackal recording in a real bag format ("mcap", "db3" or ROS 1 "bag")."""
     from rosbags.typesys import Stores, get_typestore
 
@@ -76,8 +85,9 @@ def make_example_bag(path: str | Path, fmt: str = "mcap", duration_s: float = 60
         return T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
 
     def pose(x, y, z, yaw):
-        return T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=float(x), y=float(y), z=float(z)),
-                                           orientation=quat(float(yaw)))
+        return T["geometry_msgs/msg/Pose"](
+            position=T["geometry_msgs/msg/Point"](x=float(x), y=float(y), z=float(z)), orientation=quat(float(yaw))
+        )
 
     cov = np.zeros(36)
     cov9 = np.zeros(9)
@@ -95,10 +105,21 @@ def make_example_bag(path: str | Path, fmt: str = "mcap", duration_s: float = 60
     no_orientation = np.zeros(9)
     no_orientation[0] = -1.0  # REP-145: this IMU gives no orientation estimate
     for k in range(len(raw)):
-        out.append((int(imu_recv[k]), "/imu/data", T["sensor_msgs/msg/Imu"](
-            header=header(int(imu_stamp[k]), "imu_link", k), orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
-            orientation_covariance=no_orientation, angular_velocity=vec(gyro_i[k]), angular_velocity_covariance=cov9,
-            linear_acceleration=vec(acc_i[k]), linear_acceleration_covariance=cov9)))
+        out.append(
+            (
+                int(imu_recv[k]),
+                "/imu/data",
+                T["sensor_msgs/msg/Imu"](
+                    header=header(int(imu_stamp[k]), "imu_link", k),
+                    orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+                    orientation_covariance=no_orientation,
+                    angular_velocity=vec(gyro_i[k]),
+                    angular_velocity_covariance=cov9,
+                    linear_acceleration=vec(acc_i[k]),
+                    linear_acceleration_covariance=cov9,
+                ),
+            )
+        )
     # One IMU message delivered late: swap the receive times of two neighbours.
     k = len(raw) // 3
     (r1, tp1, m1), (r2, tp2, m2) = out[k], out[k + 1]
@@ -116,8 +137,13 @@ def make_example_bag(path: str | Path, fmt: str = "mcap", duration_s: float = 60
         al, ar = raw.wheel_angle[k]
         vel = np.array([vl, vl, vr, vr]) / r_nom * signs
         pos = np.array([al, al, ar, ar]) * signs
-        js = T["sensor_msgs/msg/JointState"](header=header(int(w_stamp[j]), "base_link", j), name=list(JOINTS),
-                                             position=pos, velocity=vel, effort=np.zeros(0))
+        js = T["sensor_msgs/msg/JointState"](
+            header=header(int(w_stamp[j]), "base_link", j),
+            name=list(JOINTS),
+            position=pos,
+            velocity=vel,
+            effort=np.zeros(0),
+        )
         out.append((int(w_recv[j]), "/joint_states", js))
         if j == len(wk) // 2:
             out.append((int(w_recv[j]) + 1, "/joint_states", js))  # a duplicate (driver re-sent it)
@@ -125,11 +151,22 @@ def make_example_bag(path: str | Path, fmt: str = "mcap", duration_s: float = 60
         v, om = 0.5 * (vl + vr), (vr - vl) / track
         odom_pose = se2.compose(odom_pose, np.array([v * 0.02, 0.0, om * 0.02]))
         twist = T["geometry_msgs/msg/TwistWithCovariance"](
-            twist=T["geometry_msgs/msg/Twist"](linear=vec((v, 0, 0)), angular=vec((0, 0, om))), covariance=cov)
-        out.append((int(w_recv[j]) + 100_000, "/jackal_velocity_controller/odom", T["nav_msgs/msg/Odometry"](
-            header=header(int(w_stamp[j]), "odom", j), child_frame_id="base_link",
-            pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose(odom_pose[0], odom_pose[1], 0, odom_pose[2]), covariance=cov),
-            twist=twist)))
+            twist=T["geometry_msgs/msg/Twist"](linear=vec((v, 0, 0)), angular=vec((0, 0, om))), covariance=cov
+        )
+        out.append(
+            (
+                int(w_recv[j]) + 100_000,
+                "/jackal_velocity_controller/odom",
+                T["nav_msgs/msg/Odometry"](
+                    header=header(int(w_stamp[j]), "odom", j),
+                    child_frame_id="base_link",
+                    pose=T["geometry_msgs/msg/PoseWithCovariance"](
+                        pose=pose(odom_pose[0], odom_pose[1], 0, odom_pose[2]), covariance=cov
+                    ),
+                    twist=twist,
+                ),
+            )
+        )
 
     # Labels at 30 Hz: the true pose plus the simulator's VIO error, seen by a camera ahead of
     # base_link, in the camera's own world frame; dropouts of the simulator plus one 2 s gap.
@@ -139,8 +176,10 @@ def make_example_bag(path: str | Path, fmt: str = "mcap", duration_s: float = 60
     err[:, 2] = se2.wrap(err[:, 2])
     err_l = np.stack([np.interp(t_lab, trace.t, err[:, i]) for i in range(3)], axis=1)
     base = truth + err_l
-    cam = se2.compose(base, np.array([EXAMPLE_LABEL_EXTRINSIC[0], EXAMPLE_LABEL_EXTRINSIC[1],
-                                      math.radians(EXAMPLE_LABEL_EXTRINSIC[2])]))
+    cam = se2.compose(
+        base,
+        np.array([EXAMPLE_LABEL_EXTRINSIC[0], EXAMPLE_LABEL_EXTRINSIC[1], math.radians(EXAMPLE_LABEL_EXTRINSIC[2])]),
+    )
     world = se2.compose(np.array(EXAMPLE_WORLD), cam)
     idx = np.minimum(np.ceil(t_lab / DT - 1e-9).astype(int), len(trace.t) - 1)
     gap0 = 0.4 * duration_s if label_gap_at is None else label_gap_at
@@ -153,28 +192,44 @@ def make_example_bag(path: str | Path, fmt: str = "mcap", duration_s: float = 60
         h = header(int(l_stamp[j]), "t265_odom_frame", int(j))
         p = pose(x, y, 0.3, yaw)
         if label_type == "nav_msgs/msg/Odometry":
-            msg = T["nav_msgs/msg/Odometry"](header=h, child_frame_id="t265_pose_frame",
-                                             pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=p, covariance=cov),
-                                             twist=T["geometry_msgs/msg/TwistWithCovariance"](
-                                                 twist=T["geometry_msgs/msg/Twist"](linear=vec((0, 0, 0)), angular=vec((0, 0, 0))),
-                                                 covariance=cov))
+            msg = T["nav_msgs/msg/Odometry"](
+                header=h,
+                child_frame_id="t265_pose_frame",
+                pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=p, covariance=cov),
+                twist=T["geometry_msgs/msg/TwistWithCovariance"](
+                    twist=T["geometry_msgs/msg/Twist"](linear=vec((0, 0, 0)), angular=vec((0, 0, 0))), covariance=cov
+                ),
+            )
         elif label_type == "geometry_msgs/msg/PoseStamped":
             msg = T["geometry_msgs/msg/PoseStamped"](header=h, pose=p)
         else:
             msg = T["geometry_msgs/msg/PoseWithCovarianceStamped"](
-                header=h, pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=p, covariance=cov))
+                header=h, pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=p, covariance=cov)
+            )
         out.append((int(l_recv[j]), label_topic, msg))
 
     out.sort(key=lambda r: r[0])  # a recorder writes in receive order
-    types = {"/imu/data": "sensor_msgs/msg/Imu", "/joint_states": "sensor_msgs/msg/JointState",
-             "/jackal_velocity_controller/odom": "nav_msgs/msg/Odometry", label_topic: label_type}
+    types = {
+        "/imu/data": "sensor_msgs/msg/Imu",
+        "/joint_states": "sensor_msgs/msg/JointState",
+        "/jackal_velocity_controller/odom": "nav_msgs/msg/Odometry",
+        label_topic: label_type,
+    }
     _write(path, fmt, ts, types, out)
-    tmap = {"imu": {"topic": "/imu/data", "rotation": {"rpy_deg": list(EXAMPLE_IMU_RPY_DEG)}},
-            "wheels": {"topic": "/joint_states", "type": "joint_state", "radius": r_nom,
-                       "joints": [{"name": n, "side": "left" if "left" in n else "right", "sign": int(s)}
-                                  for n, s in zip(JOINTS, signs)]},
-            "labels": {"topic": label_topic, "extrinsic": list(EXAMPLE_LABEL_EXTRINSIC)},
-            "fusion": {"label_gap_s": 0.2, "wheel_gap_s": 0.2}, "stamps": "header"}
+    tmap = {
+        "imu": {"topic": "/imu/data", "rotation": {"rpy_deg": list(EXAMPLE_IMU_RPY_DEG)}},
+        "wheels": {
+            "topic": "/joint_states",
+            "type": "joint_state",
+            "radius": r_nom,
+            "joints": [
+                {"name": n, "side": "left" if "left" in n else "right", "sign": int(s)} for n, s in zip(JOINTS, signs)
+            ],
+        },
+        "labels": {"topic": label_topic, "extrinsic": list(EXAMPLE_LABEL_EXTRINSIC)},
+        "fusion": {"label_gap_s": 0.2, "wheel_gap_s": 0.2},
+        "stamps": "header",
+    }
     return ExampleBag(path=path, trace=trace, epoch_ns=EPOCH_NS, topic_map=tmap, label_gap=(gap0, gap0 + 2.0))
 
 
@@ -187,12 +242,11 @@ def _write(path: Path, fmt: str, ts, types: dict[str, str], out) -> None:
             for recv, topic, msg in out:
                 w.write(conns[topic], recv, ts.serialize_ros1(msg, types[topic]))
         return
-    from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
+    from rosbags.rosbag2 import StoragePlugin
+    from rosbags.rosbag2 import Writer as Writer2
 
     plugin = StoragePlugin.MCAP if fmt == "mcap" else StoragePlugin.SQLITE3
     with Writer2(path, version=9, storage_plugin=plugin) as w:
         conns = {t: w.add_connection(t, typ, typestore=ts) for t, typ in types.items()}
         for recv, topic, msg in out:
             w.write(conns[topic], recv, ts.serialize_cdr(msg, types[topic]))
-
-

@@ -28,15 +28,15 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 from scipy.signal import lfilter
 
 from odomlearn.common.odometry import se2
-from odomlearn.common.wire.channels import DT, N_CHANNELS, RATE_HZ
 from odomlearn.common.odometry.robot import RobotDescription, default_robot
+from odomlearn.common.wire.channels import DT, N_CHANNELS, RATE_HZ
 
 log = logging.getLogger(__name__)
 
@@ -49,29 +49,45 @@ TWO_PI = 2.0 * math.pi
 # Parameters
 # ----------------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class Floor:
     """One kind of floor. rect = (x0, y0, x1, y1) [m] in the room frame; None for the default floor."""
 
     name: str
-    chi: float              # [-] ICR track expansion factor χ: effective track = χ·B (Mandow et al. 2007)
-    slip_stiffness: float   # [-] longitudinal traction / weight per unit slip ratio (tyre slip stiffness)
-    mu: float               # [-] friction coefficient: traction limit μ·g on the ground acceleration
-    lateral_skid: float     # [s] outward body lateral speed per unit centripetal demand (vy = −k·v·ω)
-    x_icr: float            # [m] forward offset of the body ICR (vy = −x_icr·ω), load-distribution driven
-    vibration: float        # [rad] roll/pitch vibration std at 0.4 m/s (joints, texture of the floor)
+    chi: float  # [-] ICR track expansion factor χ: effective track = χ·B (Mandow et al. 2007)
+    slip_stiffness: float  # [-] longitudinal traction / weight per unit slip ratio (tyre slip stiffness)
+    mu: float  # [-] friction coefficient: traction limit μ·g on the ground acceleration
+    lateral_skid: float  # [s] outward body lateral speed per unit centripetal demand (vy = −k·v·ω)
+    x_icr: float  # [m] forward offset of the body ICR (vy = −x_icr·ω), load-distribution driven
+    vibration: float  # [rad] roll/pitch vibration std at 0.4 m/s (joints, texture of the floor)
     rect: tuple[float, float, float, float] | None = None
 
 
 #: The reference floor: Clearpath's wheel_separation_multiplier 1.5 is right here for wide turns.
-TILES = Floor("tiles", chi=1.50, slip_stiffness=6.0, mu=0.60, lateral_skid=0.03, x_icr=0.010,
-              vibration=0.0015)
+TILES = Floor("tiles", chi=1.50, slip_stiffness=6.0, mu=0.60, lateral_skid=0.03, x_icr=0.010, vibration=0.0015)
 #: A rug in one corner: more lateral scrubbing resistance (larger χ), softer (more slip per traction).
-CARPET = Floor("carpet", chi=1.58, slip_stiffness=4.0, mu=0.80, lateral_skid=0.02, x_icr=0.015,
-               vibration=0.0008, rect=(0.6, 0.5, 3.6, 3.2))
+CARPET = Floor(
+    "carpet",
+    chi=1.58,
+    slip_stiffness=4.0,
+    mu=0.80,
+    lateral_skid=0.02,
+    x_icr=0.015,
+    vibration=0.0008,
+    rect=(0.6, 0.5, 3.6, 3.2),
+)
 #: A smooth lacquered wooden area: low friction, so the tracks skid easily (smaller χ), more slip.
-LACQUERED = Floor("lacquered", chi=1.42, slip_stiffness=3.0, mu=0.35, lateral_skid=0.06, x_icr=0.005,
-                  vibration=0.0005, rect=(4.6, 2.8, 7.6, 5.6))
+LACQUERED = Floor(
+    "lacquered",
+    chi=1.42,
+    slip_stiffness=3.0,
+    mu=0.35,
+    lateral_skid=0.06,
+    x_icr=0.005,
+    vibration=0.0005,
+    rect=(4.6, 2.8, 7.6, 5.6),
+)
 
 
 @dataclass(frozen=True)
@@ -80,62 +96,62 @@ class JackalParams:
 
     # --- wheels and track: the robot description (deploy/robots/jackal.yaml) gives the nominal values ---
     robot: RobotDescription = field(default_factory=default_robot)
-    wheel_radius_scale: float = 1.015        # [-] real rolling radius / URDF radius (+1.5 %: tyre wear / pressure)
-    wheel_radius_asymmetry: float = 0.001    # [-] right radius larger than left by this fraction (uneven load)
+    wheel_radius_scale: float = 1.015  # [-] real rolling radius / URDF radius (+1.5 %: tyre wear / pressure)
+    wheel_radius_asymmetry: float = 0.001  # [-] right radius larger than left by this fraction (uneven load)
 
     # --- floor and skid-steer slip ---
-    floor_default: Floor = TILES             # the floor everywhere outside the patches
+    floor_default: Floor = TILES  # the floor everywhere outside the patches
     floor_patches: tuple[Floor, ...] = (CARPET, LACQUERED)  # rectangles of other floors (non-overlapping)
-    floor_blend: float = 0.25                # [m] width of the blend across a patch edge (≈ robot half-length)
-    spin_chi_gain: float = 0.04              # [-] χ grows by this fraction in a turn in place (ICRs move outward)
-    slip_speed_floor: float = 0.10           # [m/s] speed below which the slip ratio is taken relative to it
-    lateral_skid_tau: float = 0.15           # [s] time constant of the body's lateral skid velocity
-    motor_tau: float = 0.03                  # [s] wheel speed loop time constant (motor driver PID)
+    floor_blend: float = 0.25  # [m] width of the blend across a patch edge (≈ robot half-length)
+    spin_chi_gain: float = 0.04  # [-] χ grows by this fraction in a turn in place (ICRs move outward)
+    slip_speed_floor: float = 0.10  # [m/s] speed below which the slip ratio is taken relative to it
+    lateral_skid_tau: float = 0.15  # [s] time constant of the body's lateral skid velocity
+    motor_tau: float = 0.03  # [s] wheel speed loop time constant (motor driver PID)
 
     # --- limits ---
-    v_max: float = 0.4                       # [m/s] the paper's linear velocity limit (cmd_vel clip)
-    w_max: float = 1.0                       # [rad/s] the paper's angular velocity limit (cmd_vel clip)
-    accel_max: float = 2.5                   # [m/s²] base's linear acceleration/braking limit (traction, motors)
-    yaw_accel_max: float = 6.0               # [rad/s²] base's angular acceleration limit
-    profile_v_max: float = 0.38              # [m/s] drivers ask for at most this: true v ≤ 0.4 with the +1.5 % radius
-    profile_w_max: float = 0.90              # [rad/s] ditto for ω: true ω = ω_cmd·1.5·1.015/χ stays ≤ 1 on χ = 1.42
+    v_max: float = 0.4  # [m/s] the paper's linear velocity limit (cmd_vel clip)
+    w_max: float = 1.0  # [rad/s] the paper's angular velocity limit (cmd_vel clip)
+    accel_max: float = 2.5  # [m/s²] base's linear acceleration/braking limit (traction, motors)
+    yaw_accel_max: float = 6.0  # [rad/s²] base's angular acceleration limit
+    profile_v_max: float = 0.38  # [m/s] drivers ask for at most this: true v ≤ 0.4 with the +1.5 % radius
+    profile_w_max: float = 0.90  # [rad/s] ditto for ω: true ω = ω_cmd·1.5·1.015/χ stays ≤ 1 on χ = 1.42
 
     # --- room ---
     room_size: tuple[float, float] = (8.0, 6.0)  # [m] room extent in x and y, walls at 0 and size
-    start_xy: tuple[float, float] = (4.0, 3.0)   # [m] start position in the room (its centre)
-    wall_margin: float = 0.5                 # [m] drivers keep paths and look-ahead points this far inside the walls
+    start_xy: tuple[float, float] = (4.0, 3.0)  # [m] start position in the room (its centre)
+    wall_margin: float = 0.5  # [m] drivers keep paths and look-ahead points this far inside the walls
 
     # --- wheel encoders ---
-    encoder_ticks_per_rev: int = 2048        # [1/rev] quadrature counts per wheel turn (assumed; not published)
-    encoder_timing_jitter: float = 0.0002    # [s] std of the time base of the 40 ms tick difference (MCU jitter)
+    encoder_ticks_per_rev: int = 2048  # [1/rev] quadrature counts per wheel turn (assumed; not published)
+    encoder_timing_jitter: float = 0.0002  # [s] std of the time base of the 40 ms tick difference (MCU jitter)
 
     # --- IMU (MEMS class, e.g. the Jackal's internal IMU) ---
-    gravity: float = 9.81                    # [m/s²]
-    acc_noise_density: float = 0.003         # [m/s²/√Hz] accelerometer white noise (≈ 300 µg/√Hz)
-    gyro_noise_density: float = 3.5e-4       # [rad/s/√Hz] gyro white noise: 0.005 rad/s per 200 Hz sample
-    acc_bias_std: float = 0.03               # [m/s²] turn-on accelerometer bias per axis (after factory cal)
-    gyro_bias_std: float = 0.002             # [rad/s] turn-on gyro bias per axis (after start-up calibration)
-    acc_bias_walk: float = 3e-4              # [m/s³/√Hz] accelerometer bias random walk
-    gyro_bias_walk: float = 2e-5             # [rad/s²/√Hz] gyro bias random walk
-    pitch_per_accel: float = 0.003           # [rad/(m/s²)] chassis pitches back on its tyres when accelerating
-    roll_per_accel: float = 0.003            # [rad/(m/s²)] chassis rolls outward in turns
-    tilt_tau: float = 0.05                   # [s] time constant of that tyre-compliance tilt
-    vibration_tau: float = 0.03              # [s] correlation time of the floor-induced vibration
-    vibration_az_gain: float = 100.0         # [m/s² per rad] vertical acceleration per rad of vibration
+    gravity: float = 9.81  # [m/s²]
+    acc_noise_density: float = 0.003  # [m/s²/√Hz] accelerometer white noise (≈ 300 µg/√Hz)
+    gyro_noise_density: float = 3.5e-4  # [rad/s/√Hz] gyro white noise: 0.005 rad/s per 200 Hz sample
+    acc_bias_std: float = 0.03  # [m/s²] turn-on accelerometer bias per axis (after factory cal)
+    gyro_bias_std: float = 0.002  # [rad/s] turn-on gyro bias per axis (after start-up calibration)
+    acc_bias_walk: float = 3e-4  # [m/s³/√Hz] accelerometer bias random walk
+    gyro_bias_walk: float = 2e-5  # [rad/s²/√Hz] gyro bias random walk
+    pitch_per_accel: float = 0.003  # [rad/(m/s²)] chassis pitches back on its tyres when accelerating
+    roll_per_accel: float = 0.003  # [rad/(m/s²)] chassis rolls outward in turns
+    tilt_tau: float = 0.05  # [s] time constant of that tyre-compliance tilt
+    vibration_tau: float = 0.03  # [s] correlation time of the floor-induced vibration
+    vibration_az_gain: float = 100.0  # [m/s² per rad] vertical acceleration per rad of vibration
 
     # --- VIO labels (RealSense T265 in one room) ---
-    vio_pos_noise: float = 0.001             # [m] white noise per axis
-    vio_yaw_noise: float = 0.001             # [rad] white noise
-    vio_pos_walk: float = 0.005              # [m/√m] position random walk per √(distance travelled)
-    vio_yaw_walk: float = 0.001              # [rad/√m] yaw random walk per √(distance travelled)
-    vio_scale_std: float = 0.002             # [-] std of the (fixed per run) VIO scale error
-    vio_dropout_rate: float = 3.0 / 600.0    # [1/s] dropouts per second (≈ 3 per 10 minutes)
-    vio_dropout_min: float = 0.5             # [s] shortest dropout
-    vio_dropout_max: float = 2.0             # [s] longest dropout
-    vio_first_dropout_after: float = 5.0     # [s] no dropout in the first seconds (tracking just initialised)
+    vio_pos_noise: float = 0.001  # [m] white noise per axis
+    vio_yaw_noise: float = 0.001  # [rad] white noise
+    vio_pos_walk: float = 0.005  # [m/√m] position random walk per √(distance travelled)
+    vio_yaw_walk: float = 0.001  # [rad/√m] yaw random walk per √(distance travelled)
+    vio_scale_std: float = 0.002  # [-] std of the (fixed per run) VIO scale error
+    vio_dropout_rate: float = 3.0 / 600.0  # [1/s] dropouts per second (≈ 3 per 10 minutes)
+    vio_dropout_min: float = 0.5  # [s] shortest dropout
+    vio_dropout_max: float = 2.0  # [s] longest dropout
+    vio_first_dropout_after: float = 5.0  # [s] no dropout in the first seconds (tracking just initialised)
 
     # --- simulation ---
-    physics_rate_hz: float = 200.0           # [Hz] physics/IMU rate; an integer multiple of 25 Hz
+    physics_rate_hz: float = 200.0  # [Hz] physics/IMU rate; an integer multiple of 25 Hz
 
     def __post_init__(self) -> None:
         ratio = self.physics_rate_hz / RATE_HZ
@@ -175,23 +191,24 @@ class JackalParams:
 # Outputs
 # ----------------------------------------------------------------------------------------------
 
+
 @dataclass
 class RawStreams:
     """High-rate streams at the physics rate (M = N · steps_per_sample rows), start frame."""
 
-    t: np.ndarray            # (M,) s, time at the end of each physics step
-    pose: np.ndarray         # (M, 3) true pose (x, y, θ) in the start frame
-    twist: np.ndarray        # (M, 3) true body twist (vx, vy, ω) [m/s, m/s, rad/s]
+    t: np.ndarray  # (M,) s, time at the end of each physics step
+    pose: np.ndarray  # (M, 3) true pose (x, y, θ) in the start frame
+    twist: np.ndarray  # (M, 3) true body twist (vx, vy, ω) [m/s, m/s, rad/s]
     wheel_speed: np.ndarray  # (M, 2) measured (v_l, v_r) [m/s]: tick difference over the last 40 ms × r_nominal
     wheel_angle: np.ndarray  # (M, 2) measured wheel angles [rad] (tick counts, 0 at start)
-    imu_acc: np.ndarray      # (M, 3) measured specific force [m/s²], gravity on +z
-    imu_gyro: np.ndarray     # (M, 3) measured angular rate [rad/s]
+    imu_acc: np.ndarray  # (M, 3) measured specific force [m/s²], gravity on +z
+    imu_gyro: np.ndarray  # (M, 3) measured angular rate [rad/s]
 
     def __len__(self) -> int:
         return len(self.t)
 
     @staticmethod
-    def concat(parts: Sequence["RawStreams"]) -> "RawStreams":
+    def concat(parts: Sequence[RawStreams]) -> RawStreams:
         names = ("t", "pose", "twist", "wheel_speed", "wheel_angle", "imu_acc", "imu_gyro")
         return RawStreams(**{n: np.concatenate([getattr(p, n) for p in parts]) for n in names})
 
@@ -200,23 +217,23 @@ class RawStreams:
 class SimTrace:
     """25 Hz output of the simulator (N samples). See the module docstring for the timing."""
 
-    t: np.ndarray            # (N,) s since the start; t[0] = 0 in the first chunk; continues across chunks
-    u: np.ndarray            # (N, 8) fused measurements in common.channels.CHANNELS order
-    label: np.ndarray        # (N, 3) VIO pose (x, y, θ) in the start frame; held at the last valid value in dropouts
+    t: np.ndarray  # (N,) s since the start; t[0] = 0 in the first chunk; continues across chunks
+    u: np.ndarray  # (N, 8) fused measurements in common.channels.CHANNELS order
+    label: np.ndarray  # (N, 3) VIO pose (x, y, θ) in the start frame; held at the last valid value in dropouts
     label_valid: np.ndarray  # (N,) bool, False during VIO dropouts
-    truth: np.ndarray        # (N, 3) true pose in the start frame
+    truth: np.ndarray  # (N, 3) true pose in the start frame
     truth_room: np.ndarray | None = None  # (N, 3) true pose in the room frame (walls at 0 and room_size)
-    twist: np.ndarray | None = None       # (N, 3) true body twist (vx, vy, ω) at t_i
-    cmd: np.ndarray | None = None         # (N, 2) commanded (v, ω) during the interval of sample i
-    floor: np.ndarray | None = None       # (N,) int8 index into JackalParams.floors() under the robot
-    raw: RawStreams | None = None         # physics-rate streams when run(..., raw=True)
+    twist: np.ndarray | None = None  # (N, 3) true body twist (vx, vy, ω) at t_i
+    cmd: np.ndarray | None = None  # (N, 2) commanded (v, ω) during the interval of sample i
+    floor: np.ndarray | None = None  # (N,) int8 index into JackalParams.floors() under the robot
+    raw: RawStreams | None = None  # physics-rate streams when run(..., raw=True)
     info: dict = field(default_factory=dict)  # profile, seed, version, room start pose
 
     def __len__(self) -> int:
         return len(self.t)
 
     @staticmethod
-    def concat(parts: Sequence["SimTrace"]) -> "SimTrace":
+    def concat(parts: Sequence[SimTrace]) -> SimTrace:
         """Join consecutive chunks of one simulator (as returned by successive run() calls)."""
         if not parts:
             raise ValueError("nothing to concatenate")
@@ -226,19 +243,28 @@ class SimTrace:
             return None if any(v is None for v in vals) else np.concatenate(vals)
 
         raws = [p.raw for p in parts]
-        return SimTrace(t=cat("t"), u=cat("u"), label=cat("label"), label_valid=cat("label_valid"),
-                        truth=cat("truth"), truth_room=cat("truth_room"), twist=cat("twist"),
-                        cmd=cat("cmd"), floor=cat("floor"),
-                        raw=None if any(r is None for r in raws) else RawStreams.concat(raws),
-                        info=dict(parts[0].info))
+        return SimTrace(
+            t=cat("t"),
+            u=cat("u"),
+            label=cat("label"),
+            label_valid=cat("label_valid"),
+            truth=cat("truth"),
+            truth_room=cat("truth_room"),
+            twist=cat("twist"),
+            cmd=cat("cmd"),
+            floor=cat("floor"),
+            raw=None if any(r is None for r in raws) else RawStreams.concat(raws),
+            info=dict(parts[0].info),
+        )
 
-    def append(self, other: "SimTrace") -> "SimTrace":
+    def append(self, other: SimTrace) -> SimTrace:
         return SimTrace.concat([self, other])
 
 
 # ----------------------------------------------------------------------------------------------
 # Room geometry helpers
 # ----------------------------------------------------------------------------------------------
+
 
 def _ray_to_wall(x: float, y: float, th: float, w: float, h: float) -> float:
     """Distance from (x, y) along heading th to the room boundary [0, w] × [0, h]."""
@@ -269,6 +295,7 @@ def _clip(v: float, lim: float) -> float:
 # Drive profiles: the "operator". Each is called at 25 Hz with the true room pose (the operator sees
 # the robot) and returns the commanded (v, ω) for the next 40 ms.
 # ----------------------------------------------------------------------------------------------
+
 
 class _Profile:
     def __init__(self, p: JackalParams, rng: np.random.Generator) -> None:
@@ -305,8 +332,8 @@ class _Teleop(_Profile):
     def __init__(self, p, rng):
         super().__init__(p, rng)
         self.seg_end = 0.0
-        self.vt = self.wt = 0.0      # segment target
-        self.vc = self.wc = 0.0      # smoothed joystick command
+        self.vt = self.wt = 0.0  # segment target
+        self.vc = self.wc = 0.0  # smoothed joystick command
         self.tau = 0.5
         self.avoiding = False
         self.then_stop = False
@@ -371,8 +398,8 @@ class _PathFollower(_Profile):
         super().__init__(p, rng)
         self.px: list[float] = []
         self.py: list[float] = []
-        self.pk: list[float] = []   # signed curvature [1/m]
-        self.pv: list[float] = []   # nominal speed [m/s]
+        self.pk: list[float] = []  # signed curvature [1/m]
+        self.pv: list[float] = []  # nominal speed [m/s]
         self.end_heading = 0.0
         self.j = 0
         self.vc = 0.0
@@ -405,7 +432,7 @@ class _PathFollower(_Profile):
             if d < best:
                 best, bj = d, k
         self.j = bj
-        kmax = max(abs(k) for k in self.pk[bj: bj + 16])
+        kmax = max(abs(k) for k in self.pk[bj : bj + 16])
         v = min(self.pv[bj], 0.9 * self.wmax / kmax if kmax > 1e-6 else math.inf)
         look = min(0.25 + 0.6 * v, 0.5, 1.0 / kmax if kmax > 1e-6 else math.inf)
         k = bj
@@ -504,9 +531,9 @@ class _Infinite(_PathFollower):
         r = self.rng
         cx, cy = self.W / 2, self.H / 2
         m = self.p.wall_margin
-        a = r.uniform(1.6, cx - m - 0.3)          # half-length along x
+        a = r.uniform(1.6, cx - m - 0.3)  # half-length along x
         b = r.uniform(1.6, 2.0 * (cy - m - 0.3))  # y half-extent is b/2
-        sgn = float(r.choice((-1.0, 1.0)))        # which lobe is driven clockwise
+        sgn = float(r.choice((-1.0, 1.0)))  # which lobe is driven clockwise
         v_nom = r.uniform(0.22, self.vmax)
         # Dense parameter samples, then resampled to even arc length.
         tt = np.linspace(0.0, TWO_PI, 4000)
@@ -517,8 +544,9 @@ class _Infinite(_PathFollower):
         kappa = (dx * ddy - dy * ddx) / np.maximum((dx * dx + dy * dy) ** 1.5, 1e-12)
         s = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))])
         si = np.arange(0.0 if not self.px else self.DS, s[-1], self.DS)
-        self._append(np.interp(si, s, x).tolist(), np.interp(si, s, y).tolist(),
-                     np.interp(si, s, kappa).tolist(), v_nom)
+        self._append(
+            np.interp(si, s, x).tolist(), np.interp(si, s, y).tolist(), np.interp(si, s, kappa).tolist(), v_nom
+        )
 
 
 class _Irregular(_Profile):
@@ -537,7 +565,8 @@ class _Irregular(_Profile):
     def _plan(self, x, y, th):
         r = self.rng
         kind = ("dash", "spin", "zigzag", "tight", "reverse", "stopgo")[
-            int(r.choice(6, p=(0.25, 0.2, 0.2, 0.15, 0.1, 0.1)))]
+            int(r.choice(6, p=(0.25, 0.2, 0.2, 0.15, 0.1, 0.1)))
+        ]
         q = []
         sw = lambda lo: float(r.choice((-1.0, 1.0))) * r.uniform(lo, self.wmax)  # noqa: E731
         if kind in ("dash", "zigzag", "stopgo") and not self._clear_ahead(x, y, th, 2.0):
@@ -554,8 +583,10 @@ class _Irregular(_Profile):
                 w = -math.copysign(r.uniform(0.5, self.wmax), w)
             q.append(("const", 0.0, 0.0, 0.5))
         elif kind == "tight":
-            q += [("const", r.uniform(0.25, self.vmax), sw(0.8 * self.wmax), r.uniform(2.0, 5.0)),
-                  ("const", 0.0, 0.0, 0.5)]
+            q += [
+                ("const", r.uniform(0.25, self.vmax), sw(0.8 * self.wmax), r.uniform(2.0, 5.0)),
+                ("const", 0.0, 0.0, 0.5),
+            ]
         elif kind == "reverse":
             if _ray_to_wall(x, y, th + math.pi, self.W, self.H) - self.p.wall_margin >= 1.0:
                 q += [("const", -r.uniform(0.2, 0.3), 0.0, r.uniform(0.8, 1.5)), ("const", 0.0, 0.0, 0.6)]
@@ -563,8 +594,10 @@ class _Irregular(_Profile):
                 q += [("const", 0.0, sw(0.5), r.uniform(1.0, 3.0)), ("const", 0.0, 0.0, 0.5)]
         else:  # stop-and-go
             for _ in range(int(r.integers(3, 5))):
-                q += [("const", self.vmax * r.uniform(0.8, 1.0), 0.0, r.uniform(0.4, 0.8)),
-                      ("const", 0.0, 0.0, r.uniform(0.3, 0.6))]
+                q += [
+                    ("const", self.vmax * r.uniform(0.8, 1.0), 0.0, r.uniform(0.4, 0.8)),
+                    ("const", 0.0, 0.0, r.uniform(0.3, 0.6)),
+                ]
         self.queue = q
 
     def command(self, t, x, y, th):
@@ -599,6 +632,7 @@ _PROFILE_CLASSES = {"teleop": _Teleop, "round": _Round, "infinite": _Infinite, "
 # The simulator
 # ----------------------------------------------------------------------------------------------
 
+
 class JackalSimulator:
     """Stateful simulator: each run() continues where the previous one stopped."""
 
@@ -625,24 +659,25 @@ class JackalSimulator:
 
         # Dynamic state (plain floats): pose in the room (θ unwrapped), references, wheels, body.
         x, y, th = self.room_start
-        self.s = dict(x=x, y=y, th=th, v_ref=0.0, w_ref=0.0, om_l=0.0, om_r=0.0, vg_l=0.0, vg_r=0.0,
-                      vy=0.0, ph_l=0.0, ph_r=0.0)
+        self.s = dict(
+            x=x, y=y, th=th, v_ref=0.0, w_ref=0.0, om_l=0.0, om_r=0.0, vg_l=0.0, vg_r=0.0, vy=0.0, ph_l=0.0, ph_r=0.0
+        )
         # Post-processing state, carried across chunks.
         tick = TWO_PI / p.encoder_ticks_per_rev
-        self._enc_phase = init.uniform(0.0, tick, size=2)          # where the wheels sit between ticks
+        self._enc_phase = init.uniform(0.0, tick, size=2)  # where the wheels sit between ticks
         self._ticks0 = np.floor(self._enc_phase / tick)
         self._tick_hist = np.repeat(self._ticks0[None, :], self._steps, axis=0)  # last window of tick counts
-        self._prev_twist = np.zeros(3)                               # (vx, vy, ω) before the chunk
-        self._prev_att = np.zeros(2)                                 # (roll, pitch) before the chunk
+        self._prev_twist = np.zeros(3)  # (vx, vy, ω) before the chunk
+        self._prev_att = np.zeros(2)  # (roll, pitch) before the chunk
         self._tilt_zi = np.zeros((2, 1))
         self._vib_zi = np.zeros((3, 1))
         self._acc_bias = init.normal(0.0, p.acc_bias_std, size=3)
         self._gyro_bias = init.normal(0.0, p.gyro_bias_std, size=3)
         self._vio_scale = 1.0 + init.normal(0.0, p.vio_scale_std)
-        self._vio_drift = np.zeros(3)                                # (bx, by, ψ)
+        self._vio_drift = np.zeros(3)  # (bx, by, ψ)
         self._prev_truth_xy = np.zeros(2)
         self._last_label = np.zeros(3)
-        self._dropouts: list[tuple[float, float]] = []               # (start, end), generated ahead
+        self._dropouts: list[tuple[float, float]] = []  # (start, end), generated ahead
         self._next_dropout = p.vio_first_dropout_after + self._draw_gap()
         log.debug("simulator %s seed %d: start %s", profile, seed, self.room_start)
 
@@ -685,7 +720,7 @@ class JackalSimulator:
         half_track_nom = 0.5 * p.track_nominal
         B = p.track_geometric
         dv_max, dw_max = p.accel_max * dt, p.yaw_accel_max * dt
-        k_motor = dt / (p.motor_tau + dt)          # implicit Euler of the first-order wheel loop
+        k_motor = dt / (p.motor_tau + dt)  # implicit Euler of the first-order wheel loop
         k_lat = dt / (p.lateral_skid_tau + dt)
         v0, k_spin = p.slip_speed_floor, p.spin_chi_gain
         vlim, wlim = p.v_max, p.w_max
@@ -749,8 +784,20 @@ class JackalSimulator:
                 ph_r += om_r * dt
                 X[k], Y[k], TH[k], VX[k], VY[k], W[k], PL[k], PR[k] = x, y, th, vx, vy, w, ph_l, ph_r
                 k += 1
-        s.update(x=x, y=y, th=th, v_ref=v_ref, w_ref=w_ref, om_l=om_l, om_r=om_r, vg_l=vg_l, vg_r=vg_r,
-                 vy=vy, ph_l=ph_l, ph_r=ph_r)
+        s.update(
+            x=x,
+            y=y,
+            th=th,
+            v_ref=v_ref,
+            w_ref=w_ref,
+            om_l=om_l,
+            om_r=om_r,
+            vg_l=vg_l,
+            vg_r=vg_r,
+            vy=vy,
+            ph_l=ph_l,
+            ph_r=ph_r,
+        )
         steps_arr = np.array([X, Y, TH, VX, VY, W, PL, PR]).T
         return steps_arr, cmd, floor_idx, vib
 
@@ -760,7 +807,7 @@ class JackalSimulator:
         p = self.p
         dt, g, m = self._dt, p.gravity, len(vx)
         pvx, pvy, _ = self._prev_twist
-        ax = np.diff(vx, prepend=pvx) / dt - w * vy      # body-frame acceleration: v̇ + ω × v
+        ax = np.diff(vx, prepend=pvx) / dt - w * vy  # body-frame acceleration: v̇ + ω × v
         ay = np.diff(vy, prepend=pvy) / dt + w * vx
         # Tyre-compliance tilt (first-order lag) + floor vibration (AR(1), scaled by speed).
         a_t = dt / (p.tilt_tau + dt)
@@ -802,10 +849,10 @@ class JackalSimulator:
         tick = TWO_PI / p.encoder_ticks_per_rev
         ticks = np.floor((ph + self._enc_phase) / tick)
         hist = np.concatenate([self._tick_hist, ticks])
-        self._tick_hist = hist[-self._steps:]
+        self._tick_hist = hist[-self._steps :]
         window = self._steps * self._dt  # = DT
         jitter = 1.0 + self.rng["encoder"].standard_normal(ticks.shape) * (p.encoder_timing_jitter / window)
-        speed = (hist[self._steps:] - hist[:-self._steps]) * tick * p.wheel_radius_nominal / (window * jitter)
+        speed = (hist[self._steps :] - hist[: -self._steps]) * tick * p.wheel_radius_nominal / (window * jitter)
         angle = (ticks - self._ticks0) * tick
         return speed, angle
 
@@ -819,8 +866,12 @@ class JackalSimulator:
         ds = np.linalg.norm(np.diff(xy, axis=0, prepend=self._prev_truth_xy[None, :]), axis=1)
         self._prev_truth_xy = xy[-1].copy()
         sq = np.sqrt(ds)
-        drift = _walk(self._vio_drift, np.stack([z[:, 0] * p.vio_pos_walk * sq, z[:, 1] * p.vio_pos_walk * sq,
-                                                 z[:, 2] * p.vio_yaw_walk * sq], axis=1))
+        drift = _walk(
+            self._vio_drift,
+            np.stack(
+                [z[:, 0] * p.vio_pos_walk * sq, z[:, 1] * p.vio_pos_walk * sq, z[:, 2] * p.vio_yaw_walk * sq], axis=1
+            ),
+        )
         self._vio_drift = drift[-1].copy()
         psi = drift[:, 2]
         c, s = np.cos(psi), np.sin(psi)
@@ -855,13 +906,21 @@ class JackalSimulator:
         steps = self._steps
         gi = self._n + np.arange(n)
         t = gi * DT
-        info = dict(profile=self.profile_name, seed=self.seed, version=SIMULATOR_VERSION,
-                    room_start=self.room_start)
+        info = dict(profile=self.profile_name, seed=self.seed, version=SIMULATOR_VERSION, room_start=self.room_start)
         if n <= 0:
             e3 = np.zeros((0, 3))
-            return SimTrace(t=t.astype(float), u=np.zeros((0, N_CHANNELS)), label=e3, label_valid=np.zeros(0, bool),
-                            truth=e3, truth_room=e3, twist=e3, cmd=np.zeros((0, 2)),
-                            floor=np.zeros(0, np.int8), info=info)
+            return SimTrace(
+                t=t.astype(float),
+                u=np.zeros((0, N_CHANNELS)),
+                label=e3,
+                label_valid=np.zeros(0, bool),
+                truth=e3,
+                truth_room=e3,
+                twist=e3,
+                cmd=np.zeros((0, 2)),
+                floor=np.zeros(0, np.int8),
+                info=info,
+            )
         st, cmd, floor_idx, vib = self._physics(n)
         x, y, th, vx, vy, w, ph_l, ph_r = st.T
         acc, gyro = self._imu(vx, vy, w, np.repeat(vib, steps))
@@ -869,7 +928,7 @@ class JackalSimulator:
 
         last = slice(steps - 1, None, steps)  # the physics step that ends each sample interval
         u = np.empty((n, N_CHANNELS))
-        u[:, 0:2] = wheel_speed[last]          # tick difference over exactly the sample interval
+        u[:, 0:2] = wheel_speed[last]  # tick difference over exactly the sample interval
         u[:, 2:5] = acc.reshape(n, steps, 3).mean(axis=1)
         u[:, 5:8] = gyro.reshape(n, steps, 3).mean(axis=1)
 
@@ -883,27 +942,45 @@ class JackalSimulator:
         if raw:
             k = self._n * steps + np.arange(n * steps)
             raw_streams = RawStreams(
-                t=(k + 1) * self._dt - DT, pose=se2.relative(np.array(self.room_start), room),
-                twist=np.stack([vx, vy, w], axis=1), wheel_speed=wheel_speed, wheel_angle=wheel_angle,
-                imu_acc=acc, imu_gyro=gyro)
+                t=(k + 1) * self._dt - DT,
+                pose=se2.relative(np.array(self.room_start), room),
+                twist=np.stack([vx, vy, w], axis=1),
+                wheel_speed=wheel_speed,
+                wheel_angle=wheel_angle,
+                imu_acc=acc,
+                imu_gyro=gyro,
+            )
         self._n += n
-        return SimTrace(t=t, u=u, label=label, label_valid=valid, truth=truth, truth_room=truth_room,
-                        twist=np.stack([vx, vy, w], axis=1)[last], cmd=cmd, floor=floor_idx,
-                        raw=raw_streams, info=info)
+        return SimTrace(
+            t=t,
+            u=u,
+            label=label,
+            label_valid=valid,
+            truth=truth,
+            truth_room=truth_room,
+            twist=np.stack([vx, vy, w], axis=1)[last],
+            cmd=cmd,
+            floor=floor_idx,
+            raw=raw_streams,
+            info=info,
+        )
 
 
 # ----------------------------------------------------------------------------------------------
 # Convenience functions
 # ----------------------------------------------------------------------------------------------
 
-def simulate(profile: str, duration_s: float, seed: int = 0, params: JackalParams | None = None,
-             raw: bool = False) -> SimTrace:
+
+def simulate(
+    profile: str, duration_s: float, seed: int = 0, params: JackalParams | None = None, raw: bool = False
+) -> SimTrace:
     """One run of duration_s seconds from rest (same arguments → bit-identical output)."""
     return JackalSimulator(profile, seed, params).run(duration_s, raw=raw)
 
 
-def wheel_odometry(u: np.ndarray, params: JackalParams | None = None,
-                   start: Sequence[float] = (0.0, 0.0, 0.0)) -> np.ndarray:
+def wheel_odometry(
+    u: np.ndarray, params: JackalParams | None = None, start: Sequence[float] = (0.0, 0.0, 0.0)
+) -> np.ndarray:
     """Raw wheel odometry with the stock calibration, as the robot's diff-drive controller computes it.
 
     u: (N, ≥2) samples whose first two columns are (v_l, v_r) [m/s] (encoder speed × nominal radius).
@@ -923,8 +1000,12 @@ def odometry_end_error(trace: SimTrace, params: JackalParams | None = None) -> t
     return float(np.hypot(e[0], e[1])), float(abs(se2.wrap_scalar(float(e[2]))))
 
 
-def drift_table(profiles: Sequence[str] = PROFILES, seeds: Sequence[int] = (0, 1, 2),
-                duration_s: float = 60.0, params: JackalParams | None = None) -> list[dict]:
+def drift_table(
+    profiles: Sequence[str] = PROFILES,
+    seeds: Sequence[int] = (0, 1, 2),
+    duration_s: float = 60.0,
+    params: JackalParams | None = None,
+) -> list[dict]:
     """Raw wheel-odometry end errors per profile and seed (the table in docs/simulator.md)."""
     rows = []
     for prof in profiles:
@@ -938,10 +1019,13 @@ def drift_table(profiles: Sequence[str] = PROFILES, seeds: Sequence[int] = (0, 1
 
 def _main() -> None:  # python -m odomlearn.common.sim.simulator: prints the drift table
     import time
+
     t0 = time.perf_counter()
     for r in drift_table():
-        print(f"{r['profile']:>10} seed {r['seed']}: {r['distance_m']:6.1f} m driven, "
-              f"pos err {r['pos_err_m']:.3f} m, heading err {math.degrees(r['heading_err_rad']):5.1f} deg")
+        print(
+            f"{r['profile']:>10} seed {r['seed']}: {r['distance_m']:6.1f} m driven, "
+            f"pos err {r['pos_err_m']:.3f} m, heading err {math.degrees(r['heading_err_rad']):5.1f} deg"
+        )
     print(f"({time.perf_counter() - t0:.1f} s)")
 
 

@@ -41,8 +41,14 @@ def decode(payload: bytes, encoding: str | None, cls: type[M]) -> M:
         raise DecodeError("wrong_schema", f"encoding {encoding!r}, expected {expected!r}")
     try:
         obj = msgpack.unpackb(
-            payload, raw=False, strict_map_key=True, use_list=True,
-            max_bin_len=cls.MAX_BYTES, max_str_len=65536, max_array_len=100_000, max_map_len=1024,
+            payload,
+            raw=False,
+            strict_map_key=True,
+            use_list=True,
+            max_bin_len=cls.MAX_BYTES,
+            max_str_len=65536,
+            max_array_len=100_000,
+            max_map_len=1024,
             ext_hook=_no_ext,
         )
     except DecodeError:

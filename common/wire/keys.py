@@ -1,13 +1,13 @@
 """The Zenoh key layout and the QoS of each key: the wiring of the whole system, in one place.
 
-    <prefix>/<robot>/sensors/fused      FusedSample, 25 Hz (sensor bridge → trainer, inference, metrics)
-    <prefix>/<robot>/model/weights      WeightSnapshot (trainer → inference); the trainer answers `get` too
-    <prefix>/<robot>/odom/corrected     Odometry from the model (wheel fallback before the first snapshot)
-    <prefix>/<robot>/odom/wheel         Odometry, raw wheel baseline
-    <prefix>/<robot>/odom/ekf           Odometry, EKF baseline
-    <prefix>/<robot>/metrics/se         MetricsReport, 1 Hz
-    <prefix>/<robot>/alive/<service>    liveliness tokens
-    <prefix>/<robot>/status/<service>   queryable: the service's counters (msgpack map)
+<prefix>/<robot>/sensors/fused      FusedSample, 25 Hz (sensor bridge → trainer, inference, metrics)
+<prefix>/<robot>/model/weights      WeightSnapshot (trainer → inference); the trainer answers `get` too
+<prefix>/<robot>/odom/corrected     Odometry from the model (wheel fallback before the first snapshot)
+<prefix>/<robot>/odom/wheel         Odometry, raw wheel baseline
+<prefix>/<robot>/odom/ekf           Odometry, EKF baseline
+<prefix>/<robot>/metrics/se         MetricsReport, 1 Hz
+<prefix>/<robot>/alive/<service>    liveliness tokens
+<prefix>/<robot>/status/<service>   queryable: the service's counters (msgpack map)
 """
 
 from __future__ import annotations

@@ -71,7 +71,7 @@ class FusedSample(Message):
     label_valid: bool = False
 
     @model_validator(mode="after")
-    def _label_present_if_valid(self) -> "FusedSample":
+    def _label_present_if_valid(self) -> FusedSample:
         if self.label_valid and self.label is None:
             raise ValueError("label_valid is true but no label pose is given")
         return self
@@ -81,15 +81,26 @@ class FusedSample(Message):
         return (self.v_l, self.v_r, self.ax, self.ay, self.az, self.wx, self.wy, self.wz)
 
     @classmethod
-    def from_row(cls, robot: str, stream: int, seq: int, stamp: int, u,
-                 label: tuple[float, float, float] | None) -> "FusedSample":
+    def from_row(
+        cls, robot: str, stream: int, seq: int, stamp: int, u, label: tuple[float, float, float] | None
+    ) -> FusedSample:
         """From the 8 channels in CHANNELS order and an optional label pose (None = invalid)."""
-        return cls(robot=robot, stream=stream, seq=seq, stamp=stamp,
-                   v_l=float(u[0]), v_r=float(u[1]), ax=float(u[2]), ay=float(u[3]), az=float(u[4]),
-                   wx=float(u[5]), wy=float(u[6]), wz=float(u[7]),
-                   label=None if label is None else Pose2D(x=float(label[0]), y=float(label[1]),
-                                                           theta=float(label[2])),
-                   label_valid=label is not None)
+        return cls(
+            robot=robot,
+            stream=stream,
+            seq=seq,
+            stamp=stamp,
+            v_l=float(u[0]),
+            v_r=float(u[1]),
+            ax=float(u[2]),
+            ay=float(u[3]),
+            az=float(u[4]),
+            wx=float(u[5]),
+            wy=float(u[6]),
+            wz=float(u[7]),
+            label=None if label is None else Pose2D(x=float(label[0]), y=float(label[1]), theta=float(label[2])),
+            label_valid=label is not None,
+        )
 
 
 DTYPES = {"<f4": 4, "<f8": 8}
@@ -103,7 +114,7 @@ class Tensor(BaseModel):
     data: bytes
 
     @model_validator(mode="after")
-    def _length_matches_shape(self) -> "Tensor":
+    def _length_matches_shape(self) -> Tensor:
         n = math.prod(self.shape) * DTYPES[self.dtype]
         if n != len(self.data):
             raise ValueError(f"tensor {self.name}: {len(self.data)} bytes, shape {self.shape} needs {n}")
@@ -123,7 +134,7 @@ class Normalization(BaseModel):
     target_std: Annotated[FloatList, Field(min_length=3, max_length=3)]
 
     @model_validator(mode="after")
-    def _consistent(self) -> "Normalization":
+    def _consistent(self) -> Normalization:
         if len(self.input_mean) != len(self.input_std):
             raise ValueError("input_mean and input_std differ in length")
         if min(self.input_std + self.target_std) <= 0.0:

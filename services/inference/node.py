@@ -16,19 +16,18 @@ import time
 import numpy as np
 import zenoh
 
-
-from odomlearn.common.odometry.ekf import EkfNoise, PlanarEkf, load_ekf_config
-from odomlearn.common.odometry.robot import RobotDescription
-from odomlearn.common.runtime import cli, zconf
-from odomlearn.common.runtime.lifecycle import run_node
-from odomlearn.common.wire.keys import ODOM_SOURCES, Keys
-from odomlearn.common.wire.messages import FusedSample, Odometry, Pose2D, WeightSnapshot
 from odomlearn.common.learning.model import ModelConfig
-from odomlearn.common.runtime.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder
 from odomlearn.common.learning.predictor import Predictor
-from odomlearn.common.odometry.se2 import compose_scalar, relative
 from odomlearn.common.learning.snapshot import SnapshotError
 from odomlearn.common.learning.windowing import StreamWindow
+from odomlearn.common.odometry.ekf import EkfNoise, PlanarEkf, load_ekf_config
+from odomlearn.common.odometry.robot import RobotDescription
+from odomlearn.common.odometry.se2 import compose_scalar, relative
+from odomlearn.common.runtime import cli, zconf
+from odomlearn.common.runtime.lifecycle import run_node
+from odomlearn.common.runtime.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder
+from odomlearn.common.wire.keys import ODOM_SOURCES, Keys
+from odomlearn.common.wire.messages import FusedSample, Odometry, Pose2D, WeightSnapshot
 
 log = logging.getLogger("odomlearn.inference")
 
@@ -62,8 +61,16 @@ class LatencyLog:
 
 
 class Inference:
-    def __init__(self, session: zenoh.Session, keys: Keys, robot: RobotDescription, *,
-                 ekf_noise: EkfNoise | None = None, gyro_bias: float = 0.0, query_timeout: float = 3.0) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        robot: RobotDescription,
+        *,
+        ekf_noise: EkfNoise | None = None,
+        gyro_bias: float = 0.0,
+        query_timeout: float = 3.0,
+    ) -> None:
         self.session, self.keys, self.robot = session, keys, robot
         self.expected = ModelConfig.for_robot(robot)  # a snapshot for another robot's prior is refused
         self.ekf_noise, self.gyro_bias = ekf_noise or EkfNoise(), gyro_bias
@@ -76,13 +83,21 @@ class Inference:
         self.ekf: PlanarEkf | None = None
         self.fused = Inbox(FusedSample, self.counters, "fused", robot=keys.robot)
         self.snapshots = Inbox(WeightSnapshot, self.counters, "weights", maxsize=8, robot=keys.robot)
-        self.subs = [session.declare_subscriber(keys.fused, self.fused),
-                     session.declare_subscriber(keys.weights, self.snapshots)]
+        self.subs = [
+            session.declare_subscriber(keys.fused, self.fused),
+            session.declare_subscriber(keys.weights, self.snapshots),
+        ]
         self.pubs = {s: Publisher(session, keys.odom(s), Odometry) for s in ODOM_SOURCES}
         self.token = session.liveliness().declare_token(keys.alive("inference"))
-        self.status = StatusResponder(session, keys.status("inference"), self.counters, lambda: {
-            "model_version": -1 if self.predictor is None else self.predictor.version,
-            "model_latency": self.latency.percentiles()})
+        self.status = StatusResponder(
+            session,
+            keys.status("inference"),
+            self.counters,
+            lambda: {
+                "model_version": -1 if self.predictor is None else self.predictor.version,
+                "model_latency": self.latency.percentiles(),
+            },
+        )
         self._log = Every(10.0, self._log_status)
         self.fetch_latest(query_timeout)
 
@@ -135,8 +150,11 @@ class Inference:
                 d_model = d_wheel
             prev_ekf = self.poses["ekf"]
             pose, cov = self.ekf.step(np.asarray(u), self.robot.sample_period)
-            deltas = {"model": d_model, "wheel": d_wheel,
-                      "ekf": tuple(float(v) for v in relative(np.asarray(prev_ekf), pose))}
+            deltas = {
+                "model": d_model,
+                "wheel": d_wheel,
+                "ekf": tuple(float(v) for v in relative(np.asarray(prev_ekf), pose)),
+            }
             self.poses["model"] = compose_scalar(self.poses["model"], d_model)
             self.poses["wheel"] = compose_scalar(self.poses["wheel"], d_wheel)
             self.poses["ekf"] = tuple(float(v) for v in pose)
@@ -146,11 +164,20 @@ class Inference:
         version = -1 if self.predictor is None else self.predictor.version
         for src, pose in self.poses.items():
             d = deltas[src]
-            self.pubs[src].put(Odometry(
-                robot=self.keys.robot, stream=s.stream, seq=s.seq, stamp=s.stamp, source=src,
-                fallback=fallback and src == "model", model_version=version if src == "model" else -1,
-                pose=Pose2D(x=pose[0], y=pose[1], theta=pose[2]), delta=Pose2D(x=d[0], y=d[1], theta=d[2]),
-                covariance=None if (src != "ekf" or cov is None) else [float(v) for v in np.ravel(cov)]))
+            self.pubs[src].put(
+                Odometry(
+                    robot=self.keys.robot,
+                    stream=s.stream,
+                    seq=s.seq,
+                    stamp=s.stamp,
+                    source=src,
+                    fallback=fallback and src == "model",
+                    model_version=version if src == "model" else -1,
+                    pose=Pose2D(x=pose[0], y=pose[1], theta=pose[2]),
+                    delta=Pose2D(x=d[0], y=d[1], theta=d[2]),
+                    covariance=None if (src != "ekf" or cov is None) else [float(v) for v in np.ravel(cov)],
+                )
+            )
         self.counters.add("published")
 
     def spin_once(self, timeout: float = 0.05) -> None:
@@ -175,8 +202,11 @@ class Inference:
 
 def build_parser() -> argparse.ArgumentParser:
     p = cli.parser("odomlearn inference", "Publish corrected odometry and the wheel/EKF baselines.")
-    p.add_argument("--ekf-config", default=os.environ.get("ODOMLEARN_EKF_CONFIG"),
-                   help="EKF noise file written by `odomlearn tune-ekf` (default: the robot description's)")
+    p.add_argument(
+        "--ekf-config",
+        default=os.environ.get("ODOMLEARN_EKF_CONFIG"),
+        help="EKF noise file written by `odomlearn tune-ekf` (default: the robot description's)",
+    )
     p.add_argument("--query-timeout", type=float, default=3.0, help="seconds to wait for the latest snapshot")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 keeps latency steady)")
     cli.add_robot_description(p)
@@ -187,6 +217,15 @@ def main(argv: list[str] | None = None) -> int:
     args = cli.parse_args(build_parser(), argv)
     robot = cli.robot_from(args)
     noise, gyro_bias = load_ekf_config(args.ekf_config or robot.ekf_path())
-    return run_node(args, lambda session: Inference(
-        session, zconf.keys_from(args), robot, ekf_noise=noise, gyro_bias=gyro_bias,
-        query_timeout=args.query_timeout), threads=args.threads)
+    return run_node(
+        args,
+        lambda session: Inference(
+            session,
+            zconf.keys_from(args),
+            robot,
+            ekf_noise=noise,
+            gyro_bias=gyro_bias,
+            query_timeout=args.query_timeout,
+        ),
+        threads=args.threads,
+    )

@@ -18,13 +18,13 @@ import zenoh
 
 from odomlearn.common.odometry import metrics
 from odomlearn.common.odometry.metrics import DEFAULT_LENGTHS
+from odomlearn.common.odometry.se2 import wrap_scalar
 from odomlearn.common.odometry.tables import format_table
 from odomlearn.common.runtime import cli, zconf
 from odomlearn.common.runtime.lifecycle import run_node
+from odomlearn.common.runtime.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder
 from odomlearn.common.wire.keys import ODOM_SOURCES, Keys
 from odomlearn.common.wire.messages import FusedSample, MetricsReport, Odometry, SourceMetrics
-from odomlearn.common.runtime.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder
-from odomlearn.common.odometry.se2 import wrap_scalar
 
 log = logging.getLogger("odomlearn.metrics")
 PENDING_LIMIT = 5000  # unmatched poses kept waiting for their partner (samples)
@@ -56,14 +56,28 @@ class SourceTrack:
         est = np.array([w[2] for w in self.window])
         se_xy, se_th, n_seg = metrics.segment_error_count(gt, est, lengths)
         fin = lambda v: None if v is None or not np.isfinite(v) else float(v)  # noqa: E731
-        return SourceMetrics(se_xy=fin(se_xy), se_theta=fin(se_th), mate_xy=self.sum_xy / self.n,
-                             mate_theta=self.sum_th / self.n, n_window=len(self.window),
-                             n_segments=int(n_seg), n_total=self.n)
+        return SourceMetrics(
+            se_xy=fin(se_xy),
+            se_theta=fin(se_th),
+            mate_xy=self.sum_xy / self.n,
+            mate_theta=self.sum_th / self.n,
+            n_window=len(self.window),
+            n_segments=int(n_seg),
+            n_total=self.n,
+        )
 
 
 class Metrics:
-    def __init__(self, session: zenoh.Session, keys: Keys, *, window_s: float = 60.0,
-                 lengths=DEFAULT_LENGTHS, table_every: float = 10.0, rate: float = 1.0) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        *,
+        window_s: float = 60.0,
+        lengths=DEFAULT_LENGTHS,
+        table_every: float = 10.0,
+        rate: float = 1.0,
+    ) -> None:
         self.keys, self.window_s, self.lengths = keys, window_s, tuple(lengths)
         self.counters = Counters()
         self.fused_guard = SequenceGuard(self.counters, "fused:")
@@ -74,10 +88,16 @@ class Metrics:
         self.subs += [session.declare_subscriber(keys.odom(s), self.odom[s]) for s in ODOM_SOURCES]
         self.pub = Publisher(session, keys.metrics, MetricsReport)
         self.token = session.liveliness().declare_token(keys.alive("metrics"))
-        self.status = StatusResponder(session, keys.status("metrics"), self.counters, lambda: {
-            # What has been ingested (a demo waits for the last sample before its final table).
-            "last_seq": {"fused": self.fused_guard.seq, **{s: g.seq for s, g in self.odom_guards.items()}},
-            "report_seq": self.report_seq})
+        self.status = StatusResponder(
+            session,
+            keys.status("metrics"),
+            self.counters,
+            lambda: {
+                # What has been ingested (a demo waits for the last sample before its final table).
+                "last_seq": {"fused": self.fused_guard.seq, **{s: g.seq for s, g in self.odom_guards.items()}},
+                "report_seq": self.report_seq,
+            },
+        )
         self.report_seq = 0
         self.last_report: MetricsReport | None = None
         self.model_version = -1
@@ -132,10 +152,15 @@ class Metrics:
 
     def report(self) -> MetricsReport:
         self.report_seq += 1
-        rep = MetricsReport(robot=self.keys.robot, seq=self.report_seq, stamp=self.newest_stamp,
-                            window_s=self.window_s, segment_lengths=list(self.lengths),
-                            sources={s: t.report(self.lengths) for s, t in self.tracks.items()},
-                            model_version=self.model_version)
+        rep = MetricsReport(
+            robot=self.keys.robot,
+            seq=self.report_seq,
+            stamp=self.newest_stamp,
+            window_s=self.window_s,
+            segment_lengths=list(self.lengths),
+            sources={s: t.report(self.lengths) for s, t in self.tracks.items()},
+            model_version=self.model_version,
+        )
         self.last_report = rep
         return rep
 
@@ -162,8 +187,11 @@ class Metrics:
 def build_parser() -> argparse.ArgumentParser:
     p = cli.parser("odomlearn metrics", "Rolling Segment Error and m-ATE of every odometry source vs VIO.")
     p.add_argument("--window", type=float, default=60.0, help="rolling window for SE, seconds of sensor time")
-    p.add_argument("--segment-lengths", default=",".join(f"{L:g}" for L in DEFAULT_LENGTHS),
-                   help="comma-separated segment lengths in metres")
+    p.add_argument(
+        "--segment-lengths",
+        default=",".join(f"{L:g}" for L in DEFAULT_LENGTHS),
+        help="comma-separated segment lengths in metres",
+    )
     p.add_argument("--rate", type=float, default=1.0, help="reports per second (wall clock)")
     p.add_argument("--table-every", type=float, default=10.0, help="seconds between logged tables")
     return p
@@ -178,6 +206,14 @@ def parse_lengths(text: str) -> tuple[float, ...]:
 
 def main(argv: list[str] | None = None) -> int:
     args = cli.parse_args(build_parser(), argv)
-    return run_node(args, lambda session: Metrics(
-        session, zconf.keys_from(args), window_s=args.window, lengths=parse_lengths(args.segment_lengths),
-        table_every=args.table_every, rate=args.rate))
+    return run_node(
+        args,
+        lambda session: Metrics(
+            session,
+            zconf.keys_from(args),
+            window_s=args.window,
+            lengths=parse_lengths(args.segment_lengths),
+            table_every=args.table_every,
+            rate=args.rate,
+        ),
+    )

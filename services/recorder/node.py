@@ -37,37 +37,58 @@ log = logging.getLogger("odomlearn.recorder")
 
 def build_parser() -> argparse.ArgumentParser:
     p = cli.parser("odomlearn record", "Record the fused stream and the corrected/wheel/EKF odometry to MCAP.")
-    p.add_argument("-o", "--output", required=True,
-                   help="NAME.mcap: one MCAP file (overwritten); any other NAME: a rosbag2 folder "
-                        "NAME/NAME_0.mcap + metadata.yaml, for ros2 bag and rosbags")
-    p.add_argument("--chunk-size", type=int, default=256, metavar="KIB",
-                   help="MCAP chunk size in KiB: a crash loses at most the chunk being filled")
-    p.add_argument("--fused", choices=("jsonschema", "schemaless", "off"), default=None,
-                   help="fused channel: with its JSON Schema (common/io/fused.py format; default for a .mcap "
-                        "file), without a schema record (default for a folder: rosbags refuses JSON Schema), "
-                        "or not recorded")
+    p.add_argument(
+        "-o",
+        "--output",
+        required=True,
+        help="NAME.mcap: one MCAP file (overwritten); any other NAME: a rosbag2 folder "
+        "NAME/NAME_0.mcap + metadata.yaml, for ros2 bag and rosbags",
+    )
+    p.add_argument(
+        "--chunk-size",
+        type=int,
+        default=256,
+        metavar="KIB",
+        help="MCAP chunk size in KiB: a crash loses at most the chunk being filled",
+    )
+    p.add_argument(
+        "--fused",
+        choices=("jsonschema", "schemaless", "off"),
+        default=None,
+        help="fused channel: with its JSON Schema (common/io/fused.py format; default for a .mcap "
+        "file), without a schema record (default for a folder: rosbags refuses JSON Schema), "
+        "or not recorded",
+    )
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (wall clock)")
     return p
 
 
 class Recorder:
-    def __init__(self, session: zenoh.Session, keys: Keys, writer: RecordingWriter,
-                 duration: float | None = None) -> None:
+    def __init__(
+        self, session: zenoh.Session, keys: Keys, writer: RecordingWriter, duration: float | None = None
+    ) -> None:
         self.keys, self.writer = keys, writer
         self.deadline = None if duration is None else time.monotonic() + duration
         self._report = Every(10.0, lambda: log.info("written %s | %s", writer.counts, self.counters))
-        log.info("recording %s/{sensors/fused,odom/*} to %s (fused channel: %s)", keys.base, writer.path,
-                 writer.fused_mode)
+        log.info(
+            "recording %s/{sensors/fused,odom/*} to %s (fused channel: %s)", keys.base, writer.path, writer.fused_mode
+        )
         self.counters = Counters()
         self.fused = Inbox(FusedSample, self.counters, name="fused", robot=keys.robot)
         self.odom = {src: Inbox(Odometry, self.counters, name=f"odom/{src}", robot=keys.robot) for src in TOPICS}
-        self.guards = {"fused": SequenceGuard(self.counters, "fused:"),
-                       **{src: SequenceGuard(self.counters, f"odom/{src}:") for src in TOPICS}}
+        self.guards = {
+            "fused": SequenceGuard(self.counters, "fused:"),
+            **{src: SequenceGuard(self.counters, f"odom/{src}:") for src in TOPICS},
+        }
         self.subs = [session.declare_subscriber(keys.fused, self.fused)]
         self.subs += [session.declare_subscriber(keys.odom(src), self.odom[src]) for src in TOPICS]
         self.token = session.liveliness().declare_token(keys.alive("recorder"))
-        self.status = StatusResponder(session, keys.status("recorder"), self.counters,
-                                      extra=lambda: {"written": dict(self.writer.counts), "path": self.writer.path})
+        self.status = StatusResponder(
+            session,
+            keys.status("recorder"),
+            self.counters,
+            extra=lambda: {"written": dict(self.writer.counts), "path": self.writer.path},
+        )
 
     def drain(self) -> int:
         n = 0
@@ -116,8 +137,12 @@ def main(argv: list[str] | None = None) -> int:
     if not os.path.isdir(out_dir):
         print(f"odomlearn record: error: directory {out_dir} does not exist", file=sys.stderr)
         return 2
-    meta = {"robot": keys.robot, "prefix": keys.prefix, "started_ns": str(time.time_ns()),
-            "keys": ", ".join([keys.fused] + [keys.odom(s) for s in TOPICS])}
+    meta = {
+        "robot": keys.robot,
+        "prefix": keys.prefix,
+        "started_ns": str(time.time_ns()),
+        "keys": ", ".join([keys.fused] + [keys.odom(s) for s in TOPICS]),
+    }
     try:
         writer = RecordingWriter(args.output, chunk_size=args.chunk_size * 1024, fused=args.fused, metadata=meta)
     except OSError as exc:

@@ -28,8 +28,9 @@ class Router:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    return cli.parser("odomlearn router", "Run a Zenoh router (listens on tcp/127.0.0.1:7447 by default).",
-                      default_mode="router")
+    return cli.parser(
+        "odomlearn router", "Run a Zenoh router (listens on tcp/127.0.0.1:7447 by default).", default_mode="router"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -12,7 +12,7 @@ import logging
 import secrets
 import sys
 import time
-from typing import Iterable, Iterator
+from collections.abc import Iterable, Iterator
 
 import zenoh
 
@@ -33,8 +33,14 @@ class Bridge:
     them). seq is the sample's index on the 25 Hz grid: a recording's skipped samples stay visible
     downstream as seq gaps instead of being renumbered away."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, items: Iterable[tuple[int, Row]], speed: float,
-                 start_ns: int | None = None) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        items: Iterable[tuple[int, Row]],
+        speed: float,
+        start_ns: int | None = None,
+    ) -> None:
         self.keys, self.speed = keys, speed
         self.stream = secrets.randbits(62)
         self.pub = Publisher(session, keys.fused, FusedSample)
@@ -46,8 +52,9 @@ class Bridge:
         self.t0 = time.monotonic()
         self.t = 0.0  # data time of the last published sample [s]
         self.next: tuple[int, Row] | None = next(self.items, None)
-        self._status = Every(10.0, lambda: log.info("published %d samples (%.0f s of data) | %s",
-                                                    self.published, self.t, self.counters))
+        self._status = Every(
+            10.0, lambda: log.info("published %d samples (%.0f s of data) | %s", self.published, self.t, self.counters)
+        )
 
     def spin_once(self, max_wait: float = 0.05) -> bool:
         """Publishes every sample that is due, then waits (at most max_wait) for the next one.
@@ -59,15 +66,17 @@ class Bridge:
                 if delay > 0:
                     time.sleep(min(delay, max_wait))  # pacing; run_node checks for a stop between spins
                     return True
-            self.pub.put(FusedSample.from_row(self.keys.robot, self.stream, seq,
-                                              self.start_ns + int(round(t * 1e9)), u, label))
+            self.pub.put(
+                FusedSample.from_row(self.keys.robot, self.stream, seq, self.start_ns + int(round(t * 1e9)), u, label)
+            )
             self.counters.add("published")
             self.published += 1
             self.t = t
             self._status()
             self.next = next(self.items, None)
-        log.info("source finished: %d samples, %.1f s of data in %.1f s", self.published, self.t,
-                 time.monotonic() - self.t0)
+        log.info(
+            "source finished: %d samples, %.1f s of data in %.1f s", self.published, self.t, time.monotonic() - self.t0
+        )
         return False
 
     def close(self) -> None:
@@ -79,18 +88,32 @@ class Bridge:
 
 def build_parser() -> argparse.ArgumentParser:
     p = cli.parser("odomlearn bridge", "Publish fused wheel + IMU (+ VIO label) samples at 25 Hz.")
-    p.add_argument("--source", choices=("sim", "bag", "mcap"), default="sim",
-                   help="sim: the simulated Jackal; bag: replay a ROS 1/ROS 2 bag (PATH); "
-                        "mcap: replay a fused MCAP stream (PATH, from odomlearn import/record)")
-    p.add_argument("path", nargs="?", metavar="PATH", help="bag folder/file (--source bag) or fused MCAP (--source mcap)")
-    p.add_argument("--topic-map", metavar="FILE",
-                   help="--source bag: YAML/TOML topic map (default: print the proposed map and use it if complete)")
-    p.add_argument("--stamps", choices=("bag", "now"), default="bag",
-                   help="--source bag/mcap: keep the recording's sensor time, or shift it to start now")
+    p.add_argument(
+        "--source",
+        choices=("sim", "bag", "mcap"),
+        default="sim",
+        help="sim: the simulated Jackal; bag: replay a ROS 1/ROS 2 bag (PATH); "
+        "mcap: replay a fused MCAP stream (PATH, from odomlearn import/record)",
+    )
+    p.add_argument(
+        "path", nargs="?", metavar="PATH", help="bag folder/file (--source bag) or fused MCAP (--source mcap)"
+    )
+    p.add_argument(
+        "--topic-map",
+        metavar="FILE",
+        help="--source bag: YAML/TOML topic map (default: print the proposed map and use it if complete)",
+    )
+    p.add_argument(
+        "--stamps",
+        choices=("bag", "now"),
+        default="bag",
+        help="--source bag/mcap: keep the recording's sensor time, or shift it to start now",
+    )
     p.add_argument("--profile", choices=PROFILES, default="teleop", help="simulated drive profile")
     p.add_argument("--seed", type=int, default=0, help="simulator seed")
-    p.add_argument("--duration", type=float, default=None,
-                   help="seconds of data to publish, then exit (default: run forever)")
+    p.add_argument(
+        "--duration", type=float, default=None, help="seconds of data to publish, then exit (default: run forever)"
+    )
     p.add_argument("--speed", type=float, default=1.0, help="playback speed factor (0: as fast as possible)")
     cli.add_robot_description(p)
     return p
@@ -103,15 +126,19 @@ def main(argv: list[str] | None = None) -> int:
     if args.source == "sim":
         if args.path:
             parser.error("PATH is only for --source bag or --source mcap")
-        items: Iterable[tuple[int, Row]] = enumerate(sim_rows(args.profile, args.seed, args.duration,
-                                                               robot=cli.robot_from(args)))
+        items: Iterable[tuple[int, Row]] = enumerate(
+            sim_rows(args.profile, args.seed, args.duration, robot=cli.robot_from(args))
+        )
         what = f"simulating profile {args.profile!r} seed {args.seed}"
     else:
         if not args.path:
             parser.error(f"--source {args.source} needs a PATH")
         try:
-            recorded = (bag_source(args.path, args.topic_map, robot=cli.robot_from(args)) if args.source == "bag"
-                        else mcap_source(args.path))
+            recorded = (
+                bag_source(args.path, args.topic_map, robot=cli.robot_from(args))
+                if args.source == "bag"
+                else mcap_source(args.path)
+            )
         except BagError as exc:
             print(f"odomlearn bridge: error: {exc}", file=sys.stderr)
             return 2

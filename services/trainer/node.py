@@ -11,24 +11,32 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+
 import zenoh
 
-from odomlearn.common.wire import codec
+from odomlearn.common.learning.model import ModelConfig
+from odomlearn.common.learning.online import OnlineConfig, OnlineLearner
 from odomlearn.common.runtime import cli, zconf
 from odomlearn.common.runtime.lifecycle import run_node
+from odomlearn.common.runtime.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder
+from odomlearn.common.wire import codec
 from odomlearn.common.wire.keys import Keys
 from odomlearn.common.wire.messages import FusedSample, WeightSnapshot
-from odomlearn.common.learning.model import ModelConfig
-from odomlearn.common.runtime.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder
-from odomlearn.common.learning.online import OnlineConfig, OnlineLearner
 
 log = logging.getLogger("odomlearn.trainer")
 
 
 class Trainer:
-    def __init__(self, session: zenoh.Session, keys: Keys, learner: OnlineLearner, *,
-                 publish_every: int = 50, checkpoint: str | None = None,
-                 checkpoint_every: float = 30.0) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        learner: OnlineLearner,
+        *,
+        publish_every: int = 50,
+        checkpoint: str | None = None,
+        checkpoint_every: float = 30.0,
+    ) -> None:
         self.session, self.keys, self.learner = session, keys, learner
         self.publish_every, self.checkpoint, self.checkpoint_every = publish_every, checkpoint, checkpoint_every
         self.counters = Counters()
@@ -37,8 +45,13 @@ class Trainer:
         self.latest: bytes | None = None  # the newest snapshot, encoded once for publishing and queries
         if checkpoint and os.path.exists(checkpoint):
             self.version = learner.load_checkpoint(checkpoint)
-            log.info("resumed from %s: step %d, %d samples seen, snapshot v%d", checkpoint,
-                     learner.steps, learner.samples_seen, self.version)
+            log.info(
+                "resumed from %s: step %d, %d samples seen, snapshot v%d",
+                checkpoint,
+                learner.steps,
+                learner.samples_seen,
+                self.version,
+            )
             if learner.norm is not None:
                 self._make_snapshot()
         self.inbox = Inbox(FusedSample, self.counters, "fused", robot=keys.robot)
@@ -65,8 +78,11 @@ class Trainer:
         while (q := self.queryable.try_recv()) is not None:
             with q:  # dropping the query ends the caller's get at once
                 if self.latest is not None:
-                    q.reply(self.keys.weights, self.latest,
-                            encoding=zenoh.Encoding(codec.MIME).with_schema(WeightSnapshot.schema_id()))
+                    q.reply(
+                        self.keys.weights,
+                        self.latest,
+                        encoding=zenoh.Encoding(codec.MIME).with_schema(WeightSnapshot.schema_id()),
+                    )
                 self.counters.add("queries_answered")
 
     def spin_once(self, timeout: float = 0.05) -> None:
@@ -88,14 +104,28 @@ class Trainer:
         self._ckpt()
 
     def _status_extra(self) -> dict:
-        l = self.learner
-        return {"steps": l.steps, "samples_seen": l.samples_seen, "pairs_seen": l.pairs_seen,
-                "pending": len(l.pending), "loss": l.last_loss, "version": self.version}
+        lr = self.learner
+        return {
+            "steps": lr.steps,
+            "samples_seen": lr.samples_seen,
+            "pairs_seen": lr.pairs_seen,
+            "pending": len(lr.pending),
+            "loss": lr.last_loss,
+            "version": self.version,
+        }
 
     def _log_status(self) -> None:
-        l = self.learner
-        log.info("step %d, samples %d, pairs %d, pending %d, loss %.4f, snapshot v%d | %s", l.steps,
-                 l.samples_seen, l.pairs_seen, len(l.pending), l.last_loss, self.version, self.counters)
+        lr = self.learner
+        log.info(
+            "step %d, samples %d, pairs %d, pending %d, loss %.4f, snapshot v%d | %s",
+            lr.steps,
+            lr.samples_seen,
+            lr.pairs_seen,
+            len(lr.pending),
+            lr.last_loss,
+            self.version,
+            self.counters,
+        )
 
     def _save(self) -> None:
         if self.checkpoint and self.learner.steps > 0:
@@ -112,8 +142,11 @@ class Trainer:
 def build_parser() -> argparse.ArgumentParser:
     p = cli.parser("odomlearn trainer", "Train the odometry model online and publish weight snapshots.")
     p.add_argument("--publish-every", type=int, default=50, help="optimiser steps between snapshots")
-    p.add_argument("--checkpoint", default=os.environ.get("ODOMLEARN_CHECKPOINT"),
-                   help="checkpoint file: resumed from at start, written periodically and at exit")
+    p.add_argument(
+        "--checkpoint",
+        default=os.environ.get("ODOMLEARN_CHECKPOINT"),
+        help="checkpoint file: resumed from at start, written periodically and at exit",
+    )
     p.add_argument("--checkpoint-every", type=float, default=30.0, help="seconds between checkpoints")
     p.add_argument("--lr", type=float, default=OnlineConfig.lr, help="Adam learning rate")
     p.add_argument("--batch-size", type=int, default=OnlineConfig.batch_size)
@@ -126,8 +159,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = cli.parse_args(build_parser(), argv)
-    learner = OnlineLearner(ModelConfig.for_robot(cli.robot_from(args)), OnlineConfig(batch_size=args.batch_size, lr=args.lr,
-                                                        warmup=args.warmup, seed=args.seed))
-    return run_node(args, lambda session: Trainer(
-        session, zconf.keys_from(args), learner, publish_every=args.publish_every,
-        checkpoint=args.checkpoint, checkpoint_every=args.checkpoint_every), threads=args.threads)
+    learner = OnlineLearner(
+        ModelConfig.for_robot(cli.robot_from(args)),
+        OnlineConfig(batch_size=args.batch_size, lr=args.lr, warmup=args.warmup, seed=args.seed),
+    )
+    return run_node(
+        args,
+        lambda session: Trainer(
+            session,
+            zconf.keys_from(args),
+            learner,
+            publish_every=args.publish_every,
+            checkpoint=args.checkpoint,
+            checkpoint_every=args.checkpoint_every,
+        ),
+        threads=args.threads,
+    )

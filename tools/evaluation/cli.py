@@ -21,8 +21,8 @@ import shlex
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import Callable
 
 import numpy as np
 import torch
@@ -49,26 +49,55 @@ def build_parser() -> argparse.ArgumentParser:
     p = cli.tool_parser("odomlearn eval", __doc__.splitlines()[0])
     p.add_argument("--out", default="eval_report", help="report folder")
     p.add_argument("--data", default=None, help="cache folder for simulated recordings (default OUT/data)")
-    p.add_argument("--quick", action="store_true",
-                   help="small run for tests: 3 min of training, 3 × 40 s test sequences, 1 epoch")
+    p.add_argument(
+        "--quick", action="store_true", help="small run for tests: 3 min of training, 3 × 40 s test sequences, 1 epoch"
+    )
     p.add_argument("--train", default=None, help="training stream: a fused MCAP (default: simulated teleop)")
-    p.add_argument("--test", nargs="+", default=None, metavar="DIR_OR_FILE",
-                   help="test sequences: fused MCAP files or folders of them (default: simulated test set)")
+    p.add_argument(
+        "--test",
+        nargs="+",
+        default=None,
+        metavar="DIR_OR_FILE",
+        help="test sequences: fused MCAP files or folders of them (default: simulated test set)",
+    )
     p.add_argument("--seed", type=int, default=0, help="network initialisation and shuffling seed")
-    p.add_argument("--train-seed", type=int, default=datasets.TRAINING_SEED, help="simulator seed of the training drive")
-    p.add_argument("--test-seed", type=int, default=datasets.TEST_SEED,
-                   help="simulator seed of the first test sequence (sequence i uses test_seed + i)")
-    p.add_argument("--train-samples", type=int, default=None,
-                   help=f"simulated training samples (default {datasets.TRAIN_SAMPLES}, quick {datasets.QUICK_TRAIN_SAMPLES})")
-    p.add_argument("--segment-lengths", type=float, nargs="+", default=list(DEFAULT_LENGTHS),
-                   help="Segment Error lengths [m] (the metrics service's default)")
+    p.add_argument(
+        "--train-seed", type=int, default=datasets.TRAINING_SEED, help="simulator seed of the training drive"
+    )
+    p.add_argument(
+        "--test-seed",
+        type=int,
+        default=datasets.TEST_SEED,
+        help="simulator seed of the first test sequence (sequence i uses test_seed + i)",
+    )
+    p.add_argument(
+        "--train-samples",
+        type=int,
+        default=None,
+        help=f"simulated training samples (default {datasets.TRAIN_SAMPLES}, quick {datasets.QUICK_TRAIN_SAMPLES})",
+    )
+    p.add_argument(
+        "--segment-lengths",
+        type=float,
+        nargs="+",
+        default=list(DEFAULT_LENGTHS),
+        help="Segment Error lengths [m] (the metrics service's default)",
+    )
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS), help="methods to run")
-    p.add_argument("--max-epochs", type=int, default=None,
-                   help=f"batch learning / FFNN epochs at most (default {FULL_MAX_EPOCHS}, quick {QUICK_MAX_EPOCHS})")
+    p.add_argument(
+        "--max-epochs",
+        type=int,
+        default=None,
+        help=f"batch learning / FFNN epochs at most (default {FULL_MAX_EPOCHS}, quick {QUICK_MAX_EPOCHS})",
+    )
     p.add_argument("--patience", type=int, default=3, help="early-stopping patience [epochs]")
-    p.add_argument("--curve-every", type=int, default=None,
-                   help=f"learning-curve snapshot every N training samples (default {FULL_CURVE_EVERY}, "
-                        f"quick {QUICK_CURVE_EVERY}; 0 = no curve)")
+    p.add_argument(
+        "--curve-every",
+        type=int,
+        default=None,
+        help=f"learning-curve snapshot every N training samples (default {FULL_CURVE_EVERY}, "
+        f"quick {QUICK_CURVE_EVERY}; 0 = no curve)",
+    )
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (at most the cores you have)")
     p.add_argument("--regenerate", action="store_true", help="simulate again even if the cache is valid")
     p.add_argument("--no-tum", action="store_true", help="do not export TUM trajectories")
@@ -80,12 +109,17 @@ def build_parser() -> argparse.ArgumentParser:
 def _git_commit() -> str:
     try:
         root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
-                             timeout=5)
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True, timeout=5
+        )
         # Only the code the numbers depend on (other people's work in progress elsewhere does not count).
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "common", "tools/evaluation",
-                                "services/metrics"], cwd=root,
-                               capture_output=True, text=True, timeout=5)
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--", "common", "tools/evaluation", "services/metrics"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=5,
+        )
         return out.stdout.strip() + (" (with uncommitted changes)" if dirty.stdout.strip() else "")
     except Exception:
         return "unknown"
@@ -134,12 +168,19 @@ def main(argv: list[str] | None = None) -> int:
     lengths = tuple(float(v) for v in args.segment_lengths)
     if any(v <= 0 for v in lengths):
         raise SystemExit("segment lengths must be positive")
-    run = Run(args=args, argv=argv, robot=cli.robot_from(args), out=args.out, lengths=lengths,
-              run_methods=[m for m in METHODS if m in args.methods],
-              max_epochs=args.max_epochs or (QUICK_MAX_EPOCHS if args.quick else FULL_MAX_EPOCHS),
-              curve_every=args.curve_every if args.curve_every is not None else (
-                  QUICK_CURVE_EVERY if args.quick else FULL_CURVE_EVERY),
-              progress=not args.no_progress)
+    run = Run(
+        args=args,
+        argv=argv,
+        robot=cli.robot_from(args),
+        out=args.out,
+        lengths=lengths,
+        run_methods=[m for m in METHODS if m in args.methods],
+        max_epochs=args.max_epochs or (QUICK_MAX_EPOCHS if args.quick else FULL_MAX_EPOCHS),
+        curve_every=args.curve_every
+        if args.curve_every is not None
+        else (QUICK_CURVE_EVERY if args.quick else FULL_CURVE_EVERY),
+        progress=not args.no_progress,
+    )
     for stage in (load_data, fit_methods, evaluate, make_figures, evo_crosscheck):
         t0 = time.monotonic()
         stage(run)
@@ -159,27 +200,39 @@ def load_data(run: Run) -> None:
         run.train_path = args.train
     else:
         n = args.train_samples or (datasets.QUICK_TRAIN_SAMPLES if args.quick else datasets.TRAIN_SAMPLES)
-        run.train_path = datasets.ensure_simulated(datasets.training_spec(n, args.train_seed), data_dir,
-                                                   args.regenerate, progress)
+        run.train_path = datasets.ensure_simulated(
+            datasets.training_spec(n, args.train_seed), data_dir, args.regenerate, progress
+        )
     if args.test:
         test_paths = datasets.expand_test_paths(args.test)
     else:
         specs = datasets.test_specs(datasets.QUICK_TEST_SET if args.quick else datasets.FULL_TEST_SET, args.test_seed)
-        test_paths = [datasets.ensure_simulated(s, os.path.join(data_dir, "test"), args.regenerate, progress)
-                      for s in tqdm(specs, desc="test sequences", unit="seq", disable=not progress)]
+        test_paths = [
+            datasets.ensure_simulated(s, os.path.join(data_dir, "test"), args.regenerate, progress)
+            for s in tqdm(specs, desc="test sequences", unit="seq", disable=not progress)
+        ]
     run.train = datasets.load_training(run.train_path, progress)
-    run.tests = [datasets.load_test(p) for p in tqdm(test_paths, desc="read test set", unit="seq", disable=not progress)]
+    run.tests = [
+        datasets.load_test(p) for p in tqdm(test_paths, desc="read test set", unit="seq", disable=not progress)
+    ]
     names = [s.name for s in run.tests]
     if len(set(names)) != len(names):
         raise SystemExit(f"test sequence names are not unique: {names}")
-    groups = [g for g in report.groups_of([report.SeqResult(s.name, s.test_type, "", 0, 0, 0, 0, 0)
-                                           for s in run.tests]) if g != report.OVERALL]
+    groups = [
+        g
+        for g in report.groups_of([report.SeqResult(s.name, s.test_type, "", 0, 0, 0, 0, 0) for s in run.tests])
+        if g != report.OVERALL
+    ]
     # Learning-curve subset: the first sequence of each test group (fixed before anything is trained).
     run.subset = [next(s for s in run.tests if s.test_type == g) for g in groups]
     run.fig_seq = next((s for s in run.tests if s.test_type == "B"), run.tests[0])
-    log.info("training stream %d samples; %d test sequences (%s); curve subset %s", len(run.train.data),
-             len(run.tests), ", ".join(f"{g}: {sum(s.test_type == g for s in run.tests)}" for g in groups),
-             [s.name for s in run.subset])
+    log.info(
+        "training stream %d samples; %d test sequences (%s); curve subset %s",
+        len(run.train.data),
+        len(run.tests),
+        ", ".join(f"{g}: {sum(s.test_type == g for s in run.tests)}" for g in groups),
+        [s.name for s in run.subset],
+    )
 
 
 def _subset_metrics(subset, trajectory_fn, lengths) -> dict[str, float]:
@@ -212,20 +265,40 @@ def fit_methods(run: Run) -> None:
         ekf = methods.fit_ekf(train.data, robot)
         run.timings["ekf_tuning"] = time.monotonic() - t0
         run.traj_fns["ekf"] = lambda d, e=ekf: methods.ekf_trajectory(d, e)
-        run.fitted["ekf"] = {"noise": ekf.noise.to_dict(), "gyro_bias": ekf.gyro_bias, "track_eff": ekf.track_eff,
-                             **{k: ekf.report[k] for k in ("default_score", "best_score", "n_windows",
-                                                           "scale_factors", "segment_s", "score")}}
+        run.fitted["ekf"] = {
+            "noise": ekf.noise.to_dict(),
+            "gyro_bias": ekf.gyro_bias,
+            "track_eff": ekf.track_eff,
+            **{
+                k: ekf.report[k]
+                for k in ("default_score", "best_score", "n_windows", "scale_factors", "segment_s", "score")
+            },
+        }
     online_cfg = OnlineConfig(seed=run.args.seed)
-    for key, cfg in (("online", ModelConfig.for_robot(robot)), ("online_noprior", ModelConfig.for_robot(robot, prior="none"))):
+    for key, cfg in (
+        ("online", ModelConfig.for_robot(robot)),
+        ("online_noprior", ModelConfig.for_robot(robot, prior="none")),
+    ):
         if key not in want:
             continue
-        res = methods.train_online(train.samples, cfg, online_cfg, total=len(train.samples),
-                                   curve_every=run.curve_every, curve_fn=curve_fn if run.curve_every else None,
-                                   desc=METHODS[key], progress=run.progress)
+        res = methods.train_online(
+            train.samples,
+            cfg,
+            online_cfg,
+            total=len(train.samples),
+            curve_every=run.curve_every,
+            curve_fn=curve_fn if run.curve_every else None,
+            desc=METHODS[key],
+            progress=run.progress,
+        )
         run.timings[f"train_{key}"] = res.seconds
         run.traj_fns[key] = lambda d, p=res.predictor: methods.predictor_trajectory(d, p)
-        run.fitted[key] = {**res.info, "seconds": res.seconds, "arch": cfg.to_dict(),
-                           "ms_per_step": 1e3 * res.seconds / max(1, res.steps)}
+        run.fitted[key] = {
+            **res.info,
+            "seconds": res.seconds,
+            "arch": cfg.to_dict(),
+            "ms_per_step": 1e3 * res.seconds / max(1, res.steps),
+        }
         run.curves[key] = res.curve
     batch_cfg = methods.BatchConfig(max_epochs=run.max_epochs, patience=run.args.patience, seed=run.args.seed)
     for key, cfg in (("batch", ModelConfig.for_robot(robot)), ("ffnn", ModelConfig.for_robot(robot, arch="ffnn"))):
@@ -242,9 +315,12 @@ def evaluate(run: Run) -> None:
     """Every method on every test sequence: metrics, heading drift, B's segment errors, TUM files."""
     assert run.train is not None
     run.seg_b = {m: [] for m in run.traj_fns}
-    run.drift = {"methods": {m: {} for m in run.run_methods}, "types": {s.name: s.test_type for s in run.tests},
-                 "gyro_bias": {s.name: report.gyro_bias_of(s.data) for s in run.tests},
-                 "train_gyro_bias": report.gyro_bias_of(run.train.data)}
+    run.drift = {
+        "methods": {m: {} for m in run.run_methods},
+        "types": {s.name: s.test_type for s in run.tests},
+        "gyro_bias": {s.name: report.gyro_bias_of(s.data) for s in run.tests},
+        "train_gyro_bias": report.gyro_bias_of(run.train.data),
+    }
     for seq in tqdm(run.tests, desc="evaluate", unit="seq", disable=not run.progress):
         run.trajs[seq.name] = {}
         for m in run.run_methods:
@@ -257,8 +333,9 @@ def evaluate(run: Run) -> None:
             if seq.test_type == "B":
                 run.seg_b[m] += [metrics.segment_errors(gt, e, L) for L in run.lengths]
         if not run.args.no_tum:
-            run.tum_files[seq.name] = report.export_sequence_tum(os.path.join(run.out, "traj", seq.name), seq.data,
-                                                                 run.trajs[seq.name])
+            run.tum_files[seq.name] = report.export_sequence_tum(
+                os.path.join(run.out, "traj", seq.name), seq.data, run.trajs[seq.name]
+            )
 
 
 def make_figures(run: Run) -> None:
@@ -272,16 +349,25 @@ def make_figures(run: Run) -> None:
     figures["trajectories"] = "fig5_trajectories.png"
     run.fitted["_cut"] = plots.trajectories(
         os.path.join(out, figures["trajectories"]),
-        f"{fig_seq.name} ({fig_seq.test_type}, {fig_seq.duration:.0f} s): open-loop estimates vs VIO", gt_fig, ests_fig)
+        f"{fig_seq.name} ({fig_seq.test_type}, {fig_seq.duration:.0f} s): open-loop estimates vs VIO",
+        gt_fig,
+        ests_fig,
+    )
     figures["errors"] = "fig6_errors_over_time.png"
-    plots.errors_over_time(os.path.join(out, figures["errors"]),
-                           f"Absolute errors on {fig_seq.name} (same sequence as the trajectory figure)",
-                           fig_seq.data.t[idx], {m: metrics.absolute_errors(gt_fig, e) for m, e in ests_fig.items()})
+    plots.errors_over_time(
+        os.path.join(out, figures["errors"]),
+        f"Absolute errors on {fig_seq.name} (same sequence as the trajectory figure)",
+        fig_seq.data.t[idx],
+        {m: metrics.absolute_errors(gt_fig, e) for m, e in ests_fig.items()},
+    )
     if any(s.test_type == "B" for s in run.tests):
         figures["histograms"] = "fig4_se_histograms_B.png"
-        plots.se_histograms(os.path.join(out, figures["histograms"]),
-                            f"Segment errors of test B (all sequences, all starts, lengths {', '.join(f'{L:g}' for L in lengths)} m pooled)",
-                            {m: np.concatenate(v) if v else np.zeros((0, 2)) for m, v in run.seg_b.items()})
+        plots.se_histograms(
+            os.path.join(out, figures["histograms"]),
+            f"Segment errors of test B (all sequences, all starts, lengths {', '.join(f'{L:g}' for L in lengths)} m "
+            "pooled)",
+            {m: np.concatenate(v) if v else np.zeros((0, 2)) for m, v in run.seg_b.items()},
+        )
     references = {}
     if run.curves:
         names = {s.name for s in run.subset}
@@ -290,9 +376,13 @@ def make_figures(run: Run) -> None:
                 rows = [r for r in run.results if r.method == m and r.sequence in names]
                 references[m] = {k: float(np.nanmean([getattr(r, k) for r in rows])) for k in report.METRIC_KEYS}
         figures["learning_curve"] = "learning_curve.png"
-        plots.learning_curves(os.path.join(out, figures["learning_curve"]),
-                              f"Online learning: mean error on the curve subset ({', '.join(s.name for s in run.subset)}) "
-                              f"vs training samples seen (snapshot every {run.curve_every} samples)", run.curves, references)
+        plots.learning_curves(
+            os.path.join(out, figures["learning_curve"]),
+            f"Online learning: mean error on the curve subset ({', '.join(s.name for s in run.subset)}) "
+            f"vs training samples seen (snapshot every {run.curve_every} samples)",
+            run.curves,
+            references,
+        )
     run.fitted["_figures"], run.fitted["_curve_references"] = figures, references
 
 
@@ -329,23 +419,52 @@ def write_outputs(run: Run) -> dict:
     agg = report.aggregate(run.results)
     extras = {k: run.fitted.pop(k) for k in [k for k in run.fitted if k.startswith("_")]}
     ctx = {
-        "command": "odomlearn eval " + shlex.join(run.argv), "argv": run.argv, "quick": args.quick,
+        "command": "odomlearn eval " + shlex.join(run.argv),
+        "argv": run.argv,
+        "quick": args.quick,
         "date": datetime.datetime.now().isoformat(timespec="seconds"),
-        "git": _git_commit(), "simulator_version": SIMULATOR_VERSION, "segment_lengths": list(run.lengths),
-        "seed": args.seed, "train_seed": None if args.train else args.train_seed,
-        "test_seed": None if args.test else args.test_seed, "train_path": run.train_path, "train_meta": train.meta,
-        "train_samples": len(train.data), "train_valid": int(train.data.valid.sum()), "robot": run.robot.name,
-        "tests": [{"name": s.name, "type": s.test_type, "path": s.path, "samples": len(s), "duration": s.duration,
-                   "seed": s.meta.get("seed"), "profile": s.meta.get("profile"),
-                   "path_length": float(metrics.path_length(s.data.label[s.data.valid])[-1]),
-                   "label_valid": float(s.data.valid.mean())} for s in tests],
-        "methods": run.run_methods, "fitted": run.fitted, "timings": run.timings, "curve_every": run.curve_every,
-        "curve_subset": [s.name for s in run.subset], "figure_sequence": run.fig_seq.name,
-        "figures": extras.get("_figures", {}), "cut": extras.get("_cut", []), "evo": extras.get("_evo", {}),
-        "drift": run.drift, "max_epochs": run.max_epochs, "patience": args.patience,
-        **extras.get("_configs", {}), "threads": args.threads,
+        "git": _git_commit(),
+        "simulator_version": SIMULATOR_VERSION,
+        "segment_lengths": list(run.lengths),
+        "seed": args.seed,
+        "train_seed": None if args.train else args.train_seed,
+        "test_seed": None if args.test else args.test_seed,
+        "train_path": run.train_path,
+        "train_meta": train.meta,
+        "train_samples": len(train.data),
+        "train_valid": int(train.data.valid.sum()),
+        "robot": run.robot.name,
+        "tests": [
+            {
+                "name": s.name,
+                "type": s.test_type,
+                "path": s.path,
+                "samples": len(s),
+                "duration": s.duration,
+                "seed": s.meta.get("seed"),
+                "profile": s.meta.get("profile"),
+                "path_length": float(metrics.path_length(s.data.label[s.data.valid])[-1]),
+                "label_valid": float(s.data.valid.mean()),
+            }
+            for s in tests
+        ],
+        "methods": run.run_methods,
+        "fitted": run.fitted,
+        "timings": run.timings,
+        "curve_every": run.curve_every,
+        "curve_subset": [s.name for s in run.subset],
+        "figure_sequence": run.fig_seq.name,
+        "figures": extras.get("_figures", {}),
+        "cut": extras.get("_cut", []),
+        "evo": extras.get("_evo", {}),
+        "drift": run.drift,
+        "max_epochs": run.max_epochs,
+        "patience": args.patience,
+        **extras.get("_configs", {}),
+        "threads": args.threads,
         "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, {args.threads} thread(s)",
-        "curves": run.curves, "curve_references": extras.get("_curve_references", {}),
+        "curves": run.curves,
+        "curve_references": extras.get("_curve_references", {}),
         "aggregate": {g: {m: dict(a) for m, a in by.items()} for g, by in agg.items()},
         "per_sequence": [r.to_dict() for r in run.results],
     }

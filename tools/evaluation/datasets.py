@@ -22,8 +22,16 @@ from dataclasses import dataclass, field
 import numpy as np
 from tqdm import tqdm
 
+from odomlearn.common.io.fused import (
+    FusedArrays,
+    check_rate,
+    from_arrays,
+    read_fused,
+    read_metadata,
+    to_arrays,
+    write_fused,
+)
 from odomlearn.common.wire.channels import DT
-from odomlearn.common.io.fused import FusedArrays, check_rate, from_arrays, read_fused, read_metadata, to_arrays, write_fused
 from odomlearn.common.wire.messages import FusedSample
 
 log = logging.getLogger("odomlearn.eval.data")
@@ -86,10 +94,17 @@ class SimSpec:
     def metadata(self) -> dict[str, str]:
         from odomlearn.common.sim.simulator import SIMULATOR_VERSION
 
-        return {"source": "simulator", "name": self.name, "profile": self.profile, "seed": str(self.seed),
-                "n_samples": str(self.n_samples), "duration_s": f"{self.n_samples * DT:g}",
-                "simulator_version": SIMULATOR_VERSION, "test_type": self.test_type,
-                "written_by": "odomlearn eval"}
+        return {
+            "source": "simulator",
+            "name": self.name,
+            "profile": self.profile,
+            "seed": str(self.seed),
+            "n_samples": str(self.n_samples),
+            "duration_s": f"{self.n_samples * DT:g}",
+            "simulator_version": SIMULATOR_VERSION,
+            "test_type": self.test_type,
+            "written_by": "odomlearn eval",
+        }
 
 
 def training_spec(n_samples: int = TRAIN_SAMPLES, seed: int = TRAINING_SEED) -> SimSpec:
@@ -117,8 +132,12 @@ def _cached_ok(path: str, spec: SimSpec) -> bool:
     want = spec.metadata()
     keys = ("profile", "seed", "n_samples", "simulator_version")
     if any(meta.get(k) != want[k] for k in keys):
-        log.info("cache %s is for %s, want %s: regenerating", path, {k: meta.get(k) for k in keys},
-                 {k: want[k] for k in keys})
+        log.info(
+            "cache %s is for %s, want %s: regenerating",
+            path,
+            {k: meta.get(k) for k in keys},
+            {k: want[k] for k in keys},
+        )
         return False
     return True
 
@@ -139,8 +158,19 @@ def ensure_simulated(spec: SimSpec, folder: str, regenerate: bool = False, progr
         raise RuntimeError(f"simulator gave {len(trace.t)} samples for {spec.name}, expected {n}")
     samples = from_arrays(trace.t[:n], trace.u[:n], trace.label[:n], trace.label_valid[:n], robot="jackal")
     tmp = path + ".tmp"
-    write_fused(tmp, tqdm(samples, total=n, desc=f"record {spec.name}", unit="sample", leave=False,
-                          disable=not progress, mininterval=1.0), spec.metadata())
+    write_fused(
+        tmp,
+        tqdm(
+            samples,
+            total=n,
+            desc=f"record {spec.name}",
+            unit="sample",
+            leave=False,
+            disable=not progress,
+            mininterval=1.0,
+        ),
+        spec.metadata(),
+    )
     os.replace(tmp, path)  # a crash never leaves a half-written cache entry under the real name
     return path
 
@@ -148,14 +178,27 @@ def ensure_simulated(spec: SimSpec, folder: str, regenerate: bool = False, progr
 def load_training(path: str, progress: bool = True) -> TrainingStream:
     meta = read_metadata(path)
     total = int(meta["n_samples"]) if meta.get("n_samples", "").isdigit() else None
-    samples = list(tqdm(read_fused(path), total=total, desc="read training stream", unit="sample",
-                        disable=not progress, mininterval=1.0))
+    samples = list(
+        tqdm(
+            read_fused(path),
+            total=total,
+            desc="read training stream",
+            unit="sample",
+            disable=not progress,
+            mininterval=1.0,
+        )
+    )
     if not samples:
         raise ValueError(f"{path}: no fused samples")
     data = to_arrays(samples)
     check_rate(data)
-    log.info("training stream %s: %d samples (%.0f s), %d with a valid label", path, len(data),
-             len(data) * DT, int(data.valid.sum()))
+    log.info(
+        "training stream %s: %d samples (%.0f s), %d with a valid label",
+        path,
+        len(data),
+        len(data) * DT,
+        int(data.valid.sum()),
+    )
     return TrainingStream(path, samples, data, meta)
 
 

@@ -10,7 +10,7 @@ TUM files. evo is optional (the `test` extra): without it the report says the ch
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -54,8 +54,14 @@ def rpe_means(ref, est, lengths: Sequence[float], rel_delta_tol: float = 0.1) ->
     for L in lengths:
         row = []
         for rel in (em.PoseRelation.translation_part, em.PoseRelation.rotation_angle_rad):
-            rpe = em.RPE(rel, delta=float(L), delta_unit=em.Unit.meters, rel_delta_tol=rel_delta_tol,
-                         all_pairs=True, pairs_from_reference=True)
+            rpe = em.RPE(
+                rel,
+                delta=float(L),
+                delta_unit=em.Unit.meters,
+                rel_delta_tol=rel_delta_tol,
+                all_pairs=True,
+                pairs_from_reference=True,
+            )
             try:
                 rpe.process_data((ref, est))
             except FilterException:  # no pair of that length

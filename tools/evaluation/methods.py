@@ -27,18 +27,14 @@ from __future__ import annotations
 import copy
 import logging
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Callable, Iterable
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from odomlearn.common.odometry import se2
-from odomlearn.common.odometry.ekf import EkfNoise, run_ekf, tune_ekf
-from odomlearn.common.odometry.robot import RobotDescription
 from odomlearn.common.io.fused import FusedArrays
-from odomlearn.common.wire.messages import FusedSample
 from odomlearn.common.learning.model import ModelConfig, build_model
 from odomlearn.common.learning.normalization import Normalizer
 from odomlearn.common.learning.online import OnlineConfig, OnlineLearner
@@ -46,6 +42,10 @@ from odomlearn.common.learning.predictor import Predictor
 from odomlearn.common.learning.prior import prior_of
 from odomlearn.common.learning.snapshot import to_snapshot
 from odomlearn.common.learning.windowing import make_windows, training_pairs
+from odomlearn.common.odometry import se2
+from odomlearn.common.odometry.ekf import EkfNoise, run_ekf, tune_ekf
+from odomlearn.common.odometry.robot import RobotDescription
+from odomlearn.common.wire.messages import FusedSample
 
 log = logging.getLogger("odomlearn.eval.methods")
 
@@ -72,7 +72,7 @@ def start_index(valid: np.ndarray) -> int:
 def integrate_from_start(data: FusedArrays, deltas: np.ndarray) -> np.ndarray:
     """deltas (N, 3): row n is the increment of sample n. Returns est (N - s0, 3) from label[s0]."""
     s0 = start_index(data.valid)
-    return se2.integrate(data.label[s0], deltas[s0 + 1:])
+    return se2.integrate(data.label[s0], deltas[s0 + 1 :])
 
 
 def padded_windows(u: np.ndarray, T: int) -> np.ndarray:
@@ -84,6 +84,7 @@ def padded_windows(u: np.ndarray, T: int) -> np.ndarray:
 
 # ---------------------------------------------------------------------------------------------
 # Trajectories
+
 
 def wheel_trajectory(data: FusedArrays, robot: RobotDescription) -> np.ndarray:
     return integrate_from_start(data, robot.wheel_deltas(data.u[:, 0], data.u[:, 1]))
@@ -97,7 +98,7 @@ def predictor_trajectory(data: FusedArrays, predictor: Predictor) -> np.ndarray:
     s0 = start_index(data.valid)
     windows = padded_windows(data.u, predictor.cfg.T)
     deltas = np.zeros((len(data), 3))
-    deltas[s0 + 1:] = predictor.predict_batch(windows[s0 + 1:])
+    deltas[s0 + 1 :] = predictor.predict_batch(windows[s0 + 1 :])
     return integrate_from_start(data, deltas)
 
 
@@ -117,12 +118,13 @@ def fit_ekf(train: FusedArrays, robot: RobotDescription) -> EkfModel:
 def ekf_trajectory(data: FusedArrays, ekf: EkfModel) -> np.ndarray:
     s0 = start_index(data.valid)
     start = data.label[s0]
-    poses = run_ekf(data.u[s0 + 1:], ekf.noise, ekf.track_eff, start=start, gyro_bias=ekf.gyro_bias)
+    poses = run_ekf(data.u[s0 + 1 :], ekf.noise, ekf.track_eff, start=start, gyro_bias=ekf.gyro_bias)
     return np.concatenate([start[None, :], poses])
 
 
 # ---------------------------------------------------------------------------------------------
 # Online learning
+
 
 @dataclass
 class TrainResult:
@@ -134,18 +136,26 @@ class TrainResult:
     losses: list[float] = field(default_factory=list)
 
 
-def snapshot_predictor(model: torch.nn.Module, cfg: ModelConfig, norm: Normalizer, *, version: int,
-                       step: int, samples_seen: int) -> Predictor:
+def snapshot_predictor(
+    model: torch.nn.Module, cfg: ModelConfig, norm: Normalizer, *, version: int, step: int, samples_seen: int
+) -> Predictor:
     """Model → WeightSnapshot → Predictor: the path a published snapshot takes to inference."""
     model.eval()
     snap = to_snapshot(model, cfg, norm, robot="eval", version=version, step=step, samples_seen=samples_seen)
     return Predictor.from_snapshot(snap, expected=cfg)
 
 
-def train_online(samples: Iterable[FusedSample], model_cfg: ModelConfig, online_cfg: OnlineConfig, *,
-                 total: int | None = None, curve_every: int = 0,
-                 curve_fn: Callable[[Predictor], dict] | None = None, desc: str = "online learning",
-                 progress: bool = True) -> TrainResult:
+def train_online(
+    samples: Iterable[FusedSample],
+    model_cfg: ModelConfig,
+    online_cfg: OnlineConfig,
+    *,
+    total: int | None = None,
+    curve_every: int = 0,
+    curve_fn: Callable[[Predictor], dict] | None = None,
+    desc: str = "online learning",
+    progress: bool = True,
+) -> TrainResult:
     """One pass over the stream in order, as the trainer service does; optional learning curve:
     every `curve_every` samples the learner's snapshot is evaluated by `curve_fn`."""
     learner = OnlineLearner(model_cfg, online_cfg)
@@ -175,16 +185,24 @@ def train_online(samples: Iterable[FusedSample], model_cfg: ModelConfig, online_
     predictor = Predictor.from_snapshot(snap, expected=model_cfg)
     if curve_fn is not None and (not curve or curve[-1][0] != learner.samples_seen):
         curve.append((learner.samples_seen, curve_fn(predictor)))
-    info = {"samples_seen": learner.samples_seen, "pairs_seen": learner.pairs_seen, "steps": learner.steps,
-            "pairs_unused": len(learner.pending), "dropped": learner.dropped,
-            "final_loss_mean_last_100": float(np.mean(losses[-100:])) if losses else float("nan"),
-            "lr": online_cfg.lr, "batch_size": online_cfg.batch_size, "warmup": online_cfg.warmup}
+    info = {
+        "samples_seen": learner.samples_seen,
+        "pairs_seen": learner.pairs_seen,
+        "steps": learner.steps,
+        "pairs_unused": len(learner.pending),
+        "dropped": learner.dropped,
+        "final_loss_mean_last_100": float(np.mean(losses[-100:])) if losses else float("nan"),
+        "lr": online_cfg.lr,
+        "batch_size": online_cfg.batch_size,
+        "warmup": online_cfg.warmup,
+    }
     log.info("%s: %d steps on %d samples in %.1f s", desc, learner.steps, learner.samples_seen, train_s)
     return TrainResult(predictor, train_s, learner.steps, info, curve, losses)
 
 
 # ---------------------------------------------------------------------------------------------
 # Batch learning (also the FFNN baseline)
+
 
 @dataclass(frozen=True)
 class BatchConfig:
@@ -218,13 +236,14 @@ def _l1(model: torch.nn.Module, x: np.ndarray, y: np.ndarray, chunk: int = 4096)
     total = 0.0
     with torch.inference_mode():
         for i in range(0, len(x), chunk):
-            out = model(torch.from_numpy(x[i:i + chunk]))
-            total += float(torch.abs(out - torch.from_numpy(y[i:i + chunk])).sum())
+            out = model(torch.from_numpy(x[i : i + chunk]))
+            total += float(torch.abs(out - torch.from_numpy(y[i : i + chunk])).sum())
     return total / (len(x) * y.shape[1])
 
 
-def train_batch(data: FusedArrays, model_cfg: ModelConfig, cfg: BatchConfig, *, desc: str = "batch learning",
-                progress: bool = True) -> TrainResult:
+def train_batch(
+    data: FusedArrays, model_cfg: ModelConfig, cfg: BatchConfig, *, desc: str = "batch learning", progress: bool = True
+) -> TrainResult:
     t_start = time.perf_counter()
     windows, targets = stream_pairs(data, model_cfg.T)
     n_train = int(round(len(windows) * (1.0 - cfg.val_fraction)))
@@ -253,10 +272,16 @@ def train_batch(data: FusedArrays, model_cfg: ModelConfig, cfg: BatchConfig, *, 
         model.train()
         total = 0.0
         n_batches = (n_train + cfg.batch_size - 1) // cfg.batch_size
-        bar = tqdm(range(n_batches), desc=f"{desc} epoch {epoch}/{cfg.max_epochs}", unit="batch",
-                   disable=not progress, mininterval=1.0, leave=False)
+        bar = tqdm(
+            range(n_batches),
+            desc=f"{desc} epoch {epoch}/{cfg.max_epochs}",
+            unit="batch",
+            disable=not progress,
+            mininterval=1.0,
+            leave=False,
+        )
         for b in bar:
-            idx = perm[b * cfg.batch_size:(b + 1) * cfg.batch_size]
+            idx = perm[b * cfg.batch_size : (b + 1) * cfg.batch_size]
             opt.zero_grad(set_to_none=True)
             loss = loss_fn(model(xt[idx]), yt[idx])
             loss.backward()
@@ -268,10 +293,17 @@ def train_batch(data: FusedArrays, model_cfg: ModelConfig, cfg: BatchConfig, *, 
                 losses.append(lv)
         bar.close()
         val = _l1(model, x_va, y_va)
-        history.append({"epoch": epoch, "train_loss": total / n_train, "val_loss": val,
-                        "seconds": time.perf_counter() - t0})
-        log.info("%s epoch %d: train %.4f, validation %.4f (%.0f s)", desc, epoch, total / n_train, val,
-                 history[-1]["seconds"])
+        history.append(
+            {"epoch": epoch, "train_loss": total / n_train, "val_loss": val, "seconds": time.perf_counter() - t0}
+        )
+        log.info(
+            "%s epoch %d: train %.4f, validation %.4f (%.0f s)",
+            desc,
+            epoch,
+            total / n_train,
+            val,
+            history[-1]["seconds"],
+        )
         if val < best[0]:
             best = (val, epoch, copy.deepcopy(model.state_dict()))
             bad = 0
@@ -283,8 +315,18 @@ def train_batch(data: FusedArrays, model_cfg: ModelConfig, cfg: BatchConfig, *, 
     model.load_state_dict(best[2])
     seconds = time.perf_counter() - t_start
     predictor = snapshot_predictor(model, model_cfg, norm, version=1, step=steps, samples_seen=len(data))
-    info = {"n_pairs": len(windows), "n_train": n_train, "n_val": len(windows) - n_train,
-            "epochs_run": len(history), "best_epoch": best[1], "best_val_loss": best[0], "history": history,
-            "lr": cfg.lr, "batch_size": cfg.batch_size, "max_epochs": cfg.max_epochs, "patience": cfg.patience,
-            "early_stopped": len(history) < cfg.max_epochs}
+    info = {
+        "n_pairs": len(windows),
+        "n_train": n_train,
+        "n_val": len(windows) - n_train,
+        "epochs_run": len(history),
+        "best_epoch": best[1],
+        "best_val_loss": best[0],
+        "history": history,
+        "lr": cfg.lr,
+        "batch_size": cfg.batch_size,
+        "max_epochs": cfg.max_epochs,
+        "patience": cfg.patience,
+        "early_stopped": len(history) < cfg.max_epochs,
+    }
     return TrainResult(predictor, seconds, steps, info, [], losses)

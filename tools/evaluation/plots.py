@@ -13,8 +13,16 @@ import numpy as np  # noqa: E402
 
 from odomlearn.tools.evaluation.methods import METHODS  # noqa: E402
 
-COLORS = {"vio": "black", "ekf": "tab:red", "online": "tab:blue", "batch": "tab:green", "ffnn": "tab:orange",
-          "wheel": "tab:gray", "prior": "tab:purple", "online_noprior": "tab:cyan"}
+COLORS = {
+    "vio": "black",
+    "ekf": "tab:red",
+    "online": "tab:blue",
+    "batch": "tab:green",
+    "ffnn": "tab:orange",
+    "wheel": "tab:gray",
+    "prior": "tab:purple",
+    "online_noprior": "tab:cyan",
+}
 STYLES = {"wheel": ":", "prior": "--", "online_noprior": "-."}
 
 
@@ -40,7 +48,9 @@ def off_scale(means: dict[str, float], factor: float = 4.0) -> set[str]:
     return {m for m, v in means.items() if np.isfinite(v) and v > factor * med}
 
 
-def trajectories(path: str, title: str, gt: np.ndarray, ests: dict[str, np.ndarray], clip_margin: float = 1.5) -> list[str]:
+def trajectories(
+    path: str, title: str, gt: np.ndarray, ests: dict[str, np.ndarray], clip_margin: float = 1.5
+) -> list[str]:
     """Fig. 5: x–y paths of every method and VIO. Axes span the VIO path ± clip_margin metres;
     returns the methods that leave that area (drawn, but cut at the border)."""
     fig, ax = plt.subplots(figsize=(7.5, 6.5))
@@ -86,7 +96,11 @@ def errors_over_time(path: str, title: str, t: np.ndarray, errors: dict[str, np.
     axes[1].set_ylabel("absolute orientation error [rad]")
     axes[1].legend(fontsize=8, loc="upper left")
     if cut_all:
-        title += "; y axes scaled to the other methods: " + ", ".join(METHODS.get(m, m) for m in sorted(cut_all)) + " off scale"
+        title += (
+            "; y axes scaled to the other methods: "
+            + ", ".join(METHODS.get(m, m) for m in sorted(cut_all))
+            + " off scale"
+        )
     fig.suptitle(_title(title), fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
@@ -106,9 +120,16 @@ def se_histograms(path: str, title: str, seg: dict[str, np.ndarray]) -> None:
         hi = float(np.percentile(np.concatenate(vals), 99.5))
         bins = np.linspace(0.0, hi if hi > 0 else 1.0, 40)
         for m, v in seg_j.items():
-            ax.hist(np.clip(v, 0, bins[-1]), bins=bins, histtype="step", density=True,
-                    label=f"{_label(m)} (mean {v.mean():.3f})" + (", mostly in the last bin" if m in cut else ""),
-                    color=COLORS.get(m), linestyle=STYLES.get(m, "-"), linewidth=1.4)
+            ax.hist(
+                np.clip(v, 0, bins[-1]),
+                bins=bins,
+                histtype="step",
+                density=True,
+                label=f"{_label(m)} (mean {v.mean():.3f})" + (", mostly in the last bin" if m in cut else ""),
+                color=COLORS.get(m),
+                linestyle=STYLES.get(m, "-"),
+                linewidth=1.4,
+            )
         ax.set_xlabel(unit + " (last bin: everything beyond)")
         ax.set_ylabel("density")
         ax.grid(alpha=0.3)
@@ -119,20 +140,31 @@ def se_histograms(path: str, title: str, seg: dict[str, np.ndarray]) -> None:
     plt.close(fig)
 
 
-def learning_curves(path: str, title: str, curves: dict[str, list[tuple[int, dict]]],
-                    references: dict[str, dict]) -> None:
+def learning_curves(
+    path: str, title: str, curves: dict[str, list[tuple[int, dict]]], references: dict[str, dict]
+) -> None:
     """Evaluation error on the curve subset against training samples seen; references are
     horizontal lines (methods evaluated once on the same subset)."""
-    keys = (("mate_xy", "m-ATE_(x,y) [m]"), ("mate_th", "m-ATE_θ [rad]"), ("se_xy", "SE_(x,y) [m]"),
-            ("se_th", "SE_θ [rad]"))
+    keys = (
+        ("mate_xy", "m-ATE_(x,y) [m]"),
+        ("mate_th", "m-ATE_θ [rad]"),
+        ("se_xy", "SE_(x,y) [m]"),
+        ("se_th", "SE_θ [rad]"),
+    )
     fig, axes = plt.subplots(2, 2, figsize=(12, 8))
     for ax, (k, lab) in zip(axes.ravel(), keys):
         for m, c in curves.items():
             if c:
                 ax.plot([p[0] for p in c], [p[1][k] for p in c], marker=".", label=_label(m), **_style(m))
         for m, v in references.items():
-            ax.axhline(v[k], label=f"{_label(m)} (fixed)", color=COLORS.get(m), linestyle=STYLES.get(m, "--"),
-                       linewidth=1.0, alpha=0.8)
+            ax.axhline(
+                v[k],
+                label=f"{_label(m)} (fixed)",
+                color=COLORS.get(m),
+                linestyle=STYLES.get(m, "--"),
+                linewidth=1.0,
+                alpha=0.8,
+            )
         ax.set_xlabel("training samples seen")
         ax.set_ylabel(lab)
         ax.set_yscale("log")

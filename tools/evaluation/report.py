@@ -10,16 +10,15 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
-from typing import Iterable, Sequence
 
 import numpy as np
 
-from odomlearn.common.odometry import metrics
 from odomlearn.common.io import tum
 from odomlearn.common.io.fused import FusedArrays
+from odomlearn.common.odometry import metrics
 from odomlearn.common.odometry.se2 import wrap
-
 from odomlearn.tools.evaluation.methods import METHODS, PAPER_METHODS, start_index
 
 METRIC_KEYS = ("mate_xy", "mate_th", "se_xy", "se_th")
@@ -28,27 +27,38 @@ OVERALL = "Overall"
 
 #: The paper's Table 1 (mean, std), also in shared/notes/metrics-and-baselines.md (Overall rows).
 PAPER_TABLE1: dict[str, dict[str, tuple[tuple[float, float], ...]]] = {
-    "A": {"ekf": ((0.692, 0.213), (0.821, 0.334), (0.099, 0.043), (0.069, 0.032)),
-          "online": ((0.292, 0.098), (0.118, 0.079), (0.071, 0.038), (0.020, 0.013)),
-          "batch": ((0.208, 0.061), (0.084, 0.072), (0.062, 0.039), (0.013, 0.010)),
-          "ffnn": ((0.354, 0.124), (0.326, 0.125), (0.063, 0.036), (0.027, 0.012))},
-    "B": {"ekf": ((1.118, 0.586), (0.380, 0.126), (0.096, 0.041), (0.052, 0.030)),
-          "online": ((0.330, 0.081), (0.117, 0.097), (0.079, 0.042), (0.017, 0.015)),
-          "batch": ((0.197, 0.059), (0.067, 0.030), (0.051, 0.034), (0.011, 0.009)),
-          "ffnn": ((0.513, 0.223), (0.38, 0.181), (0.057, 0.034), (0.022, 0.011))},
-    "C": {"ekf": ((0.572, 0.207), (0.343, 0.174), (0.088, 0.045), (0.049, 0.034)),
-          "online": ((0.270, 0.104), (0.112, 0.053), (0.081, 0.043), (0.033, 0.030)),
-          "batch": ((0.178, 0.095), (0.086, 0.062), (0.047, 0.031), (0.019, 0.016)),
-          "ffnn": ((0.326, 0.102), (0.183, 0.058), (0.050, 0.031), (0.019, 0.013))},
-    OVERALL: {"ekf": ((0.738, 0.385), (0.553, 0.338), (0.094, 0.043), (0.058, 0.033)),
-              "online": ((0.292, 0.100), (0.115, 0.075), (0.076, 0.041), (0.023, 0.021)),
-              "batch": ((0.195, 0.076), (0.081, 0.062), (0.054, 0.036), (0.014, 0.012)),
-              "ffnn": ((0.377, 0.160), (0.285, 0.145), (0.057, 0.034), (0.023, 0.012))},
+    "A": {
+        "ekf": ((0.692, 0.213), (0.821, 0.334), (0.099, 0.043), (0.069, 0.032)),
+        "online": ((0.292, 0.098), (0.118, 0.079), (0.071, 0.038), (0.020, 0.013)),
+        "batch": ((0.208, 0.061), (0.084, 0.072), (0.062, 0.039), (0.013, 0.010)),
+        "ffnn": ((0.354, 0.124), (0.326, 0.125), (0.063, 0.036), (0.027, 0.012)),
+    },
+    "B": {
+        "ekf": ((1.118, 0.586), (0.380, 0.126), (0.096, 0.041), (0.052, 0.030)),
+        "online": ((0.330, 0.081), (0.117, 0.097), (0.079, 0.042), (0.017, 0.015)),
+        "batch": ((0.197, 0.059), (0.067, 0.030), (0.051, 0.034), (0.011, 0.009)),
+        "ffnn": ((0.513, 0.223), (0.38, 0.181), (0.057, 0.034), (0.022, 0.011)),
+    },
+    "C": {
+        "ekf": ((0.572, 0.207), (0.343, 0.174), (0.088, 0.045), (0.049, 0.034)),
+        "online": ((0.270, 0.104), (0.112, 0.053), (0.081, 0.043), (0.033, 0.030)),
+        "batch": ((0.178, 0.095), (0.086, 0.062), (0.047, 0.031), (0.019, 0.016)),
+        "ffnn": ((0.326, 0.102), (0.183, 0.058), (0.050, 0.031), (0.019, 0.013)),
+    },
+    OVERALL: {
+        "ekf": ((0.738, 0.385), (0.553, 0.338), (0.094, 0.043), (0.058, 0.033)),
+        "online": ((0.292, 0.100), (0.115, 0.075), (0.076, 0.041), (0.023, 0.021)),
+        "batch": ((0.195, 0.076), (0.081, 0.062), (0.054, 0.036), (0.014, 0.012)),
+        "ffnn": ((0.377, 0.160), (0.285, 0.145), (0.057, 0.034), (0.023, 0.012)),
+    },
 }
 PAPER_DURATIONS = {"A": 998, "B": 668, "C": 802, OVERALL: 2458}
 #: Improvements over the EKF the paper states in its text (m-ATE xy, θ; SE xy, θ), in %.
-PAPER_IMPROVEMENTS = {"online": (60.4, 79.2, 19.1, 60.3), "batch": (73.5, 85.3, 42.6, 75.8),
-                      "ffnn": (49.0, 48.4, 39.3, 60.3)}
+PAPER_IMPROVEMENTS = {
+    "online": (60.4, 79.2, 19.1, 60.3),
+    "batch": (73.5, 85.3, 42.6, 75.8),
+    "ffnn": (49.0, 48.4, 39.3, 60.3),
+}
 
 
 @dataclass
@@ -144,8 +154,10 @@ def _ordered(methods: Iterable[str]) -> list[str]:
 
 def table1(agg: dict[str, dict[str, dict]]) -> str:
     """The paper's Table 1 layout: Test | Duration [s] | Method | 4 metrics (mean ± std)."""
-    lines = ["| Test | Duration [s] | Method | " + " | ".join(METRIC_HEADERS) + " |",
-             "|---|---|---|" + "---|" * len(METRIC_HEADERS)]
+    lines = [
+        "| Test | Duration [s] | Method | " + " | ".join(METRIC_HEADERS) + " |",
+        "|---|---|---|" + "---|" * len(METRIC_HEADERS),
+    ]
     for g, by_method in agg.items():
         first = True
         for m in _ordered(by_method):
@@ -162,8 +174,10 @@ def table1(agg: dict[str, dict[str, dict]]) -> str:
 
 def side_by_side(agg: dict[str, dict[str, dict]]) -> str:
     """Our numbers next to the paper's for the paper's four methods, per group present in both."""
-    lines = ["| Test | Method | " + " | ".join(f"{h} ours | paper" for h in METRIC_HEADERS) + " |",
-             "|---|---|" + "---|---|" * len(METRIC_HEADERS)]
+    lines = [
+        "| Test | Method | " + " | ".join(f"{h} ours | paper" for h in METRIC_HEADERS) + " |",
+        "|---|---|" + "---|---|" * len(METRIC_HEADERS),
+    ]
     for g, by_method in agg.items():
         if g not in PAPER_TABLE1:
             continue
@@ -197,20 +211,26 @@ def improvement_sentence(agg: dict[str, dict[str, dict]], method: str = "online"
     ch = change_vs(agg.get(OVERALL, {}), method)
     if ch is None:
         return f"({METHODS.get(method, method)} or the EKF was not run: no improvement to state.)"
-    line = (f"Compared with the EKF baseline (Overall), {METHODS[method].lower()} changes the m-ATE by "
-            f"{pct(ch[0])} on the position and {pct(ch[1])} on the orientation, and the Segment Error by "
-            f"{pct(ch[2])} on the position and {pct(ch[3])} on the orientation (negative = lower error "
-            f"than the EKF).")
+    line = (
+        f"Compared with the EKF baseline (Overall), {METHODS[method].lower()} changes the m-ATE by "
+        f"{pct(ch[0])} on the position and {pct(ch[1])} on the orientation, and the Segment Error by "
+        f"{pct(ch[2])} on the position and {pct(ch[3])} on the orientation (negative = lower error "
+        f"than the EKF)."
+    )
     if method in PAPER_IMPROVEMENTS:
         p = PAPER_IMPROVEMENTS[method]
-        line += (f" The paper states improvements of {p[0]} % and {p[1]} % (m-ATE) and {p[2]} % and "
-                 f"{p[3]} % (SE), i.e. {pct(-p[0])}, {pct(-p[1])}, {pct(-p[2])}, {pct(-p[3])}.")
+        line += (
+            f" The paper states improvements of {p[0]} % and {p[1]} % (m-ATE) and {p[2]} % and "
+            f"{p[3]} % (SE), i.e. {pct(-p[0])}, {pct(-p[1])}, {pct(-p[2])}, {pct(-p[3])}."
+        )
     return line
 
 
 def improvements_table(agg: dict[str, dict[str, dict]]) -> str:
-    lines = ["| Test | Method | " + " | ".join(f"{h} vs EKF" for h in METRIC_HEADERS) + " | paper (Overall) |",
-             "|---|---|" + "---|" * (len(METRIC_HEADERS) + 1)]
+    lines = [
+        "| Test | Method | " + " | ".join(f"{h} vs EKF" for h in METRIC_HEADERS) + " | paper (Overall) |",
+        "|---|---|" + "---|" * (len(METRIC_HEADERS) + 1),
+    ]
     for g, by_method in agg.items():
         for m in _ordered(by_method):
             if m == "ekf":
@@ -230,8 +250,9 @@ def ranking(agg_group: dict[str, dict], key: str) -> str:
     return " < ".join(f"{METHODS.get(m, m)} {agg_group[m][key][0]:.3f}" for m in order)
 
 
-def drift_table(drifts: dict[str, dict[str, float]], seq_types: dict[str, str], bias: dict[str, float],
-                train_bias: float | None) -> str:
+def drift_table(
+    drifts: dict[str, dict[str, float]], seq_types: dict[str, str], bias: dict[str, float], train_bias: float | None
+) -> str:
     """Signed heading drift [mrad/s] per group, mean ± std over sequences, with the sequences' gyro bias."""
     groups = [g for g in dict.fromkeys(seq_types.values())] + [OVERALL]
     lines = ["| | " + " | ".join(groups) + " |", "|---|" + "---|" * len(groups)]
@@ -247,8 +268,9 @@ def drift_table(drifts: dict[str, dict[str, float]], seq_types: dict[str, str], 
     for m in _ordered(drifts):
         lines.append(row(METHODS.get(m, m), drifts[m]))
     if train_bias is not None and math.isfinite(train_bias):
-        lines.append(f"\nGyro bias of the training stream (wz − VIO yaw rate): {1e3 * train_bias:+.2f} mrad/s."
-                     .replace("-", "−"))
+        lines.append(
+            f"\nGyro bias of the training stream (wz − VIO yaw rate): {1e3 * train_bias:+.2f} mrad/s.".replace("-", "−")
+        )
     return "\n".join(lines)
 
 
@@ -256,12 +278,16 @@ def per_sequence_csv(results: Sequence[SeqResult], path: str) -> None:
     with open(path, "w") as f:
         f.write("sequence,test_type,method,duration_s," + ",".join(METRIC_KEYS) + "\n")
         for r in results:
-            f.write(f"{r.sequence},{r.test_type},{r.method},{r.duration:.2f}," +
-                    ",".join(f"{getattr(r, k):.6f}" for k in METRIC_KEYS) + "\n")
+            f.write(
+                f"{r.sequence},{r.test_type},{r.method},{r.duration:.2f},"
+                + ",".join(f"{getattr(r, k):.6f}" for k in METRIC_KEYS)
+                + "\n"
+            )
 
 
 # ---------------------------------------------------------------------------------------------
 # TUM export (timestamp x y z qx qy qz qw), what evo_ape / evo_rpe read.
+
 
 def write_tum(path: str, t: np.ndarray, poses: np.ndarray, comment: str = "") -> None:
     """Planar poses (x, y, θ) at times t [s] as a TUM trajectory (common/tum.py)."""
@@ -284,6 +310,7 @@ def export_sequence_tum(folder: str, data: FusedArrays, trajectories: dict[str, 
 # ---------------------------------------------------------------------------------------------
 # report.md
 
+
 def _f(v, digits: int = 3) -> str:
     try:
         v = float(v)
@@ -297,42 +324,70 @@ def render_markdown(ctx: dict, agg: dict[str, dict[str, dict]]) -> str:
     fitted, timings, tests = ctx["fitted"], ctx["timings"], ctx["tests"]
     out: list[str] = []
     w = out.append
-    w("# Offline evaluation: the paper's Table 1 and figures" + (" (QUICK RUN: not the real numbers)" if ctx["quick"] else ""))
+    w(
+        "# Offline evaluation: the paper's Table 1 and figures"
+        + (" (QUICK RUN: not the real numbers)" if ctx["quick"] else "")
+    )
     w("")
-    w(f"Reproduce from the repository root with `{ctx['command']}` (add `--data DIR` to reuse a cache). "
-      f"Written {ctx['date']} at commit {ctx['git']}; {ctx['machine']}; wall time "
-      f"{timings['total'] / 60:.1f} min.")
+    w(
+        f"Reproduce from the repository root with `{ctx['command']}` (add `--data DIR` to reuse a cache). "
+        f"Written {ctx['date']} at commit {ctx['git']}; {ctx['machine']}; wall time "
+        f"{timings['total'] / 60:.1f} min."
+    )
     w("")
     tm = ctx["train_meta"]
-    src = (f"simulated random teleoperation, simulator version {tm.get('simulator_version', '?')}, seed "
-           f"{tm.get('seed', '?')}" if tm.get("source") == "simulator" else f"recording `{ctx['train_path']}`")
-    w(f"- **Training stream**: {ctx['train_samples']:,} samples at 25 Hz ({ctx['train_samples'] * 0.04:.0f} s; "
-      f"{ctx['train_valid']:,} with a valid VIO label), {src}. Every method is fitted on it only.")
+    src = (
+        f"simulated random teleoperation, simulator version {tm.get('simulator_version', '?')}, seed "
+        f"{tm.get('seed', '?')}"
+        if tm.get("source") == "simulator"
+        else f"recording `{ctx['train_path']}`"
+    )
+    w(
+        f"- **Training stream**: {ctx['train_samples']:,} samples at 25 Hz ({ctx['train_samples'] * 0.04:.0f} s; "
+        f"{ctx['train_valid']:,} with a valid VIO label), {src}. Every method is fitted on it only."
+    )
     dur = sum(t["duration"] for t in tests)
-    per_group = ", ".join(f"{g} {sum(t['type'] == g for t in tests)} sequences / "
-                          f"{sum(t['duration'] for t in tests if t['type'] == g):.0f} s"
-                          for g in dict.fromkeys(t["type"] for t in tests))
+    per_group = ", ".join(
+        f"{g} {sum(t['type'] == g for t in tests)} sequences / "
+        f"{sum(t['duration'] for t in tests if t['type'] == g):.0f} s"
+        for g in dict.fromkeys(t["type"] for t in tests)
+    )
     seeds = [t["seed"] for t in tests if t.get("seed")]
-    w(f"- **Test set**: {len(tests)} sequences, {dur:.0f} s ({per_group}); "
-      + (f"simulator seeds {min(seeds, key=int)}–{max(seeds, key=int)} (one per sequence, distinct from the "
-         f"training seed), simulator version {ctx['simulator_version']}." if seeds else "recordings."))
-    w("- **Protocol**: every method starts at the first valid VIO pose of a sequence and integrates open-loop "
-      "over the whole sequence (no VIO correction); errors are taken against VIO at every sample with a valid "
-      "label.")
-    w(f"- **Metrics** (common/metrics.py): m-ATE without alignment; Segment Error over segment lengths "
-      f"**{L} m** (absolute errors, averaged over every start, then over the lengths). Each cell is mean ± "
-      "standard deviation (population, ddof 0) over the sequences of the group; Overall pools all sequences.")
-    w(f"- **Seeds**: network initialisation and shuffling {ctx['seed']}"
-      + (f", training drive {ctx['train_seed']}" if ctx["train_seed"] is not None else "")
-      + (f", test sequence i uses {ctx['test_seed']} + i" if ctx["test_seed"] is not None else "") + ".")
+    w(
+        f"- **Test set**: {len(tests)} sequences, {dur:.0f} s ({per_group}); "
+        + (
+            f"simulator seeds {min(seeds, key=int)}–{max(seeds, key=int)} (one per sequence, distinct from the "
+            f"training seed), simulator version {ctx['simulator_version']}."
+            if seeds
+            else "recordings."
+        )
+    )
+    w(
+        "- **Protocol**: every method starts at the first valid VIO pose of a sequence and integrates open-loop "
+        "over the whole sequence (no VIO correction); errors are taken against VIO at every sample with a valid "
+        "label."
+    )
+    w(
+        f"- **Metrics** (common/metrics.py): m-ATE without alignment; Segment Error over segment lengths "
+        f"**{L} m** (absolute errors, averaged over every start, then over the lengths). Each cell is mean ± "
+        "standard deviation (population, ddof 0) over the sequences of the group; Overall pools all sequences."
+    )
+    w(
+        f"- **Seeds**: network initialisation and shuffling {ctx['seed']}"
+        + (f", training drive {ctx['train_seed']}" if ctx["train_seed"] is not None else "")
+        + (f", test sequence i uses {ctx['test_seed']} + i" if ctx["test_seed"] is not None else "")
+        + "."
+    )
     w("")
     w("## Table 1 (the paper's layout)")
     w("")
     w(table1(agg))
     w("")
-    w("The last three rows of each group are not in the paper: raw wheel odometry, the kinematic prior the "
-      "network corrects integrated without any network, and online learning with the paper's direct "
-      "formulation (no prior), so that one sees what the network adds.")
+    w(
+        "The last three rows of each group are not in the paper: raw wheel odometry, the kinematic prior the "
+        "network corrects integrated without any network, and online learning with the paper's direct "
+        "formulation (no prior), so that one sees what the network adds."
+    )
     w("")
     w("## Online learning vs the EKF")
     w("")
@@ -344,9 +399,11 @@ def render_markdown(ctx: dict, agg: dict[str, dict[str, dict]]) -> str:
     w("")
     w("## Our numbers next to the paper's")
     w("")
-    w("Cells are *ours | paper* (mean ± std). The paper's data are a real Jackal with a T265 in one room; "
-      f"ours are simulated (docs/simulator.md), and the paper does not state its segment lengths (ours: {L} m), "
-      "nor whether its ± is over sequences or over segments: compare orders of magnitude and rankings, not digits.")
+    w(
+        "Cells are *ours | paper* (mean ± std). The paper's data are a real Jackal with a T265 in one room; "
+        f"ours are simulated (docs/simulator.md), and the paper does not state its segment lengths (ours: {L} m), "
+        "nor whether its ± is over sequences or over segments: compare orders of magnitude and rankings, not digits."
+    )
     w("")
     w(side_by_side(agg))
     w("")
@@ -360,23 +417,29 @@ def render_markdown(ctx: dict, agg: dict[str, dict[str, dict]]) -> str:
         d = ctx["drift"]
         w("## Heading drift (diagnostic)")
         w("")
-        w("Signed heading drift of each method [mrad/s]: the least-squares slope of θ_est − θ_VIO against time, "
-          "mean ± std over sequences. The first row is each test sequence's own gyro bias (mean of wz − VIO yaw "
-          "rate): integrating the raw gyro (the prior) drifts by exactly that. In the simulator every run draws "
-          "its own turn-on gyro bias (docs/simulator.md), so a bias learned on the training stream does not carry "
-          "over to a test sequence.")
+        w(
+            "Signed heading drift of each method [mrad/s]: the least-squares slope of θ_est − θ_VIO against time, "
+            "mean ± std over sequences. The first row is each test sequence's own gyro bias (mean of wz − VIO yaw "
+            "rate): integrating the raw gyro (the prior) drifts by exactly that. In the simulator every run draws "
+            "its own turn-on gyro bias (docs/simulator.md), so a bias learned on the training stream does not carry "
+            "over to a test sequence."
+        )
         w("")
         w(drift_table(d["methods"], d["types"], d["gyro_bias"], d.get("train_gyro_bias")))
         if "ekf" in fitted:
-            w(f"The EKF subtracts the bias tune_ekf estimated on the training stream, "
-              f"{1e3 * fitted['ekf']['gyro_bias']:+.2f} mrad/s.".replace("-", "−"))
+            w(
+                f"The EKF subtracts the bias tune_ekf estimated on the training stream, "
+                f"{1e3 * fitted['ekf']['gyro_bias']:+.2f} mrad/s.".replace("-", "−")
+            )
         w("")
     w("## Figures")
     w("")
     fig = ctx["figures"]
     cut = ", ".join(METHODS.get(m, m) for m in ctx["cut"])
-    w(f"**Trajectories** on {ctx['figure_sequence']} (paper Fig. 5): every method integrated open-loop from the "
-      "first VIO pose." + (f" Axes are cut at the VIO extent ± 1.5 m; {cut} leave(s) that area." if cut else ""))
+    w(
+        f"**Trajectories** on {ctx['figure_sequence']} (paper Fig. 5): every method integrated open-loop from the "
+        "first VIO pose." + (f" Axes are cut at the VIO extent ± 1.5 m; {cut} leave(s) that area." if cut else "")
+    )
     w("")
     w(f"![trajectories]({fig['trajectories']})")
     w("")
@@ -385,16 +448,20 @@ def render_markdown(ctx: dict, agg: dict[str, dict[str, dict]]) -> str:
     w(f"![errors]({fig['errors']})")
     w("")
     if "histograms" in fig:
-        w(f"**Histograms of the Segment Errors of test B** (paper Fig. 4): every start of every B sequence, "
-          f"lengths {L} m pooled; position left, orientation right.")
+        w(
+            f"**Histograms of the Segment Errors of test B** (paper Fig. 4): every start of every B sequence, "
+            f"lengths {L} m pooled; position left, orientation right."
+        )
         w("")
         w(f"![histograms]({fig['histograms']})")
         w("")
     if "learning_curve" in fig:
-        w(f"**Learning curve**: the online learner's snapshot every {ctx['curve_every']:,} training samples, "
-          f"evaluated (same protocol and metrics) on a fixed subset of the test set, the first sequence of each "
-          f"group ({', '.join(ctx['curve_subset'])}); horizontal lines are the methods trained once, on the same "
-          "subset.")
+        w(
+            f"**Learning curve**: the online learner's snapshot every {ctx['curve_every']:,} training samples, "
+            f"evaluated (same protocol and metrics) on a fixed subset of the test set, the first sequence of each "
+            f"group ({', '.join(ctx['curve_subset'])}); horizontal lines are the methods trained once, on the same "
+            "subset."
+        )
         w("")
         w(f"![learning curve]({fig['learning_curve']})")
         w("")
@@ -411,70 +478,94 @@ def render_markdown(ctx: dict, agg: dict[str, dict[str, dict]]) -> str:
             w("")
         refs = ctx.get("curve_references") or {}
         if refs:
-            w("Reference methods on the same subset: " + "; ".join(
-                f"{METHODS.get(m, m)} " + ", ".join(_f(v[k]) for k in METRIC_KEYS) for m, v in refs.items())
-              + " (m-ATE_xy, m-ATE_θ, SE_xy, SE_θ).")
+            w(
+                "Reference methods on the same subset: "
+                + "; ".join(f"{METHODS.get(m, m)} " + ", ".join(_f(v[k]) for k in METRIC_KEYS) for m, v in refs.items())
+                + " (m-ATE_xy, m-ATE_θ, SE_xy, SE_θ)."
+            )
             w("")
     w("## The methods as run")
     w("")
     if "wheel" in fitted:
-        w(f"- **Wheel odometry (raw)**: common/kinematics.wheel_deltas with the stock effective track "
-          f"{fitted['wheel']['track_eff']:.5f} m (robot description {fitted['wheel'].get('robot', 'jackal')}), exact arcs.")
+        w(
+            f"- **Wheel odometry (raw)**: common/kinematics.wheel_deltas with the stock effective track "
+            f"{fitted['wheel']['track_eff']:.5f} m (robot description {fitted['wheel'].get('robot', 'jackal')}), "
+            "exact arcs."
+        )
     if "ekf" in fitted:
         e = fitted["ekf"]
         noise = ", ".join(f"{k} {v:.3g}" for k, v in e["noise"].items() if v is not None)
         off = [k for k, v in e["noise"].items() if v is None]
-        w(f"- **EKF** (common/ekf.py, robot_localization-style planar filter fusing wheel vx, vy = 0, wheel ω, "
-          f"gyro ω and accelerometer ax): noise tuned by `tune_ekf` on the training stream only "
-          f"({e['n_windows']} windows of {e['segment_s']:g} s, score = {e['score']}: default "
-          f"{_f(e['default_score'], 4)} → tuned {_f(e['best_score'], 4)}); gyro bias {e['gyro_bias']:.5f} rad/s; "
-          f"{noise}" + (f"; not fused: {', '.join(off)}" if off else "") + f". Tuning took {timings.get('ekf_tuning', 0):.0f} s.")
+        w(
+            f"- **EKF** (common/ekf.py, robot_localization-style planar filter fusing wheel vx, vy = 0, wheel ω, "
+            f"gyro ω and accelerometer ax): noise tuned by `tune_ekf` on the training stream only "
+            f"({e['n_windows']} windows of {e['segment_s']:g} s, score = {e['score']}: default "
+            f"{_f(e['default_score'], 4)} → tuned {_f(e['best_score'], 4)}); gyro bias {e['gyro_bias']:.5f} rad/s; "
+            f"{noise}"
+            + (f"; not fused: {', '.join(off)}" if off else "")
+            + f". Tuning took {timings.get('ekf_tuning', 0):.0f} s."
+        )
     if "prior" in fitted:
-        w("- **Prior only (gyro-wheel)**: common/prior.py's gyro-wheel prior (wheel translation along an arc whose "
-          "heading change is the raw gyro wz·dt, no bias removed), integrated without any network: what the "
-          "networks with a prior start from.")
+        w(
+            "- **Prior only (gyro-wheel)**: common/prior.py's gyro-wheel prior (wheel translation along an arc whose "
+            "heading change is the raw gyro wz·dt, no bias removed), integrated without any network: what the "
+            "networks with a prior start from."
+        )
     for key in ("online", "online_noprior"):
         if key in fitted:
             o = fitted[key]
-            w(f"- **{METHODS[key]}**: common/online.OnlineLearner (the trainer service's loop), prior "
-              f"`{o['arch']['prior']}`, lr {o['lr']:g}, batch {o['batch_size']}, normalisation fitted on the first "
-              f"{o['warmup']} pairs; one pass in recording order over {o['samples_seen']:,} samples = "
-              f"{o['pairs_seen']:,} labelled windows → {o['steps']:,} Adam steps ({o['pairs_unused']} pairs left "
-              f"waiting for a batch), {o['seconds']:.0f} s of training ({o['ms_per_step']:.1f} ms per step incl. "
-              f"sample handling); mean loss of the last 100 steps {_f(o['final_loss_mean_last_100'])} "
-              "(standardised MAE). The final snapshot is evaluated through WeightSnapshot → Predictor.")
+            w(
+                f"- **{METHODS[key]}**: common/online.OnlineLearner (the trainer service's loop), prior "
+                f"`{o['arch']['prior']}`, lr {o['lr']:g}, batch {o['batch_size']}, normalisation fitted on the first "
+                f"{o['warmup']} pairs; one pass in recording order over {o['samples_seen']:,} samples = "
+                f"{o['pairs_seen']:,} labelled windows → {o['steps']:,} Adam steps ({o['pairs_unused']} pairs left "
+                f"waiting for a batch), {o['seconds']:.0f} s of training ({o['ms_per_step']:.1f} ms per step incl. "
+                f"sample handling); mean loss of the last 100 steps {_f(o['final_loss_mean_last_100'])} "
+                "(standardised MAE). The final snapshot is evaluated through WeightSnapshot → Predictor."
+            )
     for key in ("batch", "ffnn"):
         if key in fitted:
             b = fitted[key]
             arch = b["arch"]
-            desc = ("the paper's network (ModelConfig())" if arch["arch"] == "remnet2d"
-                    else f"MLP {arch['layers']} × {arch['hidden']} on the flattened window (ModelConfig(arch='ffnn'))")
+            desc = (
+                "the paper's network (ModelConfig())"
+                if arch["arch"] == "remnet2d"
+                else f"MLP {arch['layers']} × {arch['hidden']} on the flattened window (ModelConfig(arch='ffnn'))"
+            )
             hist = "; ".join(f"{h['epoch']}: {h['train_loss']:.4f} / {h['val_loss']:.4f}" for h in b["history"])
-            w(f"- **{METHODS[key]}**: {desc}, prior `{arch['prior']}`; {b['n_train']:,} training / {b['n_val']:,} "
-              f"validation pairs (contiguous 80/20 split in time, the training part shuffled every epoch); Adam lr "
-              f"{b['lr']:g}, batch {b['batch_size']}, MAE; at most {b['max_epochs']} epochs, early stopping with "
-              f"patience {b['patience']} on the validation loss, best weights restored: {b['epochs_run']} epoch(s) "
-              f"run, best epoch {b['best_epoch']}, {b['seconds']:.0f} s. Epoch: train / validation loss "
-              f"(standardised MAE): {hist}.")
+            w(
+                f"- **{METHODS[key]}**: {desc}, prior `{arch['prior']}`; {b['n_train']:,} training / {b['n_val']:,} "
+                f"validation pairs (contiguous 80/20 split in time, the training part shuffled every epoch); Adam lr "
+                f"{b['lr']:g}, batch {b['batch_size']}, MAE; at most {b['max_epochs']} epochs, early stopping with "
+                f"patience {b['patience']} on the validation loss, best weights restored: {b['epochs_run']} epoch(s) "
+                f"run, best epoch {b['best_epoch']}, {b['seconds']:.0f} s. Epoch: train / validation loss "
+                f"(standardised MAE): {hist}."
+            )
     w("")
     ev = ctx["evo"]
     w("## evo cross-check of this report")
     w("")
     if ev.get("available"):
-        w(f"The exported TUM files were read back with evo and compared with our metrics. evo APE "
-          f"(translation_part / rotation_angle_rad, mean, no alignment) vs our m-ATE over every sequence and "
-          f"method: largest absolute difference {ev['ape_max_abs_diff_xy']:.1e} m and "
-          f"{ev['ape_max_abs_diff_th']:.1e} rad (rounding of the TUM text).")
+        w(
+            f"The exported TUM files were read back with evo and compared with our metrics. evo APE "
+            f"(translation_part / rotation_angle_rad, mean, no alignment) vs our m-ATE over every sequence and "
+            f"method: largest absolute difference {ev['ape_max_abs_diff_xy']:.1e} m and "
+            f"{ev['ape_max_abs_diff_th']:.1e} rad (rounding of the TUM text)."
+        )
         w("")
-        w(f"evo RPE (delta {L} m, all pairs, pairs from the reference, rel_delta_tol 0.1, averaged over the "
-          f"lengths) vs our Segment Error on {ev['rpe_sequence']}; the two differ by the segment-end rule "
-          "(docs/evaluation.md):")
+        w(
+            f"evo RPE (delta {L} m, all pairs, pairs from the reference, rel_delta_tol 0.1, averaged over the "
+            f"lengths) vs our Segment Error on {ev['rpe_sequence']}; the two differ by the segment-end rule "
+            "(docs/evaluation.md):"
+        )
         w("")
         w("| method | SE_xy ours | evo RPE | SE_θ ours | evo RPE |")
         w("|---|---|---|---|---|")
         for m, r in ev["rpe"].items():
-            w(f"| {METHODS.get(m, m)} | {_f(r['se_xy'], 4)} | {_f(r['evo_se_xy'], 4)} | {_f(r['se_th'], 4)} | "
-              f"{_f(r['evo_se_th'], 4)} |")
+            w(
+                f"| {METHODS.get(m, m)} | {_f(r['se_xy'], 4)} | {_f(r['evo_se_xy'], 4)} | {_f(r['se_th'], 4)} | "
+                f"{_f(r['evo_se_th'], 4)} |"
+            )
     else:
         w("Skipped: evo is not installed (`pip install -e .[test]`) or the TUM export was disabled.")
     w("")
@@ -483,19 +574,25 @@ def render_markdown(ctx: dict, agg: dict[str, dict[str, dict]]) -> str:
     w("| sequence | test | profile | seed | duration [s] | samples | VIO path length [m] | valid labels |")
     w("|---|---|---|---|---|---|---|---|")
     for t in tests:
-        w(f"| {t['name']} | {t['type']} | {t.get('profile') or '-'} | {t.get('seed') or '-'} | {t['duration']:.0f} | "
-          f"{t['samples']:,} | {t['path_length']:.1f} | {100 * t['label_valid']:.1f} % |")
+        w(
+            f"| {t['name']} | {t['type']} | {t.get('profile') or '-'} | {t.get('seed') or '-'} | {t['duration']:.0f} | "
+            f"{t['samples']:,} | {t['path_length']:.1f} | {100 * t['label_valid']:.1f} % |"
+        )
     w("")
     w("## Timings and files")
     w("")
     w("Seconds: " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items()) + ".")
     w("")
-    w("- `per_sequence.csv`: every metric of every method on every sequence; `results.json`: everything above "
-      "(configuration, fitted parameters, learning curves, aggregates).")
-    w("- `traj/<sequence>/<method>.tum` and `traj/<sequence>/vio.tum`: trajectories in TUM format "
-      "(timestamp x y z qx qy qz qw; z = 0, yaw quaternion; timestamps in s from the sequence start), e.g. "
-      "`evo_ape tum traj/S/vio.tum traj/S/online.tum` and `evo_rpe tum traj/S/vio.tum traj/S/online.tum "
-      "--delta 1 --delta_unit m --all_pairs --pairs_from_reference`. With `data/`, they are not committed "
-      "(`.gitignore`): rerun the command to get them.")
+    w(
+        "- `per_sequence.csv`: every metric of every method on every sequence; `results.json`: everything above "
+        "(configuration, fitted parameters, learning curves, aggregates)."
+    )
+    w(
+        "- `traj/<sequence>/<method>.tum` and `traj/<sequence>/vio.tum`: trajectories in TUM format "
+        "(timestamp x y z qx qy qz qw; z = 0, yaw quaternion; timestamps in s from the sequence start), e.g. "
+        "`evo_ape tum traj/S/vio.tum traj/S/online.tum` and `evo_rpe tum traj/S/vio.tum traj/S/online.tum "
+        "--delta 1 --delta_unit m --all_pairs --pairs_from_reference`. With `data/`, they are not committed "
+        "(`.gitignore`): rerun the command to get them."
+    )
     w("")
     return "\n".join(out)
