@@ -29,6 +29,7 @@ import json
 import logging
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
@@ -385,6 +386,166 @@ def _score(u, labels, windows, v0, noise, track_eff, gyro_bias, dt, heading_weig
     return float(per_window.mean())
 
 
+@dataclass(frozen=True)
+class _TrainingData:
+    """Samples u (N, 8), label poses (N, 3), their validity (N,), and the label twist of each sample."""
+
+    u: np.ndarray
+    labels: np.ndarray
+    valid: np.ndarray
+    rates: np.ndarray  # (N, 3) body-frame label twist (vx, vy, ω) from pose n-1 → n
+    ok: np.ndarray  # (N,) the twist of sample n is valid (both poses valid)
+
+    @classmethod
+    def of(cls, u, labels, valid, dt: float) -> _TrainingData:
+        """Checked arrays; samples or labels that are not finite count as invalid labels."""
+        u = np.asarray(u, dtype=float).reshape(-1, 8)
+        labels = np.asarray(labels, dtype=float).reshape(-1, 3)
+        if len(labels) != len(u):
+            raise ValueError("u and labels must have the same length")
+        valid = np.ones(len(u), dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
+        valid = valid & np.all(np.isfinite(labels), axis=1) & np.all(np.isfinite(u), axis=1)
+        rates, ok = _label_rates(labels, valid, dt)
+        if ok.sum() < 10:
+            raise ValueError("too few valid label samples to tune the EKF")
+        return cls(u, labels, valid, rates, ok)
+
+
+def _gyro_bias(data: _TrainingData, dt: float) -> tuple[float, bool]:
+    """Gyro bias = mean(wz − label yaw rate) over still periods (wheels and label at rest) if there are
+    ≥ 2 s of them, else over all valid samples. Returns (bias, whether still periods were used)."""
+    u, rates, ok = data.u, data.rates, data.ok
+    still = ok & (np.abs(u[:, _C_VL]) < 1e-3) & (np.abs(u[:, _C_VR]) < 1e-3) & (np.abs(rates[:, 2]) < 0.02)
+    from_still = bool(still.sum() >= int(2.0 / dt))
+    use = still if from_still else ok
+    return float(np.mean(u[use, _C_WZ] - rates[use, 2])), from_still
+
+
+def _measurement_variances(data: _TrainingData, track_eff: float, gyro_bias: float, dt: float) -> dict[str, float]:
+    """Variances of the fused measurements from their residuals against the label twist: wheel vx,
+    vy = 0, wheel ω, gyro ω (after bias), accelerometer ax (vs. the derivative of the label vx).
+    Floored: a perfect simulated sensor must not give a zero variance."""
+
+    def var(x: np.ndarray) -> float:
+        return max(float(np.mean(x**2)), 1e-8)
+
+    u, rates, ok = data.u, data.rates, data.ok
+    wheel_vx, wheel_w = wheel_twist(u[:, _C_VL], u[:, _C_VR], track_eff)
+    ax_ok = ok.copy()
+    ax_ok[1:] &= ok[:-1]
+    label_ax = np.zeros(len(u))
+    label_ax[1:] = np.diff(rates[:, 0]) / dt
+    return {
+        "r_wheel_vx": var((wheel_vx - rates[:, 0])[ok]),
+        "r_wheel_vy": var(rates[ok, 1]),
+        "r_wheel_vyaw": var((wheel_w - rates[:, 2])[ok]),
+        "r_gyro_vyaw": var((u[:, _C_WZ] - gyro_bias - rates[:, 2])[ok]),
+        "r_accel_ax": var((u[:, _C_AX] - label_ax)[ax_ok]) if ax_ok.any() else 1e-2,
+    }
+
+
+def _track_lsq(data: _TrainingData) -> float:
+    """Least-squares effective track from wheel speed differences and the label yaw rate (information only)."""
+    dv = (data.u[:, _C_VR] - data.u[:, _C_VL])[data.ok]
+    w_l = data.rates[data.ok, 2]
+    return float(np.dot(dv, dv) / np.dot(dv, w_l)) if abs(np.dot(dv, w_l)) > 1e-9 else float("nan")
+
+
+def _tuning_windows(valid: np.ndarray, segment_s: float, dt: float) -> list[tuple[int, int]]:
+    """Consecutive windows of segment_s seconds in runs of valid labels; a run's tail shorter than a
+    quarter window is dropped, unless no window would be left."""
+    win = max(1, int(round(segment_s / dt)))
+    windows = _windows(valid, win, min_len=max(1, win // 4))
+    if not windows:
+        windows = _windows(valid, win, min_len=1)
+    if not windows:
+        raise ValueError("no valid label window to tune the EKF on")
+    return windows
+
+
+def _window_velocities(u: np.ndarray, windows: list[tuple[int, int]], track_eff: float, gyro_bias: float) -> np.ndarray:
+    """Initial velocity states (vx, vy, ω, ax) of each window, from its start sample's wheel and gyro readings."""
+    st = np.array([s for s, _ in windows])
+    wheel_vx, _ = wheel_twist(u[st, _C_VL], u[st, _C_VR], track_eff)
+    return np.stack([wheel_vx, np.zeros(len(st)), u[st, _C_WZ] - gyro_bias, np.zeros(len(st))], axis=1)
+
+
+class _Scorer:
+    """Scores a noise setting (and gyro bias) on the tuning windows; keeps a record of every evaluation."""
+
+    def __init__(
+        self,
+        data: _TrainingData,
+        windows: list[tuple[int, int]],
+        v0: np.ndarray,
+        track_eff: float,
+        dt: float,
+        heading_weight: float,
+    ):
+        self.data, self.windows, self.v0 = data, windows, v0
+        self.track_eff, self.dt, self.heading_weight = track_eff, dt, heading_weight
+        self.tried: list[dict[str, Any]] = []
+
+    def __call__(self, noise: EkfNoise, bias: float, label: str) -> float:
+        d = self.data
+        score = _score(d.u, d.labels, self.windows, self.v0, noise, self.track_eff, bias, self.dt, self.heading_weight)
+        self.tried.append({"label": label, "gyro_bias": bias, "score": score, "noise": noise.to_dict()})
+        return score
+
+
+@dataclass(frozen=True)
+class _Scales:
+    """Log-scale factors of the four searched groups; accel None = the accelerometer is not fused."""
+
+    gyro: float = 1.0
+    wheel: float = 1.0
+    q: float = 1.0  # velocity process noise q_vx, q_vy, q_vyaw, q_ax
+    accel: float | None = 1.0
+
+    def noise(self, variances: dict[str, float]) -> EkfNoise:
+        """The default noise with the measured variances, each group scaled by its factor."""
+        default = EkfNoise()
+        q_vel = np.array([default.q_vx, default.q_vy, default.q_vyaw, default.q_ax]) * self.q
+        qv = [float(q) for q in q_vel]
+        return replace(
+            default,
+            q_vx=qv[0],
+            q_vy=qv[1],
+            q_vyaw=qv[2],
+            q_ax=qv[3],
+            r_wheel_vx=variances["r_wheel_vx"] * self.wheel,
+            r_wheel_vy=variances["r_wheel_vy"] * self.wheel,
+            r_wheel_vyaw=variances["r_wheel_vyaw"] * self.wheel,
+            r_gyro_vyaw=variances["r_gyro_vyaw"] * self.gyro,
+            r_accel_ax=None if self.accel is None else variances["r_accel_ax"] * self.accel,
+        )
+
+    def candidates(self, group: str, factors: tuple[float, ...]) -> list[_Scales]:
+        """Neighbours along one group: its factor times each step factor; for accel also on ↔ off."""
+        cur = getattr(self, group)
+        values: list[float | None] = [] if cur is None else [cur * f for f in factors]
+        if group == "accel":
+            values.append(None if cur is not None else 1.0)
+        return [replace(self, **{group: v}) for v in values]
+
+
+def _coordinate_search(
+    score: Callable[[_Scales, str], float], factors: tuple[float, ...], passes: int
+) -> tuple[_Scales, float]:
+    """Greedy coordinate search over the groups, starting at all factors 1 (the measured variances);
+    each pass tries every neighbour of one group at a time, then refines the steps to their square roots."""
+    best = _Scales()
+    best_score = score(best, "estimated variances")
+    for p in range(passes):
+        for group in ("gyro", "wheel", "q", "accel"):
+            for cand in best.candidates(group, factors):
+                sc = score(cand, f"pass {p}: {group}={getattr(cand, group)}")
+                if sc < best_score:
+                    best_score, best = sc, cand
+        factors = tuple(float(np.sqrt(f)) for f in factors)  # refine around the optimum
+    return best, best_score
+
+
 def tune_ekf(
     u,
     labels,
@@ -401,114 +562,34 @@ def tune_ekf(
     u (N, 8) samples, labels (N, 3) label poses at the same instants (sample n's motion is the
     label motion n-1 → n), valid (N,) label validity.
 
-    1. Gyro bias = mean(wz − label yaw rate) over still periods (wheels and label at rest) if there
-       are ≥ 2 s of them, else over all valid samples.
-    2. Measurement variances from residuals against the label twist: wheel vx, vy = 0, wheel ω,
-       gyro ω (after bias), accelerometer ax (vs. the derivative of the label vx).
-    3. Coordinate search over log-scale factors of four groups — velocity process noise
-       (q_vx, q_vy, q_vyaw, q_ax), wheel variances, gyro variance, accelerometer variance (with
+    1. Gyro bias (_gyro_bias): mean(wz − label yaw rate) over still periods, else over all valid samples.
+    2. Measurement variances (_measurement_variances) from residuals against the label twist.
+    3. Coordinate search (_coordinate_search) over log-scale factors of four groups — velocity process
+       noise (q_vx, q_vy, q_vyaw, q_ax), wheel variances, gyro variance, accelerometer variance (with
        "not fused" as a candidate) — minimising the mean (m-ATE_xy + heading_weight·m-ATE_θ) of the
-       EKF run open-loop over consecutive windows of `segment_s` seconds, each starting from the
-       label pose with the velocity state set from that sample's wheel and gyro readings.
+       EKF run open-loop over consecutive windows of `segment_s` seconds (_tuning_windows), each
+       starting from the label pose with the velocity state set from that sample's wheel and gyro
+       readings (_window_velocities).
 
     Returns (noise, report); report["gyro_bias"] is the bias to pass to PlanarEkf/run_ekf, and the
     returned noise never scores worse than the defaults (they are candidates too).
     """
     t0 = time.perf_counter()
-    u = np.asarray(u, dtype=float).reshape(-1, 8)
-    labels = np.asarray(labels, dtype=float).reshape(-1, 3)
-    if len(labels) != len(u):
-        raise ValueError("u and labels must have the same length")
-    valid = np.ones(len(u), dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
-    valid = valid & np.all(np.isfinite(labels), axis=1) & np.all(np.isfinite(u), axis=1)
-
-    rates, ok = _label_rates(labels, valid, dt)
-    if ok.sum() < 10:
-        raise ValueError("too few valid label samples to tune the EKF")
-    v_l, v_r, wz, ax = u[:, _C_VL], u[:, _C_VR], u[:, _C_WZ], u[:, _C_AX]
-
-    # 1. Gyro bias.
-    still = ok & (np.abs(v_l) < 1e-3) & (np.abs(v_r) < 1e-3) & (np.abs(rates[:, 2]) < 0.02)
-    use = still if still.sum() >= int(2.0 / dt) else ok
-    gyro_bias = float(np.mean(wz[use] - rates[use, 2]))
-
-    # 2. Measurement variances (floored: a perfect simulated sensor must not give a zero variance).
-    def var(x):
-        return max(float(np.mean(x**2)), 1e-8)
-
-    wheel_vx, wheel_w = wheel_twist(v_l, v_r, track_eff)
-    ax_ok = ok.copy()
-    ax_ok[1:] &= ok[:-1]
-    label_ax = np.zeros(len(u))
-    label_ax[1:] = np.diff(rates[:, 0]) / dt
-    r_est = {
-        "r_wheel_vx": var((wheel_vx - rates[:, 0])[ok]),
-        "r_wheel_vy": var(rates[ok, 1]),
-        "r_wheel_vyaw": var((wheel_w - rates[:, 2])[ok]),
-        "r_gyro_vyaw": var((wz - gyro_bias - rates[:, 2])[ok]),
-        "r_accel_ax": var((ax - label_ax)[ax_ok]) if ax_ok.any() else 1e-2,
-    }
-    # Least-squares effective track, for information only (the caller chooses track_eff).
-    dv = (v_r - v_l)[ok]
-    w_l = rates[ok, 2]
-    track_lsq = float(np.dot(dv, dv) / np.dot(dv, w_l)) if abs(np.dot(dv, w_l)) > 1e-9 else float("nan")
-
-    # 3. Windows and initial velocity states.
-    win = max(1, int(round(segment_s / dt)))
-    windows = _windows(valid, win, min_len=max(1, win // 4))
-    if not windows:
-        windows = _windows(valid, win, min_len=1)
-    if not windows:
-        raise ValueError("no valid label window to tune the EKF on")
-    st = np.array([s for s, _ in windows])
-    v0 = np.stack([wheel_vx[st], np.zeros(len(st)), wz[st] - gyro_bias, np.zeros(len(st))], axis=1)
-
-    tried: list[dict[str, Any]] = []
-
-    def evaluate(noise: EkfNoise, bias: float, label: str) -> float:
-        score = _score(u, labels, windows, v0, noise, track_eff, bias, dt, heading_weight)
-        tried.append({"label": label, "gyro_bias": bias, "score": score, "noise": noise.to_dict()})
-        return score
+    data = _TrainingData.of(u, labels, valid, dt)
+    gyro_bias, bias_from_still = _gyro_bias(data, dt)
+    variances = _measurement_variances(data, track_eff, gyro_bias, dt)
+    windows = _tuning_windows(data.valid, segment_s, dt)
+    score = _Scorer(
+        data, windows, _window_velocities(data.u, windows, track_eff, gyro_bias), track_eff, dt, heading_weight
+    )
 
     default = EkfNoise()
-    default_score = evaluate(default, 0.0, "default, no bias")
-    default_bias_score = evaluate(default, gyro_bias, "default, estimated bias")
-
-    base = replace(default, **r_est)
-    q_vel = np.array([default.q_vx, default.q_vy, default.q_vyaw, default.q_ax])
-
-    def make(k: dict[str, float | None]) -> EkfNoise:
-        qv = [float(q) for q in q_vel * k["q"]]
-        return replace(
-            base,
-            q_vx=qv[0],
-            q_vy=qv[1],
-            q_vyaw=qv[2],
-            q_ax=qv[3],
-            r_wheel_vx=base.r_wheel_vx * k["wheel"],
-            r_wheel_vy=base.r_wheel_vy * k["wheel"],
-            r_wheel_vyaw=base.r_wheel_vyaw * k["wheel"],
-            r_gyro_vyaw=base.r_gyro_vyaw * k["gyro"],
-            r_accel_ax=None if k["accel"] is None else base.r_accel_ax * k["accel"],
-        )
-
-    k_best: dict[str, float | None] = {"q": 1.0, "wheel": 1.0, "gyro": 1.0, "accel": 1.0}
-    best_score = evaluate(make(k_best), gyro_bias, "estimated variances")
-    step_factors = tuple(factors)
-    for p in range(passes):
-        for name in ("gyro", "wheel", "q", "accel"):
-            cur = k_best[name]
-            cands: list[float | None] = [] if cur is None else [cur * f for f in step_factors]
-            if name == "accel":
-                cands.append(None if cur is not None else 1.0)
-            for c in cands:
-                k = dict(k_best, **{name: c})
-                sc = evaluate(make(k), gyro_bias, f"pass {p}: {name}={c}")
-                if sc < best_score:
-                    best_score, k_best = sc, k
-        step_factors = tuple(float(np.sqrt(f)) for f in step_factors)  # refine around the optimum
-
-    best_noise, best_bias = make(k_best), gyro_bias
+    default_score = score(default, 0.0, "default, no bias")
+    default_bias_score = score(default, gyro_bias, "default, estimated bias")
+    scales, best_score = _coordinate_search(
+        lambda k, label: score(k.noise(variances), gyro_bias, label), tuple(factors), passes
+    )
+    best_noise, best_bias = scales.noise(variances), gyro_bias
     for cand_noise, cand_bias, cand_score in ((default, 0.0, default_score), (default, gyro_bias, default_bias_score)):
         if cand_score < best_score:  # the defaults win: keep them rather than a worse tuned set
             best_noise, best_bias, best_score = cand_noise, cand_bias, cand_score
@@ -516,19 +597,19 @@ def tune_ekf(
     report = {
         "gyro_bias": best_bias,
         "gyro_bias_estimate": gyro_bias,
-        "gyro_bias_from_still": bool(use is still),
-        "variances_from_data": r_est,
+        "gyro_bias_from_still": bias_from_still,
+        "variances_from_data": variances,
         "track_eff": float(track_eff),
-        "track_eff_lsq": track_lsq,
-        "scale_factors": k_best,
+        "track_eff_lsq": _track_lsq(data),
+        "scale_factors": asdict(scales),
         "default_score": default_score,
         "default_with_bias_score": default_bias_score,
         "best_score": best_score,
         "score": f"mean over windows of m-ATE_xy + {heading_weight}·m-ATE_theta",
         "n_windows": len(windows),
         "segment_s": segment_s,
-        "n_evaluations": len(tried),
-        "tried": tried,
+        "n_evaluations": len(score.tried),
+        "tried": score.tried,
         "seconds": time.perf_counter() - t0,
     }
     log.info(
