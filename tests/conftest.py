@@ -1,4 +1,11 @@
-"""Fixtures: an in-process Zenoh router on a free loopback port and real service processes."""
+"""Shared test helpers.
+
+- Integration: an in-process Zenoh router on a free loopback port (`router`, `client`), real service
+  processes (`services`), and what tests ask of them (`alive`, `status`, `start_core`, `Collector`).
+- Unit: an in-process Zenoh *peer* session with no listener and no router (`peer`), for node classes
+  driven directly, and small valid messages (`make_fused`, `make_odom`).
+- `wait_for`: the one way a test waits (on a condition, never a bare sleep).
+"""
 
 from __future__ import annotations
 
@@ -7,13 +14,20 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any, TypeVar
 
 import pytest
 import zenoh
 
 from odomlearn.common.runtime import zconf
+from odomlearn.common.runtime.client import alive_services, query_status
+from odomlearn.common.wire import codec
+from odomlearn.common.wire.keys import Keys
+from odomlearn.common.wire.messages import FusedSample, Message, Odometry, Pose2D
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -45,7 +59,7 @@ def client(router):
 
 
 class Services:
-    """Starts `python -m services.<name>` processes and stops them with SIGTERM at teardown."""
+    """Starts `python -m odomlearn.services.<name>` processes and stops them with SIGTERM at teardown."""
 
     def __init__(self, endpoint: str, log_dir: Path, robot: str) -> None:
         self.endpoint, self.log_dir, self.robot = endpoint, log_dir, robot
@@ -102,7 +116,12 @@ def services(router, tmp_path, request):
             p.wait()
 
 
-def wait_for(pred, timeout: float, interval: float = 0.05, what: str = "condition"):
+T = TypeVar("T")
+M = TypeVar("M", bound=Message)
+
+
+def wait_for(pred: Callable[[], T], timeout: float, interval: float = 0.05, what: str = "condition") -> T:
+    """Polls pred() until it returns something truthy (and returns that), or fails the test."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         v = pred()
@@ -110,3 +129,97 @@ def wait_for(pred, timeout: float, interval: float = 0.05, what: str = "conditio
             return v
         time.sleep(interval)
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+# ---------------------------------------------------------------------------------------------
+# What integration tests ask of running services
+# ---------------------------------------------------------------------------------------------
+
+
+def alive(session: zenoh.Session, keys: Keys) -> set[str]:
+    """The services whose liveliness token is declared now."""
+    return alive_services(session, keys)
+
+
+def status(session: zenoh.Session, keys: Keys, service: str) -> dict:
+    """A service's status answer; fails the test if it does not answer."""
+    st = query_status(session, keys, service)
+    assert st is not None, f"{service} did not answer its status query"
+    return st
+
+
+def start_core(services: Services, trainer_args: tuple[str, ...] = ()) -> None:
+    """Trainer (fast snapshots), inference and metrics (short window), as the integration tests run them."""
+    services.start("trainer", "--publish-every", "5", "--warmup", "64", *trainer_args)
+    services.start("inference")
+    services.start("metrics", "--window", "30", "--segment-lengths", "0.5,1")
+
+
+class Collector:
+    """Subscribes to one key and keeps every message of one type, decoded (thread-safe)."""
+
+    def __init__(self, session: zenoh.Session, key: str, cls: type[M]) -> None:
+        self.cls, self.msgs, self.lock = cls, [], threading.Lock()
+        self.sub = session.declare_subscriber(key, self)
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        msg = codec.decode(sample.payload.to_bytes(), str(sample.encoding), self.cls)
+        with self.lock:
+            self.msgs.append(msg)
+
+    def all(self) -> list:
+        with self.lock:
+            return list(self.msgs)
+
+    def undeclare(self) -> None:
+        self.sub.undeclare()
+
+
+# ---------------------------------------------------------------------------------------------
+# Unit tests of node logic: a peer session without router or listener, and small valid messages
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def peer():
+    """An in-process peer session that listens nowhere and scouts nothing: its puts reach only its
+    own subscribers, so node classes can be driven without a router or other processes."""
+    with zenoh.open(zconf.config("peer", listen=[])) as session:
+        yield session
+
+
+def make_fused(**kw: Any) -> FusedSample:
+    """A valid FusedSample (robot "jackal", stream 7, seq 3, a VIO label); keyword arguments override."""
+    base: dict[str, Any] = dict(
+        robot="jackal",
+        stream=7,
+        seq=3,
+        stamp=120_000_000,
+        v_l=0.2,
+        v_r=0.25,
+        ax=0.1,
+        ay=-0.05,
+        az=9.81,
+        wx=0.001,
+        wy=-0.002,
+        wz=0.12,
+        label=Pose2D(x=1.0, y=2.0, theta=0.5),
+        label_valid=True,
+    )
+    base.update(kw)
+    return FusedSample(**base)
+
+
+def make_odom(**kw: Any) -> Odometry:
+    """A valid Odometry (robot "jackal", source "model", seq 3); keyword arguments override."""
+    base: dict[str, Any] = dict(
+        robot="jackal",
+        stream=7,
+        seq=3,
+        stamp=120_000_000,
+        source="model",
+        pose=Pose2D(x=0.0, y=0.0, theta=0.0),
+        delta=Pose2D(x=0.0, y=0.0, theta=0.0),
+    )
+    base.update(kw)
+    return Odometry(**base)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import msgpack
 import numpy as np
@@ -13,41 +12,18 @@ import zenoh
 from odomlearn.common.learning.snapshot import SnapshotError, from_snapshot
 from odomlearn.common.wire import codec
 from odomlearn.common.wire.keys import Keys
-from odomlearn.common.wire.messages import FusedSample, Odometry, Pose2D, WeightSnapshot
-from tests.conftest import wait_for
-from tests.test_system import alive, start_core, status
+from odomlearn.common.wire.messages import FusedSample, WeightSnapshot
+from tests.conftest import alive, make_fused, make_odom, start_core, status, wait_for
 
 pytestmark = pytest.mark.integration
 
 
 def good_fused(robot: str) -> dict:
-    return FusedSample(
-        robot=robot,
-        stream=1,
-        seq=10**9,
-        stamp=10**18,
-        v_l=0.1,
-        v_r=0.1,
-        ax=0,
-        ay=0,
-        az=9.8,
-        wx=0,
-        wy=0,
-        wz=0,
-        label=Pose2D(x=0, y=0, theta=0),
-        label_valid=True,
-    ).model_dump()
+    return make_fused(robot=robot, stream=1, seq=10**9, stamp=10**18).model_dump()
 
 
 def good_odom(robot: str, source: str) -> dict:
-    return Odometry(
-        robot=robot,
-        seq=10**9,
-        stamp=10**18,
-        source=source,
-        pose=Pose2D(x=0, y=0, theta=0),
-        delta=Pose2D(x=0, y=0, theta=0),
-    ).model_dump()
+    return make_odom(robot=robot, seq=10**9, stamp=10**18, source=source).model_dump()
 
 
 def replaced(d: dict, path: str, value) -> dict:
@@ -123,28 +99,31 @@ def test_garbage_everywhere(services, client):
     ]
     n_bad = {}
     for key, payloads in targets:
-        for payload, enc in payloads:
+        for payload, enc in payloads:  # BLOCK: none is dropped on the way, each one must be counted
             client.put(
                 key,
                 payload,
                 encoding=zenoh.Encoding(enc) if enc else None,
                 congestion_control=zenoh.CongestionControl.BLOCK,
             )
-            time.sleep(0.01)
         n_bad[key] = len(payloads)
     # Duplicates and out-of-order samples: replays of old samples of the live stream.
     for payload in raw_fused[:3]:
-        client.put(keys.fused, payload, encoding=zenoh.Encoding(codec.encoding_for(FusedSample)))
-    time.sleep(1.0)
+        client.put(
+            keys.fused,
+            payload,
+            encoding=zenoh.Encoding(codec.encoding_for(FusedSample)),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
 
     def rejected(service: str, prefix: str) -> int:
         c = status(client, keys, service)["counters"]
         return sum(v for k, v in c.items() if k.startswith(prefix) and ":rejected:" in k)
 
-    wait_for(lambda: rejected("trainer", "fused") >= n_bad[keys.fused], 20, what="trainer rejections")
-    wait_for(lambda: rejected("inference", "fused") >= n_bad[keys.fused], 20, what="inference fused rejections")
+    wait_for(lambda: rejected("trainer", "fused") >= n_bad[keys.fused] + 3, 20, what="trainer rejections")
+    wait_for(lambda: rejected("inference", "fused") >= n_bad[keys.fused] + 3, 20, what="inference fused rejections")
     wait_for(lambda: rejected("inference", "weights") >= n_bad[keys.weights], 20, what="inference weight rejections")
-    wait_for(lambda: rejected("metrics", "fused") >= n_bad[keys.fused], 20, what="metrics fused rejections")
+    wait_for(lambda: rejected("metrics", "fused") >= n_bad[keys.fused] + 3, 20, what="metrics fused rejections")
     for s in ("model", "wheel", "ekf"):
         wait_for(lambda s=s: rejected("metrics", s) >= n_bad[keys.odom(s)], 20, what=f"metrics {s} rejections")
     for service in ("trainer", "inference", "metrics"):

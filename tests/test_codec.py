@@ -11,27 +11,7 @@ from odomlearn.common.learning.normalization import Normalizer
 from odomlearn.common.learning.snapshot import SnapshotError, from_snapshot, to_snapshot
 from odomlearn.common.wire import codec
 from odomlearn.common.wire.messages import FusedSample, MetricsReport, Odometry, Pose2D, SourceMetrics, WeightSnapshot
-
-
-def fused(**kw) -> FusedSample:
-    base = dict(
-        robot="jackal",
-        stream=7,
-        seq=3,
-        stamp=120_000_000,
-        v_l=0.2,
-        v_r=0.25,
-        ax=0.1,
-        ay=-0.05,
-        az=9.81,
-        wx=0.001,
-        wy=-0.002,
-        wz=0.12,
-        label=Pose2D(x=1.0, y=2.0, theta=0.5),
-        label_valid=True,
-    )
-    base.update(kw)
-    return FusedSample(**base)
+from tests.conftest import make_fused as fused
 
 
 def snapshot(version=1) -> WeightSnapshot:

@@ -92,7 +92,14 @@ def test_up_restarts_a_killed_trainer_which_resumes(tmp_path):
             before = wait_for(
                 lambda: (st := query_status(s, keys, "trainer")) and st["steps"] >= 30 and st, 120, what="trainer steps"
             )
-            time.sleep(1.5)  # let a checkpoint land
+            # A checkpoint written after that answer holds at least its steps: the trainer replies to
+            # status and saves in one thread, and os.replace() lands a finished file (mtime at or
+            # before the end of its write; the coarse file clock never runs ahead of time_ns()).
+            answered = time.time_ns()
+            ckpt = run_dir / "trainer.ckpt"
+            wait_for(
+                lambda: ckpt.exists() and ckpt.stat().st_mtime_ns > answered, 30, what="a checkpoint after that answer"
+            )
             pid = int((run_dir / "supervisord.pid").read_text())
             ctl = subprocess.run(
                 [

@@ -3,11 +3,10 @@
 import signal
 import subprocess
 import sys
-import time
 
 import pytest
 
-from tests.conftest import ROOT, _free_port
+from tests.conftest import ROOT, _free_port, wait_for
 
 pytestmark = pytest.mark.integration
 
@@ -22,11 +21,14 @@ def test_sigterm_while_waiting_for_the_router(service, tmp_path):
         stdout=log,
         stderr=subprocess.STDOUT,
     )
+
     # SIGTERM only once the service is up and waiting (a cold start imports torch for seconds)
-    deadline = time.monotonic() + 60
-    while "connecting to the router" not in (tmp_path / "log").read_text():
-        assert p.poll() is None and time.monotonic() < deadline, (tmp_path / "log").read_text()
-        time.sleep(0.1)
+    def waiting() -> bool:
+        text = (tmp_path / "log").read_text()
+        assert p.poll() is None, text  # it must not give up on its own
+        return "connecting to the router" in text
+
+    wait_for(waiting, 60, interval=0.1, what=f"{service} to wait for the router")
     p.send_signal(signal.SIGTERM)
     try:
         assert p.wait(10) == 0

@@ -6,7 +6,6 @@ from __future__ import annotations
 import math
 import shutil
 import signal
-import time
 
 import msgpack
 import numpy as np
@@ -192,9 +191,10 @@ def test_bag_replay_through_the_system_is_recorded(services, client, tmp_path):
     services.start(
         "rec_killed", "-o", str(tmp_path / "killed.mcap"), "--chunk-size", "16", module="odomlearn.services.recorder"
     )
+    # A service answers its status query only after its subscribers are declared (same session, in
+    # order): once all four answer, the router routes the bridge's very first sample to each of them.
     wait_for(lambda: len(status_replies(client, keys, "recorder")) == 3, 60, what="three recorders")
     wait_for(lambda: status_replies(client, keys, "inference"), 60, what="inference up")
-    time.sleep(0.5)
     bridge = services.start(
         "sensor_bridge", "--source", "bag", str(ex.path), "--topic-map", str(tm_file), "--speed", "20"
     )

@@ -2,63 +2,25 @@
 
 from __future__ import annotations
 
-import threading
-
 import numpy as np
 import pytest
-import zenoh
 
 from odomlearn.common.learning.snapshot import from_snapshot
-from odomlearn.common.runtime.client import alive_services, query_status
-from odomlearn.common.wire import codec
 from odomlearn.common.wire.keys import Keys
 from odomlearn.common.wire.messages import FusedSample, MetricsReport, Odometry, WeightSnapshot
-from tests.conftest import wait_for
+from tests.conftest import Collector, alive, start_core, status, wait_for
 
 pytestmark = pytest.mark.integration
 
 
-class Recorder:
-    """Collects decoded messages of one type from one key (test side)."""
-
-    def __init__(self, session: zenoh.Session, key: str, cls) -> None:
-        self.cls, self.msgs, self.lock = cls, [], threading.Lock()
-        self.sub = session.declare_subscriber(key, self)
-
-    def __call__(self, sample: zenoh.Sample) -> None:
-        msg = codec.decode(sample.payload.to_bytes(), str(sample.encoding), self.cls)
-        with self.lock:
-            self.msgs.append(msg)
-
-    def all(self) -> list:
-        with self.lock:
-            return list(self.msgs)
-
-
-def alive(session: zenoh.Session, keys: Keys) -> set[str]:
-    return alive_services(session, keys)
-
-
-def status(session: zenoh.Session, keys: Keys, service: str) -> dict:
-    st = query_status(session, keys, service)
-    assert st is not None, f"{service} did not answer its status query"
-    return st
-
-
-def start_core(services, trainer_args=()):
-    services.start("trainer", "--publish-every", "5", "--warmup", "64", *trainer_args)
-    services.start("inference")
-    services.start("metrics", "--window", "30", "--segment-lengths", "0.5,1")
-
-
 def test_end_to_end(services, client):
     keys = Keys(robot=services.robot)
-    fused = Recorder(client, keys.fused, FusedSample)
-    weights = Recorder(client, keys.weights, WeightSnapshot)
-    corrected = Recorder(client, keys.corrected, Odometry)
-    wheel = Recorder(client, keys.odom("wheel"), Odometry)
-    ekf = Recorder(client, keys.odom("ekf"), Odometry)
-    reports = Recorder(client, keys.metrics, MetricsReport)
+    fused = Collector(client, keys.fused, FusedSample)
+    weights = Collector(client, keys.weights, WeightSnapshot)
+    corrected = Collector(client, keys.corrected, Odometry)
+    wheel = Collector(client, keys.odom("wheel"), Odometry)
+    ekf = Collector(client, keys.odom("ekf"), Odometry)
+    reports = Collector(client, keys.metrics, MetricsReport)
     start_core(services)
     wait_for(lambda: {"trainer", "inference", "metrics"} <= alive(client, keys), 60, what="services up")
     services.start("sensor_bridge", "--duration", "300", "--speed", "15", "--seed", "3")
