@@ -433,7 +433,7 @@ def read_streams(bag: Bag, tm: TopicMap, robot: RobotDescription) -> tuple[Strea
     R = tm.imu.rotation.matrix()
     use_header = tm.stamps == "header"
     wheel_type = bag.topics[tm.wheels.topic].msgtype
-    label_type = bag.topics[tm.labels.topic].msgtype if tm.labels else None
+    label_type = bag.topics[tm.labels.topic].msgtype if tm.labels else ""
     radius = tm.wheels.radius or robot.wheel_radius * robot.wheel_radius_multiplier
     track = tm.wheels.track or robot.track_eff
     joints = {j.name: (0 if j.side == "left" else 1, j.sign * radius) for j in tm.wheels.joints}
@@ -486,7 +486,7 @@ def read_streams(bag: Bag, tm: TopicMap, robot: RobotDescription) -> tuple[Strea
                 wheel.append((sums[0] / ns[0], sums[1] / ns[1]))
         if tm.labels is not None and topic == tm.labels.topic:
             t, hdr = _stamp(msg, recv, use_header)
-            pose = np.array(_planar(msg, label_type))
+            pose = np.array(_planar(msg, label_type), dtype=float)
             lab_t.append(t)
             lab.append(se2.compose(pose, ext))  # sensor pose ⊞ (sensor → base)
             stats.messages["labels"] += 1
@@ -627,7 +627,7 @@ def _rate(stamps: list[int]) -> float | None:
         return None
     d = np.diff(np.sort(np.array(stamps, dtype=np.int64))) * 1e-9
     d = d[d > 0]
-    return float(1.0 / np.median(d)) if len(d) else None
+    return 1.0 / float(np.median(d)) if len(d) else None
 
 
 def _corr(a: np.ndarray, b: np.ndarray) -> float:
@@ -731,7 +731,7 @@ def propose(bag: Bag, robot: RobotDescription, window_s: float = 60.0) -> Propos
                     vel.setdefault(name, []).append((stamp, float(v)))
         names = [n for n in vel if "wheel" in n.lower()] or list(vel)
         n = [f"wheels: {wheel_topic} (JointState, {len(names)} wheel joints)"]
-        joints = []
+        joints: list[dict[str, Any]] = []
         for name in names:
             side = _side(name)
             arr = np.array(vel[name])

@@ -39,7 +39,7 @@ from odomlearn.common.wire.messages import FusedSample
 
 log = logging.getLogger(__name__)
 GRID_NS = int(round(DT * 1e9))  # 40 ms
-Row = tuple[float, np.ndarray, tuple[float, float, float] | None]
+Row = tuple[float, np.ndarray, se2.Pose | None]  # (t [s], u[8], label | None): what the bridge publishes
 
 
 class FusionError(ValueError):
@@ -174,7 +174,7 @@ class Fused:
     def rows(self) -> Iterator[tuple[int, Row]]:
         """(seq, (t [s] since grid start, u, label | None)) for the bridge."""
         for i in range(len(self.seq)):
-            lab = tuple(float(v) for v in self.label[i]) if self.valid[i] else None
+            lab = se2.as_tuple(self.label[i]) if self.valid[i] else None
             yield int(self.seq[i]), (float(self.seq[i]) * DT, self.u[i], lab)
 
     def samples(self, robot: str = "jackal", stream: int = 0) -> Iterator[FusedSample]:
@@ -292,8 +292,8 @@ def fuse(streams: Streams, config: FusionConfig = FusionConfig()) -> Fused:
     imu_t, imu, st_imu = clean(streams.imu_t, streams.imu, "imu")
     wheel_t, wheel, st_wheel = clean(streams.wheel_t, streams.wheel, "wheels")
     summary.streams = {"imu": st_imu, "wheels": st_wheel}
-    has_labels = streams.label_t is not None and len(streams.label_t) > 0
-    if has_labels:
+    lab_t: np.ndarray | None = None
+    if streams.label_t is not None and len(streams.label_t) > 0:
         lab = np.asarray(streams.label, dtype=np.float64).copy()
         lab_t, lab, st_lab = clean(streams.label_t, lab, "labels")
         summary.streams["labels"] = st_lab
@@ -312,8 +312,8 @@ def fuse(streams: Streams, config: FusionConfig = FusionConfig()) -> Fused:
     n0, n1 = -(-int(start) // GRID_NS), int(end) // GRID_NS
     if n1 < n0:
         raise FusionError(
-            f"the IMU ({st_imu.first_ns * 1e-9:.3f}–{st_imu.last_ns * 1e-9:.3f} s) and wheel "
-            f"({st_wheel.first_ns * 1e-9:.3f}–{st_wheel.last_ns * 1e-9:.3f} s) streams do not overlap"
+            f"the IMU ({imu_t[0] * 1e-9:.3f}–{imu_t[-1] * 1e-9:.3f} s) and wheel "
+            f"({wheel_t[0] * 1e-9:.3f}–{wheel_t[-1] * 1e-9:.3f} s) streams do not overlap"
         )
     origin = n0 * GRID_NS
     grid = origin + np.arange(n1 - n0 + 1, dtype=np.int64) * GRID_NS
@@ -326,7 +326,7 @@ def fuse(streams: Streams, config: FusionConfig = FusionConfig()) -> Fused:
         if mask.any():
             summary.skipped[name] = int(mask.sum())
 
-    if has_labels:
+    if lab_t is not None:
         unwrapped = lab.copy()
         unwrapped[:, 2] = np.unwrap(lab[:, 2])  # consecutive labels: interpolate yaw on the shorter arc
         label, label_ok = _interp_bracketed(lab_t, unwrapped, grid, config.label_gap_s)
@@ -344,7 +344,7 @@ def fuse(streams: Streams, config: FusionConfig = FusionConfig()) -> Fused:
         for kind, mask in (("imu", ~imu_ok), ("wheel", ~wheel_ok))
         for a, b in _runs(mask)
     ]
-    if has_labels:
+    if lab_t is not None:
         # Label gaps only where samples are published (a skipped sample has no label to lose).
         gaps += [Gap("label", int(grid[a]), int(grid[b - 1]), b - a) for a, b in _runs(publish & ~label_ok)]
     gaps.sort(key=lambda g: (g.start_ns, g.kind))

@@ -76,7 +76,8 @@ class RecordingWriter:
         if metadata:
             self._w.add_metadata(METADATA_NAME, {k: str(v) for k, v in metadata.items()})
         self.counts = {"fused": 0, **{src: 0 for src in TOPICS}}
-        self._t_min, self._t_max = None, None
+        self._t_min: int | None = None
+        self._t_max: int | None = None
         self._closed = False
 
     def _times(self, t: int) -> None:
@@ -111,14 +112,16 @@ class RecordingWriter:
         self._w.finish()
         self._f.close()
         if self.bag_dir is not None:
-            self._write_metadata()
+            self._write_metadata(self.bag_dir)
 
-    def _write_metadata(self) -> None:
+    def _write_metadata(self, bag_dir: Path) -> None:
         """metadata.yaml, rosbag2 version 5 (Humble's; newer ros2 bag and rosbags read it too).
         Only the CDR topics: ros2 bag cannot convert the JSON fused channel, rosbags refuses it."""
         name = Path(self.path).name
-        start = self._t_min or 0
-        duration = (self._t_max - self._t_min) if self._t_min is not None else 0
+        if self._t_min is not None and self._t_max is not None:
+            start, duration = self._t_min, self._t_max - self._t_min
+        else:
+            start, duration = 0, 0
         n = sum(self.counts[src] for src in TOPICS)
         info = {
             "version": 5,
@@ -150,9 +153,9 @@ class RecordingWriter:
                 }
             ],
         }
-        tmp = self.bag_dir / "metadata.yaml.tmp"
+        tmp = bag_dir / "metadata.yaml.tmp"
         tmp.write_text(yaml.safe_dump({"rosbag2_bagfile_information": info}, sort_keys=False))
-        tmp.replace(self.bag_dir / "metadata.yaml")
+        tmp.replace(bag_dir / "metadata.yaml")
 
     def __enter__(self) -> RecordingWriter:
         return self

@@ -7,11 +7,12 @@ from collections.abc import Iterator
 
 import numpy as np
 
+from odomlearn.common.io.fusion import Row
+from odomlearn.common.odometry import se2
 from odomlearn.common.odometry.robot import RobotDescription
 from odomlearn.common.sim.simulator import JackalParams, JackalSimulator
 
 log = logging.getLogger(__name__)
-Row = tuple[float, np.ndarray, tuple[float, float, float] | None]
 
 
 def sim_rows(
@@ -30,7 +31,7 @@ def sim_rows(
         trace = sim.run(n)
         done += n
         for i in range(len(trace.t)):
-            lab = tuple(float(v) for v in trace.label[i]) if trace.label_valid[i] else None
+            lab = se2.as_tuple(trace.label[i]) if trace.label_valid[i] else None
             yield float(trace.t[i]), trace.u[i], lab
 
 

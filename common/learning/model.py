@@ -104,6 +104,11 @@ class OdomNet(nn.Module):
         self.dropout = nn.Dropout(cfg.dropout)
         self.head = nn.Linear(t * cfg.C * cfg.F, 3)
 
+    @property
+    def output(self) -> nn.Linear:
+        """The dense layer that gives the three outputs."""
+        return self.head
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # x: (B, T, C)
         f = torch.relu(self.stem(x.unsqueeze(1)))  # (B, F, T, C): channels kept apart from filters
         f = self.rrms(f)
@@ -124,11 +129,18 @@ class FFNN(nn.Module):
         layers += [nn.Dropout(cfg.dropout), nn.Linear(width, 3)]
         self.net = nn.Sequential(*layers)
 
+    @property
+    def output(self) -> nn.Linear:
+        """The dense layer that gives the three outputs."""
+        last = self.net[-1]
+        assert isinstance(last, nn.Linear)
+        return last
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.net(x.flatten(1))
 
 
-ARCHITECTURES = {"remnet2d": OdomNet, "ffnn": FFNN}
+ARCHITECTURES: dict[str, type[OdomNet] | type[FFNN]] = {"remnet2d": OdomNet, "ffnn": FFNN}
 
 
 def build_model(cfg: ModelConfig | None = None, seed: int | None = 0) -> nn.Module:
@@ -142,9 +154,8 @@ def build_model(cfg: ModelConfig | None = None, seed: int | None = 0) -> nn.Modu
     model = ARCHITECTURES[cfg.arch](cfg)
     if cfg.prior != "none":
         # Start as the prior exactly: the correction is learned from zero.
-        last = model.head if isinstance(model, OdomNet) else model.net[-1]
-        nn.init.zeros_(last.weight)
-        nn.init.zeros_(last.bias)
+        nn.init.zeros_(model.output.weight)
+        nn.init.zeros_(model.output.bias)
     return model
 
 

@@ -82,7 +82,7 @@ class OnlineLearner:
     # -- learning ----------------------------------------------------------------------------
     def step(self) -> float:
         """One optimiser step on the oldest full mini-batch (arrival order); returns the loss."""
-        assert self.ready()
+        assert self.ready() and self.norm is not None  # ready() implies a normaliser
         batch = [self.pending.popleft() for _ in range(self.cfg.batch_size)]
         w = np.stack([b[0] for b in batch])
         x = torch.from_numpy(self.norm.inputs(w))

@@ -88,7 +88,11 @@ class EkfNoise:
         unknown = set(d) - known
         if unknown:  # a typo in a config file must not silently fall back to a default
             raise ValueError(f"unknown EkfNoise keys: {sorted(unknown)}")
-        return cls(**{k: (None if v is None else float(v)) for k, v in d.items()})
+        unset = sorted(k for k, v in d.items() if v is None and not k.startswith("r_"))
+        if unset:  # only a measurement can be "not fused"; process noise must have a value
+            raise ValueError(f"EkfNoise process noise cannot be null: {unset}")
+        values: dict[str, Any] = {k: (None if v is None else float(v)) for k, v in d.items()}
+        return cls(**values)
 
 
 # --------------------------------------------------------------------------------------------
@@ -135,7 +139,7 @@ def _predict(s: np.ndarray, P: np.ndarray, dt: float, Q_dt: np.ndarray) -> None:
     lat = vy * dt
     cf, sf, cl, sl = c * fwd, sn * fwd, c * lat, sn * lat
     cdt, sdt = c * dt, sn * dt
-    F = np.empty((B, _N * _N))
+    F: np.ndarray = np.empty((B, _N * _N))
     F[:] = _f_base(dt)
     F[:, _F_FLAT] = np.array([-sf - cl, cf - sl, cdt, -sdt, sdt, cdt, half_dt2 * c, half_dt2 * sn]).T
     F = F.reshape(B, _N, _N)
@@ -522,11 +526,12 @@ class _Scales:
 
     def candidates(self, group: str, factors: tuple[float, ...]) -> list[_Scales]:
         """Neighbours along one group: its factor times each step factor; for accel also on ↔ off."""
-        cur = getattr(self, group)
+        cur: float | None = getattr(self, group)
         values: list[float | None] = [] if cur is None else [cur * f for f in factors]
         if group == "accel":
             values.append(None if cur is not None else 1.0)
-        return [replace(self, **{group: v}) for v in values]
+        changes: list[dict[str, Any]] = [{group: v} for v in values]  # group names a field: checked at run time
+        return [replace(self, **c) for c in changes]
 
 
 def _coordinate_search(

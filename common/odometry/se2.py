@@ -11,6 +11,7 @@ import math
 import numpy as np
 
 TWO_PI = 2.0 * np.pi
+Pose = tuple[float, float, float]  # (x [m], y [m], θ [rad]) in plain floats
 
 
 def wrap(angle):
@@ -89,7 +90,12 @@ def wrap_scalar(angle: float) -> float:
     return math.pi if w == -math.pi else w
 
 
-def compose_scalar(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, float, float]:
+def as_tuple(pose) -> Pose:
+    """One pose (x, y, θ) of any array-like as a tuple of plain floats (messages, per-sample paths)."""
+    return (float(pose[0]), float(pose[1]), float(pose[2]))
+
+
+def compose_scalar(a: Pose, b: Pose) -> Pose:
     """compose() for one pose of plain floats (per-sample integration in the services)."""
     c, s = math.cos(a[2]), math.sin(a[2])
     return (a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], wrap_scalar(a[2] + b[2]))

@@ -99,8 +99,9 @@ class Inbox(Generic[M]):
             if sample.kind != zenoh.SampleKind.PUT:
                 return
             msg = codec.decode(sample.payload.to_bytes(), str(sample.encoding), self.cls)
-            if self.robot is not None and getattr(msg, "robot", self.robot) != self.robot:
-                raise codec.DecodeError("wrong_robot", msg.robot)
+            robot = getattr(msg, "robot", self.robot)
+            if self.robot is not None and robot != self.robot:
+                raise codec.DecodeError("wrong_robot", str(robot))
             self.queue.put_nowait(msg)
             self.counters.add(f"{self.name}:accepted")
         except codec.DecodeError as exc:

@@ -67,6 +67,7 @@ def make_example_bag(
     params = JackalParams()
     trace = simulate(profile, duration_s, seed=seed, params=params, raw=True)
     raw = trace.raw
+    assert raw is not None  # simulate(raw=True) keeps the physics-rate streams
     rng = np.random.default_rng(seed + 1000)
     ts = get_typestore(Stores.ROS1_NOETIC if fmt == "bag" else Stores.ROS2_HUMBLE)
     T = ts.types
@@ -132,7 +133,7 @@ def make_example_bag(
     r_nom, track = params.wheel_radius_nominal, params.track_nominal
     signs = (1.0, 1.0, -1.0, -1.0)
     odom_pose = np.zeros(3)
-    for j, k in enumerate(wk):
+    for j, k in enumerate(wk.tolist()):
         vl, vr = raw.wheel_speed[k]
         al, ar = raw.wheel_angle[k]
         vel = np.array([vl, vl, vr, vr]) / r_nom * signs
@@ -187,7 +188,7 @@ def make_example_bag(
     l_stamp = to_ns(t_lab) + np.round(rng.normal(0, 1e-3, len(t_lab)) * 1e9).astype(np.int64)
     l_recv = l_stamp + rng.integers(20_000_000, 40_000_000, len(t_lab))
     label_topic, label_type = LABEL_TOPICS[fmt]
-    for j in np.flatnonzero(keep):
+    for j in np.flatnonzero(keep).tolist():
         x, y, yaw = world[j]
         h = header(int(l_stamp[j]), "t265_odom_frame", int(j))
         p = pose(x, y, 0.3, yaw)

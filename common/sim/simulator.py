@@ -242,7 +242,7 @@ class SimTrace:
             vals = [getattr(p, name) for p in parts]
             return None if any(v is None for v in vals) else np.concatenate(vals)
 
-        raws = [p.raw for p in parts]
+        raws = [p.raw for p in parts if p.raw is not None]
         return SimTrace(
             t=cat("t"),
             u=cat("u"),
@@ -253,7 +253,7 @@ class SimTrace:
             twist=cat("twist"),
             cmd=cat("cmd"),
             floor=cat("floor"),
-            raw=None if any(r is None for r in raws) else RawStreams.concat(raws),
+            raw=RawStreams.concat(raws) if len(raws) == len(parts) else None,
             info=dict(parts[0].info),
         )
 
@@ -457,7 +457,9 @@ class _PathFollower(_Profile):
 class _Round(_PathFollower):
     """Test A: tangent-continuous circles of random radii (0.35–2 m) in both directions."""
 
-    def _fits(self, cx, cy, r):
+    _prev: tuple[float, float]  # (radius, direction) of the last circle, set by each _extend
+
+    def _fits(self, cx: float, cy: float, r: float) -> bool:
         m = self.p.wall_margin
         return cx - r >= m and cy - r >= m and cx + r <= self.W - m and cy + r <= self.H - m
 
@@ -476,7 +478,7 @@ class _Round(_PathFollower):
         v_nom = r.uniform(0.2, self.vmax)
         lead_len = float(r.uniform(0.5, 3.0)) if prev is not None and r.uniform() < 0.5 else 0.0
 
-        def centre(bx, by, rr, dd):
+        def centre(bx: float, by: float, rr: float, dd: float) -> tuple[float, float]:
             return bx - dd * rr * math.sin(h), by + dd * rr * math.cos(h)
 
         def find_circle(bx, by):
@@ -601,8 +603,9 @@ class _Irregular(_Profile):
         self.queue = q
 
     def command(self, t, x, y, th):
-        moving = self.step is not None and self.step[0] == "const" and abs(self.step[1]) > 0.05
-        if moving and self._heading_into_wall(x, y, th, self.step[1], 0.8):
+        step = self.step
+        moving = step is not None and step[0] == "const" and abs(step[1]) > 0.05
+        if step is not None and moving and self._heading_into_wall(x, y, th, step[1], 0.8):
             # Hard stop, then spin to face the room centre (itself a turn in place).
             self.queue = [("const", 0.0, 0.0, 0.5), ("face", 0.0, self.wmax, 8.0)]
             self.step, self.step_end = None, t
@@ -655,7 +658,11 @@ class JackalSimulator:
         self._dt = 1.0 / p.physics_rate_hz
         self._r_l = p.wheel_radius_true * (1.0 - 0.5 * p.wheel_radius_asymmetry)
         self._r_r = p.wheel_radius_true * (1.0 + 0.5 * p.wheel_radius_asymmetry)
-        self._patches = [(f, f.rect) for f in p.floor_patches]
+        self._patches: list[tuple[Floor, tuple[float, float, float, float]]] = []
+        for f in p.floor_patches:
+            if f.rect is None:
+                raise ValueError(f"floor patch {f.name!r} has no rectangle")
+            self._patches.append((f, f.rect))
 
         # Dynamic state (plain floats): pose in the room (θ unwrapped), references, wheels, body.
         x, y, th = self.room_start

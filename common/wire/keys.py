@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from typing import TypedDict
 
 import zenoh
 
@@ -76,9 +77,16 @@ class Keys:
 
 # QoS per message kind. BLOCK everywhere data must not be lost: DROP silently loses fragmented
 # (large) messages even without congestion, and the trainer and metrics need every sample.
-QOS = {
-    "FusedSample": dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA_HIGH),
-    "WeightSnapshot": dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA),
-    "Odometry": dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA_HIGH),
-    "MetricsReport": dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA_LOW),
+class Qos(TypedDict):
+    """Keyword arguments of Session.declare_publisher for one message kind."""
+
+    congestion_control: zenoh.CongestionControl
+    priority: zenoh.Priority
+
+
+QOS: dict[str, Qos] = {
+    "FusedSample": Qos(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA_HIGH),
+    "WeightSnapshot": Qos(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA),
+    "Odometry": Qos(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA_HIGH),
+    "MetricsReport": Qos(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA_LOW),
 }
