@@ -3,14 +3,18 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
+# mypy checks the import names (odomlearn.common, …): setuptools maps them to the repository's
+# folders, which mypy cannot follow, so it runs on a throw-away tree of symlinks (build/ is ignored).
+TYPECHECK := build/typecheck
+MYPY_PACKAGES := -p odomlearn.common -p odomlearn.services -p odomlearn.tools
 
-.PHONY: demo test bench clean
+.PHONY: demo test lint typecheck bench clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml setup.py
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	# torch is pinned to 2.13.0 in pyproject.toml: pip takes the local CPU wheel, not a CUDA build.
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet -e '.[test,dev]'
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -18,6 +22,18 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# ruff (lint + format, config in pyproject.toml) and mypy ([tool.mypy]); CI runs it before the tests.
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	@$(MAKE) --no-print-directory typecheck
+
+typecheck: $(STAMP)
+	@mkdir -p $(TYPECHECK)/odomlearn
+	@for d in common services tools deploy; do ln -sfn ../../../$$d $(TYPECHECK)/odomlearn/$$d; done
+	cd $(TYPECHECK) && $(abspath $(VENV))/bin/mypy --config-file $(CURDIR)/pyproject.toml \
+		--python-executable $(abspath $(PY)) $(MYPY_PACKAGES)
 
 bench: $(STAMP)
 	$(PY) benchmarks/latency.py

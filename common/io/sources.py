@@ -84,6 +84,5 @@ def mcap_source(path: str) -> RecordedSource:
     start, seq0 = samples[0].stamp, samples[0].seq
     items = []
     for s in samples:
-        lab = (s.label.x, s.label.y, s.label.theta) if s.label_valid and s.label is not None else None
-        items.append((s.seq - seq0, ((s.stamp - start) * 1e-9, np.array(s.u()), lab)))
+        items.append((s.seq - seq0, ((s.stamp - start) * 1e-9, np.array(s.u()), s.label_pose())))
     return RecordedSource(items, start, f"{path} ({len(samples)} fused samples)")

@@ -12,7 +12,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable
-from typing import Generic, TypeVar
+from typing import Generic, Protocol, TypeVar
 
 import zenoh
 
@@ -148,6 +148,18 @@ class Publisher:
 
     def undeclare(self) -> None:
         self._pub.undeclare()
+
+
+class Declared(Protocol):
+    """A Zenoh entity (subscriber, queryable, liveliness token, publisher) or a wrapper of one."""
+
+    def undeclare(self) -> None: ...
+
+
+def undeclare(*entities: Declared) -> None:
+    """Undeclare each entity in turn (a service's close())."""
+    for entity in entities:
+        entity.undeclare()
 
 
 class Every:

@@ -76,6 +76,12 @@ class FusedSample(Message):
             raise ValueError("label_valid is true but no label pose is given")
         return self
 
+    def label_pose(self) -> tuple[float, float, float] | None:
+        """The label as (x, y, θ), or None when it is not valid."""
+        if not self.label_valid or self.label is None:
+            return None
+        return (self.label.x, self.label.y, self.label.theta)
+
     def u(self) -> tuple[float, ...]:
         """The 8 model channels in common.channels.CHANNELS order."""
         return (self.v_l, self.v_r, self.ax, self.ay, self.az, self.wx, self.wy, self.wz)

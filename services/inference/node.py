@@ -22,10 +22,10 @@ from odomlearn.common.learning.snapshot import SnapshotError
 from odomlearn.common.learning.windowing import StreamWindow
 from odomlearn.common.odometry.ekf import EkfNoise, PlanarEkf, load_ekf_config
 from odomlearn.common.odometry.robot import RobotDescription
-from odomlearn.common.odometry.se2 import compose_scalar, relative
+from odomlearn.common.odometry.se2 import as_tuple, compose_scalar, relative
 from odomlearn.common.runtime import cli, zconf
 from odomlearn.common.runtime.lifecycle import run_node
-from odomlearn.common.runtime.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder
+from odomlearn.common.runtime.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder, undeclare
 from odomlearn.common.wire.keys import ODOM_SOURCES, Keys
 from odomlearn.common.wire.messages import FusedSample, Odometry, Pose2D, WeightSnapshot
 
@@ -133,31 +133,32 @@ class Inference:
         w = self.window.push(s.seq, u)
         zero = (0.0, 0.0, 0.0)
         if self.poses is None:  # anchor every source at the first VIO pose seen
-            start = (s.label.x, s.label.y, s.label.theta) if s.label_valid else zero
+            start = s.label_pose() or zero
             self.poses = {k: start for k in ODOM_SOURCES}
             self.ekf = PlanarEkf(self.ekf_noise, self.robot.track_eff, start=start, gyro_bias=self.gyro_bias)
             deltas = {k: zero for k in self.poses}
             cov = None
             used_model = False
         else:
-            d_wheel = tuple(self.robot.wheel_deltas(s.v_l, s.v_r).tolist())
-            used_model = self.predictor is not None and w is not None
-            if used_model:
+            assert self.ekf is not None  # made with the poses
+            d_wheel = as_tuple(self.robot.wheel_deltas(s.v_l, s.v_r))
+            if self.predictor is not None and w is not None:
+                used_model = True
                 t0 = time.perf_counter()
-                d_model = tuple(float(v) for v in self.predictor.predict(w))
+                d_model = as_tuple(self.predictor.predict(w))
                 self.latency.add(time.perf_counter() - t0)
             else:
-                d_model = d_wheel
+                used_model, d_model = False, d_wheel
             prev_ekf = self.poses["ekf"]
-            pose, cov = self.ekf.step(np.asarray(u), self.robot.sample_period)
+            ekf_pose, cov = self.ekf.step(np.asarray(u), self.robot.sample_period)
             deltas = {
                 "model": d_model,
                 "wheel": d_wheel,
-                "ekf": tuple(float(v) for v in relative(np.asarray(prev_ekf), pose)),
+                "ekf": as_tuple(relative(np.asarray(prev_ekf), ekf_pose)),
             }
             self.poses["model"] = compose_scalar(self.poses["model"], d_model)
             self.poses["wheel"] = compose_scalar(self.poses["wheel"], d_wheel)
-            self.poses["ekf"] = tuple(float(v) for v in pose)
+            self.poses["ekf"] = as_tuple(ekf_pose)
         # Flag every step whose δ came from the wheels: no snapshot yet, or the window still filling
         # (at start or after a lost sample).
         fallback = not used_model
@@ -196,8 +197,7 @@ class Inference:
 
     def close(self) -> None:
         self._log_status()
-        for entity in (*self.subs, self.token, self.status):
-            entity.undeclare()
+        undeclare(*self.subs, self.token, self.status)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -22,7 +22,7 @@ from odomlearn.common.odometry.se2 import wrap_scalar
 from odomlearn.common.odometry.tables import format_table
 from odomlearn.common.runtime import cli, zconf
 from odomlearn.common.runtime.lifecycle import run_node
-from odomlearn.common.runtime.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder
+from odomlearn.common.runtime.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder, undeclare
 from odomlearn.common.wire.keys import ODOM_SOURCES, Keys
 from odomlearn.common.wire.messages import FusedSample, MetricsReport, Odometry, SourceMetrics
 
@@ -127,8 +127,9 @@ class Metrics:
                 continue
             n += 1
             self.newest_stamp, self.newest_seq = s.stamp, s.seq
-            if s.label_valid:
-                self.labels[s.seq] = (s.label.x, s.label.y, s.label.theta)
+            label = s.label_pose()
+            if label is not None:
+                self.labels[s.seq] = label
                 for src in ODOM_SOURCES:
                     self._join(src, s.seq)
         for src, inbox in self.odom.items():
@@ -180,8 +181,7 @@ class Metrics:
     def close(self) -> None:
         self.ingest()
         self.log_table()
-        for entity in (*self.subs, self.token, self.status):
-            entity.undeclare()
+        undeclare(*self.subs, self.token, self.status)
 
 
 def build_parser() -> argparse.ArgumentParser:

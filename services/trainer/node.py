@@ -64,13 +64,13 @@ class Trainer:
         self._log = Every(10.0, self._log_status)
         self._ckpt = Every(checkpoint_every, self._save)
 
-    def _make_snapshot(self) -> None:
+    def _make_snapshot(self) -> bytes:
         self.latest = codec.encode(self.learner.snapshot(self.keys.robot, self.version))
+        return self.latest
 
     def publish(self) -> None:
         self.version += 1
-        self._make_snapshot()
-        self.pub.put_encoded(self.latest)
+        self.pub.put_encoded(self._make_snapshot())
         self.last_published_step = self.learner.steps
         self.counters.add("snapshots_published")
 

@@ -23,6 +23,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
@@ -147,7 +148,7 @@ class Run:
     fig_seq: datasets.TestSequence | None = None
     # fitted methods
     traj_fns: dict[str, Callable] = field(default_factory=dict)
-    fitted: dict[str, dict] = field(default_factory=dict)
+    fitted: dict[str, Any] = field(default_factory=dict)  # per method its settings; "_…" keys: report extras
     curves: dict[str, list] = field(default_factory=dict)
     # results
     results: list[report.SeqResult] = field(default_factory=list)
@@ -368,7 +369,7 @@ def make_figures(run: Run) -> None:
             "pooled)",
             {m: np.concatenate(v) if v else np.zeros((0, 2)) for m, v in run.seg_b.items()},
         )
-    references = {}
+    references: dict[str, dict[str, float]] = {}
     if run.curves:
         names = {s.name for s in run.subset}
         for m in ("ekf", "batch", "prior", "wheel"):
@@ -388,7 +389,7 @@ def make_figures(run: Run) -> None:
 
 def evo_crosscheck(run: Run) -> None:
     """evo's APE on the exported files against our m-ATE (every sequence), RPE on the figure sequence."""
-    evo = {"available": evo_check.available() and not run.args.no_tum}
+    evo: dict[str, Any] = {"available": evo_check.available() and not run.args.no_tum}
     if evo["available"]:
         by_key = {(r.sequence, r.method): r for r in run.results}
         d_xy, d_th = [], []

@@ -112,7 +112,7 @@ def training_spec(n_samples: int = TRAIN_SAMPLES, seed: int = TRAINING_SEED) -> 
 
 
 def test_specs(test_set=FULL_TEST_SET, seed: int = TEST_SEED) -> list[SimSpec]:
-    specs = []
+    specs: list[SimSpec] = []
     for test_type, durations in test_set:
         for k, d in enumerate(durations, start=1):
             s = seed + len(specs)

@@ -11,6 +11,7 @@ TUM files. evo is optional (the `test` extra): without it the report says the ch
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -24,7 +25,8 @@ def available() -> bool:
     return True
 
 
-def _pair(ref_path: str, est_path: str):
+def _pair(ref_path: str, est_path: str) -> tuple[Any, Any]:
+    """The two TUM files as evo trajectories, associated by stamp."""
     from evo.core import sync
     from evo.tools import file_interface
 
@@ -50,9 +52,9 @@ def rpe_means(ref, est, lengths: Sequence[float], rel_delta_tol: float = 0.1) ->
     from evo.core import metrics as em
     from evo.core.filters import FilterException
 
-    per = []
+    per: list[list[float]] = []
     for L in lengths:
-        row = []
+        row: list[float] = []
         for rel in (em.PoseRelation.translation_part, em.PoseRelation.rotation_angle_rad):
             rpe = em.RPE(
                 rel,
@@ -64,11 +66,10 @@ def rpe_means(ref, est, lengths: Sequence[float], rel_delta_tol: float = 0.1) ->
             )
             try:
                 rpe.process_data((ref, est))
-            except FilterException:  # no pair of that length
-                row = None
+            except FilterException:  # no pair of that length: the length is left out
                 break
             row.append(float(rpe.get_statistic(em.StatisticsType.mean)))
-        if row is not None:
+        else:
             per.append(row)
     if not per:
         return float("nan"), float("nan")

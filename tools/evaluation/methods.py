@@ -29,6 +29,7 @@ import logging
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
@@ -261,7 +262,7 @@ def train_batch(
     rng = np.random.default_rng(cfg.seed)
     torch.manual_seed(cfg.seed)  # dropout masks
     xt, yt = torch.from_numpy(x_tr), torch.from_numpy(y_tr)
-    best = (float("inf"), -1, None)
+    best: tuple[float, int, dict[str, Any] | None] = (float("inf"), -1, None)
     history = []
     steps = 0
     bad = 0
@@ -312,6 +313,8 @@ def train_batch(
             if bad >= cfg.patience:
                 log.info("%s: early stop after epoch %d (best %d)", desc, epoch, best[1])
                 break
+    if best[2] is None:
+        raise RuntimeError(f"{desc}: no epoch gave a finite validation loss")
     model.load_state_dict(best[2])
     seconds = time.perf_counter() - t_start
     predictor = snapshot_predictor(model, model_cfg, norm, version=1, step=steps, samples_seen=len(data))
