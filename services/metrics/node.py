@@ -50,20 +50,17 @@ class SourceTrack:
             self.window.popleft()
 
     def report(self, lengths) -> SourceMetrics:
-        if not self.window:
+        if self.n == 0:
             return SourceMetrics()
+        since_start = dict(mate_xy=self.sum_xy / self.n, mate_theta=self.sum_th / self.n, n_total=self.n)
+        if not self.window:  # the source went quiet for a whole window: no SE, the m-ATE stands
+            return SourceMetrics(**since_start)
         gt = np.array([w[1] for w in self.window])
         est = np.array([w[2] for w in self.window])
         se_xy, se_th, n_seg = metrics.segment_error_count(gt, est, lengths)
         fin = lambda v: None if v is None or not np.isfinite(v) else float(v)  # noqa: E731
         return SourceMetrics(
-            se_xy=fin(se_xy),
-            se_theta=fin(se_th),
-            mate_xy=self.sum_xy / self.n,
-            mate_theta=self.sum_th / self.n,
-            n_window=len(self.window),
-            n_segments=int(n_seg),
-            n_total=self.n,
+            se_xy=fin(se_xy), se_theta=fin(se_th), n_window=len(self.window), n_segments=int(n_seg), **since_start
         )
 
 
@@ -134,6 +131,11 @@ class Metrics:
                     self._join(src, s.seq)
         for src, inbox in self.odom.items():
             for o in inbox.drain():
+                if self.fused_guard.stream is not None and o.stream != self.fused_guard.stream:
+                    # Computed from another bridge stream (in flight across a bridge restart): its seqs
+                    # would be joined with the new stream's labels of the same numbers.
+                    self.counters.add(f"{src}:rejected:other_stream")
+                    continue
                 if not self.odom_guards[src].accept(o.stream, o.seq, o.stamp):
                     continue
                 if src == "model" and not o.fallback:
