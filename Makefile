@@ -36,6 +36,7 @@ typecheck: $(STAMP)
 		--python-executable $(abspath $(PY)) $(MYPY_PACKAGES)
 
 bench: $(STAMP)
+	$(PY) benchmarks/compute.py
 	$(PY) benchmarks/latency.py
 
 clean:

@@ -1,7 +1,6 @@
 """m-ATE and Segment Error on trajectories whose errors can be worked out by hand."""
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -120,15 +119,19 @@ def test_segment_errors_match_naive_loop(length):
     np.testing.assert_allclose(segment_errors(gt, est, length), _segment_errors_naive(gt, est, length), atol=1e-9)
 
 
-def test_segment_errors_fast_on_100k_poses():
+def test_segment_errors_on_100k_poses():
+    """A whole session at once (its speed: benchmarks/compute.py): one row per start that has a stop."""
     gt = _curvy(100_000, seed=2)
     est = gt + np.random.default_rng(3).normal(0, 0.01, gt.shape)
-    segment_errors(gt, est, 1.0)  # warm-up
-    t0 = time.perf_counter()
     e = segment_errors(gt, est, 5.0)
-    elapsed = time.perf_counter() - t0
-    assert len(e) > 90_000
-    assert elapsed < 0.3  # typically ~0.02 s; the bound leaves room for a loaded CI machine
+    cum = path_length(gt)
+    assert len(e) == np.count_nonzero(cum[-1] - cum > 5.0) > 90_000
+    assert np.isfinite(e).all()
+    # Rows follow the definition far into the array too (row s: start s, stop = first index beyond 5 m).
+    for s in (0, 54_321, len(e) - 1):
+        stop = int(np.argmax(cum - cum[s] > 5.0))
+        err = relative(relative(est[s], est[stop]), relative(gt[s], gt[stop]))
+        np.testing.assert_allclose(e[s], [math.hypot(err[0], err[1]), abs(err[2])], atol=1e-9)
 
 
 def test_segment_error_count_agrees_with_segment_errors():

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -262,11 +261,3 @@ def test_vio_dropouts_in_a_long_run():
     # The label is held during a dropout.
     s = starts[0]
     assert np.array_equal(tr.label[s], tr.label[s - 1])
-
-
-def test_thirty_minutes_is_fast_enough():
-    t0 = time.perf_counter()
-    tr = simulate("teleop", 300.0, seed=9)
-    elapsed = time.perf_counter() - t0
-    assert len(tr) == 7500
-    assert elapsed < 3.0  # ≈ 0.4 s here: 30 minutes take a few seconds
