@@ -94,7 +94,7 @@ def test_garbage_everywhere(services, client):
         (
             keys.weights,
             garbage(snaps[-1].model_dump(), "WeightSnapshot", "checksum", "norm.input_std")
-            + [(p, "application/msgpack;WeightSnapshot/v1") for p in forged_snapshots(robot, snaps[-1])],
+            + [(p, codec.encoding_for(WeightSnapshot)) for p in forged_snapshots(robot, snaps[-1])],
         )
     ]
     n_bad = {}

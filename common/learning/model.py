@@ -2,52 +2,19 @@
 
 Input: a window of T samples × C channels, standardised, oldest first, shape (B, T, C).
 Output: the standardised pose change δx = (dx, dy, dθ), shape (B, 3). Choices the paper leaves
-open are explained in docs/model.md.
+open are explained in docs/model.md. The configuration (ModelConfig) and the parameter layout live in
+common/learning/config.py, without torch, for the robot's torch-free inference (common/learning/onnx_graph.py).
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
-
+import numpy as np
 import torch
 from torch import nn
 
-from odomlearn.common.learning.prior import PRIORS
-from odomlearn.common.odometry.robot import RobotDescription, default_robot
+from odomlearn.common.learning.config import ModelConfig, reduced_length, tensor_shapes
 
-
-@dataclass(frozen=True)
-class ModelConfig:
-    arch: str = "remnet2d"  # or "ffnn"
-    T: int = 10  # window length (samples)
-    C: int = 8  # input channels
-    F: int = 64  # convolution filters
-    N: int = 2  # residual reduction modules
-    R: int = 4  # squeeze-and-excitation ratio
-    K: int = 3  # temporal kernel size
-    dropout: float = 0.1  # before the final dense layer
-    hidden: int = 256  # FFNN hidden units per layer
-    layers: int = 3  # FFNN hidden layers
-    prior: str = "gyro_wheel"  # what the output corrects (common/learning/prior.py); "none" = the paper's direct δx
-    # The robot's effective track [m] and sample period [s], for the prior: from the robot description
-    # (ModelConfig.for_robot); the default is the default robot's. The snapshot carries them.
-    track_eff: float = field(default_factory=lambda: default_robot().track_eff)
-    dt: float = field(default_factory=lambda: default_robot().sample_period)
-
-    @classmethod
-    def for_robot(cls, robot: RobotDescription, **kw) -> ModelConfig:
-        return cls(track_eff=robot.track_eff, dt=robot.sample_period, **kw)
-
-    def to_dict(self) -> dict[str, int | float | str]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> ModelConfig:
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"unknown architecture fields: {sorted(unknown)}")
-        return cls(**d)
+__all__ = ["ModelConfig", "OdomNet", "FFNN", "TorchNet", "build_model", "parameter_count", "tensor_shapes"]
 
 
 class SqueezeExcitation(nn.Module):
@@ -98,11 +65,8 @@ class OdomNet(nn.Module):
         self.rrms = nn.Sequential(
             *[nn.Sequential(Residual(cfg.F, cfg.K, cfg.R), Reduction(cfg.F, cfg.K)) for _ in range(cfg.N)]
         )
-        t = cfg.T
-        for _ in range(cfg.N):
-            t = (t - 1) // 2 + 1  # stride-2 output length with "same"-style padding
         self.dropout = nn.Dropout(cfg.dropout)
-        self.head = nn.Linear(t * cfg.C * cfg.F, 3)
+        self.head = nn.Linear(reduced_length(cfg) * cfg.C * cfg.F, 3)
 
     @property
     def output(self) -> nn.Linear:
@@ -144,11 +108,7 @@ ARCHITECTURES: dict[str, type[OdomNet] | type[FFNN]] = {"remnet2d": OdomNet, "ff
 
 
 def build_model(cfg: ModelConfig | None = None, seed: int | None = 0) -> nn.Module:
-    cfg = cfg or ModelConfig()
-    if cfg.arch not in ARCHITECTURES:
-        raise ValueError(f"unknown architecture {cfg.arch!r}; known: {sorted(ARCHITECTURES)}")
-    if cfg.prior not in PRIORS:
-        raise ValueError(f"unknown prior {cfg.prior!r}; known: {PRIORS}")
+    cfg = (cfg or ModelConfig()).check()
     if seed is not None:
         torch.manual_seed(seed)
     model = ARCHITECTURES[cfg.arch](cfg)
@@ -161,3 +121,19 @@ def build_model(cfg: ModelConfig | None = None, seed: int | None = 0) -> nn.Modu
 
 def parameter_count(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
+
+
+class TorchNet:
+    """The torch backend of common/learning/predictor.Predictor: standardised (B, T, C) float32 windows
+    in, standardised (B, 3) float32 outputs out, in eval mode under inference_mode."""
+
+    name = "torch"
+
+    def __init__(self, model: nn.Module, threads: int | None = None) -> None:
+        if threads is not None:
+            torch.set_num_threads(threads)
+        self.model = model.eval()
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            return self.model(torch.from_numpy(x)).numpy()

@@ -149,9 +149,14 @@ class Normalization(BaseModel):
 
 
 class WeightSnapshot(Message):
-    """A complete, self-describing model: architecture, normalisation, raw tensors, checksum."""
+    """A complete, self-describing model: architecture, normalisation, raw tensors, a probe, checksum.
+
+    v2 added the probe: raw input windows and the δx the trainer's torch model gave on them, which a
+    receiver reproduces with its own backend before using the model (common/learning/snapshot.py).
+    """
 
     SCHEMA: ClassVar[str] = "WeightSnapshot"
+    VERSION: ClassVar[int] = 2
     MAX_BYTES: ClassVar[int] = 8 * 1024 * 1024
     robot: str
     version: NonNeg  # increases with every published snapshot
@@ -161,6 +166,8 @@ class WeightSnapshot(Message):
     arch: dict[str, int | float | str]
     norm: Normalization
     tensors: Annotated[list[Tensor], Field(min_length=1, max_length=1000)]
+    probe: Tensor  # (P, T, C) "<f4": raw windows (common/learning/snapshot.probe_windows)
+    probe_output: Tensor  # (P, 3) "<f8": δx [m, m, rad] of the trainer's torch model on the probe
     checksum: Annotated[str, Field(pattern=r"^sha256:[0-9a-f]{64}$")]
 
 
