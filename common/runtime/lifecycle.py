@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -76,10 +77,8 @@ def run_node(args, make_node: Callable[[zenoh.Session], Node], threads: int | No
     Logging is already set up (common/runtime/cli.parse_args)."""
     from odomlearn.common.runtime import zconf
 
-    if threads is not None:
-        import torch
-
-        torch.set_num_threads(threads)  # 1 thread per service: two cores, several processes
+    if threads is not None and "torch" in sys.modules:  # never import torch for this: robots run without it
+        sys.modules["torch"].set_num_threads(threads)  # 1 thread per service: two cores, several processes
     stop = install_stop_handlers()
     session = open_session(zconf.make_config(args), stop)
     if session is None:

@@ -1,7 +1,11 @@
 """The inference service loop.
 
 On start it asks the trainer for the latest snapshot (`get` on the weights key), then follows new
-ones. For every fused sample it publishes three odometries, all integrated open-loop from the first
+ones. Each snapshot is verified, turned into a predictor on the chosen backend (`--backend onnx`, the
+default: an in-memory ONNX Runtime session, no torch in this process; or `torch`) and checked against
+the trainer's torch output on the snapshot's probe before it is used (common/learning/predictor.py).
+Samples arriving meanwhile wait in the inbox, so the window fills while the first model is built.
+For every fused sample it publishes three odometries, all integrated open-loop from the first
 VIO pose it sees (the origin if none): the model's (the wheel fallback, flagged, until a snapshot is
 loaded), raw wheel odometry, and the EKF baseline.
 """
@@ -9,6 +13,7 @@ loaded), raw wheel odometry, and the EKF baseline.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import logging
 import os
 import time
@@ -16,8 +21,8 @@ import time
 import numpy as np
 import zenoh
 
-from odomlearn.common.learning.model import ModelConfig
-from odomlearn.common.learning.predictor import Predictor
+from odomlearn.common.learning.config import ModelConfig
+from odomlearn.common.learning.predictor import BACKENDS, DEFAULT_BACKEND, Predictor
 from odomlearn.common.learning.snapshot import SnapshotError
 from odomlearn.common.learning.windowing import StreamWindow
 from odomlearn.common.odometry.ekf import EkfNoise, PlanarEkf, load_ekf_config
@@ -70,8 +75,11 @@ class Inference:
         ekf_noise: EkfNoise | None = None,
         gyro_bias: float = 0.0,
         query_timeout: float = 3.0,
+        backend: str = DEFAULT_BACKEND,
+        threads: int = 1,
     ) -> None:
         self.session, self.keys, self.robot = session, keys, robot
+        self.backend, self.threads = backend, threads
         self.expected = ModelConfig.for_robot(robot)  # a snapshot for another robot's prior is refused
         self.ekf_noise, self.gyro_bias = ekf_noise or EkfNoise(), gyro_bias
         self.counters = Counters()
@@ -95,6 +103,7 @@ class Inference:
             self.counters,
             lambda: {
                 "model_version": -1 if self.predictor is None else self.predictor.version,
+                "backend": self.backend,
                 "model_latency": self.latency.percentiles(),
             },
         )
@@ -115,7 +124,7 @@ class Inference:
     def _load_pending_snapshots(self) -> None:
         for snap in self.snapshots.drain():
             try:  # verify first: a forged snapshot is counted as such even when it looks stale
-                predictor = Predictor.from_snapshot(snap, self.expected)
+                predictor = Predictor.from_snapshot(snap, self.expected, self.backend, self.threads)
             except SnapshotError as exc:
                 self.counters.add(f"weights:rejected:{exc.reason}")
                 log.warning("snapshot rejected: %s", exc)
@@ -125,61 +134,70 @@ class Inference:
                 continue
             self.predictor = predictor
             self.counters.add("weights:loaded")
-            log.info("loaded snapshot v%d (step %d, %d samples)", snap.version, snap.step, snap.samples_seen)
+            log.info(
+                "loaded snapshot v%d (step %d, %d samples) on %s",
+                snap.version,
+                snap.step,
+                snap.samples_seen,
+                self.backend,
+            )
 
     # -- samples -----------------------------------------------------------------------------
     def handle(self, s: FusedSample) -> None:
         u = s.u()
         w = self.window.push(s.seq, u)
         zero = (0.0, 0.0, 0.0)
+        predictor = self.predictor
+        version = -1 if predictor is None else predictor.version
         if self.poses is None:  # anchor every source at the first VIO pose seen
             start = s.label_pose() or zero
             self.poses = {k: start for k in ODOM_SOURCES}
             self.ekf = PlanarEkf(self.ekf_noise, self.robot.track_eff, start=start, gyro_bias=self.gyro_bias)
-            deltas = {k: zero for k in self.poses}
-            cov = None
-            used_model = False
+            for src in ODOM_SOURCES:
+                self._publish(s, src, zero, fallback=src == "model", version=version)
+            self.counters.add("published")
+            return
+        assert self.ekf is not None  # made with the poses
+        d_wheel = as_tuple(self.robot.wheel_deltas(s.v_l, s.v_r))
+        if predictor is not None and w is not None:
+            used_model = True
+            t0 = time.perf_counter()
+            d_model = as_tuple(predictor.predict(w))
+            self.latency.add(time.perf_counter() - t0)
         else:
-            assert self.ekf is not None  # made with the poses
-            d_wheel = as_tuple(self.robot.wheel_deltas(s.v_l, s.v_r))
-            if self.predictor is not None and w is not None:
-                used_model = True
-                t0 = time.perf_counter()
-                d_model = as_tuple(self.predictor.predict(w))
-                self.latency.add(time.perf_counter() - t0)
-            else:
-                used_model, d_model = False, d_wheel
-            prev_ekf = self.poses["ekf"]
-            ekf_pose, cov = self.ekf.step(np.asarray(u), self.robot.sample_period)
-            deltas = {
-                "model": d_model,
-                "wheel": d_wheel,
-                "ekf": as_tuple(relative(np.asarray(prev_ekf), ekf_pose)),
-            }
-            self.poses["model"] = compose_scalar(self.poses["model"], d_model)
-            self.poses["wheel"] = compose_scalar(self.poses["wheel"], d_wheel)
-            self.poses["ekf"] = as_tuple(ekf_pose)
+            used_model, d_model = False, d_wheel
+        # The model's odometry goes out first (what consumers wait for), the two baselines after it.
         # Flag every step whose δ came from the wheels: no snapshot yet, or the window still filling
         # (at start or after a lost sample).
-        fallback = not used_model
-        version = -1 if self.predictor is None else self.predictor.version
-        for src, pose in self.poses.items():
-            d = deltas[src]
-            self.pubs[src].put(
-                Odometry(
-                    robot=self.keys.robot,
-                    stream=s.stream,
-                    seq=s.seq,
-                    stamp=s.stamp,
-                    source=src,
-                    fallback=fallback and src == "model",
-                    model_version=version if src == "model" else -1,
-                    pose=Pose2D(x=pose[0], y=pose[1], theta=pose[2]),
-                    delta=Pose2D(x=d[0], y=d[1], theta=d[2]),
-                    covariance=None if (src != "ekf" or cov is None) else [float(v) for v in np.ravel(cov)],
-                )
-            )
+        self.poses["model"] = compose_scalar(self.poses["model"], d_model)
+        self._publish(s, "model", d_model, fallback=not used_model, version=version)
+        self.poses["wheel"] = compose_scalar(self.poses["wheel"], d_wheel)
+        self._publish(s, "wheel", d_wheel)
+        prev_ekf = self.poses["ekf"]
+        ekf_pose, cov = self.ekf.step(np.asarray(u), self.robot.sample_period)
+        self.poses["ekf"] = as_tuple(ekf_pose)
+        self._publish(s, "ekf", as_tuple(relative(np.asarray(prev_ekf), ekf_pose)), cov=cov)
         self.counters.add("published")
+
+    def _publish(
+        self, s: FusedSample, src: str, d: tuple[float, float, float], *, fallback=False, version=-1, cov=None
+    ) -> None:
+        assert self.poses is not None
+        pose = self.poses[src]
+        self.pubs[src].put(
+            Odometry(
+                robot=self.keys.robot,
+                stream=s.stream,
+                seq=s.seq,
+                stamp=s.stamp,
+                source=src,
+                fallback=fallback,
+                model_version=version if src == "model" else -1,
+                pose=Pose2D(x=pose[0], y=pose[1], theta=pose[2]),
+                delta=Pose2D(x=d[0], y=d[1], theta=d[2]),
+                covariance=None if cov is None else [float(v) for v in np.ravel(cov)],
+            )
+        )
 
     def spin_once(self, timeout: float = 0.05) -> None:
         self._load_pending_snapshots()
@@ -208,13 +226,23 @@ def build_parser() -> argparse.ArgumentParser:
         help="EKF noise file written by `odomlearn tune-ekf` (default: the robot description's)",
     )
     p.add_argument("--query-timeout", type=float, default=3.0, help="seconds to wait for the latest snapshot")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 keeps latency steady)")
+    p.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default=DEFAULT_BACKEND,
+        help="the model's runtime: onnx (ONNX Runtime, no torch needed) or torch",
+    )
+    p.add_argument("--threads", type=int, default=1, help="the backend's CPU threads (1 keeps latency steady)")
     cli.add_robot_description(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = cli.parse_args(build_parser(), argv)
+    needs = {"onnx": "onnxruntime", "torch": "torch"}[args.backend]
+    if importlib.util.find_spec(needs) is None:  # say so now, not at the first snapshot
+        hint = "pip install 'odomlearn[robot]'" if args.backend == "onnx" else "pip install 'odomlearn[full]'"
+        raise SystemExit(f"odomlearn inference: --backend {args.backend} needs {needs}, not installed ({hint})")
     robot = cli.robot_from(args)
     noise, gyro_bias = load_ekf_config(args.ekf_config or robot.ekf_path())
     return run_node(
@@ -226,6 +254,7 @@ def main(argv: list[str] | None = None) -> int:
             ekf_noise=noise,
             gyro_bias=gyro_bias,
             query_timeout=args.query_timeout,
+            backend=args.backend,
+            threads=args.threads,
         ),
-        threads=args.threads,
     )
