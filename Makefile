@@ -8,13 +8,13 @@ STAMP := $(VENV)/.installed-stamp
 TYPECHECK := build/typecheck
 MYPY_PACKAGES := -p odomlearn.common -p odomlearn.services -p odomlearn.tools
 
-.PHONY: demo test lint typecheck bench clean
+.PHONY: demo test lint typecheck bench clean robot-venv
 
 $(STAMP): pyproject.toml setup.py
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	# torch is pinned to 2.13.0 in pyproject.toml: pip takes the local CPU wheel, not a CUDA build.
-	$(PY) -m pip install --quiet -e '.[test,dev]'
+	$(PY) -m pip install --quiet -e '.[full,test,dev]'
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -39,5 +39,11 @@ bench: $(STAMP)
 	$(PY) benchmarks/compute.py
 	$(PY) benchmarks/latency.py
 
+# What a robot installs: inference (ONNX Runtime), bridge, metrics, recorder; no torch (docs/deploy.md).
+robot-venv:
+	$(PYTHON) -m venv .venv-robot
+	.venv-robot/bin/python -m pip install --quiet '.[robot]'
+	.venv-robot/bin/python -c "import importlib.util as u; assert u.find_spec('torch') is None; print('robot venv: no torch')"
+
 clean:
-	rm -rf $(VENV) var build *.egg-info
+	rm -rf $(VENV) .venv-robot var build *.egg-info
