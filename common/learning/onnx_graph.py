@@ -28,10 +28,13 @@ class _Graph:
     """A small builder over onnx.helper: parameter initialisers, constants and auto-named nodes."""
 
     def __init__(self, params: Mapping[str, np.ndarray]) -> None:
-        from onnx import helper, numpy_helper
+        from onnx import NodeProto, TensorProto, helper, numpy_helper
 
         self.helper, self.numpy_helper = helper, numpy_helper
-        self.params, self.nodes, self.inits, self.done = params, [], [], set()
+        self.params = params
+        self.nodes: list[NodeProto] = []
+        self.inits: list[TensorProto] = []
+        self.done: set[str] = set()
 
     def param(self, name: str) -> str:
         if name not in self.done:
