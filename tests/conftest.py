@@ -10,13 +10,16 @@
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import sysconfig
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -223,3 +226,60 @@ def make_odom(**kw: Any) -> Odometry:
     )
     base.update(kw)
     return Odometry(**base)
+
+
+@dataclass(frozen=True)
+class Installed:
+    """odomlearn as `pip install .` (not editable) puts it into a venv."""
+
+    wheel: Path
+    build_log: str  # what building the wheel printed
+    python: Path  # the venv's interpreter
+    site: Path  # the venv's site-packages, which holds the wheel's odomlearn/
+
+    @property
+    def odomlearn(self) -> Path:
+        return self.python.parent / "odomlearn"
+
+
+@pytest.fixture(scope="session")
+def installed(tmp_path_factory) -> Installed:
+    """The package built as a wheel and installed, not editable, into a fresh venv outside the repository.
+
+    The dependencies are not installed a second time (torch alone unpacks to 750 MB): a .pth file
+    puts this environment's site-packages on the venv's path, after the venv's own. A .pth line only
+    adds a directory (that directory's own .pth files are not run), so the editable install's import
+    hook stays out and every odomlearn module and deploy file comes from the wheel. supervisord and
+    supervisorctl are linked into the venv's bin/, where `pip install supervisor` would put them."""
+    tmp = tmp_path_factory.mktemp("installed")
+    # Built from a clean copy: setuptools reuses an in-tree build/ directory, whose stale files would be packed.
+    src = tmp / "src"
+    junk = (".git", ".venv", "build", "dist", "var", "runs", "*.egg-info", "__pycache__", ".*_cache")
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(*junk), symlinks=True)
+    build = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-w", str(tmp / "dist"), str(src)],
+        capture_output=True,
+        text=True,
+    )
+    assert build.returncode == 0, build.stdout + build.stderr
+    wheel = next((tmp / "dist").glob("odomlearn-*.whl"))
+    venv = tmp / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
+    python = venv / "bin" / "python"
+    site = Path(
+        subprocess.run(
+            [python, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+    )
+    deps = dict.fromkeys([sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]])
+    (site / "zz_odomlearn_dependencies.pth").write_text("".join(f"{d}\n" for d in deps))
+    subprocess.run(
+        [sys.executable, "-m", "pip", "--python", str(python), "install", "--quiet", "--no-deps", "--no-index", wheel],
+        check=True,
+    )
+    for tool in ("supervisord", "supervisorctl"):
+        (venv / "bin" / tool).symlink_to(Path(sys.executable).parent / tool)
+    return Installed(wheel, build.stdout + build.stderr, python, site)

@@ -14,7 +14,7 @@ import zenoh
 
 from odomlearn.common.runtime.client import query_status
 from odomlearn.common.wire.keys import Keys
-from tests.conftest import ROOT, _free_port, client_config, wait_for
+from tests.conftest import ROOT, Installed, _free_port, client_config, wait_for
 
 pytestmark = pytest.mark.integration
 
@@ -59,15 +59,14 @@ def test_demo_prints_the_table(tmp_path):
     assert stopped[-1] == ("router", "0") and all(code == "0" for _, code in stopped), log
 
 
-def test_up_restarts_a_killed_trainer_which_resumes(tmp_path):
+def test_up_restarts_a_killed_trainer_which_resumes(tmp_path, installed: Installed):
+    """Runs the package as `pip install .` installs it (not editable), from outside the repository."""
     port = _free_port()
     run_dir = tmp_path / "run"
     robot = "launch"
     up = subprocess.Popen(
         [
-            sys.executable,
-            "-m",
-            "odomlearn.tools.cli",
+            installed.odomlearn,
             "up",
             "--port",
             str(port),
@@ -82,7 +81,7 @@ def test_up_restarts_a_killed_trainer_which_resumes(tmp_path):
             "--trainer-args",
             "--publish-every 5 --warmup 64 --checkpoint-every 0.5",
         ],
-        cwd=ROOT,
+        cwd=tmp_path,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.STDOUT,
     )
@@ -136,3 +135,7 @@ def test_up_restarts_a_killed_trainer_which_resumes(tmp_path):
         up.wait(60)
     assert up.returncode == 0
     assert "trainer" in (run_dir / "supervisord.log").read_text()
+    # The services ran the installed package: its robot description and EKF file, not the repository's.
+    jackal = installed.site / "odomlearn" / "deploy" / "robots" / "jackal.yaml"
+    inference_log = (run_dir / "inference.log").read_text()
+    assert f"robot description jackal ({jackal})" in inference_log and "no EKF config" not in inference_log
