@@ -8,7 +8,8 @@ this run with the same snapshot:
   model_<backend>_25hz         the same, one sample every 40 ms (the real rate: the CPU idles in between)
   step_<backend>, step_<backend>_25hz   the whole Inference.handle (window, model, wheel, EKF, 3 publishes)
   predict_batch_<backend>      Predictor.predict_batch per chunk of 4096 windows (the evaluation's path)
-  train_step                   OnlineLearner.step on a mini-batch of 32 (the trainer's code)
+  train_step, train_step_loop  OnlineLearner.step on a mini-batch of 32 (the trainer's code), and the step
+                               as it was before (Adam's per-parameter loop), interleaved, same losses
   sensor_to_corrected_<backend>   an inference *process* behind a router process: from an outside
                                client's put of a FusedSample to its arrival of the Odometry on odom/corrected
   restart_to_first_output_<backend>   SIGKILL that process, spawn a new one: spawn → first model output at
@@ -118,17 +119,33 @@ def batch_throughput(trace, snap, backend: str) -> None:
 
 
 def training(trace, n_steps: int) -> None:
-    fresh = OnlineLearner(ModelConfig(), OnlineConfig())
-    times = []
+    """OnlineLearner.step as the trainer runs it, and beside it (same batches, same seed, steps
+    interleaved so both see the same machine) the step as it was before issue 12: Adam's per-parameter
+    Python loop (foreach=False). The losses must agree to 1e-6."""
+    learners = {"train_step": OnlineLearner(ModelConfig(), OnlineConfig())}
+    learners["train_step_loop"] = OnlineLearner(ModelConfig(), OnlineConfig())
+    ref = learners["train_step_loop"]
+    ref.opt = torch.optim.Adam(
+        ref.model.parameters(), lr=ref.cfg.lr, betas=(ref.cfg.beta1, ref.cfg.beta2), eps=ref.cfg.eps, foreach=False
+    )
+    times: dict[str, list[float]] = {k: [] for k in learners}
+    losses: dict[str, list[float]] = {k: [] for k in learners}
     for s in from_arrays(trace.t, trace.u, trace.label, trace.label_valid, robot="bench"):
-        fresh.add(s)
-        while fresh.ready():
-            t0 = time.perf_counter()
-            fresh.step()
-            times.append(time.perf_counter() - t0)
-        if len(times) >= n_steps:
+        for lr in learners.values():
+            lr.add(s)
+        while ref.ready():
+            for name, lr in learners.items():
+                torch.manual_seed(len(losses[name]))  # the same dropout masks for both
+                t0 = time.perf_counter()
+                losses[name].append(lr.step())
+                times[name].append(time.perf_counter() - t0)
+        if len(times["train_step"]) >= n_steps:
             break
-    line("train_step", times[10:], "batch 32, OnlineLearner.step")
+    dloss = float(np.max(np.abs(np.subtract(losses["train_step"], losses["train_step_loop"]))))
+    line("train_step_loop", times["train_step_loop"][10:], "batch 32, before: Adam's per-parameter loop")
+    line(
+        "train_step", times["train_step"][10:], f"batch 32, OnlineLearner.step; max |Δloss| {dloss:.1e} over {n_steps}"
+    )
 
 
 def wake_control(snap, n: int = 250) -> None:

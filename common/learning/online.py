@@ -44,8 +44,14 @@ class OnlineLearner:
         self.model_cfg = model_cfg or ModelConfig()
         self.cfg = cfg or OnlineConfig()
         self.model = build_model(self.model_cfg, seed=self.cfg.seed)
+        # foreach: one multi-tensor update for all 24 parameters instead of a Python loop over them; the same
+        # arithmetic per element (losses identical, benchmarks/latency.py train_step vs train_step_loop).
         self.opt = torch.optim.Adam(
-            self.model.parameters(), lr=self.cfg.lr, betas=(self.cfg.beta1, self.cfg.beta2), eps=self.cfg.eps
+            self.model.parameters(),
+            lr=self.cfg.lr,
+            betas=(self.cfg.beta1, self.cfg.beta2),
+            eps=self.cfg.eps,
+            foreach=True,
         )
         self.loss_fn = torch.nn.L1Loss()
         self.stream = LabelledStream(self.model_cfg.T)

@@ -257,7 +257,7 @@ def train_batch(
     x_tr, y_tr = norm.inputs(w_tr), norm.targets(r_tr)
     x_va, y_va = norm.inputs(w_va), norm.targets(r_va)
     model = build_model(model_cfg, seed=cfg.seed)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=(cfg.beta1, cfg.beta2), eps=cfg.eps)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=(cfg.beta1, cfg.beta2), eps=cfg.eps, foreach=True)
     loss_fn = torch.nn.L1Loss()
     rng = np.random.default_rng(cfg.seed)
     torch.manual_seed(cfg.seed)  # dropout masks
