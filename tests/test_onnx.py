@@ -111,9 +111,11 @@ def test_a_snapshot_that_does_not_reproduce_its_probe_is_refused():
     with pytest.raises(SnapshotError) as e:
         verify(snap.model_copy(update={"probe_output": make_tensor("probe_output", out, "<f8")}))
     assert e.value.reason == "bad_checksum"
-    with pytest.raises(SnapshotError) as e:
-        verify(resign(snap, probe=make_tensor("probe", np.zeros((4, 9, 8)))))
-    assert e.value.reason == "bad_probe"
+    too_many = dict(probe=make_tensor("probe", np.zeros((65, 10, 8))), probe_output=make_tensor("o", np.zeros((65, 3))))
+    for bad_probe in (dict(probe=make_tensor("probe", np.zeros((4, 9, 8)))), too_many):
+        with pytest.raises(SnapshotError) as e:
+            verify(resign(snap, **bad_probe))
+        assert e.value.reason == "bad_probe"
 
 
 TORCH_FREE = """

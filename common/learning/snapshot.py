@@ -32,6 +32,7 @@ if TYPE_CHECKING:
     import torch
 
 PROBE_WINDOWS = 4  # raw windows in a snapshot's probe
+MAX_PROBE_WINDOWS = 64  # a receiver refuses more (bad_probe)
 PROBE_SEED = 12  # the probe's windows are drawn with this seed around the snapshot's input statistics
 PROBE_TOLERANCE = 1e-5  # max |δx − δx_torch| [m, rad] a loaded backend may show on the probe
 
@@ -158,7 +159,12 @@ def verify(snap: WeightSnapshot, expected: ModelConfig | None = None) -> Verifie
             raise SnapshotError("tensor_mismatch", f"{name}: shape {t.shape}, expected {list(shape)}")
         params[name] = _finite(name, tensor_array(t).astype(np.float32))
     probe, probe_output = tensor_array(snap.probe), tensor_array(snap.probe_output)
-    if probe.ndim != 3 or probe.shape[1:] != (cfg.T, cfg.C) or probe_output.shape != (len(probe), 3) or not len(probe):
+    if (
+        probe.ndim != 3
+        or probe.shape[1:] != (cfg.T, cfg.C)
+        or probe_output.shape != (len(probe), 3)
+        or not 1 <= len(probe) <= MAX_PROBE_WINDOWS  # every load runs them all, one by one too
+    ):
         raise SnapshotError("bad_probe", f"probe {list(probe.shape)}, output {list(probe_output.shape)}")
     return VerifiedSnapshot(
         snap.version,
