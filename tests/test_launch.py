@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -60,10 +61,15 @@ def test_demo_prints_the_table(tmp_path):
 
 
 def test_up_restarts_a_killed_trainer_which_resumes(tmp_path, installed: Installed):
-    """Runs the package as `pip install .` installs it (not editable), from outside the repository."""
+    """Runs the package as `pip install .` installs it (not editable), from outside the repository, with
+    a robot description given as a relative path (the services run in the run directory)."""
     port = _free_port()
     run_dir = tmp_path / "run"
     robot = "launch"
+    installed_robots = installed.site / "odomlearn" / "deploy" / "robots"
+    description = (installed_robots / "jackal.yaml").read_text().replace("name: jackal", "name: launchbot")
+    description = description.replace("ekf: jackal.ekf.json", f"ekf: {installed_robots / 'jackal.ekf.json'}")
+    (tmp_path / "launchbot.yaml").write_text(description)
     up = subprocess.Popen(
         [
             installed.odomlearn,
@@ -72,6 +78,8 @@ def test_up_restarts_a_killed_trainer_which_resumes(tmp_path, installed: Install
             str(port),
             "--robot",
             robot,
+            "--robot-description",
+            "launchbot.yaml",
             "--run-dir",
             str(run_dir),
             "--speed",
@@ -117,6 +125,8 @@ def test_up_restarts_a_killed_trainer_which_resumes(tmp_path, installed: Install
             )
             trainer_pid = int(ctl.stdout.strip())
             assert trainer_pid != pid
+            # supervisor runs the services on the installed package's interpreter
+            assert Path(f"/proc/{trainer_pid}/cmdline").read_bytes().split(b"\0")[0] == bytes(installed.python)
             os.kill(trainer_pid, signal.SIGKILL)
             # supervisor restarts it; the new process resumes from the checkpoint, not from zero
             after = wait_for(
@@ -135,7 +145,8 @@ def test_up_restarts_a_killed_trainer_which_resumes(tmp_path, installed: Install
         up.wait(60)
     assert up.returncode == 0
     assert "trainer" in (run_dir / "supervisord.log").read_text()
-    # The services ran the installed package: its robot description and EKF file, not the repository's.
-    jackal = installed.site / "odomlearn" / "deploy" / "robots" / "jackal.yaml"
-    inference_log = (run_dir / "inference.log").read_text()
-    assert f"robot description jackal ({jackal})" in inference_log and "no EKF config" not in inference_log
+    # The services ran with the given description and its EKF file.
+    for service in ("inference", "trainer", "bridge"):
+        log = (run_dir / f"{service}.log").read_text()
+        assert f"robot description launchbot ({tmp_path / 'launchbot.yaml'})" in log, log
+        assert "no EKF config" not in log, log

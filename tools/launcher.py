@@ -117,11 +117,13 @@ def build_parser(command: str) -> argparse.ArgumentParser:
     p.add_argument("--trainer-args", default="", help="extra arguments for the trainer")
     p.add_argument("--inference-args", default="", help="extra arguments for the inference service")
     p.add_argument("--metrics-args", default="", help="extra arguments for the metrics service")
+    cli.add_robot_description(p)
     return p
 
 
 def main(argv: list[str] | None = None, command: str = "up") -> int:
     args = cli.parse_args(build_parser(command), argv)
+    robot = cli.robot_from(args)  # a wrong description stops here, in one line, not in four crash-looping services
     stop = install_stop_handlers()
     endpoint = f"tcp/127.0.0.1:{router_port(args.port)}"
     run_dir = os.path.abspath(args.run_dir or os.path.join("var", f"{command}-{time.strftime('%Y%m%d-%H%M%S')}"))
@@ -135,6 +137,8 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
         ODOMLEARN_PYTHON=sys.executable,
         ODOMLEARN_ENDPOINT=endpoint,
         ODOMLEARN_ROBOT=args.robot,
+        # Absolute: the services run in the run directory. They read it as their --robot-description default.
+        ODOMLEARN_ROBOT_DESCRIPTION=os.path.abspath(robot.path) if robot.path else args.robot_description,
         ODOMLEARN_BRIDGE_ARGS=f"{bridge_args} {args.bridge_args}",
         ODOMLEARN_TRAINER_ARGS=args.trainer_args,
         ODOMLEARN_INFERENCE_ARGS=args.inference_args,
