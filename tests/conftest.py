@@ -28,11 +28,26 @@ import zenoh
 
 from odomlearn.common.runtime import zconf
 from odomlearn.common.runtime.client import alive_services, query_status
-from odomlearn.common.wire import codec
+from odomlearn.common.wire import codec, signing
 from odomlearn.common.wire.keys import Keys
 from odomlearn.common.wire.messages import FusedSample, Message, Odometry, Pose2D
 
 ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="session", autouse=True)
+def signing_keys(tmp_path_factory):
+    """One trainer key pair for the session; every service process started by a test inherits it
+    (ODOMLEARN_SIGNING_KEY for trainers, ODOMLEARN_TRUSTED_KEYS for inference)."""
+    key, pub = signing.write_keypair(tmp_path_factory.mktemp("keys"))
+    old = {k: os.environ.get(k) for k in (signing.ENV_SIGNING_KEY, signing.ENV_TRUSTED_KEYS)}
+    os.environ[signing.ENV_SIGNING_KEY], os.environ[signing.ENV_TRUSTED_KEYS] = str(key), str(pub)
+    yield signing.Signer.from_file(key)
+    for k, v in old.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
 
 
 def _free_port() -> int:

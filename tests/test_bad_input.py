@@ -130,7 +130,7 @@ def test_garbage_everywhere(services, client):
         c = status(client, keys, service)["counters"]
         assert c.get("fused:rejected:out_of_order", 0) >= 3, (service, c)
     inf = status(client, keys, "inference")["counters"]
-    assert inf.get("weights:rejected:bad_checksum", 0) >= 2, inf
+    assert inf.get("weights:rejected:bad_signature", 0) >= 2, inf  # the real signature no longer fits
     assert inf.get("fused:rejected:too_large", 0) >= 1, inf  # the 10 MB payload, at least
 
     # Everyone is still alive and still working: new snapshots keep coming and stay finite.

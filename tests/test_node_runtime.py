@@ -23,13 +23,15 @@ S = 7  # the stream id of the cases below unless a case says otherwise
 MS = 1_000_000
 
 
-def feed(guard: SequenceGuard, msgs: list[tuple[int, int, int]]) -> list[bool]:
-    """accept() for each (stream, seq, stamp) in turn."""
-    return [guard.accept(stream, seq, stamp) for stream, seq, stamp in msgs]
+def feed(guard: SequenceGuard, msgs: list[tuple]) -> list[bool]:
+    """accept() for each (stream, seq, stamp[, arrival s]) in turn; a message without an arrival time
+    arrives at its stamp (a stream received in real time)."""
+    return [guard.accept(m[0], m[1], m[2], m[3] if len(m) > 3 else m[2] * 1e-9) for m in msgs]
 
 
-# (case, messages as (stream, seq, stamp), accepted?, counters afterwards). One row per rule, so a
-# change of the rules (hijack-proof streams) changes or adds rows, not code.
+# (case, messages as (stream, seq, stamp[, arrival]), accepted?, counters afterwards). One row per
+# rule, so a change of the rules changes or adds rows, not code. Jumps are judged against the time
+# between arrivals (SequenceGuard docstring); without liveliness a new stream needs the old one silent.
 CASES = [
     ("first message", [(S, 5, 200 * MS)], [True], {}),
     ("in order", [(S, 0, 0), (S, 1, 40 * MS), (S, 2, 80 * MS)], [True, True, True], {}),
@@ -71,16 +73,52 @@ CASES = [
         {"gaps": 2, "missing": 1 + 6},
     ),
     (
-        "a new stream id starts a new sequence",
-        [(S, 100, 4000 * MS), (S + 1, 0, 0), (S + 1, 1, 40 * MS), (S + 1, 1, 40 * MS)],
+        "a new stream id starts a new sequence once the old one is silent",
+        [(S, 100, 4000 * MS, 0.0), (S + 1, 0, 0, 1.5), (S + 1, 1, 40 * MS, 1.54), (S + 1, 1, 40 * MS, 1.58)],
         [True, True, True, False],
         {"stream_restarts": 1, "rejected:out_of_order": 1},
     ),
     (
         "no gap is counted across streams",
-        [(S, 0, 0), (S + 1, 50, 2000 * MS), (S + 1, 51, 2040 * MS)],
+        [(S, 0, 0, 0.0), (S + 1, 50, 2000 * MS, 1.5), (S + 1, 51, 2040 * MS, 1.54)],
         [True, True, True],
         {"stream_restarts": 1},
+    ),
+    (
+        "a new stream id while the current one talks is foreign",
+        [(S, 0, 0, 0.0), (S + 1, 0, 0, 0.04), (S, 1, 40 * MS, 0.04)],
+        [True, False, True],
+        {"rejected:foreign_stream": 1},
+    ),
+    (
+        "hijack: seq + 10⁹ does not freeze the stream",
+        [(S, 0, 0, 0.0), (S, 10**9, 10**9 * 40 * MS, 0.04), (S, 1, 40 * MS, 0.04)],
+        [True, False, True],
+        {"rejected:jump": 1},
+    ),
+    (
+        "hijack: stamp 2⁶³−1 does not freeze the stream",
+        [(S, 0, 0, 0.0), (S, 1, 2**63 - 1, 0.04), (S, 1, 40 * MS, 0.04)],
+        [True, False, True],
+        {"rejected:jump": 1},
+    ),
+    (
+        "a gap larger than the time since the last sample allows",
+        [(S, 0, 0, 0.0), (S, 100, 4000 * MS, 0.04)],
+        [True, False],
+        {"rejected:jump": 1},
+    ),
+    (
+        "a long outage allows a long gap",
+        [(S, 0, 0, 0.0), (S, 100, 4000 * MS, 4.0)],
+        [True, True],
+        {"gaps": 1, "missing": 99},
+    ),
+    (
+        "stamp and seq disagree",
+        [(S, 0, 0, 0.0), (S, 2, 800 * MS, 0.8)],
+        [True, False],
+        {"rejected:jump": 1},
     ),
 ]
 
@@ -103,7 +141,7 @@ def test_sequence_guard_remembers_the_last_accepted_message():
 def test_sequence_guard_counter_names_carry_the_prefix():
     counters = Counters()
     guard = SequenceGuard(counters, "fused:")
-    feed(guard, [(S, 0, 0), (S, 0, 0), (S, 2, 80 * MS), (S + 1, 0, 0)])
+    feed(guard, [(S, 0, 0), (S, 0, 0), (S, 2, 80 * MS), (S + 1, 0, 0, 2.0)])
     assert counters.snapshot() == {
         "fused:rejected:out_of_order": 1,
         "fused:gaps": 1,
@@ -195,13 +233,16 @@ def test_inbox_rejects_another_robot_unless_it_takes_any(peer):
 
 
 def test_inbox_full_queue_counts_and_keeps_the_oldest(peer):
+    """The default policy (fifo, the trainer's): past maxsize the arriving message is shed, counted."""
     wire = Wire(peer, Inbox(FusedSample, Counters(), name="fused", maxsize=2))
     for seq in range(5):
         wire.put(codec.encode(make_fused(seq=seq, stamp=seq + 1)))
-    assert wire.counted() == {"fused:accepted": 2, "fused:rejected:queue_full": 3}
+    wait_for(lambda: wire.inbox.counters.snapshot().get("fused:accepted") == 5, 5, what="5 counted")
+    assert wire.inbox.counters.snapshot() == {"fused:accepted": 5, "fused:shed": 3}
     assert [m.seq for m in wire.inbox.drain()] == [0, 1]
     wire.put(codec.encode(make_fused(seq=9, stamp=10)))  # room again once drained
-    assert wire.counted()["fused:accepted"] == 3
+    wait_for(lambda: wire.inbox.counters.snapshot()["fused:accepted"] == 6, 5, what="accepted again")
+    assert [m.seq for m in wire.inbox.drain()] == [9]
 
 
 def test_inbox_ignores_deletes(peer):

@@ -22,6 +22,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "import": ("odomlearn.tools.bag_import", "convert a ROS 1/ROS 2 bag to a fused 25 Hz MCAP stream"),
     "record": ("odomlearn.services.recorder.node", "record the Zenoh streams to MCAP (ROS 2 nav_msgs/Odometry)"),
     "export": ("odomlearn.tools.export", "export trajectories in TUM format for evo"),
+    "keygen": ("odomlearn.tools.keygen", "make the Ed25519 key pair that signs weight snapshots"),
+    "status": ("odomlearn.tools.status", "alive services, counters, shed, gaps, snapshot, latency (one robot or all)"),
 }
 ALIASES = {"sensor_bridge": "bridge", "sensor-bridge": "bridge"}
 

@@ -4,13 +4,23 @@ The launcher fills in deploy/supervisord.conf's variables, runs supervisord in t
 waits (over Zenoh liveliness) until trainer, inference and metrics are up, then starts the
 bridge. `demo` drives 30 simulated minutes accelerated, prints the final metrics table and stops
 everything; `up` runs until SIGINT/SIGTERM.
+
+Per run directory it makes what a safe default needs: an Ed25519 key pair (keys/trainer.key signs
+the snapshots, keys/trainer.pub is the one key inference trusts) unless ODOMLEARN_SIGNING_KEY is
+set, and with --secure a credential dictionary with a random password per role (router, sensor,
+trainer, inference, metrics, viewer) for deploy/zenoh-router-secure.json5's default-deny policy.
+While the programs run it watches them: one that ends FATAL in supervisor, or keeps crashing
+(CRASH_LIMIT exits in CRASH_WINDOW s), is stopped and reported in one FATAL line with its last error.
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
+import contextlib
 import logging
 import os
+import secrets
 import shutil
 import signal
 import socket
@@ -18,6 +28,8 @@ import subprocess
 import sys
 import threading
 import time
+import xmlrpc.client
+from typing import Any, cast
 
 import zenoh
 
@@ -26,7 +38,7 @@ from odomlearn.common.odometry.tables import format_table, verdict
 from odomlearn.common.runtime import cli, zconf
 from odomlearn.common.runtime.client import alive_services, query_status
 from odomlearn.common.runtime.lifecycle import install_stop_handlers
-from odomlearn.common.wire import codec
+from odomlearn.common.wire import codec, signing
 from odomlearn.common.wire.channels import RATE_HZ
 from odomlearn.common.wire.keys import Keys
 from odomlearn.common.wire.messages import MetricsReport
@@ -34,6 +46,17 @@ from odomlearn.common.wire.messages import MetricsReport
 log = logging.getLogger("odomlearn.launcher")
 CONF = deploy.path("supervisord.conf")
 SERVICES = ("trainer", "inference", "metrics")
+PROGRAMS = ("router", "trainer", "inference", "metrics", "bridge")
+# Zenoh accounts of the secure config, and the account each program uses (the launcher: viewer).
+ROLES = ("router", "sensor", "trainer", "inference", "metrics", "viewer")
+PROGRAM_ROLE = {
+    "router": "router",
+    "trainer": "trainer",
+    "inference": "inference",
+    "metrics": "metrics",
+    "bridge": "sensor",
+}
+CRASH_LIMIT, CRASH_WINDOW = 5, 120.0
 
 
 DEFAULT_PORT = 7447
@@ -57,6 +80,119 @@ def router_port(requested: int | None) -> int:
         except OSError:
             log.warning("port %d is taken: the router listens on a free port instead", DEFAULT_PORT)
     return free_port()
+
+
+def run_keys(run_dir: str) -> dict[str, str]:
+    """The signing environment of a run: the caller's ODOMLEARN_SIGNING_KEY/ODOMLEARN_TRUSTED_KEYS if
+    set, else a key pair made once per run directory (RUN_DIR/keys)."""
+    if os.environ.get(signing.ENV_SIGNING_KEY):
+        key = os.environ[signing.ENV_SIGNING_KEY]
+        trusted = os.environ.get(signing.ENV_TRUSTED_KEYS) or ""
+        if not trusted:
+            pub = os.path.join(os.path.dirname(key), signing.PUB_FILE)
+            trusted = pub if os.path.exists(pub) else ""
+        return {signing.ENV_SIGNING_KEY: key, signing.ENV_TRUSTED_KEYS: trusted}
+    d = os.path.join(run_dir, "keys")
+    key, pub = os.path.join(d, signing.KEY_FILE), os.path.join(d, signing.PUB_FILE)
+    if not (os.path.exists(key) and os.path.exists(pub)):
+        signing.write_keypair(d, overwrite=True)
+        log.info("new snapshot signing key %s (trusted by inference: %s)", key, pub)
+    return {signing.ENV_SIGNING_KEY: key, signing.ENV_TRUSTED_KEYS: pub}
+
+
+def read_credentials(path: str) -> dict[str, str]:
+    """A zenoh usrpwd dictionary file (one user:password per line)."""
+    out = {}
+    with open(path) as f:
+        for line in f:
+            line = line.strip()
+            if line and not line.startswith("#") and ":" in line:
+                user, _, pw = line.partition(":")
+                out[user] = pw
+    return out
+
+
+def run_credentials(run_dir: str, path: str | None) -> tuple[str, dict[str, str]]:
+    """(dictionary file, role → password): the given dictionary, or a new one with random passwords."""
+    if path:
+        creds = read_credentials(path)
+        missing = [r for r in ROLES if r not in creds]
+        if missing:
+            raise SystemExit(f"error: {path} has no password for {', '.join(missing)}")
+        return os.path.abspath(path), creds
+    creds = {r: secrets.token_urlsafe(18) for r in ROLES}
+    path = os.path.join(run_dir, "credentials")
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write("".join(f"{u}:{p}\n" for u, p in creds.items()))
+    return path, creds
+
+
+def last_error(log_path: str, limit: int = 65536) -> str:
+    """The line that says why a program died: its last FATAL line, else the exception line of its last
+    traceback, else its last line."""
+    try:
+        with open(log_path, "rb") as f:
+            f.seek(max(0, os.path.getsize(log_path) - limit))
+            lines = [ln.rstrip() for ln in f.read().decode(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return "(no log)"
+    for ln in reversed(lines):
+        if "FATAL" in ln:
+            return ln[ln.index("FATAL") :][:300]
+    for i in range(len(lines) - 1, -1, -1):
+        if lines[i].startswith("Traceback"):
+            tail = [ln for ln in lines[i + 1 :] if ln and not ln.startswith(" ")]
+            if tail:
+                return tail[0][:300]
+    return lines[-1][:300] if lines else "(empty log)"
+
+
+class CrashWatch:
+    """Follows the programs through supervisord's XML-RPC socket (cheap: no process per poll)."""
+
+    def __init__(self, run_dir: str, limit: int = CRASH_LIMIT, window: float = CRASH_WINDOW) -> None:
+        from supervisor.xmlrpc import SupervisorTransport  # type: ignore[import-untyped]
+
+        self.run_dir, self.limit, self.window = run_dir, limit, window
+        url = "unix://" + os.path.join(run_dir, "supervisor.sock")
+        self.rpc = xmlrpc.client.ServerProxy("http://127.0.0.1", transport=SupervisorTransport(None, None, url))
+        self.starts: dict[str, int] = {}
+        self.restarts: dict[str, collections.deque[float]] = collections.defaultdict(collections.deque)
+        self.fatal: dict[str, str] = {}
+
+    def poll(self) -> None:
+        try:
+            infos = cast(list[dict[str, Any]], self.rpc.supervisor.getAllProcessInfo())
+        except (OSError, xmlrpc.client.Error):
+            return  # supervisord starting or stopping
+        now = time.monotonic()
+        for info in infos:
+            name, state = info["name"], info["statename"]
+            if name in self.fatal:
+                continue
+            if info["start"] and self.starts.get(name, info["start"]) != info["start"]:
+                q = self.restarts[name]
+                q.append(now)
+                while q and q[0] < now - self.window:
+                    q.popleft()
+            self.starts[name] = info["start"]
+            log_path = os.path.join(self.run_dir, f"{name}.log")
+            if state == "FATAL":
+                self._report(name, f"could not stay up ({info.get('spawnerr') or 'exited at start'})", log_path)
+            elif state == "EXITED" and info["exitstatus"] not in (0,):
+                self._report(name, f"exited with status {info['exitstatus']}", log_path)
+            elif len(self.restarts[name]) >= self.limit:
+                with contextlib.suppress(xmlrpc.client.Error):
+                    self.rpc.supervisor.stopProcess(name, False)
+                self._report(
+                    name, f"crashed {len(self.restarts[name])} times in {self.window:.0f} s, stopped", log_path
+                )
+
+    def _report(self, name: str, what: str, log_path: str) -> None:
+        reason = last_error(log_path)
+        self.fatal[name] = f"{what}: {reason}"
+        log.error("FATAL %s %s; last error: %s (log %s)", name, what, reason, log_path)
 
 
 class Supervisor:
@@ -87,11 +223,17 @@ class Supervisor:
         return self.proc.wait()
 
 
-def wait_alive(session: zenoh.Session, keys: Keys, names, timeout: float, stop: threading.Event) -> bool:
+def wait_alive(
+    session: zenoh.Session, keys: Keys, names, timeout: float, stop: threading.Event, watch: CrashWatch | None = None
+) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline and not stop.is_set():
         if set(names) <= alive_services(session, keys):
             return True
+        if watch is not None:
+            watch.poll()
+            if set(names) & set(watch.fatal):
+                return False
         stop.wait(0.3)
     return False
 
@@ -113,6 +255,20 @@ def build_parser(command: str) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=1, help="simulator seed")
     p.add_argument("--profile", default="teleop", help="simulated drive profile")
     p.add_argument("--port", type=int, default=None, help="router port (default: 7447 if free, else a free one)")
+    p.add_argument(
+        "--router-config",
+        default=None,
+        metavar="FILE",
+        help="the router's zenoh JSON5 config (default: deploy/zenoh-router.json5; with --secure "
+        "deploy/zenoh-router-secure.json5); a tls/ listen endpoint makes every program use TLS",
+    )
+    p.add_argument(
+        "--secure",
+        action="store_true",
+        help="authenticated router with the default-deny access policy: every program logs in as its "
+        "role (credentials from --credentials, else random ones written to RUN_DIR/credentials)",
+    )
+    p.add_argument("--credentials", metavar="FILE", default=None, help="--secure: the user:password dictionary")
     p.add_argument("--bridge-args", default="", help="extra arguments for the bridge")
     p.add_argument("--trainer-args", default="", help="extra arguments for the trainer")
     p.add_argument("--inference-args", default="", help="extra arguments for the inference service")
@@ -121,13 +277,39 @@ def build_parser(command: str) -> argparse.ArgumentParser:
     return p
 
 
+def router_protocol(router_config: str) -> str:
+    """tcp, or tls when the router config listens on a tls/ endpoint."""
+    try:
+        listen = zenoh.Config.from_file(router_config).get_json("listen/endpoints")
+    except Exception as exc:
+        raise SystemExit(f"error: router config {router_config}: {exc}") from None
+    text = str(listen)
+    return "tls" if "tls/" in text else "tcp"
+
+
 def main(argv: list[str] | None = None, command: str = "up") -> int:
     args = cli.parse_args(build_parser(command), argv)
     robot = cli.robot_from(args)  # a wrong description stops here, in one line, not in four crash-looping services
     stop = install_stop_handlers()
-    endpoint = f"tcp/127.0.0.1:{router_port(args.port)}"
+    router_config = os.path.abspath(
+        args.router_config or deploy.path("zenoh-router-secure.json5" if args.secure else "zenoh-router.json5")
+    )
+    client_config = os.path.abspath(args.config or deploy.path("zenoh-client.json5"))
+    proto = router_protocol(router_config)
+    host = "localhost" if proto == "tls" else "127.0.0.1"  # a TLS certificate names a host, not an address
+    endpoint = f"{proto}/{host}:{router_port(args.port)}"
     run_dir = os.path.abspath(args.run_dir or os.path.join("var", f"{command}-{time.strftime('%Y%m%d-%H%M%S')}"))
     os.makedirs(run_dir, exist_ok=True)
+    auth: dict[str, str] = {f"ODOMLEARN_{k}_{r.upper()}": "" for r in ROLES for k in ("USER", "PASSWORD")}
+    auth["ODOMLEARN_DICTIONARY"] = ""
+    if args.secure:
+        dictionary, creds = run_credentials(run_dir, args.credentials)
+        for r in ROLES:
+            auth[f"ODOMLEARN_USER_{r.upper()}"], auth[f"ODOMLEARN_PASSWORD_{r.upper()}"] = r, creds[r]
+        auth["ODOMLEARN_DICTIONARY"] = dictionary
+        # The launcher itself watches as the viewer (liveliness, status, metrics: read only).
+        os.environ["ODOMLEARN_ZENOH_USER"], os.environ["ODOMLEARN_ZENOH_PASSWORD"] = "viewer", creds["viewer"]
+        log.info("secure router (%s), credentials %s", router_config, dictionary)
     bridge_args = f"--profile {args.profile} --seed {args.seed} --speed {args.speed}"
     if args.duration is not None:
         bridge_args += f" --duration {args.duration}"
@@ -144,6 +326,10 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
         ODOMLEARN_INFERENCE_ARGS=args.inference_args,
         ODOMLEARN_METRICS_ARGS=args.metrics_args,
         ODOMLEARN_PREFIX=args.prefix,
+        ODOMLEARN_ROUTER_CONFIG=router_config,
+        ODOMLEARN_CLIENT_CONFIG=client_config,
+        **auth,
+        **run_keys(run_dir),
     )
     log.info("run directory %s", run_dir)
     print(
@@ -152,6 +338,7 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
         flush=True,
     )
     sup = Supervisor(run_dir, env)
+    watch = CrashWatch(run_dir)
     keys = zconf.keys_from(args)
     reports: list[MetricsReport] = []
 
@@ -163,20 +350,23 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
 
     code = 0
     try:
-        with zenoh.open(zconf.config("client", connect=[endpoint])) as session:
+        with zenoh.open(zconf.config("client", connect=[endpoint], file=args.config)) as session:
             sub = session.declare_subscriber(keys.metrics, on_report)
-            if not wait_alive(session, keys, SERVICES, 120.0, stop):
-                log.error("services did not come up; see logs in %s", run_dir)
-                return 1
+            if not wait_alive(session, keys, SERVICES, 120.0, stop, watch):
+                if not stop.is_set():
+                    log.error("services did not come up; see logs in %s", run_dir)
+                    return 1
+                return 0
             log.info("trainer, inference and metrics are up: starting the bridge")
             sup.ctl("start", "bridge")
             if command == "up":
-                while not stop.wait(0.5):
+                while not stop.wait(1.0):
+                    watch.poll()
                     if sup.proc.poll() is not None:
                         log.error("supervisord exited")
                         return 1
             else:
-                code = run_demo(session, keys, sup, reports, args, stop)
+                code = run_demo(session, keys, sup, reports, args, stop, watch)
             sub.undeclare()
     finally:
         sup.stop()
@@ -184,12 +374,18 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
     return code
 
 
-def run_demo(session, keys: Keys, sup: Supervisor, reports: list[MetricsReport], args, stop) -> int:
+def run_demo(session, keys: Keys, sup: Supervisor, reports: list[MetricsReport], args, stop, watch=None) -> int:
     from tqdm import tqdm
 
     total = int(round(args.duration * RATE_HZ))  # the bridge publishes seq 0 … total − 1
     bar = tqdm(total=total, desc="samples scored", unit="sample", file=sys.stderr, mininterval=2.0)
     while not stop.wait(1.0):
+        if watch is not None:
+            watch.poll()
+            if watch.fatal:
+                bar.close()
+                log.error("demo aborted: %s", "; ".join(f"{k} {v}" for k, v in watch.fatal.items()))
+                return 1
         n = reports[-1].sources["wheel"].n_total if reports else 0
         bar.update(max(0, n - bar.n))
         # The bridge's liveliness token is a cheap in-process check; supervisorctl (a whole Python

@@ -9,10 +9,13 @@ learns δx − δx_prior (common/prior.py); with prior "none" that is δx itself
 from __future__ import annotations
 
 import collections
+import hashlib
+import io
 import logging
 import os
 import tempfile
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -23,8 +26,18 @@ from odomlearn.common.learning.prior import prior_of
 from odomlearn.common.learning.snapshot import to_snapshot
 from odomlearn.common.learning.windowing import LabelledStream
 from odomlearn.common.wire.messages import FusedSample, WeightSnapshot
+from odomlearn.common.wire.signing import new_lineage
 
 log = logging.getLogger(__name__)
+CKPT_MAGIC = b"odomlearn-checkpoint/v2\n"  # then sha256 of the rest, then torch.save bytes
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be resumed from; ``reason`` is one word (empty, truncated, ...)."""
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
 
 
 @dataclass(frozen=True)
@@ -62,6 +75,7 @@ class OnlineLearner:
         self.pairs_seen = 0  # labelled windows offered
         self.dropped = 0  # pairs dropped because training lagged
         self.last_loss = float("nan")
+        self.lineage = new_lineage()  # this training run; a resumed checkpoint brings its own
 
     # -- data in ---------------------------------------------------------------------------
     def add(self, sample: FusedSample) -> bool:
@@ -120,11 +134,15 @@ class OnlineLearner:
             version=version,
             step=self.steps,
             samples_seen=self.samples_seen,
+            lineage=self.lineage,
         )
 
     # -- checkpoints (local disk, written by us: torch.load(weights_only=True) only) -----------
-    def save_checkpoint(self, path: str, version: int) -> None:
-        state = {
+    def save_checkpoint(self, path: str, version: int, with_pending: bool = False) -> None:
+        """Atomically replaces ``path`` (the one before is kept as ``path.prev``); the file carries a
+        sha256 of its content, so a torn, truncated or bit-flipped checkpoint is detected on load.
+        with_pending (at shutdown): the labelled pairs not trained yet go in too, and come back."""
+        state: dict[str, Any] = {
             "model": self.model.state_dict(),
             "optimizer": self.opt.state_dict(),
             "model_cfg": self.model_cfg.to_dict(),
@@ -134,25 +152,82 @@ class OnlineLearner:
             "samples_seen": self.samples_seen,
             "pairs_seen": self.pairs_seen,
             "version": version,
+            "lineage": self.lineage,
         }
+        if with_pending and self.pending:
+            state["pending_windows"] = torch.from_numpy(np.stack([p[0] for p in self.pending]))
+            state["pending_targets"] = torch.from_numpy(np.stack([p[1] for p in self.pending]))
+        buf = io.BytesIO()
+        torch.save(state, buf)
+        body = buf.getvalue()
         d = os.path.dirname(os.path.abspath(path))
         os.makedirs(d, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=d, suffix=".tmp")
-        os.close(fd)
-        torch.save(state, tmp)
-        os.replace(tmp, path)  # atomic: a crash mid-write never leaves a torn checkpoint
+        fd, tmp = tempfile.mkstemp(dir=d, prefix=os.path.basename(path) + ".", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(CKPT_MAGIC + hashlib.sha256(body).digest() + body)
+                f.flush()
+                os.fsync(f.fileno())  # the data is on disk before the rename makes it the checkpoint
+            if os.path.exists(path):
+                os.replace(path, path + ".prev")
+            os.replace(tmp, path)  # atomic: a crash leaves the old or the new file, never a torn one
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+        dfd = os.open(d, os.O_RDONLY)
+        try:
+            os.fsync(dfd)  # the renames survive a power cut too
+        finally:
+            os.close(dfd)
 
     def load_checkpoint(self, path: str) -> int:
-        """Restores model, optimiser, normalisation and counters; returns the snapshot version."""
+        """Restores model, optimiser, normalisation, counters and lineage; returns the snapshot
+        version. CheckpointError (nothing changed) if the file is not a usable checkpoint."""
         from odomlearn.common.wire.messages import Normalization
 
-        state = torch.load(path, map_location="cpu", weights_only=True)
-        cfg = ModelConfig.from_dict(state["model_cfg"])
+        try:
+            with open(path, "rb") as f:
+                data = f.read()
+        except OSError as exc:
+            raise CheckpointError("unreadable", exc.strerror or str(exc)) from None
+        if not data:
+            raise CheckpointError("empty")
+        if data.startswith(CKPT_MAGIC):
+            head = len(CKPT_MAGIC)
+            digest, body = data[head : head + 32], data[head + 32 :]
+            if hashlib.sha256(body).digest() != digest:
+                raise CheckpointError("corrupt", f"sha256 mismatch over {len(body)} bytes (truncated or altered)")
+        elif data.startswith(b"PK"):  # a checkpoint of an older version: no integrity check possible
+            body = data
+            log.warning("checkpoint %s has the old format (no checksum): loading it unverified", path)
+        else:
+            raise CheckpointError("not_a_checkpoint", f"starts with {data[:8]!r}")
+        try:
+            state = torch.load(io.BytesIO(body), map_location="cpu", weights_only=True)
+            cfg = ModelConfig.from_dict(state["model_cfg"])
+        except Exception as exc:  # torch raises many types for a damaged zip
+            raise CheckpointError("unloadable", f"{type(exc).__name__}: {str(exc)[:200]}") from None
         if cfg != self.model_cfg:
-            raise ValueError(f"checkpoint {path} has architecture {cfg}, expected {self.model_cfg}")
-        self.model.load_state_dict(state["model"])
-        self.opt.load_state_dict(state["optimizer"])
-        self.norm = None if state["norm"] is None else Normalizer.from_message(Normalization(**state["norm"]))
-        self.steps, self.samples_seen = int(state["steps"]), int(state["samples_seen"])
-        self.pairs_seen = int(state["pairs_seen"])
-        return int(state["version"])
+            raise CheckpointError("other_architecture", f"checkpoint has {cfg}, this trainer {self.model_cfg}")
+        model = build_model(self.model_cfg, seed=None)
+        opt = torch.optim.Adam(
+            model.parameters(), lr=self.cfg.lr, betas=(self.cfg.beta1, self.cfg.beta2), eps=self.cfg.eps
+        )
+        try:
+            model.load_state_dict(state["model"])
+            opt.load_state_dict(state["optimizer"])
+            norm = None if state["norm"] is None else Normalizer.from_message(Normalization(**state["norm"]))
+            counters = int(state["steps"]), int(state["samples_seen"]), int(state["pairs_seen"])
+            version = int(state["version"])
+            pending = []
+            if "pending_windows" in state:
+                w, t = state["pending_windows"].numpy(), state["pending_targets"].numpy()
+                pending = list(zip(w, t))
+        except Exception as exc:
+            raise CheckpointError("inconsistent", f"{type(exc).__name__}: {str(exc)[:200]}") from None
+        self.model, self.opt, self.norm = model, opt, norm
+        self.steps, self.samples_seen, self.pairs_seen = counters
+        self.lineage = str(state.get("lineage") or new_lineage())
+        self.pending.extend(pending)
+        return version

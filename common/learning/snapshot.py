@@ -1,7 +1,9 @@
 """Model ⇄ WeightSnapshot: raw little-endian tensors, a probe, and a checksum; never pickle.
 
-The checksum (sha256) covers every field but itself, in a canonical byte layout, so a snapshot
-altered in transit or forged without the trainer's code is rejected before it reaches a model.
+The checksum (sha256) covers every field but itself and the signature, in a canonical byte layout:
+it catches a snapshot damaged in transit or on disk, not a forgery (anyone can recompute it).
+Authenticity is the trainer's Ed25519 signature over every field but the signature
+(common/wire/signing.py, signed(); checked by TrustStore.verify before a consumer calls verify()).
 
 The probe: a few fixed raw windows (probe_windows) and the δx the trainer's torch model computed on
 them (through common/learning/predictor.Predictor, normalisation and prior included). Whoever loads
@@ -27,6 +29,7 @@ from pydantic import BaseModel
 from odomlearn.common.learning.config import ModelConfig, tensor_shapes
 from odomlearn.common.learning.normalization import Normalizer
 from odomlearn.common.wire.messages import Tensor, WeightSnapshot
+from odomlearn.common.wire.signing import Signer
 
 if TYPE_CHECKING:
     import torch
@@ -62,8 +65,8 @@ def _digest(h, value: Any) -> None:
 
 
 def unsigned_fields(snap: WeightSnapshot) -> dict[str, Any]:
-    """Every field of a snapshot but its checksum: what the checksum covers."""
-    return {name: getattr(snap, name) for name in WeightSnapshot.model_fields if name != "checksum"}
+    """Every field of a snapshot but its checksum and signature: what the checksum covers."""
+    return {name: getattr(snap, name) for name in type(snap).model_fields if name not in ("checksum", "signature")}
 
 
 def checksum(fields: Mapping[str, Any]) -> str:
@@ -100,8 +103,10 @@ def to_snapshot(
     version: int,
     step: int,
     samples_seen: int,
+    lineage: str = "",
 ) -> WeightSnapshot:
-    """A snapshot of a torch model (in eval mode), with its probe computed by the torch backend."""
+    """A snapshot of a torch model (in eval mode), with its probe computed by the torch backend;
+    unsigned (signed() signs it)."""
     from odomlearn.common.learning.model import TorchNet
     from odomlearn.common.learning.predictor import Predictor
 
@@ -117,8 +122,16 @@ def to_snapshot(
         tensors=[make_tensor(k, v.detach().cpu().numpy()) for k, v in model.state_dict().items()],
         probe=make_tensor("probe", probe),
         probe_output=make_tensor("probe_output", Predictor(TorchNet(model), cfg, norm).predict_batch(probe), "<f8"),
+        lineage=lineage,
     )
     return WeightSnapshot(**fields, checksum=checksum(fields))
+
+
+def signed(snap: WeightSnapshot, signer: Signer) -> WeightSnapshot:
+    """The snapshot stamped with the signer's key id (checksum recomputed) and signed by it."""
+    snap = snap.model_copy(update={"trainer": signer.key_id, "signature": None})
+    snap = snap.model_copy(update={"checksum": checksum(unsigned_fields(snap))})
+    return signer.sign(snap)
 
 
 @dataclass(frozen=True)

@@ -71,10 +71,17 @@ def open_session(conf: zenoh.Config, stop: threading.Event, what: str = "the rou
     return box["session"]
 
 
+MAX_FAILED_SPINS = 20  # consecutive spin_once() exceptions before the node gives up (FATAL, exit 1)
+
+
 def run_node(args, make_node: Callable[[zenoh.Session], Node], threads: int | None = None) -> int:
     """Runs one node: stop signals, the session (from the command's Zenoh flags) in a `with`,
     node.spin_once() until SIGINT/SIGTERM or until it returns False, node.close() in `finally`.
-    Logging is already set up (common/runtime/cli.parse_args)."""
+    Logging is already set up (common/runtime/cli.parse_args).
+
+    An exception out of spin_once() is logged and counted and the loop goes on (one bad message or
+    value must not take a service down); MAX_FAILED_SPINS in a row end the process with exit code 1
+    and one ``FATAL:`` line naming the error, which the launcher's crash-loop watch reports."""
     from odomlearn.common.runtime import zconf
 
     if threads is not None and "torch" in sys.modules:  # never import torch for this: robots run without it
@@ -83,14 +90,33 @@ def run_node(args, make_node: Callable[[zenoh.Session], Node], threads: int | No
     session = open_session(zconf.make_config(args), stop)
     if session is None:
         return 0
+    code = 0
     with session:
-        node = make_node(session)
+        try:
+            node = make_node(session)
+        except Exception as exc:
+            log.exception("FATAL: cannot start: %s: %s", type(exc).__name__, exc)
+            return 1
         keys = getattr(node, "keys", None)
         log.info("%s up%s", type(node).__name__.lower(), f" on {keys.base}" if keys is not None else "")
+        failed = 0
         try:
             while not stop.is_set():
-                if node.spin_once() is False:
-                    break
+                try:
+                    if node.spin_once() is False:
+                        break
+                    failed = 0
+                except Exception as exc:
+                    failed += 1
+                    counters = getattr(node, "counters", None)
+                    if counters is not None:
+                        counters.add("loop:errors")
+                    if failed == 1:
+                        log.exception("error in the service loop (carrying on)")
+                    if failed >= MAX_FAILED_SPINS:
+                        log.error("FATAL: %d failed loop iterations in a row: %s: %s", failed, type(exc).__name__, exc)
+                        code = 1
+                        break
         finally:
             node.close()
-    return 0
+    return code

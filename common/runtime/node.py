@@ -7,16 +7,19 @@ no training, no exceptions escaping). Each service's own loop drains its inboxes
 from __future__ import annotations
 
 import collections
+import contextlib
 import logging
-import queue
+import math
 import threading
 import time
 from collections.abc import Callable
 from typing import Generic, Protocol, TypeVar
 
+import pydantic
 import zenoh
 
 from odomlearn.common.wire import codec
+from odomlearn.common.wire.channels import RATE_HZ
 from odomlearn.common.wire.keys import QOS
 from odomlearn.common.wire.messages import Message
 
@@ -47,100 +50,289 @@ class Counters:
         return " ".join(f"{k}={v}" for k, v in sorted(self.snapshot().items()))
 
 
-class SequenceGuard:
-    """Rejects duplicate and out-of-order messages of one stream; counts gaps.
+class StreamLiveness:
+    """Which FusedSample streams have a live publisher: the bridge declares a liveliness token
+    <base>/alive/streams/<id> for its stream (keys.stream_alive). One wildcard liveliness `get`
+    answers for every stream; its result is cached for ``refresh`` seconds, so a flood of invented
+    stream ids costs at most 1/refresh queries per second. Called from the service loop only (a
+    Zenoh query must never run inside a Zenoh callback)."""
 
-    A message is in order when its seq and stamp both exceed the last accepted ones. A different
-    ``stream`` id (a restarted publisher) starts a new sequence.
+    def __init__(self, session: zenoh.Session, keys, refresh: float = 0.1, timeout: float = 0.5) -> None:
+        self.session, self.key, self.refresh, self.timeout = session, keys.stream_alive("*"), refresh, timeout
+        self._alive: set[int] = set()
+        self._at = -math.inf
+
+    def alive(self, stream: int) -> bool:
+        now = time.monotonic()
+        if now - self._at >= self.refresh:  # asked only when a stream changes: rare, except under attack
+            self._at = now
+            alive = set()
+            for r in self.session.liveliness().get(self.key, timeout=self.timeout):
+                if r.ok is not None:
+                    with contextlib.suppress(ValueError):
+                        alive.add(int(str(r.ok.key_expr).rsplit("/", 1)[-1]))
+            self._alive = alive
+        return stream in self._alive
+
+    def invalidate(self) -> None:
+        """Forget the cache (the next question asks the router again)."""
+        self._at = -math.inf
+
+
+class SequenceGuard:
+    """Per-stream order check that a stranger can neither reset nor freeze.
+
+    Within the current stream a message is accepted when its seq and stamp both advance, the stamp
+    by about seq × the sample period, and the seq by no more than the publisher can have produced
+    since the last accepted message (``slack`` + ``factor`` × its observed rate, at least the nominal
+    rate_hz, at most rate_hz × max_speed, × the wall time between their arrivals). Anything else is
+    rejected and counted (out_of_order, jump) and changes nothing, so one sample with seq + 10⁹ or
+    stamp 2⁶³−1 cannot make every later real sample look old.
+
+    A different stream id is admitted only when its publisher is alive and the current stream's is
+    gone (or has been silent for ``takeover_after`` s): with ``liveness`` (StreamLiveness) by
+    liveliness token, without it by silence alone. Otherwise it is rejected as foreign_stream. If the
+    real publisher really did jump (a recording gap replayed as fast as possible), the new line is
+    adopted once ``resync_after`` consecutive samples continue it while the old line stays silent for
+    ``resync_quiet`` s (counted as resyncs).
+
+    Times are arrival times (Inbox records them), so a backlog drained in one go is judged by when
+    its messages arrived, not when the loop got to them.
     """
 
-    def __init__(self, counters: Counters, prefix: str = "") -> None:
-        self.counters = counters
-        self.prefix = prefix
+    def __init__(
+        self,
+        counters: Counters,
+        prefix: str = "",
+        *,
+        liveness: StreamLiveness | None = None,
+        rate_hz: float = RATE_HZ,
+        max_speed: float = 200.0,
+        factor: float = 3.0,
+        slack: int = 3,
+        takeover_after: float = 1.0,
+        resync_after: int = 25,
+        resync_quiet: float = 0.5,
+    ) -> None:
+        self.counters, self.prefix, self.liveness = counters, prefix, liveness
+        self.rate_hz, self.max_rate, self.factor, self.slack = rate_hz, rate_hz * max_speed, factor, slack
+        self.period_ns = 1e9 / rate_hz
+        self.takeover_after, self.resync_after, self.resync_quiet = takeover_after, resync_after, resync_quiet
         self.stream: int | None = None
         self.seq = -1
         self.stamp = -1
+        self.at = -math.inf  # arrival time of the last accepted message
+        self._rate_ref: tuple[float, int] = (0.0, 0)  # (arrival, seq) the observed rate is measured from
+        self.rate = rate_hz  # observed seq rate of the current stream [1/s]
+        self._cand: tuple[int, int, int] | None = None  # (seq, stamp, count) of a rejected jump's line
 
-    def accept(self, stream: int, seq: int, stamp: int) -> bool:
-        if stream != self.stream:
-            if self.stream is not None:
-                self.counters.add(self.prefix + "stream_restarts")
-            self.stream, self.seq, self.stamp = stream, seq, stamp
-            return True
-        if seq <= self.seq or stamp <= self.stamp:
-            self.counters.add(self.prefix + "rejected:out_of_order")
+    def _count(self, name: str, n: int = 1) -> None:
+        self.counters.add(self.prefix + name, n)
+
+    def _start(self, stream: int, seq: int, stamp: int, at: float) -> None:
+        self.stream, self.seq, self.stamp, self.at = stream, seq, stamp, at
+        self._rate_ref, self.rate, self._cand = (at, seq), self.rate_hz, None
+
+    def _stamp_fits(self, dseq: int, dstamp: int) -> bool:
+        expected = dseq * self.period_ns
+        return abs(dstamp - expected) <= 0.5 * self.period_ns + 0.02 * expected
+
+    def _admit(self, stream: int, at: float) -> bool:
+        old_silent = at - self.at >= self.takeover_after
+        if self.liveness is None:
+            return self.stream is None or old_silent
+        if not self.liveness.alive(stream):
             return False
-        if seq != self.seq + 1:
-            self.counters.add(self.prefix + "gaps")
-            self.counters.add(self.prefix + "missing", seq - self.seq - 1)
-        self.seq, self.stamp = seq, stamp
+        return self.stream is None or old_silent or not self.liveness.alive(self.stream)
+
+    def accept(self, stream: int, seq: int, stamp: int, at: float | None = None) -> bool:
+        at = time.monotonic() if at is None else at
+        if stream != self.stream:
+            if not self._admit(stream, at):
+                self._count("rejected:foreign_stream" if self.stream is not None else "rejected:unverified_stream")
+                return False
+            if self.stream is not None:
+                self._count("stream_restarts")
+            self._start(stream, seq, stamp, at)
+            return True
+        dseq, dstamp = seq - self.seq, stamp - self.stamp
+        if dseq <= 0 or dstamp <= 0:
+            self._count("rejected:out_of_order")
+            return False
+        rate = min(max(self.rate, self.rate_hz), self.max_rate)
+        plausible = self._stamp_fits(dseq, dstamp) and (
+            dseq == 1 or dseq <= self.slack + self.factor * rate * max(0.0, at - self.at)
+        )
+        if not plausible and not self._resync(seq, stamp, at):
+            self._count("rejected:jump")
+            return False
+        if plausible and dseq != 1:
+            self._count("gaps")
+            self._count("missing", dseq - 1)
+        self.seq, self.stamp, self.at, self._cand = seq, stamp, at, None
+        t0, s0 = self._rate_ref
+        if at - t0 >= 2.0:  # the observed rate over the last ≥ 2 s of arrivals
+            self.rate, self._rate_ref = (seq - s0) / (at - t0), (at, seq)
         return True
+
+    def _resync(self, seq: int, stamp: int, at: float) -> bool:
+        c = self._cand
+        if c is not None and seq - c[0] == 1 and self._stamp_fits(1, stamp - c[1]):
+            c = (seq, stamp, c[2] + 1)
+        else:
+            c = (seq, stamp, 1)
+        self._cand = c
+        if c[2] >= self.resync_after and at - self.at >= self.resync_quiet:
+            self._count("resyncs")
+            self._rate_ref, self.rate = (at, seq), self.rate_hz
+            return True
+        return False
 
 
 class Inbox(Generic[M]):
-    """A subscriber callback that validates payloads into a queue of messages of one type."""
+    """A subscriber callback that validates payloads into a bounded buffer of messages of one type.
+
+    ``policy`` says what happens past ``maxsize`` (and, for "newest", past ``max_age`` seconds of
+    waiting): "fifo" keeps arrival order and sheds the arriving message (the trainer: every sample
+    it keeps is learned in order); "newest" sheds the oldest (inference: a fresh estimate matters
+    more than an old one). Either way the shed messages are counted (``<name>:shed``), memory is
+    bounded, and the loop reads them with get()/drain(), which apply ``guard`` (a SequenceGuard) in
+    the loop's thread with each message's arrival time. ``check`` (message → rejection reason or
+    None) adds a service's own rule, applied in the callback like the robot check.
+    """
 
     def __init__(
         self,
         cls: type[M],
         counters: Counters,
         name: str | None = None,
-        maxsize: int = 200_000,
+        maxsize: int = 20_000,
         robot: str | None = None,
+        *,
+        policy: str = "fifo",
+        max_age: float | None = None,
+        guard: SequenceGuard | None = None,
+        check: Callable[[M], str | None] | None = None,
     ) -> None:
-        self.cls = cls
-        self.counters = counters
-        self.name = name or cls.SCHEMA
-        self.robot = robot
-        self.queue: queue.Queue[M] = queue.Queue(maxsize=maxsize)
+        if policy not in ("fifo", "newest"):
+            raise ValueError(f"unknown inbox policy {policy!r}")
+        self.cls, self.counters, self.name, self.robot = cls, counters, name or cls.SCHEMA, robot
+        self.maxsize, self.policy, self.max_age, self.guard, self.check = maxsize, policy, max_age, guard, check
+        self._q: collections.deque[tuple[float, M]] = collections.deque()
+        self._cv = threading.Condition()
 
     def __call__(self, sample: zenoh.Sample) -> None:
         try:
             if sample.kind != zenoh.SampleKind.PUT:
                 return
+            n = len(sample.payload)
+            if n > self.cls.MAX_BYTES:  # before copying it out of Zenoh's buffer
+                raise codec.DecodeError("too_large", f"{n} bytes > {self.cls.MAX_BYTES} for {self.cls.SCHEMA}")
             msg = codec.decode(sample.payload.to_bytes(), str(sample.encoding), self.cls)
             robot = getattr(msg, "robot", self.robot)
             if self.robot is not None and robot != self.robot:
                 raise codec.DecodeError("wrong_robot", str(robot))
-            self.queue.put_nowait(msg)
+            if self.check is not None and (reason := self.check(msg)) is not None:
+                raise codec.DecodeError(reason)
             self.counters.add(f"{self.name}:accepted")
+            with self._cv:
+                if len(self._q) >= self.maxsize:
+                    self.counters.add(f"{self.name}:shed")
+                    if self.policy == "fifo":
+                        return
+                    self._q.popleft()
+                self._q.append((time.monotonic(), msg))
+                self._cv.notify()
         except codec.DecodeError as exc:
             self.counters.add(f"{self.name}:rejected:{exc.reason}")
             log.debug("rejected %s: %s", self.name, exc)
-        except queue.Full:
-            self.counters.add(f"{self.name}:rejected:queue_full")
         except Exception:  # never let an exception die silently in Zenoh's thread
             self.counters.add(f"{self.name}:rejected:error")
             log.exception("unexpected error in %s callback", self.name)
 
+    def __len__(self) -> int:
+        return len(self._q)
+
+    def put(self, msg: M) -> None:
+        """Enqueue a message that is already validated (a test, or a service feeding itself)."""
+        with self._cv:
+            self._q.append((time.monotonic(), msg))
+            self._cv.notify()
+
+    def wait(self, timeout: float) -> bool:
+        """Waits until something is queued (at most timeout seconds)."""
+        with self._cv:
+            return bool(self._q) or self._cv.wait_for(lambda: bool(self._q), timeout)
+
+    def _pop(self, limit: int) -> list[tuple[float, M]]:
+        with self._cv:
+            items = [self._q.popleft() for _ in range(min(limit, len(self._q)))]
+        if self.max_age is not None and items:
+            now = time.monotonic()
+            fresh = [it for it in items if now - it[0] <= self.max_age]
+            if len(fresh) < len(items):
+                self.counters.add(f"{self.name}:shed", len(items) - len(fresh))
+            items = fresh
+        return items
+
+    def _guarded(self, items: list[tuple[float, M]]) -> list[M]:
+        g = self.guard
+        if g is None:
+            return [m for _, m in items]
+        return [m for at, m in items if g.accept(m.stream, m.seq, m.stamp, at)]  # type: ignore[attr-defined]
+
     def get(self, timeout: float) -> M | None:
-        try:
-            return self.queue.get(timeout=timeout)
-        except queue.Empty:
-            return None
+        deadline = time.monotonic() + timeout
+        while self.wait(max(0.0, deadline - time.monotonic())):
+            out = self._guarded(self._pop(1))
+            if out:
+                return out[0]
+            if time.monotonic() >= deadline:
+                break
+        return None
 
     def drain(self, limit: int = 10_000) -> list[M]:
-        out: list[M] = []
-        while len(out) < limit:
-            try:
-                out.append(self.queue.get_nowait())
-            except queue.Empty:
-                break
-        return out
+        return self._guarded(self._pop(limit))
+
+
+def source_is(source: str) -> Callable[[Message], str | None]:
+    """An Inbox check: an Odometry of another source on this key is rejected (wrong_source)."""
+    return lambda m: None if getattr(m, "source", source) == source else "wrong_source"
 
 
 class Publisher:
-    """A declared Zenoh publisher for one message type, with the type's QoS and encoding."""
+    """A declared Zenoh publisher for one message type, with the type's QoS and encoding.
 
-    def __init__(self, session: zenoh.Session, key: str, cls: type[Message]) -> None:
-        self.cls = cls
+    publish(**fields) builds and validates the message first: a value that fails the outgoing schema
+    (a pose beyond the bounds, a NaN) is counted as ``<name>:dropped:invalid`` and not sent, never an
+    exception out of the service loop."""
+
+    def __init__(
+        self, session: zenoh.Session, key: str, cls: type[Message], counters: Counters | None = None, name: str = ""
+    ) -> None:
+        self.cls, self.counters, self.name = cls, counters, name or cls.SCHEMA
         self._pub = session.declare_publisher(
             key, encoding=zenoh.Encoding(codec.MIME).with_schema(cls.schema_id()), **QOS[cls.SCHEMA]
         )
+        self._warn = Every(10.0, lambda: None)
 
     def put(self, msg: Message) -> None:
         assert isinstance(msg, self.cls)
         self._pub.put(codec.encode(msg))
+
+    def publish(self, **fields) -> bool:
+        try:
+            msg = self.cls(**fields)
+        except pydantic.ValidationError as exc:
+            if self.counters is not None:
+                self.counters.add(f"{self.name}:dropped:invalid")
+            if self._warn.due():
+                first = exc.errors()[0]
+                where = ".".join(str(p) for p in first.get("loc", ()))
+                log.warning("not publishing an invalid %s (%s: %s)", self.cls.SCHEMA, where, first.get("msg"))
+            return False
+        self._pub.put(codec.encode(msg))
+        return True
 
     def put_encoded(self, payload: bytes) -> None:
         """A payload already made by codec.encode (the trainer keeps its snapshot's bytes for queries)."""
@@ -167,6 +359,15 @@ class Every:
 
     def __init__(self, period: float, fn: Callable[[], None]) -> None:
         self.period, self.fn, self.next = period, fn, time.monotonic() + period
+        self._last_due = -math.inf
+
+    def due(self) -> bool:
+        """True at most once per period (the first call included): rate-limited warnings."""
+        now = time.monotonic()
+        if now - self._last_due >= self.period:
+            self._last_due = now
+            return True
+        return False
 
     def __call__(self) -> None:
         now = time.monotonic()

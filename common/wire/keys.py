@@ -7,6 +7,7 @@
 <prefix>/<robot>/odom/ekf           Odometry, EKF baseline
 <prefix>/<robot>/metrics/se         MetricsReport, 1 Hz
 <prefix>/<robot>/alive/<service>    liveliness tokens
+<prefix>/<robot>/alive/streams/<id> liveliness token of the bridge publishing FusedSample stream <id>
 <prefix>/<robot>/status/<service>   queryable: the service's counters (msgpack map)
 """
 
@@ -69,6 +70,11 @@ class Keys:
 
     def alive(self, service: str = "*") -> str:
         return f"{self.base}/alive/{service}"
+
+    def stream_alive(self, stream: int | str = "*") -> str:
+        """The liveliness token of the publisher of one FusedSample stream: a subscriber admits a new
+        stream only while its token exists and the old stream's token is gone (runtime/node.py)."""
+        return f"{self.base}/alive/streams/{stream}"
 
     def status(self, service: str = "*") -> str:
         """Queryable: a service's counters (accepted, rejected by reason, ...) as a msgpack map."""

@@ -29,7 +29,9 @@ Metric = Annotated[float, Field(ge=0.0, le=1e9)] | None  # None while not enough
 class Message(BaseModel):
     """Base of every wire message: strict, finite, unknown fields rejected."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True, strict=False)
+    # strict: a string or a boolean is never coerced into a number (v_l "0.1", seq true are rejected);
+    # an integer is still accepted where a float is expected (JSON and msgpack encoders write 0, not 0.0).
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True, strict=True)
     SCHEMA: ClassVar[str] = ""
     VERSION: ClassVar[int] = 1
     MAX_BYTES: ClassVar[int] = 4096
@@ -44,8 +46,11 @@ class Message(BaseModel):
         return check_chunk(v, "robot")
 
 
+STRICT = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True, strict=True)
+
+
 class Pose2D(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+    model_config = STRICT
     x: Coord
     y: Coord
     theta: Angle
@@ -113,7 +118,7 @@ DTYPES = {"<f4": 4, "<f8": 8}
 
 
 class Tensor(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = STRICT
     name: Annotated[str, Field(min_length=1, max_length=200)]
     dtype: Literal["<f4", "<f8"]
     shape: Annotated[list[Annotated[int, Field(ge=0, le=1 << 24)]], Field(max_length=8)]
@@ -133,7 +138,7 @@ FloatList = list[Annotated[float, Field(ge=-1e9, le=1e9)]]
 class Normalization(BaseModel):
     """Model input/target standardisation: x_norm = (x − mean) / std."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+    model_config = STRICT
     input_mean: Annotated[FloatList, Field(min_length=1, max_length=64)]
     input_std: Annotated[FloatList, Field(min_length=1, max_length=64)]
     target_mean: Annotated[FloatList, Field(min_length=3, max_length=3)]
@@ -153,10 +158,12 @@ class WeightSnapshot(Message):
 
     v2 added the probe: raw input windows and the δx the trainer's torch model gave on them, which a
     receiver reproduces with its own backend before using the model (common/learning/snapshot.py).
+    v3 added the trainer's identity (key id, lineage) and its Ed25519 signature over every other field
+    (common/wire/signing.py): a field added later is signed without more code.
     """
 
     SCHEMA: ClassVar[str] = "WeightSnapshot"
-    VERSION: ClassVar[int] = 2
+    VERSION: ClassVar[int] = 3
     MAX_BYTES: ClassVar[int] = 8 * 1024 * 1024
     robot: str
     version: NonNeg  # increases with every published snapshot
@@ -169,6 +176,9 @@ class WeightSnapshot(Message):
     probe: Tensor  # (P, T, C) "<f4": raw windows (common/learning/snapshot.probe_windows)
     probe_output: Tensor  # (P, 3) "<f8": δx [m, m, rad] of the trainer's torch model on the probe
     checksum: Annotated[str, Field(pattern=r"^sha256:[0-9a-f]{64}$")]
+    trainer: Annotated[str, Field(pattern=r"^([0-9a-f]{16})?$")] = ""  # signer's key id ("" unsigned)
+    lineage: Annotated[str, Field(pattern=r"^([0-9a-f]{16})?$")] = ""  # training run: versions count within it
+    signature: Annotated[bytes, Field(min_length=64, max_length=64)] | None = None  # Ed25519
 
 
 class Odometry(Message):
@@ -190,7 +200,7 @@ class Odometry(Message):
 
 
 class SourceMetrics(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+    model_config = STRICT
     se_xy: Metric = None  # m, rolling window
     se_theta: Metric = None  # rad, rolling window
     mate_xy: Metric = None  # m, since start

@@ -8,6 +8,13 @@ Samples arriving meanwhile wait in the inbox, so the window fills while the firs
 For every fused sample it publishes three odometries, all integrated open-loop from the first
 VIO pose it sees (the origin if none): the model's (the wheel fallback, flagged, until a snapshot is
 loaded), raw wheel odometry, and the EKF baseline.
+
+Only snapshots signed by a trusted trainer key load (common/wire/signing.py), and only ones that
+are newer in their trainer's lineage (SnapshotGate: no rollback, no lock-out by an inflated
+version). A predicted step the robot cannot physically make falls back to the wheel δ (flagged,
+counted); a model that keeps doing it is unloaded and reported. Past what it can process it sheds
+the oldest samples (newest first: the output stays current), counted in its status. Every outgoing
+message is validated: one that fails its schema is counted and dropped.
 """
 
 from __future__ import annotations
@@ -26,13 +33,24 @@ from odomlearn.common.learning.predictor import BACKENDS, DEFAULT_BACKEND, Predi
 from odomlearn.common.learning.snapshot import SnapshotError
 from odomlearn.common.learning.windowing import StreamWindow
 from odomlearn.common.odometry.ekf import EkfNoise, PlanarEkf, load_ekf_config
+from odomlearn.common.odometry.plausibility import ModelHealth, StepBound
 from odomlearn.common.odometry.robot import RobotDescription
 from odomlearn.common.odometry.se2 import as_tuple, compose_scalar, relative
 from odomlearn.common.runtime import cli, zconf
 from odomlearn.common.runtime.lifecycle import run_node
-from odomlearn.common.runtime.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder, undeclare
+from odomlearn.common.runtime.node import (
+    Counters,
+    Every,
+    Inbox,
+    Publisher,
+    SequenceGuard,
+    StatusResponder,
+    StreamLiveness,
+    undeclare,
+)
+from odomlearn.common.wire import signing
 from odomlearn.common.wire.keys import ODOM_SOURCES, Keys
-from odomlearn.common.wire.messages import FusedSample, Odometry, Pose2D, WeightSnapshot
+from odomlearn.common.wire.messages import FusedSample, Odometry, WeightSnapshot
 
 log = logging.getLogger("odomlearn.inference")
 
@@ -72,43 +90,66 @@ class Inference:
         keys: Keys,
         robot: RobotDescription,
         *,
+        trusted: signing.TrustStore,
         ekf_noise: EkfNoise | None = None,
         gyro_bias: float = 0.0,
         query_timeout: float = 3.0,
         backend: str = DEFAULT_BACKEND,
         threads: int = 1,
+        max_lag: float = 0.5,
+        shutdown_budget: float = 2.0,
     ) -> None:
-        self.session, self.keys, self.robot = session, keys, robot
-        self.backend, self.threads = backend, threads
+        self.session, self.keys, self.robot, self.trusted = session, keys, robot, trusted
+        self.backend, self.threads, self.shutdown_budget = backend, threads, shutdown_budget
         self.expected = ModelConfig.for_robot(robot)  # a snapshot for another robot's prior is refused
         self.ekf_noise, self.gyro_bias = ekf_noise or EkfNoise(), gyro_bias
         self.counters = Counters()
-        self.guard = SequenceGuard(self.counters, "fused:")
+        self.guard = SequenceGuard(self.counters, "fused:", liveness=StreamLiveness(session, keys))
         self.window = StreamWindow(self.expected.T, self.expected.C)
         self.predictor: Predictor | None = None
+        self.gate = signing.SnapshotGate()
+        self.loaded: signing.Identity | None = None
+        self.bound = StepBound.for_robot(robot)
+        self.health = ModelHealth()
+        self.unloaded: dict | None = None  # the last model unloaded for impossible steps (status)
         self.latency = LatencyLog()
         self.poses: dict[str, tuple[float, float, float]] | None = None
         self.ekf: PlanarEkf | None = None
-        self.fused = Inbox(FusedSample, self.counters, "fused", robot=keys.robot)
-        self.snapshots = Inbox(WeightSnapshot, self.counters, "weights", maxsize=8, robot=keys.robot)
+        # Newest first: a sample that waited more than max_lag seconds is shed (counted), so the
+        # output stays current when the input outruns the service; the buffer is bounded either way.
+        self.fused = Inbox(
+            FusedSample,
+            self.counters,
+            "fused",
+            maxsize=5000,
+            robot=keys.robot,
+            policy="newest",
+            max_age=max_lag,
+            guard=self.guard,
+        )
+        self.snapshots = Inbox(WeightSnapshot, self.counters, "weights", maxsize=8, robot=keys.robot, policy="newest")
         self.subs = [
             session.declare_subscriber(keys.fused, self.fused),
             session.declare_subscriber(keys.weights, self.snapshots),
         ]
-        self.pubs = {s: Publisher(session, keys.odom(s), Odometry) for s in ODOM_SOURCES}
+        self.pubs = {s: Publisher(session, keys.odom(s), Odometry, self.counters, f"odom/{s}") for s in ODOM_SOURCES}
         self.token = session.liveliness().declare_token(keys.alive("inference"))
-        self.status = StatusResponder(
-            session,
-            keys.status("inference"),
-            self.counters,
-            lambda: {
-                "model_version": -1 if self.predictor is None else self.predictor.version,
-                "backend": self.backend,
-                "model_latency": self.latency.percentiles(),
-            },
-        )
+        self.status = StatusResponder(session, keys.status("inference"), self.counters, self._status_extra)
         self._log = Every(10.0, self._log_status)
         self.fetch_latest(query_timeout)
+
+    def _status_extra(self) -> dict:
+        cur = self.loaded
+        return {
+            "model_version": -1 if self.predictor is None else self.predictor.version,
+            "snapshot": None
+            if cur is None or self.predictor is None
+            else {"version": cur.version, "trainer": cur.trainer, "lineage": cur.lineage},
+            "model_unloaded": self.unloaded,
+            "backend": self.backend,
+            "model_latency": self.latency.percentiles(),
+            "backlog": len(self.fused),
+        }
 
     # -- snapshots -------------------------------------------------------------------------
     def fetch_latest(self, timeout: float) -> None:
@@ -123,24 +164,60 @@ class Inference:
 
     def _load_pending_snapshots(self) -> None:
         for snap in self.snapshots.drain():
-            try:  # verify first: a forged snapshot is counted as such even when it looks stale
+            try:  # authenticity first: a forgery is counted as such even when it also looks stale
+                self.trusted.verify(snap)
+            except signing.SignatureError as exc:
+                self.counters.add(f"weights:rejected:{exc.reason}")
+                log.warning("snapshot rejected: %s", exc)
+                continue
+            verdict = self.gate.judge(snap)
+            if verdict is not None:  # not newer in its lineage: no rollback, no replay
+                self.counters.add(f"weights:{verdict}")
+                if verdict != "stale":
+                    log.warning("snapshot %s not loaded: %s", signing.Identity.of(snap), verdict)
+                continue
+            try:
                 predictor = Predictor.from_snapshot(snap, self.expected, self.backend, self.threads)
             except SnapshotError as exc:
                 self.counters.add(f"weights:rejected:{exc.reason}")
                 log.warning("snapshot rejected: %s", exc)
                 continue
-            if self.predictor is not None and snap.version <= self.predictor.version:
-                self.counters.add("weights:stale")
-                continue
-            self.predictor = predictor
+            self.predictor, self.loaded = predictor, signing.Identity.of(snap)
+            self.gate.loaded(snap)
+            self.health.reset()
             self.counters.add("weights:loaded")
             log.info(
-                "loaded snapshot v%d (step %d, %d samples) on %s",
-                snap.version,
+                "loaded snapshot %s (step %d, %d samples) on %s",
+                self.loaded,
                 snap.step,
                 snap.samples_seen,
                 self.backend,
             )
+
+    def _unload(self) -> None:
+        """The loaded model keeps predicting steps the robot cannot make: back to the wheels until the
+        trainer publishes a newer snapshot (this version and its predecessors are refused)."""
+        assert self.loaded is not None
+        self.gate.block(self.loaded)
+        h = self.health
+        self.unloaded = {
+            "version": self.loaded.version,
+            "trainer": self.loaded.trainer,
+            "lineage": self.loaded.lineage,
+            "impossible": h.bad,
+            "of": len(h.recent),
+            "last": h.last_reason,
+        }
+        log.error(
+            "model %s unloaded: %d of its last %d steps were physically impossible (last: %s); "
+            "wheel odometry until a newer snapshot arrives",
+            self.loaded,
+            h.bad,
+            len(h.recent),
+            h.last_reason,
+        )
+        self.counters.add("model:unloaded")
+        self.predictor = None
 
     # -- samples -----------------------------------------------------------------------------
     def handle(self, s: FusedSample) -> None:
@@ -159,13 +236,18 @@ class Inference:
             return
         assert self.ekf is not None  # made with the poses
         d_wheel = as_tuple(self.robot.wheel_deltas(s.v_l, s.v_r))
+        used_model, d_model = False, d_wheel
         if predictor is not None and w is not None:
-            used_model = True
             t0 = time.perf_counter()
-            d_model = as_tuple(predictor.predict(w))
+            d_pred = as_tuple(predictor.predict(w))
             self.latency.add(time.perf_counter() - t0)
-        else:
-            used_model, d_model = False, d_wheel
+            why = self.bound.violation(d_pred, d_wheel, s.wz)
+            if why is None:
+                used_model, d_model = True, d_pred
+            else:  # impossible for this robot: the wheels' δ, flagged as a fallback
+                self.counters.add("model:implausible")
+            if self.health.record(why):
+                self._unload()
         # The model's odometry goes out first (what consumers wait for), the two baselines after it.
         # Flag every step whose δ came from the wheels: no snapshot yet, or the window still filling
         # (at start or after a lost sample).
@@ -184,28 +266,25 @@ class Inference:
     ) -> None:
         assert self.poses is not None
         pose = self.poses[src]
-        self.pubs[src].put(
-            Odometry(
-                robot=self.keys.robot,
-                stream=s.stream,
-                seq=s.seq,
-                stamp=s.stamp,
-                source=src,
-                fallback=fallback,
-                model_version=version if src == "model" else -1,
-                pose=Pose2D(x=pose[0], y=pose[1], theta=pose[2]),
-                delta=Pose2D(x=d[0], y=d[1], theta=d[2]),
-                covariance=None if cov is None else [float(v) for v in np.ravel(cov)],
-            )
+        # Validated before it leaves: a value outside the schema is counted and dropped, never raised.
+        self.pubs[src].publish(
+            robot=self.keys.robot,
+            stream=s.stream,
+            seq=s.seq,
+            stamp=s.stamp,
+            source=src,
+            fallback=fallback,
+            model_version=version if src == "model" else -1,
+            pose={"x": pose[0], "y": pose[1], "theta": pose[2]},
+            delta={"x": d[0], "y": d[1], "theta": d[2]},
+            covariance=None if cov is None else [float(v) for v in np.ravel(cov)],
         )
 
     def spin_once(self, timeout: float = 0.05) -> None:
         self._load_pending_snapshots()
-        first = self.fused.get(timeout)
-        msgs = ([first] if first is not None else []) + self.fused.drain(1000)
-        for m in msgs:
-            if self.guard.accept(m.stream, m.seq, m.stamp):
-                self.handle(m)
+        self.fused.wait(timeout)
+        for m in self.fused.drain(1000):  # in order and admitted (the inbox's guard)
+            self.handle(m)
         self.status.poll()
         self._log()
 
@@ -214,8 +293,17 @@ class Inference:
         log.info("snapshot %s, %s | %s", v, self.latency.summary(), self.counters)
 
     def close(self) -> None:
+        # What was accepted is still processed (for up to shutdown_budget seconds); the rest counted.
+        undeclare(*self.subs)
+        t_end = time.monotonic() + self.shutdown_budget
+        while len(self.fused) and time.monotonic() < t_end:
+            for m in self.fused.drain(100):
+                self.handle(m)
+        if left := len(self.fused):
+            self.counters.add("fused:discarded_at_shutdown", left)
+            log.warning("shutdown: %d accepted samples not processed", left)
         self._log_status()
-        undeclare(*self.subs, self.token, self.status)
+        undeclare(self.token, self.status)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -233,6 +321,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="the model's runtime: onnx (ONNX Runtime, no torch needed) or torch",
     )
     p.add_argument("--threads", type=int, default=1, help="the backend's CPU threads (1 keeps latency steady)")
+    p.add_argument(
+        "--trusted-keys",
+        action="append",
+        default=None,
+        metavar="PATH",
+        help="trainer public key(s) whose snapshots load: a PEM file (may hold several) or a directory of "
+        f"*.pub, repeatable (env {signing.ENV_TRUSTED_KEYS}, {os.pathsep!r}-separated)",
+    )
+    p.add_argument(
+        "--max-lag", type=float, default=0.5, help="seconds a sample may wait before it is shed (newest first)"
+    )
     cli.add_robot_description(p)
     return p
 
@@ -243,6 +342,22 @@ def main(argv: list[str] | None = None) -> int:
     if importlib.util.find_spec(needs) is None:  # say so now, not at the first snapshot
         hint = "pip install 'odomlearn[robot]'" if args.backend == "onnx" else "pip install 'odomlearn[full]'"
         raise SystemExit(f"odomlearn inference: --backend {args.backend} needs {needs}, not installed ({hint})")
+    try:
+        trusted = (
+            signing.TrustStore.from_paths(args.trusted_keys)
+            if args.trusted_keys
+            else signing.TrustStore.from_env(os.environ.get(signing.ENV_TRUSTED_KEYS))
+        )
+    except signing.KeyFileError as exc:
+        log.error("FATAL: %s", exc)
+        return 2
+    if not trusted:
+        log.error(
+            "FATAL: no trusted trainer key: pass --trusted-keys FILE (the trainer's trainer.pub, from "
+            "`odomlearn keygen`) or set %s; unsigned snapshots are never loaded",
+            signing.ENV_TRUSTED_KEYS,
+        )
+        return 2
     robot = cli.robot_from(args)
     noise, gyro_bias = load_ekf_config(args.ekf_config or robot.ekf_path())
     return run_node(
@@ -251,10 +366,12 @@ def main(argv: list[str] | None = None) -> int:
             session,
             zconf.keys_from(args),
             robot,
+            trusted=trusted,
             ekf_noise=noise,
             gyro_bias=gyro_bias,
             query_timeout=args.query_timeout,
             backend=args.backend,
             threads=args.threads,
+            max_lag=args.max_lag,
         ),
     )

@@ -14,6 +14,7 @@ import logging
 import time
 
 import numpy as np
+import pydantic
 import zenoh
 
 from odomlearn.common.odometry import metrics
@@ -22,7 +23,17 @@ from odomlearn.common.odometry.se2 import wrap_scalar
 from odomlearn.common.odometry.tables import format_table
 from odomlearn.common.runtime import cli, zconf
 from odomlearn.common.runtime.lifecycle import run_node
-from odomlearn.common.runtime.node import Counters, Every, Inbox, Publisher, SequenceGuard, StatusResponder, undeclare
+from odomlearn.common.runtime.node import (
+    Counters,
+    Every,
+    Inbox,
+    Publisher,
+    SequenceGuard,
+    StatusResponder,
+    StreamLiveness,
+    source_is,
+    undeclare,
+)
 from odomlearn.common.wire.keys import ODOM_SOURCES, Keys
 from odomlearn.common.wire.messages import FusedSample, MetricsReport, Odometry, SourceMetrics
 
@@ -77,13 +88,19 @@ class Metrics:
     ) -> None:
         self.keys, self.window_s, self.lengths = keys, window_s, tuple(lengths)
         self.counters = Counters()
-        self.fused_guard = SequenceGuard(self.counters, "fused:")
-        self.odom_guards = {s: SequenceGuard(self.counters, f"{s}:") for s in ODOM_SOURCES}
-        self.fused = Inbox(FusedSample, self.counters, "fused", robot=keys.robot)
-        self.odom = {s: Inbox(Odometry, self.counters, s, robot=keys.robot) for s in ODOM_SOURCES}
+        # Every stream id is a bridge's FusedSample stream (odometry copies it): admitted by its token.
+        live = StreamLiveness(session, keys)
+        self.fused_guard = SequenceGuard(self.counters, "fused:", liveness=live)
+        self.odom_guards = {s: SequenceGuard(self.counters, f"{s}:", liveness=live) for s in ODOM_SOURCES}
+        self.fused = Inbox(FusedSample, self.counters, "fused", robot=keys.robot, guard=self.fused_guard)
+        self.odom = {
+            s: Inbox(Odometry, self.counters, s, robot=keys.robot, guard=self.odom_guards[s], check=source_is(s))
+            for s in ODOM_SOURCES
+        }
+        self.stream: int | None = None  # the fused stream being scored
         self.subs = [session.declare_subscriber(keys.fused, self.fused)]
         self.subs += [session.declare_subscriber(keys.odom(s), self.odom[s]) for s in ODOM_SOURCES]
-        self.pub = Publisher(session, keys.metrics, MetricsReport)
+        self.pub = Publisher(session, keys.metrics, MetricsReport, self.counters, "metrics")
         self.token = session.liveliness().declare_token(keys.alive("metrics"))
         self.status = StatusResponder(
             session,
@@ -117,11 +134,11 @@ class Metrics:
 
     def ingest(self) -> int:
         n = 0
-        for s in self.fused.drain():
-            if s.stream != self.fused_guard.stream and self.fused_guard.stream is not None:
-                self.reset()  # a restarted bridge: old poses would be joined with new labels
-            if not self.fused_guard.accept(s.stream, s.seq, s.stamp):
-                continue
+        for s in self.fused.drain():  # in order and admitted (the inbox's guard)
+            if s.stream != self.stream:
+                if self.stream is not None:
+                    self.reset()  # a restarted bridge: old poses would be joined with new labels
+                self.stream = s.stream
             n += 1
             self.newest_stamp, self.newest_seq = s.stamp, s.seq
             label = s.label_pose()
@@ -131,12 +148,10 @@ class Metrics:
                     self._join(src, s.seq)
         for src, inbox in self.odom.items():
             for o in inbox.drain():
-                if self.fused_guard.stream is not None and o.stream != self.fused_guard.stream:
+                if self.stream is not None and o.stream != self.stream:
                     # Computed from another bridge stream (in flight across a bridge restart): its seqs
                     # would be joined with the new stream's labels of the same numbers.
                     self.counters.add(f"{src}:rejected:other_stream")
-                    continue
-                if not self.odom_guards[src].accept(o.stream, o.seq, o.stamp):
                     continue
                 if src == "model" and not o.fallback:
                     self.model_version = o.model_version
@@ -168,7 +183,13 @@ class Metrics:
         return rep
 
     def publish(self) -> None:
-        self.pub.put(self.report())
+        try:
+            rep = self.report()
+        except pydantic.ValidationError as exc:  # a value outside the schema: counted, never a crash
+            self.counters.add("metrics:dropped:invalid")
+            log.warning("not publishing an invalid report: %s", str(exc).splitlines()[:2])
+            return
+        self.pub.put(rep)
         self._table()
 
     def log_table(self) -> None:

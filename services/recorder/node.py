@@ -28,7 +28,15 @@ from odomlearn.common.io.recording import RecordingWriter
 from odomlearn.common.ros2.msgs import TOPICS
 from odomlearn.common.runtime import cli, zconf
 from odomlearn.common.runtime.lifecycle import run_node
-from odomlearn.common.runtime.node import Counters, Every, Inbox, SequenceGuard, StatusResponder
+from odomlearn.common.runtime.node import (
+    Counters,
+    Every,
+    Inbox,
+    SequenceGuard,
+    StatusResponder,
+    StreamLiveness,
+    source_is,
+)
 from odomlearn.common.wire.keys import Keys
 from odomlearn.common.wire.messages import FusedSample, Odometry
 
@@ -74,11 +82,22 @@ class Recorder:
             "recording %s/{sensors/fused,odom/*} to %s (fused channel: %s)", keys.base, writer.path, writer.fused_mode
         )
         self.counters = Counters()
-        self.fused = Inbox(FusedSample, self.counters, name="fused", robot=keys.robot)
-        self.odom = {src: Inbox(Odometry, self.counters, name=f"odom/{src}", robot=keys.robot) for src in TOPICS}
+        live = StreamLiveness(session, keys)
         self.guards = {
-            "fused": SequenceGuard(self.counters, "fused:"),
-            **{src: SequenceGuard(self.counters, f"odom/{src}:") for src in TOPICS},
+            "fused": SequenceGuard(self.counters, "fused:", liveness=live),
+            **{src: SequenceGuard(self.counters, f"odom/{src}:", liveness=live) for src in TOPICS},
+        }
+        self.fused = Inbox(FusedSample, self.counters, name="fused", robot=keys.robot, guard=self.guards["fused"])
+        self.odom = {
+            src: Inbox(
+                Odometry,
+                self.counters,
+                name=f"odom/{src}",
+                robot=keys.robot,
+                guard=self.guards[src],
+                check=source_is(src),
+            )
+            for src in TOPICS
         }
         self.subs = [session.declare_subscriber(keys.fused, self.fused)]
         self.subs += [session.declare_subscriber(keys.odom(src), self.odom[src]) for src in TOPICS]
@@ -92,18 +111,13 @@ class Recorder:
 
     def drain(self) -> int:
         n = 0
-        for s in self.fused.drain():
-            if self.guards["fused"].accept(s.stream, s.seq, s.stamp):
-                self.writer.write_fused(s)
-                n += 1
-        for src, inbox in self.odom.items():
+        for s in self.fused.drain():  # in order and admitted (the inbox's guard)
+            self.writer.write_fused(s)
+            n += 1
+        for inbox in self.odom.values():
             for o in inbox.drain():
-                if o.source != src:  # an Odometry of another source on this key: not ours to record
-                    self.counters.add(f"odom/{src}:rejected:wrong_source")
-                    continue
-                if self.guards[src].accept(o.stream, o.seq, o.stamp):
-                    self.writer.write_odometry(o)
-                    n += 1
+                self.writer.write_odometry(o)
+                n += 1
         if n:
             self.writer.flush()  # finished chunks reach the OS: a crash loses only the open chunk
         return n

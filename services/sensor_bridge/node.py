@@ -45,6 +45,9 @@ class Bridge:
         self.stream = secrets.randbits(62)
         self.pub = Publisher(session, keys.fused, FusedSample)
         self.token = session.liveliness().declare_token(keys.alive("sensor_bridge"))
+        # The stream's own token: subscribers admit this stream id only while it exists and the
+        # previous stream's token is gone (runtime/node.SequenceGuard), so nobody else can take over.
+        self.stream_token = session.liveliness().declare_token(keys.stream_alive(self.stream))
         self.counters = Counters()
         self.published = 0
         self.items: Iterator[tuple[int, Row]] = iter(items)
@@ -82,6 +85,7 @@ class Bridge:
     def close(self) -> None:
         # No wait for the last samples: closing the session flushes what was put (measured: 20,000
         # samples published back-to-back, then close, all arrive at a subscriber behind the router).
+        self.stream_token.undeclare()
         self.token.undeclare()
         self.pub.undeclare()
 

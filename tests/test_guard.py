@@ -1,0 +1,144 @@
+"""SequenceGuard beyond the table of tests/test_node_runtime.py: allowances that follow the observed
+rate, admission by liveliness, adopting a real jump; and the Inbox's bounded buffers (fifo for the
+trainer, newest-first for inference) with the guard applied in the loop."""
+
+from __future__ import annotations
+
+import zenoh
+
+from odomlearn.common.runtime import zconf
+from odomlearn.common.runtime.node import Counters, Inbox, SequenceGuard, StreamLiveness
+from odomlearn.common.wire import codec
+from odomlearn.common.wire.keys import Keys
+from odomlearn.common.wire.messages import FusedSample
+from tests.conftest import wait_for
+
+P = 40_000_000  # ns per sample
+
+
+class FakeLiveness:
+    def __init__(self, *alive: int) -> None:
+        self.streams = set(alive)
+
+    def alive(self, stream: int) -> bool:
+        return stream in self.streams
+
+
+def feed(guard: SequenceGuard, stream: int, seqs, t0: float = 0.0, dt: float = 0.04, stamp0: int = 0) -> list[bool]:
+    """Samples of one stream at the nominal rate: seq s has stamp stamp0 + s·P and arrives at t0 + i·dt."""
+    return [guard.accept(stream, s, stamp0 + s * P, t0 + i * dt) for i, s in enumerate(seqs)]
+
+
+def test_gap_allowed_by_elapsed_wall_time():
+    """A router outage: 2 s without samples at 1×, then the stream continues ~50 samples later."""
+    g = SequenceGuard(Counters())
+    feed(g, 1, range(100))
+    assert g.accept(1, 150, 150 * P, 3.96 + 2.0)
+    # At 50× the observed rate scales the allowance: a 0.5 s outage loses ~625 samples.
+    g = SequenceGuard(Counters())
+    assert all(feed(g, 2, range(5000), dt=0.04 / 50))
+    assert g.accept(2, 5000 + 625, (5000 + 625) * P, 5000 * 0.04 / 50 + 0.5)
+
+
+def test_new_stream_needs_the_old_one_gone():
+    c = Counters()
+    live = FakeLiveness(1)
+    g = SequenceGuard(c, "f:", liveness=live)
+    assert not g.accept(9, 0, 0, 0.0)  # no token: not even a first stream
+    assert all(feed(g, 1, range(50)))
+    # A stranger's new stream ids (with or without a token) while the real bridge is alive.
+    live.streams.add(2)
+    assert not any(g.accept(s, 0, 0, 2.0) for s in (2, 3, 4))
+    assert c.snapshot()["f:rejected:foreign_stream"] == 3 and g.stream == 1
+    assert all(feed(g, 1, range(50, 60), t0=2.0))
+    # The real bridge restarts: its old token is gone, the new one exists.
+    live.streams = {5}
+    assert g.accept(5, 0, 10**18, 3.0) and c.snapshot()["f:stream_restarts"] == 1
+
+
+def test_new_stream_without_liveliness_needs_silence():
+    g = SequenceGuard(Counters(), takeover_after=1.0)
+    feed(g, 1, range(50))
+    assert not g.accept(2, 0, 0, 50 * 0.04)  # the old one is talking
+    assert g.accept(2, 0, 0, 49 * 0.04 + 1.5)  # silent for more than a second
+
+
+def test_a_real_jump_is_adopted_once_the_old_line_is_silent():
+    """A recording gap replayed as fast as possible: the new line is consistent and the old one is gone."""
+    c = Counters()
+    g = SequenceGuard(c, "f:", resync_after=25, resync_quiet=0.5)
+    feed(g, 1, range(100), dt=0.001)
+    jumped = [g.accept(1, 10**6 + i, (10**6 + i) * P, 0.1 + 0.001 * i) for i in range(30)]
+    assert not any(jumped)  # too soon: could be a hijack burst
+    later = [g.accept(1, 10**6 + 30 + i, (10**6 + 30 + i) * P, 0.7 + 0.001 * i) for i in range(30)]
+    assert any(later) and c.snapshot()["f:resyncs"] == 1
+    # ...but a burst while the real line keeps talking never takes over.
+    g = SequenceGuard(Counters())
+    for i in range(200):
+        g.accept(1, i, i * P, i * 0.04)
+        g.accept(1, 10**6 + i, (10**6 + i) * P, i * 0.04 + 0.001)
+    assert g.seq == 199
+
+
+def sample(seq: int, stream: int = 1) -> FusedSample:
+    return FusedSample.from_row("r", stream, seq, seq * P, [0.1] * 4 + [9.8, 0, 0, 0], None)
+
+
+class Put:
+    """A stand-in for a zenoh.Sample (the callback reads kind, payload, encoding)."""
+
+    def __init__(self, msg) -> None:
+        self.kind = zenoh.SampleKind.PUT
+        self.payload = zenoh.ZBytes(codec.encode(msg))
+        self.encoding = codec.encoding_for(type(msg))
+
+
+def test_inbox_fifo_sheds_the_newest_and_counts():
+    c = Counters()
+    box = Inbox(FusedSample, c, "fused", maxsize=5)
+    for i in range(8):
+        box(Put(sample(i)))
+    assert [m.seq for m in box.drain()] == [0, 1, 2, 3, 4]
+    assert c.snapshot()["fused:shed"] == 3 and c.snapshot()["fused:accepted"] == 8
+
+
+def test_inbox_newest_sheds_the_oldest_and_the_stale():
+    c = Counters()
+    box = Inbox(FusedSample, c, "fused", maxsize=5, policy="newest", max_age=60.0)
+    for i in range(8):
+        box(Put(sample(i)))
+    assert [m.seq for m in box.drain()] == [3, 4, 5, 6, 7]
+    box = Inbox(FusedSample, c, "late", maxsize=100, policy="newest", max_age=0.0)
+    box(Put(sample(0)))
+    assert box.drain() == [] and c.snapshot()["late:shed"] == 1
+
+
+def test_inbox_guard_and_size_check():
+    c = Counters()
+    box = Inbox(FusedSample, c, "fused", guard=SequenceGuard(c, "fused:"))
+    for i in (0, 1, 1, 2, 10**9):
+        box(Put(sample(i)))
+    assert [m.seq for m in box.drain()] == [0, 1, 2]
+
+    class Big:
+        kind = zenoh.SampleKind.PUT
+        payload = zenoh.ZBytes(b"\0" * (FusedSample.MAX_BYTES + 1))
+        encoding = codec.encoding_for(FusedSample)
+
+    box(Big())
+    assert c.snapshot()["fused:rejected:too_large"] == 1
+
+
+def test_stream_liveness_through_a_router(router):
+    """The bridge's stream token makes a stream admissible; its undeclare makes room for the next."""
+    keys = Keys(robot="live")
+    with (
+        zenoh.open(zconf.config("client", connect=[router])) as a,
+        zenoh.open(zconf.config("client", connect=[router])) as b,
+    ):
+        live = StreamLiveness(b, keys, refresh=0.0)
+        assert not live.alive(11)
+        tok = a.liveliness().declare_token(keys.stream_alive(11))
+        wait_for(lambda: live.alive(11), 5, what="the stream token")
+        tok.undeclare()
+        wait_for(lambda: not live.alive(11), 5, what="the token gone")

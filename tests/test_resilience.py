@@ -1,0 +1,188 @@
+"""Faults that must not take a service down or roll it back, on in-process peer sessions (no router):
+bad checkpoints, a checkpoint at every publish, an absurd model, an invalid outgoing value."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+import zenoh
+
+from odomlearn.common.learning.model import ModelConfig
+from odomlearn.common.learning.online import CheckpointError, OnlineConfig, OnlineLearner
+from odomlearn.common.odometry.plausibility import ModelHealth, StepBound
+from odomlearn.common.odometry.robot import default_robot
+from odomlearn.common.runtime import zconf
+from odomlearn.common.runtime.node import Counters, Publisher
+from odomlearn.common.wire import signing
+from odomlearn.common.wire.keys import Keys
+from odomlearn.common.wire.messages import FusedSample, Odometry
+from odomlearn.services.inference.node import Inference
+from odomlearn.services.trainer.node import Trainer
+from tests.test_online import kinematic_stream
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A learner that has taken steps, and a valid checkpoint of it (version 4)."""
+    lr = OnlineLearner(ModelConfig(), OnlineConfig(warmup=64))
+    for s in kinematic_stream(200):
+        lr.add(s)
+        lr.train_available()
+    path = str(tmp_path_factory.mktemp("ckpt") / "good.ckpt")
+    lr.save_checkpoint(path, version=4)
+    return lr, path
+
+
+def damaged(src: str, dst: str, how: str) -> str:
+    with open(src, "rb") as f:
+        data = f.read()
+    out = {
+        "empty": b"",
+        "truncated": data[: len(data) // 2],
+        "garbage": os.urandom(4096),
+        "flipped": data[:-100] + bytes([data[-100] ^ 0x01]) + data[-99:],
+    }[how]
+    with open(dst, "wb") as f:
+        f.write(out)
+    return dst
+
+
+@pytest.mark.parametrize(
+    "how,reason",
+    [("empty", "empty"), ("truncated", "corrupt"), ("garbage", "not_a_checkpoint"), ("flipped", "corrupt")],
+)
+def test_damaged_checkpoints_are_refused(trained, tmp_path, how, reason):
+    _, good = trained
+    fresh = OnlineLearner(ModelConfig(), OnlineConfig(warmup=64))
+    with pytest.raises(CheckpointError) as e:
+        fresh.load_checkpoint(damaged(good, str(tmp_path / how), how))
+    assert e.value.reason == reason
+    assert fresh.steps == 0  # nothing half-loaded
+
+
+def test_other_architecture_is_refused(trained):
+    _, good = trained
+    with pytest.raises(CheckpointError) as e:
+        OnlineLearner(ModelConfig(F=32), OnlineConfig()).load_checkpoint(good)
+    assert e.value.reason == "other_architecture"
+
+
+@pytest.fixture
+def peer():
+    with zenoh.open(zconf.config("peer", listen=[])) as s:
+        yield s
+
+
+def test_trainer_moves_a_bad_checkpoint_aside_and_uses_the_previous(trained, tmp_path, peer, caplog):
+    lr, good = trained
+    path = str(tmp_path / "trainer.ckpt")
+    os.link(good, path + ".prev")
+    damaged(good, path, "flipped")
+    t = Trainer(
+        peer,
+        Keys(robot="ck"),
+        OnlineLearner(ModelConfig(), OnlineConfig(warmup=64)),
+        signer=signing.Signer.generate(),
+        checkpoint=path,
+    )
+    try:
+        assert t.version == 4 and t.learner.steps == lr.steps and t.learner.lineage == lr.lineage
+        aside = [f for f in os.listdir(tmp_path) if ".bad-" in f]
+        assert len(aside) == 1 and not os.path.exists(path)
+        lines = [r.getMessage() for r in caplog.records if "unusable" in r.getMessage()]
+        assert len(lines) == 1 and "corrupt" in lines[0] and "moved to" in lines[0]
+        assert t.counters.snapshot()["checkpoint:rejected:corrupt"] == 1
+        # The state answered to queries is the last published version, signed.
+        assert t.latest is not None
+    finally:
+        t.close()
+
+
+def test_trainer_checkpoints_at_every_publish(tmp_path, peer):
+    path = str(tmp_path / "trainer.ckpt")
+    lr = OnlineLearner(ModelConfig(), OnlineConfig(warmup=64))
+    t = Trainer(
+        peer,
+        Keys(robot="ck2"),
+        lr,
+        signer=signing.Signer.generate(),
+        publish_every=3,
+        checkpoint=path,
+        checkpoint_every=1e9,
+    )
+    try:
+        for s in kinematic_stream(260):
+            lr.add(s)
+            while lr.ready():
+                lr.step()
+                if lr.steps - t.last_published_step >= t.publish_every:
+                    t.publish()
+                    again = OnlineLearner(ModelConfig(), OnlineConfig(warmup=64))
+                    # what a kill -9 right now would resume from: exactly the version just published
+                    assert again.load_checkpoint(path) == t.version and again.steps == lr.steps
+        assert t.version >= 2
+    finally:
+        t.close()
+    # At shutdown the untrained pairs are kept, not dropped.
+    again = OnlineLearner(ModelConfig(), OnlineConfig(warmup=64))
+    again.load_checkpoint(path)
+    assert len(again.pending) == len(lr.pending)
+
+
+class Absurd:
+    """A loaded model gone mad: every step turns 11 rad."""
+
+    version = 7
+
+    def predict(self, window):
+        return (0.01, 0.0, 11.0)
+
+
+def test_an_absurd_model_falls_back_then_is_unloaded(peer):
+    robot = default_robot()
+    pub = signing.Signer.generate()
+    inf = Inference(
+        peer, Keys(robot="ab"), robot, trusted=signing.TrustStore([pub.private.public_key()]), query_timeout=0.01
+    )
+    try:
+        inf.predictor, inf.loaded = Absurd(), signing.Identity("0" * 16, "1" * 16, 7, 1)
+        out = []
+        sub = peer.declare_subscriber(Keys(robot="ab").corrected, lambda s: out.append(s))
+        for i in range(40):
+            inf.handle(FusedSample.from_row("ab", 1, i, i * 40_000_000, [0.2, 0.2, 0, 0, 9.8, 0, 0, 0], None))
+        c = inf.counters.snapshot()
+        assert c["model:implausible"] == ModelHealth().max_run and c["model:unloaded"] == 1
+        assert inf.predictor is None and inf.unloaded["version"] == 7 and "dθ" in inf.unloaded["last"]
+        assert inf.gate.blocked[("0" * 16, "1" * 16)] == 7
+        assert inf.poses["model"] == pytest.approx(inf.poses["wheel"])  # every step came from the wheels
+        assert c["published"] == 40
+        sub.undeclare()
+    finally:
+        inf.close()
+
+
+def test_step_bound():
+    b = StepBound.for_robot(default_robot())
+    wheel = (0.004, 0.0, 0.001)
+    assert b.violation((0.004, 0.0, 0.002), wheel, 0.05) is None
+    assert "dθ" in b.violation((0.0, 0.0, 11.0), wheel, 0.05)
+    assert "dx" in b.violation((0.8, 0.0, 0.0), wheel, 0.05)  # 20 m/s
+    assert b.violation((float("nan"), 0.0, 0.0), wheel, 0.0) == "non-finite step"
+    # a robot pushed past its controller limit: its own wheels say so, and that is possible
+    assert b.violation((0.2, 0.0, 0.0), (0.2, 0.0, 0.0), 0.0) is None
+
+
+def test_invalid_outgoing_value_is_counted_not_raised(peer):
+    c = Counters()
+    pub = Publisher(peer, "t/odom", Odometry, c, "odom/model")
+    ok = pub.publish(
+        robot="r",
+        seq=1,
+        stamp=1,
+        source="model",
+        pose={"x": 2e6, "y": 0, "theta": 0},
+        delta={"x": 0, "y": 0, "theta": 0},
+    )
+    assert not ok and c.snapshot()["odom/model:dropped:invalid"] == 1
+    pub.undeclare()
