@@ -30,7 +30,7 @@ from odomlearn.common.runtime import zconf
 from odomlearn.common.runtime.client import alive_services, query_status
 from odomlearn.common.wire import codec, signing
 from odomlearn.common.wire.keys import Keys
-from odomlearn.common.wire.messages import FusedSample, Message, Odometry, Pose2D
+from odomlearn.common.wire.messages import FusedSample, Message, Odometry, Pose2D, WeightSnapshot
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -298,3 +298,38 @@ def installed(tmp_path_factory) -> Installed:
     for tool in ("supervisord", "supervisorctl"):
         (venv / "bin" / tool).symlink_to(Path(sys.executable).parent / tool)
     return Installed(wheel, build.stdout + build.stderr, python, site)
+
+
+class StreamTokens:
+    """The liveliness token a bridge declares for its FusedSample stream (keys.stream_alive), on a
+    test's session: services admit a stream only while its token exists and the previous stream's
+    token is gone (common/runtime/node.SequenceGuard)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+        self.session, self.keys = session, keys
+        self.tokens: dict[int, zenoh.LivelinessToken] = {}
+
+    def only(self, stream: int) -> None:
+        """This stream's publisher is alive, every other one has gone (a bridge restarted)."""
+        for s in [s for s in self.tokens if s != stream]:
+            self.tokens.pop(s).undeclare()
+        self.add(stream)
+
+    def add(self, stream: int) -> None:
+        if stream not in self.tokens:
+            self.tokens[stream] = self.session.liveliness().declare_token(self.keys.stream_alive(stream))
+
+    def close(self) -> None:
+        for t in self.tokens.values():
+            t.undeclare()
+        self.tokens.clear()
+
+
+def signed(snap: WeightSnapshot) -> WeightSnapshot:
+    """The snapshot signed with the session's trainer key (the one services and `trusted()` trust)."""
+    return signing.Signer.from_file(os.environ[signing.ENV_SIGNING_KEY]).sign(snap)
+
+
+def trusted() -> signing.TrustStore:
+    """The session's trainer public key, as inference is configured with it."""
+    return signing.TrustStore.from_env(os.environ[signing.ENV_TRUSTED_KEYS])

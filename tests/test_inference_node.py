@@ -22,7 +22,7 @@ from odomlearn.common.wire import codec
 from odomlearn.common.wire.keys import ODOM_SOURCES, Keys
 from odomlearn.common.wire.messages import FusedSample, Odometry, Pose2D, WeightSnapshot
 from odomlearn.services.inference.node import Inference
-from tests.conftest import Collector, make_fused, wait_for
+from tests.conftest import Collector, StreamTokens, make_fused, signed, trusted, wait_for
 
 KEYS = Keys(robot="jackal")
 ROBOT = default_robot()
@@ -33,13 +33,14 @@ START = (1.0, 2.0, 0.5)  # the first sample's VIO pose
 
 
 def snapshot(version: int, robot: str = "jackal", **cfg) -> WeightSnapshot:
-    """A valid snapshot of a freshly initialised model (its output differs from the wheels')."""
+    """A valid snapshot of a freshly initialised model (its output differs from the wheels'), signed by
+    the trainer key the node trusts."""
     torch.manual_seed(version)
     c = replace(ModelConfig.for_robot(ROBOT), **cfg)
     norm = Normalizer(
         np.zeros(c.C, np.float32), np.ones(c.C, np.float32), np.zeros(3, np.float32), np.full(3, 0.01, np.float32)
     )
-    return to_snapshot(build_model(c), c, norm, robot=robot, version=version, step=10, samples_seen=320)
+    return signed(to_snapshot(build_model(c), c, norm, robot=robot, version=version, step=10, samples_seen=320))
 
 
 def samples(n: int, first_seq: int = 0, stream: int = 7, labelled: bool = True) -> list[FusedSample]:
@@ -87,7 +88,7 @@ class Outputs:
 
 @pytest.fixture
 def node(peer):
-    n = Inference(peer, KEYS, ROBOT, query_timeout=0.1)
+    n = Inference(peer, KEYS, ROBOT, trusted=trusted(), query_timeout=0.1)
     yield n
     n.close()
 
@@ -247,6 +248,8 @@ def test_ekf_covariance_only_on_the_ekf_source(node, outputs):
 
 
 def test_spin_once_drops_duplicates_and_old_samples(node, outputs, peer):
+    bridge = StreamTokens(peer, KEYS)
+    bridge.only(7)  # the stream's publisher is alive
     msgs = samples(6)
     enc = zenoh.Encoding(codec.encoding_for(FusedSample))
     for m in msgs[:4] + [msgs[3], msgs[1]] + msgs[4:]:  # a duplicate and an old one on the wire
@@ -255,13 +258,14 @@ def test_spin_once_drops_duplicates_and_old_samples(node, outputs, peer):
     wait_for(lambda: (node.spin_once(timeout=0.01), node.counters.snapshot().get("published"))[1] == 6, 5)
     assert [o.seq for o in outputs.wait(6)["model"]] == [0, 1, 2, 3, 4, 5]
     assert node.counters.snapshot()["fused:rejected:out_of_order"] == 2
+    bridge.close()
 
 
 def test_a_late_joiner_gets_the_latest_snapshot_by_query(peer, outputs):
     snap = codec.encode(snapshot(6))
     enc = zenoh.Encoding(codec.encoding_for(WeightSnapshot))
     trainer = peer.declare_queryable(KEYS.weights, lambda q: q.reply(KEYS.weights, snap, encoding=enc))
-    node = Inference(peer, KEYS, ROBOT, query_timeout=5.0)
+    node = Inference(peer, KEYS, ROBOT, trusted=trusted(), query_timeout=5.0)
     try:
         assert node.predictor is not None and node.predictor.version == 6
         assert node.counters.snapshot()["weights:from_query"] == 1

@@ -14,7 +14,7 @@ from odomlearn.common.odometry import metrics
 from odomlearn.common.wire.keys import ODOM_SOURCES, Keys
 from odomlearn.common.wire.messages import FusedSample, MetricsReport, Odometry, Pose2D, SourceMetrics
 from odomlearn.services.metrics.node import PENDING_LIMIT, Metrics
-from tests.conftest import Collector, make_fused, make_odom, wait_for
+from tests.conftest import Collector, StreamTokens, make_fused, make_odom, wait_for
 
 KEYS = Keys(robot="jackal")
 T0 = 1_700_000_000 * 10**9  # ns
@@ -44,15 +44,23 @@ def odom(i: int, error: tuple[float, float, float] = (0.0, 0.0, 0.0), src: str =
 @pytest.fixture
 def node(peer):
     n = Metrics(peer, KEYS, window_s=2.0, lengths=(0.5,), table_every=1e9, rate=1e-9)
+    n.bridges = StreamTokens(peer, KEYS)  # the stream tokens a running bridge would declare
     yield n
     n.close()
+    n.bridges.close()
 
 
 def feed(node: Metrics, msgs: list[FusedSample | Odometry]) -> int:
-    """Hands messages to the node's inboxes as its subscribers would, then runs one ingest()."""
+    """Hands messages to the node's inboxes as its subscribers would, arriving in real time (at their
+    sensor stamps) from a live bridge, then runs one ingest()."""
     for m in msgs:
-        inbox = node.fused if isinstance(m, FusedSample) else node.odom[m.source]
-        inbox.queue.put_nowait(m)
+        if isinstance(m, FusedSample):
+            node.bridges.only(m.stream)  # a sample of a new stream: that bridge is the one alive now
+            node.fused.put(m, at=m.stamp * 1e-9)
+        else:
+            if not node.bridges.tokens:
+                node.bridges.add(m.stream)
+            node.odom[m.source].put(m, at=m.stamp * 1e-9)
     return node.ingest()
 
 

@@ -53,18 +53,34 @@ class Counters:
 class StreamLiveness:
     """Which FusedSample streams have a live publisher: the bridge declares a liveliness token
     <base>/alive/streams/<id> for its stream (keys.stream_alive). One wildcard liveliness `get`
-    answers for every stream; its result is cached for ``refresh`` seconds, so a flood of invented
-    stream ids costs at most 1/refresh queries per second. Called from the service loop only (a
-    Zenoh query must never run inside a Zenoh callback)."""
+    answers for every stream. It is asked again when its answer is older than ``refresh`` seconds, or
+    for a stream id it has not been asked about within that time, at most ``max_rate`` times a second
+    on average (bursts of ``burst``): a flood of invented stream ids costs a bounded number of queries.
+    Called from the service loop only (a Zenoh query must never run inside a Zenoh callback)."""
 
-    def __init__(self, session: zenoh.Session, keys, refresh: float = 0.1, timeout: float = 0.5) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys,
+        refresh: float = 0.1,
+        timeout: float = 0.5,
+        max_rate: float = 20.0,
+        burst: float = 5.0,
+    ) -> None:
         self.session, self.key, self.refresh, self.timeout = session, keys.stream_alive("*"), refresh, timeout
+        self.max_rate, self.burst = max_rate, burst
+        self._budget, self._budget_at = burst, time.monotonic()
         self._alive: set[int] = set()
-        self._at = -math.inf
+        self._at = -math.inf  # when the router was last asked
+        self._asked: dict[int, float] = {}  # stream id → when it was last asked about
 
     def alive(self, stream: int) -> bool:
         now = time.monotonic()
-        if now - self._at >= self.refresh:  # asked only when a stream changes: rare, except under attack
+        new_question = stream not in self._alive and now - self._asked.get(stream, -math.inf) >= self.refresh
+        self._budget = min(self.burst, self._budget + (now - self._budget_at) * self.max_rate)
+        self._budget_at = now
+        if (now - self._at >= self.refresh or new_question) and self._budget >= 1.0:
+            self._budget -= 1.0
             self._at = now
             alive = set()
             for r in self.session.liveliness().get(self.key, timeout=self.timeout):
@@ -72,11 +88,10 @@ class StreamLiveness:
                     with contextlib.suppress(ValueError):
                         alive.add(int(str(r.ok.key_expr).rsplit("/", 1)[-1]))
             self._alive = alive
+        if len(self._asked) > 1000:  # invented ids: forget them rather than grow
+            self._asked.clear()
+        self._asked[stream] = now
         return stream in self._alive
-
-    def invalidate(self) -> None:
-        """Forget the cache (the next question asks the router again)."""
-        self._at = -math.inf
 
 
 class SequenceGuard:
@@ -253,10 +268,11 @@ class Inbox(Generic[M]):
     def __len__(self) -> int:
         return len(self._q)
 
-    def put(self, msg: M) -> None:
-        """Enqueue a message that is already validated (a test, or a service feeding itself)."""
+    def put(self, msg: M, at: float | None = None) -> None:
+        """Enqueue a message that is already validated (a test, or a service feeding itself), as if it
+        had arrived at monotonic time ``at`` (default: now)."""
         with self._cv:
-            self._q.append((time.monotonic(), msg))
+            self._q.append((time.monotonic() if at is None else at, msg))
             self._cv.notify()
 
     def wait(self, timeout: float) -> bool:
