@@ -327,7 +327,9 @@ class StreamTokens:
 
 def signed(snap: WeightSnapshot) -> WeightSnapshot:
     """The snapshot signed with the session's trainer key (the one services and `trusted()` trust)."""
-    return signing.Signer.from_file(os.environ[signing.ENV_SIGNING_KEY]).sign(snap)
+    from odomlearn.common.learning.snapshot import signed as sign
+
+    return sign(snap, signing.Signer.from_file(os.environ[signing.ENV_SIGNING_KEY]))
 
 
 def trusted() -> signing.TrustStore:

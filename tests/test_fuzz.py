@@ -104,11 +104,11 @@ def snapshot(draw):
         step=draw(u63),
         samples_seen=draw(u63),
         created=draw(u63),
-        arch=draw(
-            st.dictionaries(st.from_regex(r"\A[a-z]{1,6}\Z"), st.integers(-5, 5) | st.text(max_size=5), max_size=4)
-        ),
+        arch=draw(st.dictionaries(st.sampled_from(["arch", "T", "F", "x"]), st.integers(-5, 5) | st.text(max_size=5))),
         norm=Normalization(input_mean=[0.0] * c, input_std=[1.0] * c, target_mean=[0.0] * 3, target_std=[1.0] * 3),
         tensors=tensors,
+        probe=Tensor(name="probe", dtype="<f4", shape=[1, 2, c], data=draw(st.binary(min_size=8 * c, max_size=8 * c))),
+        probe_output=Tensor(name="probe_output", dtype="<f8", shape=[1, 3], data=bytes(24)),
         checksum="sha256:" + draw(st.binary(min_size=32, max_size=32)).hex(),
         trainer=draw(st.sampled_from(["", "0123456789abcdef"])),
         lineage=draw(st.sampled_from(["", "fedcba9876543210"])),

@@ -124,7 +124,8 @@ def to_snapshot(
         probe_output=make_tensor("probe_output", Predictor(TorchNet(model), cfg, norm).predict_batch(probe), "<f8"),
         lineage=lineage,
     )
-    return WeightSnapshot(**fields, checksum=checksum(fields))
+    snap = WeightSnapshot(**fields, checksum="sha256:" + "0" * 64)
+    return snap.model_copy(update={"checksum": checksum(unsigned_fields(snap))})
 
 
 def signed(snap: WeightSnapshot, signer: Signer) -> WeightSnapshot:
