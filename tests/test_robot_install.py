@@ -29,7 +29,7 @@ from odomlearn.common.runtime.client import alive_services, query_status
 from odomlearn.common.wire import codec
 from odomlearn.common.wire.keys import Keys
 from odomlearn.common.wire.messages import FusedSample, WeightSnapshot
-from tests.conftest import wait_for
+from tests.conftest import signed, wait_for
 from tests.test_onnx import snapshot_of
 
 pytestmark = pytest.mark.integration
@@ -83,7 +83,7 @@ def test_robot_venv_runs_inference_without_torch(router, client, tmp_path):
 
     cfg = ModelConfig()
     robot = "robotvenv"
-    snap = snapshot_of(cfg, seed=2, robot=robot)  # made here, with torch: the trainer's side
+    snap = signed(snapshot_of(cfg, seed=2, robot=robot))  # made and signed here, with torch: the trainer's side
     reference = Predictor.from_snapshot(snap, cfg, backend="torch")
     keys = Keys(robot=robot)
     payload = codec.encode(snap)
