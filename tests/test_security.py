@@ -1,86 +1,246 @@
-"""deploy/zenoh-router-secure.json5: authenticated clients, and a sensor that cannot push weights."""
+"""Network security: deploy/zenoh-router-secure.json5 (authentication, default-deny per role) and the
+TLS / mutual-TLS configs, with throw-away certificates made here.
+
+One secure router serves every role check: what each account may publish, serve and see, and that
+an account in the dictionary but in no role, or one with a wrong password, gets nothing."""
 
 from __future__ import annotations
 
+import datetime
 import json
+import threading
+from pathlib import Path
 
 import pytest
 import zenoh
+from cryptography import x509
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from odomlearn.common.runtime import zconf
 from tests.conftest import ROOT, _free_port, wait_for
 
 pytestmark = pytest.mark.integration
 
-KEYS = {
-    "fused": "odomlearn/jackal/sensors/fused",
-    "weights": "odomlearn/jackal/model/weights",
-    "corrected": "odomlearn/jackal/odom/corrected",
-}
-QOS = dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA)
+R = "odomlearn/jackal"
+ROLES = ("router", "sensor", "trainer", "inference", "metrics", "viewer", "stranger")
 
 
-def client(endpoint: str, user: str, password: str) -> zenoh.Session:
-    conf = zconf.config("client", connect=[endpoint], wait_for_router=False)
-    conf.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password}))
+def client(endpoint: str, user: str | None, password: str | None, conf_file: str | None = None) -> zenoh.Session:
+    conf = zconf.config("client", connect=[endpoint], file=conf_file, wait_for_router=False)
+    conf.insert_json5("connect/timeout_ms", "1000")
+    conf.insert_json5("connect/exit_on_failure", "true")
+    if user:
+        conf.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password}))
     return zenoh.open(conf)
 
 
-def test_acl_and_auth(tmp_path):
-    creds = {
-        "router": "r-secret",
-        "sensor": "s-secret",
-        "trainer": "t-secret",
-        "inference": "i-secret",
-        "viewer": "v-secret",
-    }
-    dictionary = tmp_path / "credentials"
-    dictionary.write_text("".join(f"{u}:{p}\n" for u, p in creds.items()))
+class Got:
+    def __init__(self) -> None:
+        self.lock, self.items = threading.Lock(), []
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        with self.lock:
+            self.items.append((str(sample.key_expr), sample.payload.to_bytes()))
+
+    def payloads(self, key: str) -> list[bytes]:
+        with self.lock:
+            return [p for k, p in self.items if k == key]
+
+
+def barrier(*sessions: zenoh.Session) -> None:
+    """Everything each session sent before is through the router: a liveliness query (allowed to every
+    role) is answered only after the router has handled what came before it on the same link."""
+    for s in sessions:
+        list(s.liveliness().get(f"{R}/alive/streams/*", timeout=2.0))
+
+
+@pytest.fixture(scope="module")
+def secure_router(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("secure")
+    creds = {r: f"{r}-secret" for r in ROLES}
+    (tmp / "credentials").write_text("".join(f"{u}:{p}\n" for u, p in creds.items()))
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     conf = zenoh.Config.from_file(str(ROOT / "deploy" / "zenoh-router-secure.json5"))
     conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
     conf.insert_json5(
         "transport/auth/usrpwd",
-        json.dumps({"user": "router", "password": creds["router"], "dictionary_file": str(dictionary)}),
+        json.dumps({"user": "router", "password": creds["router"], "dictionary_file": str(tmp / "credentials")}),
     )
     with zenoh.open(conf):
-        with pytest.raises(zenoh.ZError):  # a wrong password is refused outright
-            client(endpoint, "sensor", "guess").close()
-        got: dict[str, list[bytes]] = {"fused": [], "weights": [], "corrected": []}
-        # (a session's own puts reach its own subscribers locally, so the listener is a separate viewer)
-        with (
-            client(endpoint, "viewer", creds["viewer"]) as viewer,
-            client(endpoint, "inference", creds["inference"]) as inf,
-            client(endpoint, "sensor", creds["sensor"]) as sensor,
-            client(endpoint, "trainer", creds["trainer"]) as trainer,
-        ):
-            for what in got:
-                key = KEYS[what]
-                viewer.declare_subscriber(key, lambda s, what=what: got[what].append(s.payload.to_bytes()))
-            # Every put goes through a publisher that sees the viewer's subscriber: the router knows
-            # it, so a put that does not arrive was refused by the router, not sent too early.
-            pubs = {
-                (name, what): session.declare_publisher(KEYS[what], **QOS)
-                for name, session, what in (
-                    ("sensor", sensor, "weights"),
-                    ("sensor", sensor, "fused"),
-                    ("trainer", trainer, "weights"),
-                    ("inference", inf, "weights"),
-                    ("inference", inf, "corrected"),
-                )
-            }
-            wait_for(lambda: all(p.matching_status.matching for p in pubs.values()), 10, what="matched publishers")
-            pubs["sensor", "weights"].put(b"forged by the sensor")
-            pubs["inference", "weights"].put(b"forged by inference")
-            pubs["trainer", "weights"].put(b"from the trainer")
-            # Sentinels: each forger's next put, on a key it may use, with the same priority and
-            # reliability. One session's puts are delivered in order, so once the sentinels are in,
-            # a forged put that had passed the router would be in too.
-            pubs["sensor", "fused"].put(b"sample")
-            pubs["inference", "corrected"].put(b"inference sentinel")
-            wait_for(
-                lambda: got["fused"] and got["corrected"] and got["weights"], 10, what="the trainer's put and sentinels"
-            )
-    assert got["fused"] == [b"sample"]
-    assert got["corrected"] == [b"inference sentinel"]
-    assert got["weights"] == [b"from the trainer"]
+        sessions = {r: client(endpoint, r, creds[r]) for r in ROLES if r != "router"}
+        yield endpoint, sessions
+        for s in sessions.values():
+            s.close()
+
+
+def test_a_wrong_password_is_refused(secure_router):
+    endpoint, _ = secure_router
+    with pytest.raises(zenoh.ZError):
+        client(endpoint, "sensor", "guess").close()
+    with pytest.raises(zenoh.ZError):
+        client(endpoint, None, None).close()
+
+
+def test_default_deny_with_one_allow_per_role(secure_router):
+    _, s = secure_router
+    seen = {r: Got() for r in ("trainer", "inference", "metrics", "viewer")}
+    subs = [s["viewer"].declare_subscriber(f"{R}/**", seen["viewer"])]
+    subs += [s[r].declare_subscriber(f"{R}/sensors/fused", seen[r]) for r in ("trainer", "inference", "metrics")]
+    subs += [s["inference"].declare_subscriber(f"{R}/model/weights", seen["inference"])]
+    subs += [s["metrics"].declare_subscriber(f"{R}/odom/*", seen["metrics"])]
+    serving = [
+        s["trainer"].declare_queryable(f"{R}/model/weights", lambda q: q.reply(f"{R}/model/weights", b"trainer's")),
+        s["stranger"].declare_queryable(f"{R}/model/weights", lambda q: q.reply(f"{R}/model/weights", b"stranger's")),
+        s["trainer"].declare_queryable(f"{R}/status/trainer", lambda q: q.reply(f"{R}/status/trainer", b"ok")),
+    ]
+    tokens = [
+        s["sensor"].liveliness().declare_token(f"{R}/alive/streams/1"),
+        s["stranger"].liveliness().declare_token(f"{R}/alive/streams/2"),
+        s["viewer"].liveliness().declare_token(f"{R}/alive/streams/3"),
+    ]
+    fused, weights, corrected = f"{R}/sensors/fused", f"{R}/model/weights", f"{R}/odom/corrected"
+    # Wait until the allowed paths work (subscriptions propagated), then try everything else.
+    wait_for(lambda: (s["sensor"].put(fused, b"probe"), seen["trainer"].payloads(fused))[1], 10, what="a first sample")
+    puts = [
+        ("sensor", fused, b"sensor"),
+        ("viewer", fused, b"viewer"),  # the issue's hijack: a viewer account feeding samples
+        ("stranger", fused, b"stranger"),
+        ("trainer", weights, b"trainer"),
+        ("sensor", weights, b"sensor"),
+        ("inference", weights, b"inference"),
+        ("stranger", weights, b"stranger"),  # in the dictionary, in no role: it once loaded its v14000000
+        ("inference", corrected, b"inference"),
+        ("viewer", corrected, b"viewer"),
+        ("metrics", corrected, b"metrics"),
+        ("sensor", corrected, b"sensor"),
+    ]
+    for who, key, payload in puts:
+        s[who].put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+    barrier(*s.values())
+    wait_for(lambda: b"inference" in seen["metrics"].payloads(corrected), 10, what="inference's odometry")
+    wait_for(lambda: b"trainer" in seen["inference"].payloads(weights), 10, what="the trainer's weights")
+    barrier(*s.values())
+
+    def others(who: str, key: str) -> list[bytes]:  # a session's own puts reach its own subscribers locally
+        return [p for p in seen[who].payloads(key) if p not in (who.encode(), b"probe")]
+
+    assert others("trainer", fused) == [b"sensor"]  # not the viewer's, not the stranger's
+    assert others("viewer", weights) == [b"trainer"]  # not the sensor's, inference's or the stranger's
+    assert others("inference", weights) == [b"trainer"]
+    assert others("metrics", corrected) == [b"inference"]  # not the viewer's
+    assert others("viewer", corrected) == [b"inference"]  # not metrics' or the sensor's
+    # Weight queries: only the trainer's queryable answers; the stranger's is never even asked.
+    answers = [r.ok.payload.to_bytes() for r in s["inference"].get(weights, timeout=2.0) if r.ok is not None]
+    assert answers == [b"trainer's"]
+    assert [r.ok.payload.to_bytes() for r in s["viewer"].get(f"{R}/status/*", timeout=2.0) if r.ok] == [b"ok"]
+    # Stream tokens: only the sensor's counts, whoever asks.
+    for who in ("trainer", "inference", "metrics", "viewer"):
+        got = {str(r.ok.key_expr) for r in s[who].liveliness().get(f"{R}/alive/streams/*", timeout=2.0) if r.ok}
+        own = {f"{R}/alive/streams/3"} if who == "viewer" else set()  # its own token, seen locally only
+        assert got - own == {f"{R}/alive/streams/1"}, who
+    # A stranger sees nothing at all.
+    assert not list(r for r in s["stranger"].get(f"{R}/status/*", timeout=1.0) if r.ok)
+    for e in (*subs, *serving, *tokens):
+        e.undeclare()
+
+
+# -- TLS -----------------------------------------------------------------------------------------
+
+
+def _key():
+    return ec.generate_private_key(ec.SECP256R1())
+
+
+def _write(path: Path, key, cert) -> None:
+    path.with_suffix(".key").write_bytes(
+        key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
+    )
+    path.with_suffix(".pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+
+
+def make_pki(d: Path) -> dict[str, str]:
+    """A throw-away CA, a server certificate for localhost and a client certificate (X.509 v3)."""
+    now = datetime.datetime.now(datetime.UTC)
+    ca_key = _key()
+    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "odomlearn test CA")])
+    ca = (
+        x509.CertificateBuilder()
+        .subject_name(ca_name)
+        .issuer_name(ca_name)
+        .public_key(ca_key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=1))
+        .not_valid_after(now + datetime.timedelta(days=1))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+        .add_extension(x509.KeyUsage(True, False, False, False, False, True, True, False, False), critical=True)
+        .sign(ca_key, hashes.SHA256())
+    )
+    _write(d / "ca", ca_key, ca)
+
+    def leaf(name: str, usage) -> None:
+        key = _key()
+        cert = (
+            x509.CertificateBuilder()
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
+            .issuer_name(ca_name)
+            .public_key(key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(now - datetime.timedelta(minutes=1))
+            .not_valid_after(now + datetime.timedelta(days=1))
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(x509.ExtendedKeyUsage([usage]), critical=False)
+            .add_extension(x509.SubjectAlternativeName([x509.DNSName("localhost")]), critical=False)
+            .sign(ca_key, hashes.SHA256())
+        )
+        _write(d / name, key, cert)
+
+    leaf("server", ExtendedKeyUsageOID.SERVER_AUTH)
+    leaf("client", ExtendedKeyUsageOID.CLIENT_AUTH)
+    return {n: str(d / n) for n in ("ca", "server", "client")}
+
+
+def tls_router(pki: dict[str, str], mtls: bool) -> tuple[zenoh.Session, str]:
+    endpoint = f"tls/localhost:{_free_port()}"
+    name = "zenoh-router-mtls.json5" if mtls else "zenoh-router-tls.json5"
+    conf = zenoh.Config.from_file(str(ROOT / "deploy" / name))
+    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(pki["ca"] + ".pem"))
+    conf.insert_json5("transport/link/tls/listen_certificate", json.dumps(pki["server"] + ".pem"))
+    conf.insert_json5("transport/link/tls/listen_private_key", json.dumps(pki["server"] + ".key"))
+    return zenoh.open(conf), endpoint
+
+
+def tls_client(endpoint: str, mtls: bool, ca: str | None, cert: str | None = None) -> zenoh.Session:
+    name = "zenoh-client-mtls.json5" if mtls else "zenoh-client-tls.json5"
+    conf = zconf.config("client", connect=[endpoint], file=str(ROOT / "deploy" / name), wait_for_router=False)
+    conf.insert_json5("connect/timeout_ms", "1000")
+    conf.insert_json5("connect/exit_on_failure", "true")
+    # Without a CA of its own, a client falls back to the public web roots, which never signed ours.
+    conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(ca + ".pem" if ca else None))
+    conf.insert_json5("transport/link/tls/connect_certificate", json.dumps(cert + ".pem" if cert else None))
+    conf.insert_json5("transport/link/tls/connect_private_key", json.dumps(cert + ".key" if cert else None))
+    return zenoh.open(conf)
+
+
+def roundtrip(a: zenoh.Session, b: zenoh.Session) -> None:
+    got = Got()
+    sub = b.declare_subscriber(f"{R}/sensors/fused", got)
+    wait_for(lambda: (a.put(f"{R}/sensors/fused", b"x"), got.payloads(f"{R}/sensors/fused"))[1], 10, what="TLS data")
+    sub.undeclare()
+
+
+@pytest.mark.parametrize("mtls", [False, True], ids=["tls", "mutual-tls"])
+def test_tls_needs_the_ca_and_mutual_tls_a_client_certificate(tmp_path, mtls):
+    pki = make_pki(tmp_path)
+    router, endpoint = tls_router(pki, mtls)
+    with router:
+        with pytest.raises(zenoh.ZError):
+            tls_client(endpoint, mtls, ca=None, cert=pki["client"] if mtls else None).close()
+        if mtls:
+            with pytest.raises(zenoh.ZError):  # the CA but no client certificate
+                tls_client(endpoint, mtls, ca=pki["ca"]).close()
+        cert = pki["client"] if mtls else None
+        with tls_client(endpoint, mtls, pki["ca"], cert) as a, tls_client(endpoint, mtls, pki["ca"], cert) as b:
+            roundtrip(a, b)
