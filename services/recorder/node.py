@@ -46,9 +46,15 @@ log = logging.getLogger("odomlearn.recorder")
 def build_parser() -> argparse.ArgumentParser:
     p = cli.parser("odomlearn record", "Record the fused stream and the corrected/wheel/EKF odometry to MCAP.")
     p.add_argument(
+        "--recover",
+        metavar="PATH",
+        default=None,
+        help="rewrite a recording cut short (SIGKILL, power loss) so standard readers open it, then exit; "
+        "a file is rewritten in place (the original kept as PATH.cut), a rosbag2 folder gets its metadata.yaml",
+    )
+    p.add_argument(
         "-o",
         "--output",
-        required=True,
         help="NAME.mcap: one MCAP file (overwritten); any other NAME: a rosbag2 folder "
         "NAME/NAME_0.mcap + metadata.yaml, for ros2 bag and rosbags",
     )
@@ -145,7 +151,21 @@ class Recorder:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = cli.parse_args(build_parser(), argv)
+    parser = build_parser()
+    args = cli.parse_args(parser, argv)
+    if args.recover:
+        from odomlearn.common.io.recording import recover
+
+        try:
+            report = recover(args.recover)
+        except (OSError, ValueError) as exc:
+            print(f"odomlearn record: error: {exc}", file=sys.stderr)
+            return 2
+        kept = ", ".join(f"{t} {n}" for t, n in sorted(report["messages"].items())) or "no message"
+        print(f"recovered {report['path']}: {kept}" + (f" (cut at: {report['torn']})" if report["torn"] else ""))
+        return 0
+    if not args.output:
+        parser.error("-o/--output is required (or --recover PATH)")
     keys = zconf.keys_from(args)
     out_dir = os.path.dirname(os.path.abspath(args.output))
     if not os.path.isdir(out_dir):
