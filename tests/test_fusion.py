@@ -191,3 +191,76 @@ def test_no_labels_all_invalid_and_samples_build():
     assert s.stream == 7 and not s.label_valid and s.stamp == int(f.stamp_ns[0])
     seq, (t, u, lab) = next(f.rows())
     assert seq == 0 and t == 0.0 and lab is None and len(u) == 8
+
+
+@pytest.mark.parametrize("imu_hz", [15.0, 20.0, 30.0])
+def test_slow_imu_and_10_hz_wheels_are_interpolated_not_skipped(imu_hz):
+    """A 20 Hz IMU used to skip every fifth grid sample as an 'imu gap' (no stamp in its interval);
+    slower-than-grid sensors are interpolated, so nothing is skipped and no window breaks."""
+    streams, _ = make(duration=12.0, imu_hz=imu_hz, wheel_hz=10.0, label_hz=30.0, jitter=1e-3, seed=int(imu_hz))
+    f = fuse(streams)
+    assert f.summary.skipped == {} and f.summary.n_published == f.summary.n_grid
+    assert list(f.seq) == list(range(len(f)))
+    t = (f.stamp_ns - E) * 1e-9
+    for k in range(6):  # the interval mean of the signal, within the interpolation error of a period
+        ref = np.array([smooth(np.linspace(a - 0.04, a, 41), k).mean() for a in t])
+        assert np.abs(f.u[:, 2 + k] - ref).max() < 0.7 * (1 + 0.1 * k) / imu_hz + 2e-3
+    # 10 Hz wheels are interpolated (0.1 s apart, within the 0.2 s default wheel_gap_s).
+    assert np.abs(f.u[:, 0] - smooth(t, 6)).max() < 0.5 * 0.49 * 0.1**2 + 4e-3
+
+
+def test_slow_imu_true_gap_beyond_the_limit_still_skips():
+    streams, _ = make(duration=10.0, imu_hz=20.0, wheel_hz=10.0)
+    keep = ~((streams.imu_t > E + 4 * S) & (streams.imu_t < E + 4 * S + 250_000_000))  # 300 ms between messages
+    streams.imu_t, streams.imu = streams.imu_t[keep], streams.imu[keep]
+    f = fuse(streams, FusionConfig(imu_gap_s=0.1))
+    assert set(f.summary.skipped) == {"imu"}
+    gaps = [g for g in f.summary.gaps if g.kind == "imu"]
+    assert len(gaps) == 1 and 7 <= gaps[0].n <= 9  # (4.0 s, 4.3 s] and the intervals touching it
+    assert fuse(streams, FusionConfig(imu_gap_s=0.35)).summary.skipped == {}  # a raised limit bridges it
+
+
+def test_fast_imu_lost_message_is_interpolated_within_the_limit():
+    streams, _ = make(duration=6.0, imu_hz=25.0)  # one stamp per interval: a lost one empties its interval
+    drop = np.flatnonzero(streams.imu_t > E + 3 * S)[0]
+    keep = np.ones(len(streams.imu_t), bool)
+    keep[drop] = False
+    streams.imu_t, streams.imu = streams.imu_t[keep], streams.imu[keep]
+    f = fuse(streams)
+    assert f.summary.skipped == {}
+
+
+@pytest.mark.parametrize("jitter", [0.0, 0.5e-3])
+def test_live_fusion_equals_batch_fusion(jitter):
+    """The live path (the ROS 2 source) runs fuse() on a sliding window: the same samples as the
+    recording fused whole, whatever the message chunking."""
+    from odomlearn.common.io.fusion import LiveFusion
+
+    streams, _ = make(duration=8.0, imu_hz=200.0, wheel_hz=50.0, label_hz=30.0, jitter=jitter, seed=5)
+    keep = ~((streams.label_t > E + 3 * S) & (streams.label_t < E + 4 * S))  # a VIO outage
+    streams.label_t, streams.label = streams.label_t[keep], streams.label[keep]
+    ref = fuse(streams)
+    live = LiveFusion(FusionConfig(), has_labels=True)
+    events = sorted(
+        [(int(t), "imu", v) for t, v in zip(streams.imu_t, streams.imu)]
+        + [(int(t), "wheels", v) for t, v in zip(streams.wheel_t, streams.wheel)]
+        # labels arrive 30 ms late
+        + [(int(t) + 30_000_000, "labels", v, int(t)) for t, v in zip(streams.label_t, streams.label)],
+        key=lambda e: e[0],
+    )
+    parts = []
+    for i, ev in enumerate(events):
+        live.add(ev[1], ev[3] if ev[1] == "labels" else ev[0], ev[2])
+        if i % 37 == 0:
+            f = live.step()
+            if f is not None and len(f):
+                parts.append(f)
+    seq = np.concatenate([p.seq for p in parts])
+    n = len(seq)
+    assert n > len(ref) - 15  # the tail waits for data after it
+    np.testing.assert_array_equal(seq, ref.seq[:n])
+    np.testing.assert_array_equal(np.concatenate([p.stamp_ns for p in parts]), ref.stamp_ns[:n])
+    np.testing.assert_allclose(np.concatenate([p.u for p in parts]), ref.u[:n], atol=1e-4 if jitter else 1e-12)
+    np.testing.assert_array_equal(np.concatenate([p.valid for p in parts]), ref.valid[:n])
+    np.testing.assert_allclose(np.concatenate([p.label for p in parts]), ref.label[:n], atol=1e-9)
+    assert live.counts.published == n and sum(live.counts.late.values()) == 0

@@ -38,6 +38,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--topic-map", metavar="FILE", help="YAML or TOML topic map (default: the proposal)")
     p.add_argument("--propose", action="store_true", help="print the proposed topic map (YAML) and exit")
     p.add_argument("--robot", default="jackal", help="robot name in the samples")
+    p.add_argument(
+        "--no-check",
+        action="store_true",
+        help="import even what the physical consistency checks refuse (an inverted axis, swapped wheels, ...)",
+    )
     cli.add_robot_description(p)
     g = p.add_argument_group("example bag")
     g.add_argument(
@@ -90,7 +95,9 @@ def _run(args, robot: RobotDescription) -> int:
         for m in prop.missing:
             print(f"odomlearn import: missing: {m}", file=sys.stderr)
         return 0 if prop.complete and not prop.blocking else 2
-    fused, tm, desc = bags.fuse_bag(args.path, args.topic_map, robot, sys.stdout, "odomlearn import", log)
+    fused, tm, desc = bags.fuse_bag(
+        args.path, args.topic_map, robot, sys.stdout, "odomlearn import", log, check=not args.no_check
+    )
     meta = {
         "source": str(args.path),
         "bag": desc,

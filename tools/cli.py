@@ -24,6 +24,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("odomlearn.tools.export", "export trajectories in TUM format for evo"),
     "keygen": ("odomlearn.tools.keygen", "make the Ed25519 key pair that signs weight snapshots"),
     "status": ("odomlearn.tools.status", "alive services, counters, shed, gaps, snapshot, latency (one robot or all)"),
+    "calibrate": (
+        "odomlearn.tools.calibrate",
+        "estimate a robot description and topic map from a bag or live ROS 2 data",
+    ),
 }
 ALIASES = {"sensor_bridge": "bridge", "sensor-bridge": "bridge"}
 

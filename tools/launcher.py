@@ -273,6 +273,14 @@ def build_parser(command: str) -> argparse.ArgumentParser:
     p.add_argument("--trainer-args", default="", help="extra arguments for the trainer")
     p.add_argument("--inference-args", default="", help="extra arguments for the inference service")
     p.add_argument("--metrics-args", default="", help="extra arguments for the metrics service")
+    g = p.add_argument_group("ROS 2 (rmw_zenoh)")
+    g.add_argument(
+        "--ros2",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="publish the odometry as ROS 2 topics /<robot>/odom/<name> (domain: env ROS_DOMAIN_ID)",
+    )
+    g.add_argument("--ros2-tf", action="store_true", help="also broadcast odom → base_link on /tf")
     cli.add_robot_description(p)
     return p
 
@@ -285,6 +293,13 @@ def router_protocol(router_config: str) -> str:
         raise SystemExit(f"error: router config {router_config}: {exc}") from None
     text = str(listen)
     return "tls" if "tls/" in text else "tcp"
+
+
+def ros2_inference_args(args: argparse.Namespace) -> list[str]:
+    """The inference service's ROS 2 flags for `up`/`demo` (on unless --no-ros2)."""
+    if not args.ros2:
+        return ["--no-ros2"]
+    return ["--ros2"] + (["--ros2-tf"] if args.ros2_tf else [])
 
 
 def main(argv: list[str] | None = None, command: str = "up") -> int:
@@ -323,7 +338,7 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
         ODOMLEARN_ROBOT_DESCRIPTION=os.path.abspath(robot.path) if robot.path else args.robot_description,
         ODOMLEARN_BRIDGE_ARGS=f"{bridge_args} {args.bridge_args}",
         ODOMLEARN_TRAINER_ARGS=args.trainer_args,
-        ODOMLEARN_INFERENCE_ARGS=args.inference_args,
+        ODOMLEARN_INFERENCE_ARGS=" ".join(ros2_inference_args(args) + [args.inference_args]),
         ODOMLEARN_METRICS_ARGS=args.metrics_args,
         ODOMLEARN_PREFIX=args.prefix,
         ODOMLEARN_ROUTER_CONFIG=router_config,
@@ -337,6 +352,16 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
         f'connect/endpoints ["{endpoint}"], e.g. key {Keys(args.robot, args.prefix).corrected}',
         flush=True,
     )
+    if args.ros2:
+        from odomlearn.common.ros2.cli import domain_from_env
+        from odomlearn.common.ros2.outputs import odom_topic
+        from odomlearn.common.wire.keys import ODOM_NAMES
+
+        print(
+            f"ROS 2 (rmw_zenoh, ROS_DOMAIN_ID={domain_from_env()}): ros2 topic echo "
+            f"{odom_topic(args.robot, next(iter(ODOM_NAMES)))} (nodes connect to {endpoint}; docs/ros2.md)",
+            flush=True,
+        )
     sup = Supervisor(run_dir, env)
     watch = CrashWatch(run_dir)
     keys = zconf.keys_from(args)

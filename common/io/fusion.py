@@ -12,7 +12,10 @@ interval (common.channels.DT), so everything is resampled onto one grid:
   its stamp, so the average is time-weighted: for a regular stream it is the plain mean of the
   samples in the interval; with stamp jitter, or a rate that does not divide 40 ms, a measurement
   near an interval edge is shared between the two intervals by time instead of flipping between
-  them. An interval holding no IMU stamp is a gap (the sample is skipped).
+  them. An IMU slower than the grid (median period > 40 ms, e.g. 15 or 20 Hz) is interpolated
+  instead: the interval mean of the piecewise-linear signal through its measurements. So is an
+  interval of a fast IMU that holds no stamp (a lost message). Only neighbours more than
+  ``imu_gap_s`` apart are a gap (the sample is skipped).
 - Wheels: velocities interpolated linearly at t between the two neighbouring messages. Neighbours
   more than ``wheel_gap_s`` apart (or no neighbour on one side) are a gap.
 - A sample with an IMU or wheel gap is skipped, never invented: its grid index (the seq number)
@@ -50,10 +53,11 @@ class FusionError(ValueError):
 class FusionConfig:
     label_gap_s: float = 0.2  # labels further apart than this are not interpolated across
     wheel_gap_s: float = 0.2  # wheel messages further apart than this: the samples between are skipped
+    imu_gap_s: float = 0.1  # IMU messages further apart than this: the samples between are skipped
     imu_hold_s: float = DT  # an IMU measurement stands for at most this long before its stamp
 
     def __post_init__(self) -> None:
-        for name in ("label_gap_s", "wheel_gap_s", "imu_hold_s"):
+        for name in ("label_gap_s", "wheel_gap_s", "imu_gap_s", "imu_hold_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
 
@@ -167,6 +171,7 @@ class Fused:
     label: np.ndarray  # (N, 3) relative to the first valid label; rows with valid False hold 0
     valid: np.ndarray  # (N,) bool
     summary: FusionSummary
+    label_origin: np.ndarray | None = None  # the label pose (in the label's own frame) labels are relative to
 
     def __len__(self) -> int:
         return len(self.seq)
@@ -263,6 +268,54 @@ def _imu_average(
     return avg, good
 
 
+def _interval_means(
+    t_ns: np.ndarray, vals: np.ndarray, grid_ns: np.ndarray, max_gap_s: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Mean over (t − DT, t] of the piecewise-linear signal through the measurements (for IMUs
+    slower than the grid, and for an interval that lost its messages); valid where measurements
+    bracket the whole interval and no two consecutive ones it uses are more than max_gap_s apart."""
+    n, m = len(t_ns), len(grid_ns)
+    out = np.zeros((m, vals.shape[1]))
+    if n < 2:
+        return out, np.zeros(m, dtype=bool)
+    base = int(t_ns[0])
+    s = (t_ns - base) * 1e-9
+    dt = np.diff(s)
+    slope = np.diff(vals, axis=0) / dt[:, None]
+    cum = np.concatenate([np.zeros((1, vals.shape[1])), np.cumsum(0.5 * (vals[:-1] + vals[1:]) * dt[:, None], axis=0)])
+    bad = np.concatenate([[0], np.cumsum(dt > max_gap_s)])  # segments too long to interpolate across
+
+    def integral(tau_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        i = np.clip(np.searchsorted(t_ns, tau_ns, "right") - 1, 0, n - 2)
+        h = (tau_ns - base) * 1e-9 - s[i]
+        return cum[i] + vals[i] * h[:, None] + 0.5 * slope[i] * (h * h)[:, None], i
+
+    a, b = grid_ns - GRID_NS, grid_ns
+    fa, ia = integral(a)
+    fb, ib = integral(b)
+    out = (fb - fa) / DT
+    # b may sit exactly on the last stamp (segment n − 2 ends there): inclusive bounds.
+    ok = (a >= t_ns[0]) & (b <= t_ns[-1]) & (bad[ib + 1] - bad[ia] == 0)
+    out[~ok] = 0.0
+    return out, ok
+
+
+def _imu_resample(
+    t_ns: np.ndarray, vals: np.ndarray, grid_ns: np.ndarray, origin: int, config: FusionConfig, period_s: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The IMU rule: interval averages for an IMU at least as fast as the grid (an interval that lost
+    its messages interpolated), interval means of the interpolated signal for a slower one."""
+    if _slow(period_s):
+        return _interval_means(t_ns, vals, grid_ns, config.imu_gap_s)
+    avg, ok = _imu_average(t_ns, vals, grid_ns, origin, config.imu_hold_s, period_s)
+    if not ok.all():
+        fill, fill_ok = _interval_means(t_ns, vals, grid_ns, config.imu_gap_s)
+        hole = ~ok & fill_ok
+        avg[hole] = fill[hole]
+        ok = ok | hole
+    return avg, ok
+
+
 def _interp_bracketed(
     t_ns: np.ndarray, vals: np.ndarray, grid_ns: np.ndarray, max_gap_s: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -286,8 +339,33 @@ def _interp_bracketed(
     return out, ok
 
 
-def fuse(streams: Streams, config: FusionConfig = FusionConfig()) -> Fused:
-    """Resamples the streams onto the 25 Hz grid (see the module docstring for every rule)."""
+def _slow(period_s: float | None) -> bool:
+    """An IMU slower than the grid: its interval means are interpolated (docs/bags.md, rule 3)."""
+    return period_s is not None and period_s > DT * (1 + 1e-6)
+
+
+def first_grid_index(imu_t: np.ndarray, wheel_t: np.ndarray, imu_period_s: float | None) -> int:
+    """The first grid index n (t_n = n · 40 ms) at which both streams have started; for an IMU slower
+    than the grid, the first whose whole interval the IMU has measured (its mean is interpolated)."""
+    start_imu = int(imu_t.min()) + (GRID_NS if _slow(imu_period_s) else 0)
+    return -(-max(start_imu, int(wheel_t.min())) // GRID_NS)
+
+
+def fuse(
+    streams: Streams,
+    config: FusionConfig = FusionConfig(),
+    *,
+    span: tuple[int, int] | None = None,
+    seq0: int | None = None,
+    label_origin: np.ndarray | None = None,
+) -> Fused:
+    """Resamples the streams onto the 25 Hz grid (see the module docstring for every rule).
+
+    A recording is fused whole (span None: the grid of the streams' overlap; seq 0 its first
+    sample; labels relative to the first valid one). LiveFusion calls the same function on a
+    sliding window: span = the absolute grid indices (t_n = n · 40 ms) to compute, seq0 = the grid
+    index of seq 0, label_origin = the label pose that earlier windows made the odom origin.
+    """
     summary = FusionSummary()
     imu_t, imu, st_imu = clean(streams.imu_t, streams.imu, "imu")
     wheel_t, wheel, st_wheel = clean(streams.wheel_t, streams.wheel, "wheels")
@@ -297,7 +375,7 @@ def fuse(streams: Streams, config: FusionConfig = FusionConfig()) -> Fused:
         lab = np.asarray(streams.label, dtype=np.float64).copy()
         lab_t, lab, st_lab = clean(streams.label_t, lab, "labels")
         summary.streams["labels"] = st_lab
-        if st_lab.median_period_s and st_lab.median_period_s > config.label_gap_s:
+        if span is None and st_lab.median_period_s and st_lab.median_period_s > config.label_gap_s:
             log.warning(
                 "labels arrive every %.3f s (median) but label_gap_s is %.3f s: almost every "
                 "label will be invalid; raise fusion.label_gap_s in the topic map",
@@ -308,18 +386,21 @@ def fuse(streams: Streams, config: FusionConfig = FusionConfig()) -> Fused:
         raise FusionError("no usable IMU messages")
     if len(wheel_t) == 0:
         raise FusionError("no usable wheel messages")
-    start, end = max(imu_t[0], wheel_t[0]), min(imu_t[-1], wheel_t[-1])
-    n0, n1 = -(-int(start) // GRID_NS), int(end) // GRID_NS
-    if n1 < n0:
-        raise FusionError(
-            f"the IMU ({imu_t[0] * 1e-9:.3f}–{imu_t[-1] * 1e-9:.3f} s) and wheel "
-            f"({wheel_t[0] * 1e-9:.3f}–{wheel_t[-1] * 1e-9:.3f} s) streams do not overlap"
-        )
+    if span is None:
+        n0, n1 = first_grid_index(imu_t, wheel_t, st_imu.median_period_s), int(min(imu_t[-1], wheel_t[-1])) // GRID_NS
+        if n1 < n0:
+            raise FusionError(
+                f"the IMU ({imu_t[0] * 1e-9:.3f}–{imu_t[-1] * 1e-9:.3f} s) and wheel "
+                f"({wheel_t[0] * 1e-9:.3f}–{wheel_t[-1] * 1e-9:.3f} s) streams do not overlap"
+            )
+    else:
+        n0, n1 = span
+    seq0 = n0 if seq0 is None else seq0
     origin = n0 * GRID_NS
     grid = origin + np.arange(n1 - n0 + 1, dtype=np.int64) * GRID_NS
-    summary.grid_start_ns, summary.n_grid = int(origin), len(grid)
+    summary.grid_start_ns, summary.n_grid = int(seq0 * GRID_NS), len(grid)
 
-    imu_avg, imu_ok = _imu_average(imu_t, imu, grid, origin, config.imu_hold_s, st_imu.median_period_s or DT)
+    imu_avg, imu_ok = _imu_resample(imu_t, imu, grid, origin, config, st_imu.median_period_s or DT)
     wheel_v, wheel_ok = _interp_bracketed(wheel_t, wheel, grid, config.wheel_gap_s)
     publish = imu_ok & wheel_ok
     for name, mask in (("imu", ~imu_ok & wheel_ok), ("wheel", imu_ok & ~wheel_ok), ("imu+wheel", ~imu_ok & ~wheel_ok)):
@@ -334,9 +415,10 @@ def fuse(streams: Streams, config: FusionConfig = FusionConfig()) -> Fused:
     else:
         label, label_ok = np.zeros((len(grid), 3)), np.zeros(len(grid), dtype=bool)
     label_ok &= publish
+    if label_origin is None and label_ok.any():
+        label_origin = label[np.flatnonzero(label_ok)[0]].copy()
     if label_ok.any():
-        first = label[np.flatnonzero(label_ok)[0]].copy()
-        label[label_ok] = se2.relative(first, label[label_ok])
+        label[label_ok] = se2.relative(label_origin, label[label_ok])
     label[~label_ok] = 0.0
 
     gaps = [
@@ -357,10 +439,138 @@ def fuse(streams: Streams, config: FusionConfig = FusionConfig()) -> Fused:
     summary.n_published = len(idx)
     summary.n_label_valid = int(label_ok.sum())
     return Fused(
-        stamp_ns=grid[idx], seq=idx.astype(np.int64), u=u[idx], label=label[idx], valid=label_ok[idx], summary=summary
+        stamp_ns=grid[idx],
+        seq=(idx + (n0 - seq0)).astype(np.int64),
+        u=u[idx],
+        label=label[idx],
+        valid=label_ok[idx],
+        summary=summary,
+        label_origin=label_origin,
     )
 
 
 def log_summary(summary: FusionSummary, logger: logging.Logger = log) -> None:
     for line in summary.lines():
         logger.info("%s", line)
+
+
+# ----------------------------------------------------------------------------------------------
+# Live streams: the same fuse() on a sliding window
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class LiveCounts:
+    """What a LiveFusion has done so far (logged by the live source, answered in its status)."""
+
+    received: dict[str, int] = field(default_factory=lambda: {"imu": 0, "wheels": 0, "labels": 0})
+    late: dict[str, int] = field(default_factory=lambda: {"imu": 0, "wheels": 0, "labels": 0})
+    published: int = 0
+    label_valid: int = 0
+    skipped: dict[str, int] = field(default_factory=dict)
+
+    def line(self) -> str:
+        skipped = sum(self.skipped.values())
+        detail = f" ({', '.join(f'{k} gap: {v}' for k, v in sorted(self.skipped.items()))})" if skipped else ""
+        late = sum(self.late.values())
+        return (
+            f"received {', '.join(f'{n} {k}' for k, n in self.received.items())}; "
+            f"{self.published} samples published, {skipped} skipped{detail}, {self.label_valid} with a valid label"
+            + (f"; {late} messages arrived too late to use" if late else "")
+        )
+
+
+class LiveFusion:
+    """fuse() on live streams: messages are added as they arrive; step() fuses every grid time that
+    all streams have passed, with exactly the rules (and the code) a recording is fused with.
+
+    A grid time t is fused once the IMU and the wheels have a message at or after t, and the labels
+    one too: or, when the labels have been silent for more than 2 × label_gap_s of sensor time
+    (a VIO outage: waiting longer cannot make the label valid), without it. Everything depends on
+    sensor stamps only, so a replay faster than real time fuses the same samples. Each window holds
+    the history the rules look back over (the gap limits, one IMU period); older messages are dropped.
+    """
+
+    KINDS = ("imu", "wheels", "labels")
+
+    def __init__(self, config: FusionConfig = FusionConfig(), has_labels: bool = True) -> None:
+        self.config, self.has_labels = config, has_labels
+        self._t: dict[str, list[np.ndarray]] = {k: [] for k in self.KINDS}
+        self._v: dict[str, list[np.ndarray]] = {k: [] for k in self.KINDS}
+        self.last: dict[str, int | None] = {k: None for k in self.KINDS}
+        self.first_ns: int | None = None
+        self.next_n: int | None = None  # next grid index to fuse
+        self.seq0: int | None = None
+        self.label_origin: np.ndarray | None = None
+        self.counts = LiveCounts()
+        self.history_ns = int((max(config.imu_gap_s, config.wheel_gap_s, config.label_gap_s) + 3 * DT) * 1e9)
+
+    def add(self, kind: str, t_ns: int, values) -> None:
+        self.counts.received[kind] += 1
+        if self.next_n is not None and t_ns < self.next_n * GRID_NS - self.history_ns:
+            self.counts.late[kind] += 1  # the window has moved on: this message can change nothing
+            return
+        self._t[kind].append(np.array([t_ns], dtype=np.int64))
+        self._v[kind].append(np.asarray(values, dtype=np.float64).reshape(1, -1))
+        self.last[kind] = t_ns if self.last[kind] is None else max(self.last[kind], t_ns)
+        self.first_ns = t_ns if self.first_ns is None else min(self.first_ns, t_ns)
+
+    def _arrays(self, kind: str) -> tuple[np.ndarray, np.ndarray]:
+        if len(self._t[kind]) > 1:
+            self._t[kind] = [np.concatenate(self._t[kind])]
+            self._v[kind] = [np.concatenate(self._v[kind])]
+        if not self._t[kind]:
+            return np.zeros(0, dtype=np.int64), np.zeros((0, 6 if kind == "imu" else 2 if kind == "wheels" else 3))
+        return self._t[kind][0], self._v[kind][0]
+
+    def horizon(self) -> int | None:
+        """The last grid index that can be fused now, or None."""
+        if self.last["imu"] is None or self.last["wheels"] is None:
+            return None
+        h = min(self.last["imu"], self.last["wheels"])
+        n_h = h // GRID_NS
+        if self.has_labels:
+            lab = self.last["labels"] if self.last["labels"] is not None else self.first_ns
+            if h - lab <= 2 * self.config.label_gap_s * 1e9:  # the next label may still be on its way
+                n_h = min(n_h, lab // GRID_NS)
+        return int(n_h)
+
+    def step(self) -> Fused | None:
+        """The newly fusable samples (possibly none), or None when nothing is due yet."""
+        n_h = self.horizon()
+        if n_h is None:
+            return None
+        if self.next_n is None:
+            imu_t, _ = self._arrays("imu")
+            wheel_t, _ = self._arrays("wheels")
+            if len(imu_t) < 3:
+                return None  # the IMU's rate decides where the grid starts
+            period = float(np.median(np.diff(np.sort(imu_t)))) * 1e-9
+            self.next_n = first_grid_index(imu_t, wheel_t, period)
+            self.seq0 = self.next_n
+        if n_h < self.next_n:
+            return None
+        cut = self.next_n * GRID_NS - self.history_ns
+        arrays = {}
+        for kind in self.KINDS:
+            t, v = self._arrays(kind)
+            keep = t >= cut
+            t, v = t[keep], v[keep]
+            self._t[kind], self._v[kind] = ([t], [v]) if len(t) else ([], [])
+            arrays[kind] = (t, v)
+        streams = Streams(
+            arrays["imu"][0],
+            arrays["imu"][1],
+            arrays["wheels"][0],
+            arrays["wheels"][1],
+            arrays["labels"][0] if self.has_labels else None,
+            arrays["labels"][1] if self.has_labels else None,
+        )
+        fused = fuse(streams, self.config, span=(self.next_n, n_h), seq0=self.seq0, label_origin=self.label_origin)
+        self.label_origin = fused.label_origin
+        self.next_n = n_h + 1
+        self.counts.published += fused.summary.n_published
+        self.counts.label_valid += fused.summary.n_label_valid
+        for k, v in fused.summary.skipped.items():
+            self.counts.skipped[k] = self.counts.skipped.get(k, 0) + v
+        return fused

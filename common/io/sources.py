@@ -55,23 +55,27 @@ class RecordedSource:
             yield seq, row
 
 
-def bag_source(path: str, topic_map: str | None, robot: RobotDescription, out=None) -> RecordedSource:
-    """A ROS 1/ROS 2 bag fused to 25 Hz (bags.BagError on any problem). Without a topic map the
-    proposal is printed to out (YAML) and used when complete."""
+def bag_source(
+    path: str, topic_map: str | None, robot: RobotDescription, out=None, check: bool = True
+) -> RecordedSource:
+    """A ROS 1/ROS 2 bag fused to 25 Hz and checked (bags.BagError on any problem, a physically
+    inconsistent one included). Without a topic map the proposal is printed to out (YAML) and used
+    when complete."""
     import sys
 
     from odomlearn.common.io.bags import fuse_bag
 
     fused, _, desc = fuse_bag(
-        path, topic_map, robot, out or sys.stdout, "odomlearn bridge", logging.getLogger("odomlearn.bridge")
+        path, topic_map, robot, out or sys.stdout, "odomlearn bridge", logging.getLogger("odomlearn.bridge"), check
     )
     return RecordedSource(list(fused.rows()), fused.summary.grid_start_ns, desc)
 
 
-def mcap_source(path: str) -> RecordedSource:
-    """A fused MCAP stream (odomlearn import, or the fused channel of odomlearn record)."""
-    from odomlearn.common.io.bags import BagError
-    from odomlearn.common.io.fused import read_fused
+def mcap_source(path: str, robot: RobotDescription | None = None, check: bool = True) -> RecordedSource:
+    """A fused MCAP stream (odomlearn import, or the fused channel of odomlearn record), checked for
+    physical consistency like a bag when a robot description is given."""
+    from odomlearn.common.io.bags import BagError, check_fused
+    from odomlearn.common.io.fused import read_fused, to_arrays
 
     try:
         samples = list(read_fused(path))
@@ -81,6 +85,8 @@ def mcap_source(path: str) -> RecordedSource:
         raise BagError(f"{path}: not a readable fused MCAP file: {' '.join(str(exc).split())[:200]}") from None
     if not samples:
         raise BagError(f"{path}: no fused samples on /odomlearn/fused")
+    if check and robot is not None:
+        check_fused(to_arrays(samples), None, robot, path, logging.getLogger("odomlearn.bridge"))
     start, seq0 = samples[0].stamp, samples[0].seq
     items = []
     for s in samples:

@@ -38,17 +38,27 @@ QOS_PROFILE = """- history: 3
 # (x, y, θ) of the planar 3×3 covariance → (x, y, yaw) rows/columns of ROS's 6×6 (x y z roll pitch yaw).
 _COV_INDEX = (0, 1, 5)
 
-_store = None
+TF_TYPE = "tf2_msgs/msg/TFMessage"
+_stores: dict[str, object] = {}
+
+
+def _get(name: str):
+    if name not in _stores:
+        from rosbags.typesys import Stores, get_typestore
+
+        _stores[name] = get_typestore(getattr(Stores, name))
+    return _stores[name]
 
 
 def typestore():
-    """ROS 2 Humble types from rosbags (loaded once, on first use)."""
-    global _store
-    if _store is None:
-        from rosbags.typesys import Stores, get_typestore
+    """ROS 2 Humble types from rosbags (loaded once, on first use). The messages odomlearn reads and
+    writes have the same definitions (and CDR) in Humble, Jazzy and later."""
+    return _get("ROS2_HUMBLE")
 
-        _store = get_typestore(Stores.ROS2_HUMBLE)
-    return _store
+
+def jazzy_typestore():
+    """ROS 2 Jazzy types: what the RIHS01 type hashes of rmw_zenoh keys are computed from."""
+    return _get("ROS2_JAZZY")
 
 
 def msgdef(typename: str = ODOMETRY_TYPE) -> str:
@@ -97,6 +107,28 @@ def odometry_msg(o: Odometry, dt: float = DT):
 
 def serialize_odometry(o: Odometry) -> bytes:
     return bytes(typestore().serialize_cdr(odometry_msg(o), ODOMETRY_TYPE))
+
+
+def tf_message(o: Odometry, parent: str | None = None, child: str | None = None):
+    """A tf2_msgs/msg/TFMessage holding the transform parent (odom) → child (base_link) of a pose."""
+    T = typestore().types
+    qx, qy, qz, qw = yaw_quaternion(o.pose.theta)
+    tf = T["geometry_msgs/msg/TransformStamped"](
+        header=T["std_msgs/msg/Header"](
+            stamp=T["builtin_interfaces/msg/Time"](sec=o.stamp // 1_000_000_000, nanosec=o.stamp % 1_000_000_000),
+            frame_id=parent or o.frame_id,
+        ),
+        child_frame_id=child or o.child_frame_id,
+        transform=T["geometry_msgs/msg/Transform"](
+            translation=T["geometry_msgs/msg/Vector3"](x=o.pose.x, y=o.pose.y, z=0.0),
+            rotation=T["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw),
+        ),
+    )
+    return T[TF_TYPE](transforms=[tf])
+
+
+def serialize_tf(o: Odometry) -> bytes:
+    return bytes(typestore().serialize_cdr(tf_message(o), TF_TYPE))
 
 
 def deserialize_odometry(data: bytes):

@@ -6,12 +6,17 @@ inverted, wheel odometry at 50 Hz, VIO labels at 30 Hz from a camera 0.15 m ahea
 its own world frame, with the simulator's VIO dropouts and one extra 2 s gap, header-stamp jitter,
 receive-time latency, one message delivered out of order and one duplicated. The tests compare its
 import with the simulator's own 25 Hz stream.
+
+Quirks inject the errors `odomlearn calibrate` and the consistency checks must find, each with a
+known true value: another IMU mount or rate, an accelerometer that reports acceleration instead of
+specific force, stamp offsets, a label scale, a wheel-speed scale, slower wheels, and the floor's
+skid-steer track factor χ (the effective track is χ × the geometric track).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +27,7 @@ from odomlearn.common.wire.channels import DT
 
 EPOCH_NS = 1_700_000_000 * 10**9  # example bags start here (a multiple of 40 ms)
 JOINTS = ("front_left_wheel_joint", "rear_left_wheel_joint", "front_right_wheel_joint", "rear_right_wheel_joint")
+JOINT_SIGNS = (1.0, 1.0, -1.0, -1.0)
 EXAMPLE_IMU_RPY_DEG = (180.0, 0.0, 90.0)
 EXAMPLE_LABEL_EXTRINSIC = (0.15, 0.0, 0.0)  # camera pose in base_link: x, y [m], yaw [deg]
 EXAMPLE_WORLD = (3.0, -2.0, 2.6)  # the camera's world frame is not the start pose
@@ -30,6 +36,25 @@ LABEL_TOPICS = {
     "db3": ("/vrpn/jackal/pose", "geometry_msgs/msg/PoseStamped"),
     "mcap": ("/vio/pose", "geometry_msgs/msg/PoseWithCovarianceStamped"),
 }
+IMU_TOPIC, JOINT_TOPIC, ODOM_TOPIC = "/imu/data", "/joint_states", "/jackal_velocity_controller/odom"
+
+
+@dataclass(frozen=True)
+class Quirks:
+    """What the example recording gets wrong or different, with the true values (defaults: the
+    standard example bag)."""
+
+    imu_rpy_deg: tuple[float, float, float] = EXAMPLE_IMU_RPY_DEG  # IMU mount in base_link
+    imu_every: int = 1  # IMU every n-th physics step (200 Hz / n: 10 → 20 Hz)
+    wheel_every: int = 4  # JointState every n-th physics step (4 → 50 Hz, 20 → 10 Hz)
+    accel_sign: float = 1.0  # −1: the driver reports acceleration (−9.81 on up), not specific force
+    imu_time_offset_s: float = 0.0  # IMU header stamps = true time + this
+    label_time_offset_s: float = 0.0  # label header stamps = true time + this
+    label_scale: float = 1.0  # label positions × this (a VIO map at the wrong scale)
+    joint_velocity_scale: float = 1.0  # JointState velocities × this (wrong encoder scale)
+    chi: float | None = None  # one floor everywhere with this skid-steer track factor (None: the room's floors)
+    stamp_jitter: bool = True  # header-stamp jitter (IMU σ 0.2 ms, wheels and labels σ 1 ms)
+    mishaps: bool = True  # one IMU message out of order, one duplicated JointState, one extra 2 s label gap
 
 
 @dataclass
@@ -39,6 +64,81 @@ class ExampleBag:
     epoch_ns: int  # sim time 0 in bag time
     topic_map: dict  # the true mapping, as plain topic-map data
     label_gap: tuple[float, float]  # the injected label gap [s, sim time]
+    params: object = None  # the simulator's JackalParams
+    quirks: Quirks = Quirks()
+
+
+class _Msgs:
+    """Message constructors of one typestore (ROS 1 Noetic or ROS 2 Humble)."""
+
+    def __init__(self, ts, ros1: bool) -> None:
+        self.T, self.ros1 = ts.types, ros1
+        self.cov, self.cov9 = np.zeros(36), np.zeros(9)
+
+    def header(self, stamp_ns: int, frame: str, seq: int = 0):
+        T = self.T
+        stamp = T["builtin_interfaces/msg/Time"](sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9)
+        if self.ros1:
+            return T["std_msgs/msg/Header"](seq=seq, stamp=stamp, frame_id=frame)
+        return T["std_msgs/msg/Header"](stamp=stamp, frame_id=frame)
+
+    def vec(self, v):
+        return self.T["geometry_msgs/msg/Vector3"](x=float(v[0]), y=float(v[1]), z=float(v[2]))
+
+    def pose(self, x, y, z, yaw):
+        T = self.T
+        q = T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
+        return T["geometry_msgs/msg/Pose"](
+            position=T["geometry_msgs/msg/Point"](x=float(x), y=float(y), z=float(z)), orientation=q
+        )
+
+    def imu(self, stamp_ns: int, seq: int, gyro, acc):
+        no_orientation = np.zeros(9)
+        no_orientation[0] = -1.0  # REP-145: this IMU gives no orientation estimate
+        T = self.T
+        return T["sensor_msgs/msg/Imu"](
+            header=self.header(stamp_ns, "imu_link", seq),
+            orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+            orientation_covariance=no_orientation,
+            angular_velocity=self.vec(gyro),
+            angular_velocity_covariance=self.cov9,
+            linear_acceleration=self.vec(acc),
+            linear_acceleration_covariance=self.cov9,
+        )
+
+    def joint_state(self, stamp_ns: int, seq: int, pos, vel):
+        return self.T["sensor_msgs/msg/JointState"](
+            header=self.header(stamp_ns, "base_link", seq),
+            name=list(JOINTS),
+            position=pos,
+            velocity=vel,
+            effort=np.zeros(0),
+        )
+
+    def odometry(self, stamp_ns: int, seq: int, frame: str, child: str, pose, twist=(0.0, 0.0)):
+        T = self.T
+        tw = T["geometry_msgs/msg/TwistWithCovariance"](
+            twist=T["geometry_msgs/msg/Twist"](linear=self.vec((twist[0], 0, 0)), angular=self.vec((0, 0, twist[1]))),
+            covariance=self.cov,
+        )
+        return T["nav_msgs/msg/Odometry"](
+            header=self.header(stamp_ns, frame, seq),
+            child_frame_id=child,
+            pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=self.cov),
+            twist=tw,
+        )
+
+    def label(self, label_type: str, stamp_ns: int, seq: int, x: float, y: float, yaw: float):
+        T = self.T
+        p = self.pose(x, y, 0.3, yaw)
+        if label_type == "nav_msgs/msg/Odometry":
+            return self.odometry(stamp_ns, seq, "t265_odom_frame", "t265_pose_frame", p)
+        h = self.header(stamp_ns, "t265_odom_frame", seq)
+        if label_type == "geometry_msgs/msg/PoseStamped":
+            return T["geometry_msgs/msg/PoseStamped"](header=h, pose=p)
+        return T["geometry_msgs/msg/PoseWithCovarianceStamped"](
+            header=h, pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=p, covariance=self.cov)
+        )
 
 
 def _interp_pose(t_src: np.ndarray, pose: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -48,6 +148,127 @@ def _interp_pose(t_src: np.ndarray, pose: np.ndarray, t: np.ndarray) -> np.ndarr
     )
 
 
+def _to_ns(t_s) -> np.ndarray:
+    return EPOCH_NS + np.round(np.asarray(t_s) * 1e9).astype(np.int64)
+
+
+def _jitter(rng, n: int, sigma: float, q: Quirks) -> np.ndarray:
+    if not q.stamp_jitter:
+        rng.normal(0, sigma, n)  # keep the generator's sequence independent of the switch
+        return np.zeros(n, dtype=np.int64)
+    return np.round(rng.normal(0, sigma, n) * 1e9).astype(np.int64)
+
+
+def _imu_messages(m: _Msgs, raw, rng, q: Quirks) -> list:
+    """IMU on its mount (v_imu = Rᵀ v_base), one message of every q.imu_every physics steps."""
+    R = rpy_matrix(*(math.radians(v) for v in q.imu_rpy_deg))
+    acc_i, gyro_i = q.accel_sign * raw.imu_acc @ R, raw.imu_gyro @ R  # row-vector form of Rᵀ v
+    k_all = np.arange(q.imu_every - 1, len(raw), q.imu_every)
+    t_true = _to_ns(raw.t[k_all] + q.imu_time_offset_s)
+    stamp = t_true + _jitter(rng, len(k_all), 0.2e-3, q)
+    recv = stamp + rng.integers(1_000_000, 3_000_000, len(k_all))
+    out = [
+        (int(recv[j]), IMU_TOPIC, m.imu(int(stamp[j]), j, gyro_i[k], acc_i[k])) for j, k in enumerate(k_all.tolist())
+    ]
+    if q.mishaps:  # one IMU message delivered late: swap the receive times of two neighbours
+        j = len(out) // 3
+        (r1, tp1, m1), (r2, tp2, m2) = out[j], out[j + 1]
+        out[j], out[j + 1] = (r2, tp1, m1), (r1, tp2, m2)
+    return out
+
+
+def _wheel_messages(m: _Msgs, raw, rng, params, q: Quirks) -> list:
+    """JointState (right side inverted) and the stock controller's wheel odometry, on the wheel grid."""
+    wk = np.arange(q.wheel_every - 1, len(raw), q.wheel_every)
+    stamp = _to_ns(raw.t[wk]) + _jitter(rng, len(wk), 1e-3, q)
+    recv = stamp + rng.integers(2_000_000, 6_000_000, len(wk))
+    r_nom, track = params.wheel_radius_nominal, params.track_nominal
+    dt = q.wheel_every * (raw.t[1] - raw.t[0])
+    signs = np.array(JOINT_SIGNS)
+    odom_pose = np.zeros(3)
+    out = []
+    for j, k in enumerate(wk.tolist()):
+        vl, vr = raw.wheel_speed[k]
+        al, ar = raw.wheel_angle[k]
+        vel = np.array([vl, vl, vr, vr]) / r_nom * signs * q.joint_velocity_scale
+        pos = np.array([al, al, ar, ar]) * signs
+        js = m.joint_state(int(stamp[j]), j, pos, vel)
+        out.append((int(recv[j]), JOINT_TOPIC, js))
+        if q.mishaps and j == len(wk) // 2:
+            out.append((int(recv[j]) + 1, JOINT_TOPIC, js))  # a duplicate (driver re-sent it)
+        v, om = 0.5 * (vl + vr), (vr - vl) / track
+        odom_pose = se2.compose(odom_pose, np.array([v * dt, 0.0, om * dt]))
+        pose = m.pose(odom_pose[0], odom_pose[1], 0, odom_pose[2])
+        out.append(
+            (int(recv[j]) + 100_000, ODOM_TOPIC, m.odometry(int(stamp[j]), j, "odom", "base_link", pose, (v, om)))
+        )
+    return out
+
+
+def _label_messages(m: _Msgs, raw, trace, rng, q: Quirks, label_type: str, label_topic: str, gap0: float) -> list:
+    """Labels at 30 Hz: the true pose plus the simulator's VIO error, seen by a camera ahead of
+    base_link, in the camera's own world frame; dropouts of the simulator plus one 2 s gap."""
+    t_lab = np.arange(0.0, raw.t[-1], 1.0 / 30.0)
+    truth = _interp_pose(raw.t, raw.pose, t_lab)
+    err = trace.label - trace.truth
+    err[:, 2] = se2.wrap(err[:, 2])
+    base = truth + np.stack([np.interp(t_lab, trace.t, err[:, i]) for i in range(3)], axis=1)
+    ext = np.array([EXAMPLE_LABEL_EXTRINSIC[0], EXAMPLE_LABEL_EXTRINSIC[1], math.radians(EXAMPLE_LABEL_EXTRINSIC[2])])
+    world = se2.compose(np.array(EXAMPLE_WORLD), se2.compose(base, ext))
+    world[:, :2] *= q.label_scale
+    idx = np.minimum(np.ceil(t_lab / DT - 1e-9).astype(int), len(trace.t) - 1)
+    keep = trace.label_valid[idx]
+    if q.mishaps:
+        keep &= ~((t_lab >= gap0) & (t_lab < gap0 + 2.0))
+    stamp = _to_ns(t_lab + q.label_time_offset_s) + _jitter(rng, len(t_lab), 1e-3, q)
+    recv = stamp + rng.integers(20_000_000, 40_000_000, len(t_lab))
+    return [
+        (int(recv[j]), label_topic, m.label(label_type, int(stamp[j]), int(j), *world[j])) for j in np.flatnonzero(keep)
+    ]
+
+
+def true_topic_map(fmt: str, params, q: Quirks = Quirks()) -> dict:
+    """The mapping a correct topic map gives for an example bag (plain topic-map data)."""
+    label_topic = LABEL_TOPICS[fmt][0]
+    imu: dict = {"topic": IMU_TOPIC, "rotation": {"rpy_deg": list(q.imu_rpy_deg)}}
+    if q.accel_sign < 0:
+        imu["accel_scale"] = -1.0
+    if q.imu_time_offset_s:
+        imu["time_offset_s"] = -q.imu_time_offset_s
+    labels: dict = {"topic": label_topic, "extrinsic": list(EXAMPLE_LABEL_EXTRINSIC)}
+    if q.label_scale != 1.0:
+        labels["scale"] = q.label_scale
+    if q.label_time_offset_s:
+        labels["time_offset_s"] = -q.label_time_offset_s
+    wheel_gap = max(0.2, round(3 * q.wheel_every / 200.0, 2))
+    imu_gap = max(0.1, round(3 * q.imu_every / 200.0, 2))
+    return {
+        "imu": imu,
+        "wheels": {
+            "topic": JOINT_TOPIC,
+            "type": "joint_state",
+            "radius": params.wheel_radius_nominal,
+            "joints": [
+                {"name": n, "side": "left" if "left" in n else "right", "sign": int(s)}
+                for n, s in zip(JOINTS, JOINT_SIGNS)
+            ],
+        },
+        "labels": labels,
+        "fusion": {"label_gap_s": 0.2, "wheel_gap_s": wheel_gap, "imu_gap_s": imu_gap},
+        "stamps": "header",
+    }
+
+
+def example_params(q: Quirks = Quirks()):
+    """The simulator's parameters for these quirks (one uniform floor when q.chi is set)."""
+    from odomlearn.common.sim.simulator import TILES, JackalParams
+
+    params = JackalParams()
+    if q.chi is not None:
+        params = replace(params, floor_default=replace(TILES, chi=q.chi), floor_patches=())
+    return params
+
+
 def make_example_bag(
     path: str | Path,
     fmt: str = "mcap",
@@ -55,183 +276,44 @@ def make_example_bag(
     seed: int = 0,
     profile: str = "teleop",
     label_gap_at: float | None = None,
+    quirks: Quirks = Quirks(),
 ) -> ExampleBag:
     """Writes a simulated Jackal recording in a real bag format ("mcap", "db3" or ROS 1 "bag")."""
     from rosbags.typesys import Stores, get_typestore
 
-    from odomlearn.common.sim.simulator import JackalParams, simulate
+    from odomlearn.common.sim.simulator import simulate
 
     if fmt not in LABEL_TOPICS:
         raise ValueError(f"format must be one of {', '.join(LABEL_TOPICS)}")
     path = Path(path)
-    params = JackalParams()
+    params = example_params(quirks)
     trace = simulate(profile, duration_s, seed=seed, params=params, raw=True)
-    raw = trace.raw
-    assert raw is not None  # simulate(raw=True) keeps the physics-rate streams
+    assert trace.raw is not None  # simulate(raw=True) keeps the physics-rate streams
     rng = np.random.default_rng(seed + 1000)
     ts = get_typestore(Stores.ROS1_NOETIC if fmt == "bag" else Stores.ROS2_HUMBLE)
-    T = ts.types
-    ros1 = fmt == "bag"
-
-    def header(stamp_ns: int, frame: str, seq: int = 0):
-        stamp = T["builtin_interfaces/msg/Time"](sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9)
-        if ros1:
-            return T["std_msgs/msg/Header"](seq=seq, stamp=stamp, frame_id=frame)
-        return T["std_msgs/msg/Header"](stamp=stamp, frame_id=frame)
-
-    def vec(v):
-        return T["geometry_msgs/msg/Vector3"](x=float(v[0]), y=float(v[1]), z=float(v[2]))
-
-    def quat(yaw: float):
-        return T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
-
-    def pose(x, y, z, yaw):
-        return T["geometry_msgs/msg/Pose"](
-            position=T["geometry_msgs/msg/Point"](x=float(x), y=float(y), z=float(z)), orientation=quat(float(yaw))
-        )
-
-    cov = np.zeros(36)
-    cov9 = np.zeros(9)
-    out: list[tuple[int, str, object]] = []  # (receive ns, topic, message)
-
-    def to_ns(t_s: np.ndarray) -> np.ndarray:
-        return EPOCH_NS + np.round(np.asarray(t_s) * 1e9).astype(np.int64)
-
-    # IMU, 200 Hz, mounted upside down and turned 90°: v_imu = Rᵀ v_base.
-    R = rpy_matrix(*(math.radians(v) for v in EXAMPLE_IMU_RPY_DEG))
-    acc_i, gyro_i = raw.imu_acc @ R, raw.imu_gyro @ R  # row-vector form of Rᵀ v
-    t_true = to_ns(raw.t)
-    imu_stamp = t_true + np.round(rng.normal(0, 0.2e-3, len(t_true)) * 1e9).astype(np.int64)
-    imu_recv = imu_stamp + rng.integers(1_000_000, 3_000_000, len(t_true))
-    no_orientation = np.zeros(9)
-    no_orientation[0] = -1.0  # REP-145: this IMU gives no orientation estimate
-    for k in range(len(raw)):
-        out.append(
-            (
-                int(imu_recv[k]),
-                "/imu/data",
-                T["sensor_msgs/msg/Imu"](
-                    header=header(int(imu_stamp[k]), "imu_link", k),
-                    orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
-                    orientation_covariance=no_orientation,
-                    angular_velocity=vec(gyro_i[k]),
-                    angular_velocity_covariance=cov9,
-                    linear_acceleration=vec(acc_i[k]),
-                    linear_acceleration_covariance=cov9,
-                ),
-            )
-        )
-    # One IMU message delivered late: swap the receive times of two neighbours.
-    k = len(raw) // 3
-    (r1, tp1, m1), (r2, tp2, m2) = out[k], out[k + 1]
-    out[k], out[k + 1] = (r2, tp1, m1), (r1, tp2, m2)
-
-    # Wheels: JointState at 50 Hz (every 4th physics step, on the 20 ms grid), right side inverted.
-    wk = np.arange(3, len(raw), 4)
-    w_stamp = t_true[wk] + np.round(rng.normal(0, 1e-3, len(wk)) * 1e9).astype(np.int64)
-    w_recv = w_stamp + rng.integers(2_000_000, 6_000_000, len(wk))
-    r_nom, track = params.wheel_radius_nominal, params.track_nominal
-    signs = (1.0, 1.0, -1.0, -1.0)
-    odom_pose = np.zeros(3)
-    for j, k in enumerate(wk.tolist()):
-        vl, vr = raw.wheel_speed[k]
-        al, ar = raw.wheel_angle[k]
-        vel = np.array([vl, vl, vr, vr]) / r_nom * signs
-        pos = np.array([al, al, ar, ar]) * signs
-        js = T["sensor_msgs/msg/JointState"](
-            header=header(int(w_stamp[j]), "base_link", j),
-            name=list(JOINTS),
-            position=pos,
-            velocity=vel,
-            effort=np.zeros(0),
-        )
-        out.append((int(w_recv[j]), "/joint_states", js))
-        if j == len(wk) // 2:
-            out.append((int(w_recv[j]) + 1, "/joint_states", js))  # a duplicate (driver re-sent it)
-        # The stock controller's wheel odometry from the same encoders.
-        v, om = 0.5 * (vl + vr), (vr - vl) / track
-        odom_pose = se2.compose(odom_pose, np.array([v * 0.02, 0.0, om * 0.02]))
-        twist = T["geometry_msgs/msg/TwistWithCovariance"](
-            twist=T["geometry_msgs/msg/Twist"](linear=vec((v, 0, 0)), angular=vec((0, 0, om))), covariance=cov
-        )
-        out.append(
-            (
-                int(w_recv[j]) + 100_000,
-                "/jackal_velocity_controller/odom",
-                T["nav_msgs/msg/Odometry"](
-                    header=header(int(w_stamp[j]), "odom", j),
-                    child_frame_id="base_link",
-                    pose=T["geometry_msgs/msg/PoseWithCovariance"](
-                        pose=pose(odom_pose[0], odom_pose[1], 0, odom_pose[2]), covariance=cov
-                    ),
-                    twist=twist,
-                ),
-            )
-        )
-
-    # Labels at 30 Hz: the true pose plus the simulator's VIO error, seen by a camera ahead of
-    # base_link, in the camera's own world frame; dropouts of the simulator plus one 2 s gap.
-    t_lab = np.arange(0.0, raw.t[-1], 1.0 / 30.0)
-    truth = _interp_pose(raw.t, raw.pose, t_lab)
-    err = trace.label - trace.truth
-    err[:, 2] = se2.wrap(err[:, 2])
-    err_l = np.stack([np.interp(t_lab, trace.t, err[:, i]) for i in range(3)], axis=1)
-    base = truth + err_l
-    cam = se2.compose(
-        base,
-        np.array([EXAMPLE_LABEL_EXTRINSIC[0], EXAMPLE_LABEL_EXTRINSIC[1], math.radians(EXAMPLE_LABEL_EXTRINSIC[2])]),
-    )
-    world = se2.compose(np.array(EXAMPLE_WORLD), cam)
-    idx = np.minimum(np.ceil(t_lab / DT - 1e-9).astype(int), len(trace.t) - 1)
-    gap0 = 0.4 * duration_s if label_gap_at is None else label_gap_at
-    keep = trace.label_valid[idx] & ~((t_lab >= gap0) & (t_lab < gap0 + 2.0))
-    l_stamp = to_ns(t_lab) + np.round(rng.normal(0, 1e-3, len(t_lab)) * 1e9).astype(np.int64)
-    l_recv = l_stamp + rng.integers(20_000_000, 40_000_000, len(t_lab))
+    m = _Msgs(ts, fmt == "bag")
     label_topic, label_type = LABEL_TOPICS[fmt]
-    for j in np.flatnonzero(keep).tolist():
-        x, y, yaw = world[j]
-        h = header(int(l_stamp[j]), "t265_odom_frame", int(j))
-        p = pose(x, y, 0.3, yaw)
-        if label_type == "nav_msgs/msg/Odometry":
-            msg = T["nav_msgs/msg/Odometry"](
-                header=h,
-                child_frame_id="t265_pose_frame",
-                pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=p, covariance=cov),
-                twist=T["geometry_msgs/msg/TwistWithCovariance"](
-                    twist=T["geometry_msgs/msg/Twist"](linear=vec((0, 0, 0)), angular=vec((0, 0, 0))), covariance=cov
-                ),
-            )
-        elif label_type == "geometry_msgs/msg/PoseStamped":
-            msg = T["geometry_msgs/msg/PoseStamped"](header=h, pose=p)
-        else:
-            msg = T["geometry_msgs/msg/PoseWithCovarianceStamped"](
-                header=h, pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=p, covariance=cov)
-            )
-        out.append((int(l_recv[j]), label_topic, msg))
-
+    gap0 = 0.4 * duration_s if label_gap_at is None else label_gap_at
+    out = _imu_messages(m, trace.raw, rng, quirks)
+    out += _wheel_messages(m, trace.raw, rng, params, quirks)
+    out += _label_messages(m, trace.raw, trace, rng, quirks, label_type, label_topic, gap0)
     out.sort(key=lambda r: r[0])  # a recorder writes in receive order
     types = {
-        "/imu/data": "sensor_msgs/msg/Imu",
-        "/joint_states": "sensor_msgs/msg/JointState",
-        "/jackal_velocity_controller/odom": "nav_msgs/msg/Odometry",
+        IMU_TOPIC: "sensor_msgs/msg/Imu",
+        JOINT_TOPIC: "sensor_msgs/msg/JointState",
+        ODOM_TOPIC: "nav_msgs/msg/Odometry",
         label_topic: label_type,
     }
     _write(path, fmt, ts, types, out)
-    tmap = {
-        "imu": {"topic": "/imu/data", "rotation": {"rpy_deg": list(EXAMPLE_IMU_RPY_DEG)}},
-        "wheels": {
-            "topic": "/joint_states",
-            "type": "joint_state",
-            "radius": r_nom,
-            "joints": [
-                {"name": n, "side": "left" if "left" in n else "right", "sign": int(s)} for n, s in zip(JOINTS, signs)
-            ],
-        },
-        "labels": {"topic": label_topic, "extrinsic": list(EXAMPLE_LABEL_EXTRINSIC)},
-        "fusion": {"label_gap_s": 0.2, "wheel_gap_s": 0.2},
-        "stamps": "header",
-    }
-    return ExampleBag(path=path, trace=trace, epoch_ns=EPOCH_NS, topic_map=tmap, label_gap=(gap0, gap0 + 2.0))
+    return ExampleBag(
+        path=path,
+        trace=trace,
+        epoch_ns=EPOCH_NS,
+        topic_map=true_topic_map(fmt, params, quirks),
+        label_gap=(gap0, gap0 + 2.0),
+        params=params,
+        quirks=quirks,
+    )
 
 
 def _write(path: Path, fmt: str, ts, types: dict[str, str], out) -> None:

@@ -36,6 +36,7 @@ from odomlearn.common.odometry.ekf import EkfNoise, PlanarEkf, load_ekf_config
 from odomlearn.common.odometry.plausibility import ModelHealth, StepBound
 from odomlearn.common.odometry.robot import RobotDescription
 from odomlearn.common.odometry.se2 import as_tuple, compose_scalar, relative
+from odomlearn.common.ros2.cli import Ros2Options, add_ros2_output_args
 from odomlearn.common.runtime import cli, zconf
 from odomlearn.common.runtime.lifecycle import run_node
 from odomlearn.common.runtime.node import (
@@ -98,6 +99,7 @@ class Inference:
         threads: int = 1,
         max_lag: float = 0.5,
         shutdown_budget: float = 2.0,
+        ros2: Ros2Options | None = None,
     ) -> None:
         self.session, self.keys, self.robot, self.trusted = session, keys, robot, trusted
         self.backend, self.threads, self.shutdown_budget = backend, threads, shutdown_budget
@@ -133,6 +135,10 @@ class Inference:
             session.declare_subscriber(keys.weights, self.snapshots),
         ]
         self.pubs = {s: Publisher(session, keys.odom(s), Odometry, self.counters, f"odom/{s}") for s in ODOM_SOURCES}
+        # Every odometry source also as a ROS 2 topic (rmw_zenoh), from the same messages.
+        self.ros2 = None if ros2 is None else ros2.outputs(session, keys.robot, self.counters)
+        if self.ros2 is not None:
+            self.pubs = self.ros2.tee(self.pubs)
         self.token = session.liveliness().declare_token(keys.alive("inference"))
         self.status = StatusResponder(session, keys.status("inference"), self.counters, self._status_extra)
         self._log = Every(10.0, self._log_status)
@@ -304,6 +310,8 @@ class Inference:
             log.warning("shutdown: %d accepted samples not processed", left)
         self._log_status()
         undeclare(self.token, self.status)
+        if self.ros2 is not None:
+            self.ros2.close()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -333,6 +341,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-lag", type=float, default=0.5, help="seconds a sample may wait before it is shed (newest first)"
     )
     cli.add_robot_description(p)
+    add_ros2_output_args(p)
     return p
 
 
@@ -373,5 +382,6 @@ def main(argv: list[str] | None = None) -> int:
             backend=args.backend,
             threads=args.threads,
             max_lag=args.max_lag,
+            ros2=Ros2Options.from_args(args),
         ),
     )

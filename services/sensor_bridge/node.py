@@ -1,6 +1,7 @@
 """The sensor bridge: publishes FusedSamples on <prefix>/<robot>/sensors/fused at 25 Hz × --speed.
 
-The source is the simulated Jackal by default, or a recording (common/io/sources.py); every sample
+The source is the simulated Jackal by default, a recording (common/io/sources.py), or live ROS 2
+topics (common/ros2/source.py: the same topic map, conversion and fusion as a bag); every sample
 carries a stream id (random per start) and a sequence number so subscribers can reject duplicates
 and count gaps.
 """
@@ -18,6 +19,7 @@ import zenoh
 
 from odomlearn.common.io.bags import BagError
 from odomlearn.common.io.sources import Row, bag_source, mcap_source, sim_rows
+from odomlearn.common.ros2.cli import add_ros2_input_args
 from odomlearn.common.runtime import cli, zconf
 from odomlearn.common.runtime.lifecycle import run_node
 from odomlearn.common.runtime.node import Counters, Every, Publisher
@@ -69,11 +71,7 @@ class Bridge:
                 if delay > 0:
                     time.sleep(min(delay, max_wait))  # pacing; run_node checks for a stop between spins
                     return True
-            self.pub.put(
-                FusedSample.from_row(self.keys.robot, self.stream, seq, self.start_ns + int(round(t * 1e9)), u, label)
-            )
-            self.counters.add("published")
-            self.published += 1
+            self._publish(seq, self.start_ns + int(round(t * 1e9)), u, label)
             self.t = t
             self._status()
             self.next = next(self.items, None)
@@ -81,6 +79,11 @@ class Bridge:
             "source finished: %d samples, %.1f s of data in %.1f s", self.published, self.t, time.monotonic() - self.t0
         )
         return False
+
+    def _publish(self, seq: int, stamp_ns: int, u, label) -> None:
+        self.pub.put(FusedSample.from_row(self.keys.robot, self.stream, seq, stamp_ns, u, label))
+        self.counters.add("published")
+        self.published += 1
 
     def close(self) -> None:
         # No wait for the last samples: closing the session flushes what was put (measured: 20,000
@@ -90,14 +93,65 @@ class Bridge:
         self.pub.undeclare()
 
 
+class LiveBridge(Bridge):
+    """Publishes a live source's samples as soon as they are fused: the sensors set the pace. A
+    source whose clock was reset starts a new stream (seq restarts)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, source) -> None:
+        super().__init__(session, keys, [], speed=0.0, start_ns=0)
+        self.source = source
+        self._status = Every(10.0, lambda: log.info("published %d samples | %s", self.published, source.status_line()))
+
+    def spin_once(self, max_wait: float = 0.05) -> bool:
+        for seq, stamp_ns, u, label in self.source.poll(max_wait):
+            if self.source.restarted:
+                self.stream, self.source.restarted = secrets.randbits(62), False
+            self._publish(seq, stamp_ns, u, label)
+        self._status()
+        return True
+
+    def close(self) -> None:
+        log.info("published %d samples | %s", self.published, self.source.status_line())
+        self.source.close()
+        super().close()
+
+
+def make_ros2_bridge(session: zenoh.Session, args) -> LiveBridge:
+    """--source ros2: the topic map (given, or proposed from the ROS graph and a few seconds of its
+    data), the subscriptions, the bridge."""
+    from odomlearn.common.io.bags import use_proposal
+    from odomlearn.common.io.proposal import propose
+    from odomlearn.common.io.topic_map import load_topic_map
+    from odomlearn.common.ros2 import cli as ros2cli
+    from odomlearn.common.ros2.node import graph, topics
+    from odomlearn.common.ros2.source import Ros2Capture, Ros2Source
+
+    robot = cli.robot_from(args)
+    layout = ros2cli.layout(args)
+    if args.topic_map:
+        tm = load_topic_map(args.topic_map)
+    else:
+        log.info("no --topic-map: proposing one from the ROS graph and %g s of its data", args.propose_window)
+        capture = Ros2Capture(session, layout, args.propose_window)
+        tm = use_proposal(propose(capture, robot, args.propose_window), sys.stdout, "odomlearn bridge")
+    known = {}
+    if layout.kind == "ros2dds":  # no type in the keys: the bridge's tokens say it, or the bytes do
+        known = {t: sorted(ts)[0] for t, ts in topics(graph(session, layout)).items()}
+    source = Ros2Source(session, tm, robot, layout, check=not args.no_check, known_types=known)
+    bridge = LiveBridge(session, zconf.keys_from(args), source)
+    log.info("bridge up: %s → %s", source.description, bridge.keys.fused)
+    return bridge
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = cli.parser("odomlearn bridge", "Publish fused wheel + IMU (+ VIO label) samples at 25 Hz.")
     p.add_argument(
         "--source",
-        choices=("sim", "bag", "mcap"),
+        choices=("sim", "bag", "mcap", "ros2"),
         default="sim",
         help="sim: the simulated Jackal; bag: replay a ROS 1/ROS 2 bag (PATH); "
-        "mcap: replay a fused MCAP stream (PATH, from odomlearn import/record)",
+        "mcap: replay a fused MCAP stream (PATH, from odomlearn import/record); "
+        "ros2: live ROS 2 topics over rmw_zenoh (or zenoh-bridge-ros2dds keys)",
     )
     p.add_argument(
         "path", nargs="?", metavar="PATH", help="bag folder/file (--source bag) or fused MCAP (--source mcap)"
@@ -105,7 +159,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--topic-map",
         metavar="FILE",
-        help="--source bag: YAML/TOML topic map (default: print the proposed map and use it if complete)",
+        help="--source bag/ros2: YAML/TOML topic map (default: print the proposed map and use it if complete)",
+    )
+    p.add_argument(
+        "--no-check",
+        action="store_true",
+        help="publish even what the physical consistency checks refuse (an inverted axis, swapped wheels, ...)",
     )
     p.add_argument(
         "--stamps",
@@ -120,6 +179,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--speed", type=float, default=1.0, help="playback speed factor (0: as fast as possible)")
     cli.add_robot_description(p)
+    g = p.add_argument_group("ROS 2 input (--source ros2)")
+    add_ros2_input_args(g)
+    g.add_argument(
+        "--propose-window",
+        type=float,
+        default=15.0,
+        metavar="S",
+        help="without --topic-map: seconds of the graph's data the proposal looks at",
+    )
     return p
 
 
@@ -127,6 +195,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = cli.parse_args(parser, argv)
     start_ns = None
+    if args.source == "ros2":
+        if args.path:
+            parser.error("--source ros2 takes no PATH (the topic map names the topics)")
+        try:
+            return run_node(args, lambda session: make_ros2_bridge(session, args))
+        except BagError as exc:
+            print(f"odomlearn bridge: error: {exc}", file=sys.stderr)
+            return 2
     if args.source == "sim":
         if args.path:
             parser.error("PATH is only for --source bag or --source mcap")
@@ -138,10 +214,11 @@ def main(argv: list[str] | None = None) -> int:
         if not args.path:
             parser.error(f"--source {args.source} needs a PATH")
         try:
+            robot = cli.robot_from(args)
             recorded = (
-                bag_source(args.path, args.topic_map, robot=cli.robot_from(args))
+                bag_source(args.path, args.topic_map, robot=robot, check=not args.no_check)
                 if args.source == "bag"
-                else mcap_source(args.path)
+                else mcap_source(args.path, robot=robot, check=not args.no_check)
             )
         except BagError as exc:
             print(f"odomlearn bridge: error: {exc}", file=sys.stderr)

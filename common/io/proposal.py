@@ -1,0 +1,437 @@
+"""A proposed topic map, from the message types and the first minute of data.
+
+Works on anything with `topics` ({name: TopicInfo(msgtype, count)}), `messages(topics)` and
+`describe()`: a bag (common/io/bags.py) or a capture of live ROS 2 topics found in the ROS graph
+(common/ros2/source.py). Topic names and types pick the candidates; the data decides the rest:
+the wheel joints' signs from the label's forward speed, the IMU mount from the same estimate
+`odomlearn calibrate` uses (common/io/consistency.py: up from gravity signed by the gyro's rotation
+sense against the wheels, forward from the acceleration), snapped to the nearest axis-aligned
+mount when it is within 10° of one.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+import re
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import yaml
+
+from odomlearn.common.io import consistency
+from odomlearn.common.io.fusion import FusionError, Streams, fuse
+from odomlearn.common.io.topic_map import (
+    IMU_TYPE,
+    JOINT_STATE_TYPE,
+    ODOMETRY_TYPE,
+    POSE_TYPES,
+    BagError,
+    MessageDecoder,
+    TopicMap,
+    header_stamp,
+    parse_topic_map,
+    planar_pose,
+    streams_from_rows,
+)
+from odomlearn.common.odometry.robot import RobotDescription
+from odomlearn.common.odometry.rotations import matrix_rpy
+
+log = logging.getLogger(__name__)
+
+_LABEL_WORDS = (
+    "vio",
+    "visual",
+    "vision",
+    "camera",
+    "t265",
+    "tracking",
+    "mocap",
+    "vrpn",
+    "vicon",
+    "optitrack",
+    "qualisys",
+    "slam",
+    "ground_truth",
+    "groundtruth",
+    "gt",
+    "zed",
+    "realsense",
+    "orb",
+    "okvis",
+    "rovio",
+    "svo",
+    "mavros",
+)
+_NOT_LABEL_WORDS = ("filtered", "ekf", "ukf", "wheel", "velocity_controller", "diff_drive", "cmd", "odomlearn")
+_WHEEL_WORDS = ("wheel", "velocity_controller", "diff_drive", "drive", "base", "encoder", "odom")
+SNAP_DEG = 10.0  # a mount estimate this close to an axis-aligned one is taken as that one
+
+
+def _words(topic: str) -> set[str]:
+    return set(re.split(r"[/_\-.]+", topic.lower())) | {topic.lower()}
+
+
+def _has(topic: str, words) -> bool:
+    low = topic.lower()
+    return any(w in _words(topic) or (len(w) > 3 and w in low) for w in words)
+
+
+@dataclass
+class Proposal:
+    source: str
+    found: list[str]
+    data: dict  # the proposed topic map as plain data (possibly incomplete)
+    notes: dict[str, list[str]]  # section → comment lines
+    missing: list[str]
+
+    @property
+    def complete(self) -> bool:
+        return "imu" in self.data and "wheels" in self.data
+
+    @property
+    def blocking(self) -> list[str]:
+        """Missing items without which nothing can be fused (labels are optional)."""
+        return [m for m in self.missing if not m.startswith("labels")]
+
+    def topic_map(self) -> TopicMap:
+        return parse_topic_map(self.data, "proposed topic map")
+
+    def yaml(self) -> str:
+        out = [f"# odomlearn topic map proposed for {self.source}", "# Topics found:"]
+        out += [f"#   {line}" for line in self.found]
+        for m in self.missing:
+            out.append(f"# MISSING: {m}")
+        out.append("# Check every value marked 'check', save this file and pass it with --topic-map.")
+        for section in ("imu", "wheels", "labels", "fusion", "stamps"):
+            for note in self.notes.get(section, []):
+                out.append(f"# {note}")
+            if section not in self.data:
+                if section == "labels":
+                    out.append("# labels:  (none found: inference runs, but training and metrics need labels)")
+                continue
+            value = self.data[section]
+            if isinstance(value, dict):
+                out.append(f"{section}:")
+                for k, v in value.items():
+                    if k == "joints":
+                        out.append("  joints:")
+                        out += [f"    - {_flow(j)}" for j in v]
+                    else:
+                        out.append(f"  {k}: {_flow(v)}")
+            else:
+                out.append(f"{section}: {_flow(value)}")
+        return "\n".join(out) + "\n"
+
+
+def _flow(v: Any) -> str:
+    return yaml.safe_dump(v, default_flow_style=True, sort_keys=False, width=1000).strip().removesuffix("...").strip()
+
+
+def _read_window(bag, topics: list[str], seconds: float) -> dict[str, list[tuple[int, int, Any]]]:
+    """(header stamp, receive time, message) per topic over the first `seconds` of the recording."""
+    out: dict[str, list[tuple[int, int, Any]]] = {t: [] for t in topics}
+    t0 = None
+    for topic, recv, msg in bag.messages(topics):
+        t0 = recv if t0 is None else t0
+        if recv - t0 > seconds * 1e9:
+            break
+        stamp, _ = header_stamp(msg, recv, True)
+        out[topic].append((stamp, recv, msg))
+    return out
+
+
+def _rate(stamps: list[int]) -> float | None:
+    if len(stamps) < 3:
+        return None
+    d = np.diff(np.sort(np.array(stamps, dtype=np.int64))) * 1e-9
+    d = d[d > 0]
+    return float(1.0 / np.median(d)) if len(d) else None
+
+
+def _side(name: str) -> str | None:
+    low = name.lower()
+    if "left" in low or re.search(r"(^|_)l(_|$)", low):
+        return "left"
+    if "right" in low or re.search(r"(^|_)r(_|$)", low):
+        return "right"
+    return None
+
+
+@dataclass
+class _Candidates:
+    imus: list[str]
+    wheel_topic: str | None
+    wheel_kind: str | None  # joint_state | odometry
+    label_topic: str | None
+    label_cands: list[str]
+
+
+def _candidates(topics: dict) -> _Candidates:
+    """Which topic is which role, from message types and names alone."""
+    by_type: dict[str, list[str]] = {}
+    for t, i in topics.items():
+        if i.count > 0:
+            by_type.setdefault(i.msgtype, []).append(t)
+    imus = sorted(by_type.get(IMU_TYPE, []), key=lambda t: (-topics[t].count, "raw" in t, len(t), t))
+    joint_topics = sorted(
+        by_type.get(JOINT_STATE_TYPE, []), key=lambda t: ("joint_states" not in t, -topics[t].count, t)
+    )
+    odoms = by_type.get(ODOMETRY_TYPE, [])
+    poses = [t for typ in POSE_TYPES for t in by_type.get(typ, [])]
+    wheel_topic, wheel_kind = None, None
+    if joint_topics:
+        wheel_topic, wheel_kind = joint_topics[0], "joint_state"
+    else:
+        cands = [
+            t
+            for t in odoms
+            if _has(t, _WHEEL_WORDS) and not _has(t, _LABEL_WORDS) and not _has(t, ("filtered", "ekf", "ukf"))
+        ]
+        if cands:
+            wheel_topic = sorted(cands, key=lambda t: (not _has(t, ("wheel", "velocity_controller")), t))[0]
+            wheel_kind = "odometry"
+    # A bare .../odom without a VIO/mocap word is, by REP-105 convention, wheel odometry.
+    label_cands = [
+        t
+        for t in odoms + poses
+        if t != wheel_topic
+        and not _has(t, _NOT_LABEL_WORDS)
+        and not (t.rstrip("/").endswith("/odom") and not _has(t, _LABEL_WORDS))
+    ]
+    label_cands.sort(key=lambda t: (not _has(t, _LABEL_WORDS), topics[t].msgtype != ODOMETRY_TYPE, t))
+    return _Candidates(imus, wheel_topic, wheel_kind, label_cands[0] if label_cands else None, label_cands)
+
+
+def propose(bag, robot: RobotDescription, window_s: float = 60.0) -> Proposal:
+    """A topic map from the message types (and the first minute of data for signs and the mount)."""
+    topics = bag.topics
+    c = _candidates(topics)
+    prop = Proposal(
+        source=bag.describe(),
+        found=[f"{t}  {i.msgtype}  ({i.count} messages)" for t, i in sorted(topics.items())],
+        data={},
+        notes={},
+        missing=[],
+    )
+    win = _read_window(bag, [t for t in (c.imus[:1] + [c.wheel_topic, c.label_topic]) if t], window_s)
+    label_fwd = _propose_labels(prop, c, win, topics)
+    _propose_wheels(prop, c, win, robot, label_fwd, window_s)
+    _propose_imu(prop, c, win, robot, topics)
+    _propose_fusion(prop, c, win)
+    prop.data["stamps"] = "header"
+    prop.notes["stamps"] = [
+        "stamps: header (sensor time) or receive (bag time, when drivers leave header stamps empty)"
+    ]
+    return prop
+
+
+def _propose_labels(prop: Proposal, c: _Candidates, win: dict, topics: dict):
+    """The label topic; returns (stamps, forward speed) of the label motion, for the wheel signs."""
+    if not c.label_topic:
+        prop.missing.append(
+            "labels: no nav_msgs/Odometry or PoseStamped/PoseWithCovarianceStamped topic that looks "
+            "like VIO, a tracking camera or mocap (inference works without; training and metrics need labels)"
+        )
+        return None
+    lt = c.label_topic
+    prop.data["labels"] = {"topic": lt, "extrinsic": [0.0, 0.0, 0.0]}
+    n = [f"labels: {lt} ({topics[lt].msgtype})"]
+    if not _has(lt, _LABEL_WORDS):
+        n.append(f"check: {lt} was guessed as the label source (its name does not say VIO/mocap)")
+    if len(c.label_cands) > 1:
+        n.append("other candidates: " + ", ".join(c.label_cands[1:]))
+    n.append("extrinsic: pose of the label sensor in base_link, x [m], y [m], yaw [deg] (check)")
+    prop.notes["labels"] = n
+    msgs = win.get(lt, [])
+    if len(msgs) <= 3:
+        return None
+    st = np.array([s for s, _, _ in msgs], dtype=np.int64)
+    order = np.argsort(st, kind="stable")
+    P = np.array([planar_pose(msgs[i][2], topics[lt].msgtype) for i in order])
+    st = st[order]
+    dt = np.diff(st) * 1e-9
+    ok = dt > 1e-4
+    fwd = np.diff(P[:, 0]) * np.cos(P[:-1, 2]) + np.diff(P[:, 1]) * np.sin(P[:-1, 2])
+    return (st[:-1] + st[1:])[ok] // 2, fwd[ok] / dt[ok]
+
+
+def _propose_wheels(prop: Proposal, c: _Candidates, win: dict, robot: RobotDescription, label_fwd, window_s: float):
+    if c.wheel_topic is None:
+        prop.missing.append(
+            "wheels: no sensor_msgs/JointState, and no nav_msgs/Odometry whose name says wheel odometry"
+        )
+    elif c.wheel_kind == "joint_state":
+        _propose_joints(prop, c.wheel_topic, win.get(c.wheel_topic, []), robot, label_fwd, window_s)
+    else:
+        prop.notes["wheels"] = [
+            f"wheels: {c.wheel_topic} (wheel odometry twist; v_l,r = v ∓ ω·track/2)",
+            "track: the effective track of the controller that published it "
+            f"(robot description {robot.name}: {robot.track_eff:g} m): check",
+        ]
+        prop.data["wheels"] = {"topic": c.wheel_topic, "type": "odometry", "track": round(robot.track_eff, 6)}
+
+
+def _joint_sign(arr: np.ndarray, label_fwd) -> tuple[int, str]:
+    if label_fwd is not None and len(arr) > 10:
+        r = consistency._corr(np.interp(label_fwd[0], arr[:, 0], arr[:, 1]), label_fwd[1])
+        if abs(r) > 0.3:
+            return (1 if r > 0 else -1), f"from the label forward speed, r={r:+.2f}"
+    elif len(arr) > 10 and abs(arr[:, 1].sum()) > 0:
+        return (1 if arr[:, 1].sum() > 0 else -1), "assuming mostly forward driving (check)"
+    return 1, "assumed"
+
+
+def _propose_joints(prop: Proposal, topic: str, msgs: list, robot: RobotDescription, label_fwd, window_s: float):
+    vel: dict[str, list[tuple[int, float]]] = {}
+    for stamp, _, m in msgs:
+        if len(m.velocity) == len(m.name):
+            for name, v in zip(m.name, m.velocity):
+                vel.setdefault(name, []).append((stamp, float(v)))
+    names = [n for n in vel if "wheel" in n.lower()] or list(vel)
+    n = [f"wheels: {topic} (JointState, {len(names)} wheel joints)"]
+    joints = []
+    for name in names:
+        side = _side(name)
+        sign, how = _joint_sign(np.array(vel[name]), label_fwd)
+        if side is None:
+            prop.missing.append(f"wheels: cannot tell the side of joint {name} (set side: left or right)")
+            side = "left"
+        joints.append({"name": name, "side": side, "sign": sign})
+        n.append(f"  {name}: side {side}, sign {sign:+d} ({how})")
+    if not names:
+        prop.missing.append(f"wheels: {topic} carries no joint velocities in the first {window_s:.0f} s")
+    elif {j["side"] for j in joints} != {"left", "right"}:
+        prop.missing.append("wheels: need at least one left and one right wheel joint")
+    radius = robot.wheel_radius * robot.wheel_radius_multiplier
+    n.append(f"radius: the nominal wheel radius (robot description {robot.name}: {radius:g} m): check")
+    prop.notes["wheels"] = n
+    prop.data["wheels"] = {"topic": topic, "type": "joint_state", "radius": radius, "joints": joints}
+
+
+def axis_aligned(C: np.ndarray) -> tuple[np.ndarray, float]:
+    """The axis-aligned rotation nearest to C, and the angle between them [deg]."""
+    best, best_tr = np.eye(3), -np.inf
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            A = np.zeros((3, 3))
+            for row, (col, s) in enumerate(zip(perm, signs)):
+                A[row, col] = s
+            if np.linalg.det(A) > 0 and np.trace(A.T @ C) > best_tr:
+                best, best_tr = A, np.trace(A.T @ C)
+    return best, math.degrees(math.acos(max(-1.0, min(1.0, (best_tr - 1) / 2))))
+
+
+def _rpy_deg(R: np.ndarray, digits: int = 0) -> list[float]:
+    return [round(math.degrees(a), digits) + 0.0 for a in matrix_rpy(R)]
+
+
+def _window_streams(tm: TopicMap, robot: RobotDescription, win: dict, topics: dict) -> Streams:
+    """The window's messages through the same conversion as an import (for the mount estimate)."""
+    dec = MessageDecoder(
+        tm, robot, topics[tm.wheels.topic].msgtype, topics[tm.labels.topic].msgtype if tm.labels else None
+    )
+    rows: dict[str, tuple[list[int], list]] = {k: ([], []) for k in ("imu", "wheels", "labels")}
+    for role, topic in tm.topics().items():
+        for _, recv, msg in win.get(topic, []):
+            r = dec.decode(role, msg, recv)
+            if r is not None:
+                rows[role][0].append(r[0])
+                rows[role][1].append(r[1])
+    return streams_from_rows(rows, tm.labels is not None)
+
+
+def _estimate_window_mount(prop: Proposal, it: str, win: dict, robot: RobotDescription, topics: dict):
+    """consistency.estimate_mount on the window fused with the IMU unrotated: the mount in IMU axes."""
+    data = {k: v for k, v in prop.data.items() if k in ("wheels", "labels")}
+    data["imu"] = {"topic": it, "rotation": {"rpy_deg": [0, 0, 0]}}
+    try:
+        tm = parse_topic_map(data, "provisional map")
+        streams = _window_streams(tm, robot, win, topics)
+        fused = fuse(streams, tm.fusion_config())
+    except (BagError, FusionError, KeyError, ValueError):
+        return None
+    if len(fused) < 50:
+        return None
+    return consistency.estimate_mount(
+        consistency.Signals.from_fused(fused.seq, fused.u, fused.label, fused.valid), robot
+    )
+
+
+def _propose_imu(prop: Proposal, c: _Candidates, win: dict, robot: RobotDescription, topics: dict):
+    if not c.imus:
+        prop.missing.append("imu: no sensor_msgs/Imu topic")
+        return
+    it = c.imus[0]
+    prop.data["imu"] = {"topic": it}
+    notes = [f"imu: {it}"] + (["other IMU topics: " + ", ".join(c.imus[1:])] if c.imus[1:] else [])
+    msgs = win.get(it, [])
+    if len(msgs) < 20:
+        prop.data["imu"]["rotation"] = {"rpy_deg": [0, 0, 0]}
+        prop.notes["imu"] = notes + ["rotation: too few IMU messages to check the mount: check"]
+        return
+    acc = np.array([(m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z) for _, _, m in msgs])
+    mean = acc.mean(axis=0)
+    notes.append(
+        f"rotation: IMU frame -> base_link (v_base = R v_imu); mean specific force in the IMU frame "
+        f"({mean[0]:+.2f}, {mean[1]:+.2f}, {mean[2]:+.2f}) m/s²"
+    )
+    mount = _estimate_window_mount(prop, it, win, robot, topics)
+    if mount is None:
+        rot, more = _gravity_only_rotation(mean)
+        prop.data["imu"]["rotation"] = rot
+        prop.notes["imu"] = notes + more
+        return
+    A, angle = axis_aligned(mount.correction)
+    R = A if angle <= SNAP_DEG else mount.correction
+    prop.data["imu"]["rotation"] = {"rpy_deg": _rpy_deg(R, 0 if angle <= SNAP_DEG else 1)}
+    notes.append(
+        f"up = the gyro's rotation axis against the {mount.reference} (r={mount.r_yaw:+.2f}); forward from the "
+        f"acceleration against the wheels' (r={mount.r_forward:+.2f})"
+        + (f"; {angle:.0f}° from an axis-aligned mount: check" if angle > SNAP_DEG else "")
+    )
+    if mount.accel_sign < 0:
+        prop.data["imu"]["accel_scale"] = -1.0
+        notes.append(
+            "accel_scale: gravity reads negative on the axis the gyro says is up: the accelerometer reports "
+            "acceleration, not specific force (REP-145), or its frame is left-handed: check"
+        )
+    if not 8.0 < mount.gravity < 11.5:
+        notes.append(
+            f"check: |mean specific force| is {mount.gravity:.2f} m/s², not gravity (does the IMU report m/s²?)"
+        )
+    prop.notes["imu"] = notes
+
+
+def _gravity_only_rotation(mean: np.ndarray) -> tuple[dict, list[str]]:
+    """Without motion: 'up' from the mean specific force alone, forward assumed (to be checked)."""
+    g = float(np.linalg.norm(mean))
+    up = int(np.argmax(np.abs(mean)))
+    z_row = np.zeros(3)
+    z_row[up] = math.copysign(1.0, mean[up])
+    a = next(i for i in range(3) if i != up)
+    x_row = np.zeros(3)
+    x_row[a] = 1.0
+    R = np.stack([x_row, np.cross(z_row, x_row), z_row])
+    notes = [f"check: not enough motion to check the mount: up from gravity alone, forward assumed IMU +{'xyz'[a]}"]
+    if not 8.0 < g < 11.5:
+        notes.append(f"check: |mean specific force| is {g:.2f} m/s², not gravity (does the IMU report m/s²?)")
+    return {"rpy_deg": _rpy_deg(R)}, notes
+
+
+def _propose_fusion(prop: Proposal, c: _Candidates, win: dict) -> None:
+    fusion = {"label_gap_s": 0.2, "wheel_gap_s": 0.2, "imu_gap_s": 0.1}
+    notes = ["fusion: gaps longer than these invalidate labels / skip samples (docs/bags.md)"]
+    for key, topic in (
+        ("label_gap_s", c.label_topic),
+        ("wheel_gap_s", c.wheel_topic),
+        ("imu_gap_s", c.imus[0] if c.imus else None),
+    ):
+        rate = _rate([s for s, _, _ in win.get(topic, [])]) if topic else None
+        if rate and 3.0 / rate > fusion[key]:
+            fusion[key] = round(3.0 / rate, 2)
+            notes.append(f"{key} raised to 3 periods of the {rate:.1f} Hz {topic}")
+    prop.data["fusion"] = fusion
+    prop.notes["fusion"] = notes
