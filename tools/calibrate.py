@@ -92,7 +92,7 @@ def calibrate_bag(bag, topic_map: str | None, robot: RobotDescription, name: str
             raise BagError("no topic map given and the proposal is incomplete: " + "; ".join(prop.blocking[:3]))
         tm = prop.topic_map()
         log.info("no --topic-map: starting from the proposed map")
-    first = None
+    first: tuple[calibration.consistency.Analysis, TopicMap] | None = None
     for i in range(MAX_PASSES):
         fused = _import(bag, tm, robot)
         a = calibration.analyze_fused(fused, robot, tm)
@@ -110,9 +110,9 @@ def calibrate_bag(bag, topic_map: str | None, robot: RobotDescription, name: str
     new_robot = calibration.corrected_robot(robot, a, name, tm)
     final_tm = calibration.corrected_map(tm, robot, a)
     after = calibration.analyze_fused(_import(bag, final_tm, new_robot), new_robot, final_tm)
-    cal = calibration.Calibration(new_robot, final_tm, first[0], after)
+    assert first is not None  # MAX_PASSES ≥ 1
+    cal = calibration.Calibration(new_robot, final_tm, first[0], after, source=bag.describe())
     cal.rows = calibration.rows(robot, new_robot, first[1], final_tm, a)
-    cal.source = bag.describe()  # type: ignore[attr-defined]
     return cal
 
 
@@ -156,14 +156,13 @@ def calibrate_fused_file(path: str, robot: RobotDescription, name: str | None) -
         raise BagError(f"{path}: {exc}") from None
     a = calibration.analyze_fused(arr, robot, None)
     new_robot = calibration.corrected_robot(robot, a, name, None)
-    cal = calibration.Calibration(new_robot, None, a, None)
+    cal = calibration.Calibration(new_robot, None, a, None, source=path)
     cal.rows = calibration.rows(robot, new_robot, None, None, a)
-    cal.source = path  # type: ignore[attr-defined]
     return cal
 
 
 def report(cal: calibration.Calibration, args) -> None:
-    source = getattr(cal, "source", args.source)
+    source = cal.source or args.source
     print(f"calibrated from {source}:")
     print(cal.table())
     findings = cal.after.findings if cal.after is not None else cal.before.findings

@@ -43,6 +43,7 @@ class Calibration:
     topic_map: TopicMap | None
     before: consistency.Analysis
     after: consistency.Analysis | None = None
+    source: str = ""
     rows: list[tuple[str, str, str]] = field(default_factory=list)  # quantity, before, estimate
 
     def table(self) -> str:

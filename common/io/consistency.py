@@ -370,7 +370,7 @@ def analyze(
     _check_track(a, sig_c, robot)
     if has_labels and sig.valid.any():
         _check_scale(a, sig_c)
-    _check_offsets(a, sig_c, robot, has_labels and sig.valid.any())
+    _check_offsets(a, sig_c, robot, bool(has_labels and sig.valid.any()))
     return a
 
 
@@ -564,7 +564,7 @@ def _check_scale(a: Analysis, sig: Signals) -> None:
     text = f"labels move {scale:.3f}× the wheel distance over 1 s stretches (n = {len(ratios)}, IQR {q1:.2f}–{q3:.2f})"
     # Who is off: the accelerometer (metric) says how fast the robot really went.
     label_scale = scale / k_acc if k_acc is not None else None
-    if label_scale is not None and abs(label_scale - 1) > 0.1:
+    if k_acc is not None and label_scale is not None and abs(label_scale - 1) > 0.1:
         a.estimates["label_scale"] = label_scale
         a.estimates["wheel_scale"] = k_acc
         who = (

@@ -512,7 +512,8 @@ class LiveFusion:
             return
         self._t[kind].append(np.array([t_ns], dtype=np.int64))
         self._v[kind].append(np.asarray(values, dtype=np.float64).reshape(1, -1))
-        self.last[kind] = t_ns if self.last[kind] is None else max(self.last[kind], t_ns)
+        last = self.last[kind]
+        self.last[kind] = t_ns if last is None else max(last, t_ns)
         self.first_ns = t_ns if self.first_ns is None else min(self.first_ns, t_ns)
 
     def _arrays(self, kind: str) -> tuple[np.ndarray, np.ndarray]:
@@ -525,12 +526,15 @@ class LiveFusion:
 
     def horizon(self) -> int | None:
         """The last grid index that can be fused now, or None."""
-        if self.last["imu"] is None or self.last["wheels"] is None:
+        imu, wheels = self.last["imu"], self.last["wheels"]
+        if imu is None or wheels is None or self.first_ns is None:
             return None
-        h = min(self.last["imu"], self.last["wheels"])
+        h = min(imu, wheels)
         n_h = h // GRID_NS
         if self.has_labels:
-            lab = self.last["labels"] if self.last["labels"] is not None else self.first_ns
+            lab = self.last["labels"]
+            if lab is None:
+                lab = self.first_ns
             if h - lab <= 2 * self.config.label_gap_s * 1e9:  # the next label may still be on its way
                 n_h = min(n_h, lab // GRID_NS)
         return int(n_h)
@@ -551,13 +555,13 @@ class LiveFusion:
         if n_h < self.next_n:
             return None
         cut = self.next_n * GRID_NS - self.history_ns
-        arrays = {}
+        arrays: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         for kind in self.KINDS:
-            t, v = self._arrays(kind)
-            keep = t >= cut
-            t, v = t[keep], v[keep]
-            self._t[kind], self._v[kind] = ([t], [v]) if len(t) else ([], [])
-            arrays[kind] = (t, v)
+            t_all, v_all = self._arrays(kind)
+            keep = t_all >= cut
+            t_k, v_k = t_all[keep], v_all[keep]
+            self._t[kind], self._v[kind] = ([t_k], [v_k]) if len(t_k) else ([], [])
+            arrays[kind] = (t_k, v_k)
         streams = Streams(
             arrays["imu"][0],
             arrays["imu"][1],

@@ -148,7 +148,7 @@ def _rate(stamps: list[int]) -> float | None:
         return None
     d = np.diff(np.sort(np.array(stamps, dtype=np.int64))) * 1e-9
     d = d[d > 0]
-    return float(1.0 / np.median(d)) if len(d) else None
+    return 1.0 / float(np.median(d)) if len(d) else None
 
 
 def _side(name: str) -> str | None:

@@ -280,24 +280,15 @@ def parse_token(key: str) -> Entity:
         domain, nid, eid = int(parts[1]), int(parts[3]), int(parts[4])
     except ValueError:
         raise Ros2FormatError(f"liveliness token with a non-numeric id: {key!r}") from None
-    base = dict(
-        domain=domain,
-        zid=parts[2],
-        node_id=nid,
-        entity_id=eid,
-        kind=kind,
-        enclave=demangle(parts[6]),
-        namespace=demangle(parts[7]),
-        node=demangle(parts[8]),
-    )
+    node = (domain, parts[2], nid, eid, kind, demangle(parts[6]), demangle(parts[7]), demangle(parts[8]))
     if kind == "NN":
         if len(parts) != 9:
             raise Ros2FormatError(f"node token with extra fields: {key!r}")
-        return Entity(**base)
+        return Entity(*node)
     if len(parts) != 13:
         raise Ros2FormatError(f"{KINDS[kind]} token needs 13 fields, has {len(parts)}: {key!r}")
     return Entity(
-        **base,
+        *node,
         topic=demangle(parts[9]),
         msgtype=ros_type_name(parts[10]),
         type_hash=parts[11],

@@ -39,6 +39,7 @@ from odomlearn.common.io.topic_map import (
     MessageDecoder,
     TopicMap,
 )
+from odomlearn.common.odometry import se2
 from odomlearn.common.odometry.robot import RobotDescription
 from odomlearn.common.ros2 import rmw
 from odomlearn.common.ros2.msgs import typestore
@@ -128,9 +129,10 @@ class _Inputs:
             rmw.parse_attachment(raw.attachment)
             _, _, typ, _ = rmw.parse_topic_key(raw.key, self.layout.domain)
         else:
-            typ = known or detect_type(raw.payload, allowed)
-            if typ is None:
+            found = known or detect_type(raw.payload, allowed)
+            if found is None:
                 raise rmw.Ros2FormatError("message type not recognised (give it in the topic map's wheels.type)")
+            typ = found
         if typ not in allowed:
             raise rmw.Ros2FormatError(f"type {typ} is not one of {', '.join(allowed)}")
         return typ
@@ -182,7 +184,7 @@ class Ros2Source:
             self.allowed["wheels"] = (JOINT_STATE_TYPE if tm.wheels.type == "joint_state" else ODOMETRY_TYPE,)
         self.types: dict[str, str] = {}  # role → type, fixed by the first valid message
         self.known = dict(known_types or {})  # topic → type (the graph's, for ros2dds)
-        per_topic = {t: None for t in dict.fromkeys(self.roles.values())}
+        per_topic: dict[str, str | None] = {t: None for t in dict.fromkeys(self.roles.values())}
         for role, topic in self.roles.items():
             if len(self.allowed[role]) == 1:
                 per_topic[topic] = self.allowed[role][0]
@@ -289,7 +291,7 @@ class Ros2Source:
         self.counters.add(f"{role}:accepted")
 
     # -- samples -----------------------------------------------------------------------------
-    def poll(self, timeout: float = 0.05) -> list[tuple[int, int, np.ndarray, tuple[float, float, float] | None]]:
+    def poll(self, timeout: float = 0.05) -> list[tuple[int, int, np.ndarray, se2.Pose | None]]:
         """New fused samples (possibly none) from the messages received so far."""
         for raw in self.inputs.drain(timeout):
             self._accept(raw)
@@ -298,9 +300,9 @@ class Ros2Source:
         fused = self.fusion.step()
         if fused is None or len(fused) == 0:
             return []
-        rows = []
+        rows: list[tuple[int, int, np.ndarray, se2.Pose | None]] = []
         for i in range(len(fused)):
-            lab = tuple(float(v) for v in fused.label[i]) if fused.valid[i] else None
+            lab = se2.as_tuple(fused.label[i]) if fused.valid[i] else None
             rows.append((int(fused.seq[i]), int(fused.stamp_ns[i]), fused.u[i], lab))
             self.window.append((int(fused.seq[i]), fused.u[i], fused.label[i], bool(fused.valid[i])))
         self.seen_s += len(fused) * 0.04
