@@ -336,12 +336,12 @@ class Ros2Source:
 def _reason(exc: Exception) -> str:
     text = str(exc)
     for key, reason in (
+        ("not recognised", "unknown_type"),
         ("attachment", "attachment"),
         ("CDR", "not_cdr"),
         ("payload of", "too_large"),
-        ("type ", "wrong_type"),
         ("domain", "wrong_domain"),
-        ("not recognised", "unknown_type"),
+        ("type ", "wrong_type"),
     ):
         if key in text:
             return reason
@@ -382,10 +382,21 @@ class Ros2Capture:
         self._record(inputs, duration_s, stop or threading.Event())
         inputs.close()
         self.topics = {t: TopicInfo(typ, sum(1 for r in self.raw if r.topic == t)) for t, typ in self.types.items()}
+        if not self.raw:
+            raise BagError(
+                f"{self.path}: the graph has {', '.join(sorted(self.types))} but none of them published a message "
+                "in 30 s: is the robot running?"
+            )
 
-    def _record(self, inputs: _Inputs, duration_s: float, stop: threading.Event) -> None:
+    def _record(self, inputs: _Inputs, duration_s: float, stop: threading.Event, wait_s: float = 30.0) -> None:
+        """duration_s from the first message on (waiting at most wait_s for it)."""
         from tqdm import tqdm
 
+        deadline = time.monotonic() + wait_s
+        while not self.raw and not stop.is_set() and time.monotonic() < deadline:
+            self.raw += inputs.drain(0.2)
+        if not self.raw:
+            return
         end = time.monotonic() + duration_s
         with tqdm(total=round(duration_s), desc="capturing ROS 2 topics", unit="s", file=sys.stderr) as bar:
             while not stop.is_set() and (left := end - time.monotonic()) > 0:
