@@ -13,6 +13,10 @@ imu:
   #   rpy: [roll, pitch, yaw]       radians
   #   quaternion: [x, y, z, w]
   rotation: {rpy_deg: [180, 0, 90]}   # mounted upside down and turned 90° (the example bag)
+  # (without rotation: the robot description's imu_mount)
+  # accel_scale: 1.0              # × linear_acceleration: 9.80665 for an IMU in g, -1 for a driver that
+  #                               # reports acceleration (-9.81 on up at rest) instead of specific force
+  # time_offset_s: 0.0            # added to the IMU's header stamps (odomlearn calibrate measures it)
 
 wheels:
   topic: /joint_states            # sensor_msgs/msg/JointState, or nav_msgs/msg/Odometry (type: odometry)
@@ -32,9 +36,12 @@ wheels:
 labels:                           # optional: inference runs without, training and metrics need labels
   topic: /vio/pose                # nav_msgs/msg/Odometry, geometry_msgs/msg/PoseStamped or PoseWithCovarianceStamped
   extrinsic: [0.15, 0.0, 0.0]     # pose of the label sensor in base_link: x [m], y [m], yaw [deg]
+  # scale: 1.0                    # the label's length unit against metres (positions are divided by it)
+  # time_offset_s: 0.0            # added to the label header stamps
 
 fusion:
   label_gap_s: 0.2                # labels further apart than this are invalid in between (never bridged)
   wheel_gap_s: 0.2                # wheel messages further apart than this: the samples in between are skipped
+  imu_gap_s: 0.1                  # IMU messages further apart than this: skipped (closer ones are interpolated)
 
 stamps: header                    # header stamps (sensor time); "receive" for drivers that leave them empty

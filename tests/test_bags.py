@@ -374,3 +374,14 @@ def test_topic_errors_name_the_problem(example, tmp_path, capsys):
             *run_import(capsys, str(ex.path), "--topic-map", str(p), "-o", str(tmp_path / "o.mcap"))[::2]
         )
         assert match in line, line
+
+
+def test_slow_imu_and_wheels_bag_has_no_skipped_sample(tmp_path):
+    """A 20 Hz IMU and 10 Hz wheels (a TurtleBot3-like recording): interpolated, none skipped (the old
+    fusion skipped every fifth sample as an 'imu gap', so no 10-sample window ever formed)."""
+    from odomlearn.common.sim.example_bag import Quirks
+
+    ex = make_example_bag(tmp_path / "slow", "mcap", 20.0, seed=2, quirks=Quirks(imu_every=10, wheel_every=20))
+    fused, _, _ = import_bag(ex.path, bags.parse_topic_map(ex.topic_map), JACKAL)
+    assert fused.summary.skipped == {} and fused.summary.n_published == fused.summary.n_grid >= 20 * 25 - 3
+    assert fused.summary.streams["imu"].median_period_s == pytest.approx(0.05, abs=1e-3)

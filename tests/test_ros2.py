@@ -77,6 +77,7 @@ def test_ros2_peer_drives_the_system_and_reads_its_odometry(services, client, ro
     log = services.log("sensor_bridge")
     assert "topic: /imu/data" in log and "rpy_deg: [180.0, 0.0, 90.0]" in log and "topic: /vio/odom" in log
     assert "- {name: left_wheel_joint, side: left, sign: 1}" in log
+    assert "consistency checks passed" in log  # the import's checks, on the live stream
 
     # Fused samples from live ROS 2 topics: contiguous on the 25 Hz grid, the simulator's values.
     f = fused.all()

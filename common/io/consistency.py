@@ -159,6 +159,7 @@ def _label_rates(sig: Signals) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     ok[1:] = sig.valid[1:] & sig.valid[:-1] & _contiguous(sig.seq)[1:]
     d = se2.relative(sig.label[:-1], sig.label[1:])
     fwd[1:], yaw[1:] = d[:, 0] / DT, d[:, 2] / DT
+    fwd[~ok], yaw[~ok] = 0.0, 0.0  # across a gap (or from a held pose) there is no rate
     return ok, fwd, yaw
 
 

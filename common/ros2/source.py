@@ -50,7 +50,7 @@ log = logging.getLogger(__name__)
 MAX_PAYLOAD = 1 << 20  # bytes: a JointState of a few dozen joints is a few KB
 MAX_JUMP_NS = 5 * 10**9  # a stamp this far from its stream's last one is a jump, not a sample
 RESTART_AFTER = 10  # consecutive jumps that mean the clock was reset (a bag restarted, sim time)
-CHECK_AFTER_S, CHECK_EVERY_S, CHECK_WINDOW_S = 30.0, 300.0, 180.0
+CHECK_AFTER_S, CHECK_EVERY_S, CHECK_WINDOW_S = 20.0, 300.0, 180.0
 INPUT_TYPES = (IMU_TYPE, *WHEEL_TYPES, *LABEL_TYPES)
 
 
