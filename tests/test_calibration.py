@@ -86,7 +86,8 @@ def test_calibrate_recovers_injected_errors(bag_w, tmp_path, capsys):
     assert len(fused) > 1400
     assert "checks with the calibration applied:" in out and "warn:" not in out.split("checks with")[1]
     print(
-        f"true: wheel scale {k_true:.4f}, track {track_true:.4f} m; estimated {robot['wheel_radius_multiplier']:.4f}, {track:.4f} m"
+        f"true: wheel scale {k_true:.4f}, track {track_true:.4f} m; "
+        f"estimated {robot['wheel_radius_multiplier']:.4f}, {track:.4f} m"
     )
 
 

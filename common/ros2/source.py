@@ -389,20 +389,20 @@ class Ros2Capture:
             )
 
     def _record(self, inputs: _Inputs, duration_s: float, stop: threading.Event, wait_s: float = 30.0) -> None:
-        """duration_s from the first message on (waiting at most wait_s for it)."""
-        from tqdm import tqdm
-
+        """duration_s from the first message on (waiting at most wait_s for it), with progress."""
         deadline = time.monotonic() + wait_s
+        log.info("waiting for messages on %s", ", ".join(sorted(self.types)))
         while not self.raw and not stop.is_set() and time.monotonic() < deadline:
             self.raw += inputs.drain(0.2)
         if not self.raw:
             return
         end = time.monotonic() + duration_s
-        with tqdm(total=round(duration_s), desc="capturing ROS 2 topics", unit="s", file=sys.stderr) as bar:
-            while not stop.is_set() and (left := end - time.monotonic()) > 0:
-                self.raw += inputs.drain(min(0.2, left))
-                bar.update(max(0, round(duration_s - max(left, 0)) - bar.n))
+        bar = _progress(round(duration_s))
+        while not stop.is_set() and (left := end - time.monotonic()) > 0:
+            self.raw += inputs.drain(min(0.2, left))
+            bar(round(duration_s - max(left, 0.0)), len(self.raw))
         self.raw += inputs.drain(0.0)
+        bar(round(duration_s), len(self.raw), done=True)
 
     def messages(self, topics: list[str]) -> Iterator[tuple[str, int, object]]:
         """(topic, receive time, message) in receive order; invalid samples are skipped."""
@@ -432,6 +432,31 @@ class Ros2Capture:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _progress(total_s: int):
+    """A tqdm bar on stderr when tqdm is installed (the full set), else a log line every 10 s (the
+    robot set has no tqdm)."""
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        last = [-10]
+
+        def log_only(done_s: int, n: int, done: bool = False) -> None:
+            if done or done_s - last[0] >= 10:
+                last[0] = done_s
+                log.info("captured %d messages in %d of %d s", n, done_s, total_s)
+
+        return log_only
+    bar = tqdm(total=total_s, desc="capturing ROS 2 topics", unit="s", file=sys.stderr)
+
+    def update(done_s: int, n: int, done: bool = False) -> None:
+        bar.update(max(0, done_s - bar.n))
+        bar.set_postfix(messages=n, refresh=False)
+        if done:
+            bar.close()
+
+    return update
 
 
 @contextlib.contextmanager
