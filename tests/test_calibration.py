@@ -91,24 +91,25 @@ def test_calibrate_recovers_injected_errors(bag_w, tmp_path, capsys):
     )
 
 
-def test_label_scale_reported_loudly_then_calibrated(bag_l, tmp_path, capsys, caplog):
+def test_label_scale_reported_loudly_with_its_estimate(bag_l, caplog):
+    """Labels 1.34× too large: plausible (the model can learn a scale), so imported, with one loud
+    line that says who is off — the accelerometer (metric) clears the wheels — and the fix."""
+    import re
+
     tm = dict(bag_l.topic_map)
     tm["labels"] = {k: v for k, v in tm["labels"].items() if k != "scale"}  # the map does not know
     with caplog.at_level(logging.WARNING):
-        bags.import_bag(bag_l.path, bags.parse_topic_map(tm), JACKAL)  # plausible: reported, not refused
+        fused, _, _ = bags.import_bag(bag_l.path, bags.parse_topic_map(tm), JACKAL)
+    assert len(fused) > 900
     loud = [r.getMessage() for r in caplog.records if "CHECK" in r.getMessage() and "labels move" in r.getMessage()]
-    assert len(loud) == 1 and "1.3" in loud[0] and "labels.scale: 1.3" in loud[0], loud
-    p = tmp_path / "m.yaml"
-    p.write_text(yaml.safe_dump(tm))
-    robot_out, map_out = tmp_path / "robot.yaml", tmp_path / "map.yaml"
-    assert (
-        calibrate.main([str(bag_l.path), "--topic-map", str(p), "-o", str(robot_out), "--topic-map-out", str(map_out)])
-        == 0
+    assert len(loud) == 1, loud
+    m = re.search(
+        r"puts the wheels at ([\d.]+)× and the labels at [\d.]+× true distance; fix: labels.scale: ([\d.]+)", loud[0]
     )
-    capsys.readouterr()
+    assert m, loud[0]
     k_true, _ = truth(bag_l)
-    assert yaml.safe_load(map_out.read_text())["labels"]["scale"] == pytest.approx(L.label_scale, rel=0.03)
-    assert yaml.safe_load(robot_out.read_text())["wheel_radius_multiplier"] == pytest.approx(k_true, rel=0.03)
+    assert float(m.group(2)) == pytest.approx(L.label_scale, rel=0.03)
+    assert float(m.group(1)) == pytest.approx(k_true, abs=0.03)
 
 
 def test_proposal_takes_the_yaw_axis_from_the_gyro(bag_w):

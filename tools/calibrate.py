@@ -29,7 +29,7 @@ MAX_PASSES = 3
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = cli.tool_parser("odomlearn calibrate", __doc__.splitlines()[0])
+    p = cli.parser("odomlearn calibrate", __doc__.splitlines()[0])  # the Zenoh flags are for SOURCE ros2
     p.add_argument("source", help="bag (folder, .bag, .mcap, .db3), fused MCAP file, or 'ros2' for live topics")
     p.add_argument("--topic-map", metavar="FILE", help="start from this topic map (default: the proposal)")
     p.add_argument("-o", "--output", metavar="FILE", help="write the calibrated robot description (YAML)")

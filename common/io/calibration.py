@@ -54,7 +54,13 @@ class Calibration:
 
 
 def _rpy(R: np.ndarray) -> list[float]:
-    return [round(math.degrees(a), 2) + 0.0 for a in matrix_rpy(R)]
+    return [_deg(a, 2) for a in matrix_rpy(R)]
+
+
+def _deg(a: float, digits: int) -> float:
+    """Degrees, rounded, with −180 written as 180 (and −0 as 0)."""
+    d = round(math.degrees(a), digits) + 0.0
+    return 180.0 if d == -180.0 else d
 
 
 def analyze_fused(fused: Fused | FusedArrays, robot: RobotDescription, tm: TopicMap | None) -> consistency.Analysis:

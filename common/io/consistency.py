@@ -190,7 +190,7 @@ def _unit(v: np.ndarray) -> np.ndarray:
 
 
 def _fmt_rot(R: np.ndarray) -> str:
-    roll, pitch, yaw = (round(math.degrees(a), 1) + 0.0 for a in matrix_rpy(R))
+    roll, pitch, yaw = (180.0 if d == -180.0 else d for d in (round(math.degrees(a), 1) + 0.0 for a in matrix_rpy(R)))
     return f"{{rpy_deg: [{roll:g}, {pitch:g}, {yaw:g}]}}"
 
 

@@ -325,7 +325,8 @@ def axis_aligned(C: np.ndarray) -> tuple[np.ndarray, float]:
 
 
 def _rpy_deg(R: np.ndarray, digits: int = 0) -> list[float]:
-    return [round(math.degrees(a), digits) + 0.0 for a in matrix_rpy(R)]
+    out = [round(math.degrees(a), digits) + 0.0 for a in matrix_rpy(R)]
+    return [180.0 if d == -180.0 else d for d in out]
 
 
 def _window_streams(tm: TopicMap, robot: RobotDescription, win: dict, topics: dict) -> Streams:

@@ -78,6 +78,17 @@ def add_ros2_input_args(g) -> None:
     )
 
 
+def check_robot_name(robot: str) -> None:
+    """The robot name becomes a ROS 2 topic namespace (/<robot>/odom/...): letters, digits and _."""
+    from odomlearn.common.ros2.outputs import odom_topic
+    from odomlearn.common.wire.keys import ODOM_SOURCES
+
+    try:
+        odom_topic(robot, ODOM_SOURCES[0])
+    except ValueError as exc:
+        raise SystemExit(f"error: {exc}") from None
+
+
 def domain(args: argparse.Namespace) -> int:
     return domain_from_env() if getattr(args, "ros_domain_id", None) is None else int(args.ros_domain_id)
 
@@ -98,8 +109,10 @@ class Ros2Options:
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> Ros2Options | None:
+        """None without --ros2; exits with one line when the robot name is no ROS 2 name."""
         if not args.ros2:
             return None
+        check_robot_name(args.robot)
         return cls(domain(args), args.ros2_tf_source if args.ros2_tf else None)
 
     def outputs(self, session, robot: str, counters=None):
