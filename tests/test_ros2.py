@@ -187,7 +187,11 @@ def test_ros2dds_layout_same_fusion_as_a_bag():
         zenoh.open(peer_config(ep)) as ours,
     ):
         source = Ros2Source(ours, tm, robot, Layout("ros2dds", namespace="/bot1"), check=False)
-        pubs = {t: dds.declare_publisher(f"bot1{t}") for t in ros2_peer.TOPIC_TYPES}
+        # BLOCK: the test needs every message through (DROP may shed a burst on a loaded machine).
+        pubs = {
+            t: dds.declare_publisher(f"bot1{t}", congestion_control=zenoh.CongestionControl.BLOCK)
+            for t in ros2_peer.TOPIC_TYPES
+        }
         wait_for(lambda: all(p.matching_status.matching for p in pubs.values()), 10, what="routes")
         rows: list = []
         pubs["/imu/data"].put(b"\x00\x01\x00\x00garbage")  # malformed: rejected, counted, no crash

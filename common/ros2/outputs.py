@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import re
 
+import pydantic
 import zenoh
 
 from odomlearn.common.ros2 import rmw
@@ -89,7 +90,9 @@ class Ros2Outputs:
 
 
 class TeePublisher:
-    """A common/runtime Publisher of Odometry that also hands every message to Ros2Outputs."""
+    """A common/runtime Publisher of Odometry that also hands every message it sends to Ros2Outputs
+    (put() and publish(): a message that fails the schema is counted by the inner publisher and goes
+    out on neither)."""
 
     def __init__(self, inner, outputs: Ros2Outputs) -> None:
         self.inner, self.outputs = inner, outputs
@@ -97,6 +100,15 @@ class TeePublisher:
     def put(self, msg: Odometry) -> None:
         self.inner.put(msg)
         self.outputs.publish(msg)
+
+    def publish(self, **fields) -> bool:
+        try:
+            msg = self.inner.cls(**fields)
+        except pydantic.ValidationError:
+            return bool(self.inner.publish(**fields))  # counts and logs the drop
+        self.inner.put(msg)
+        self.outputs.publish(msg)
+        return True
 
     def __getattr__(self, name: str):
         return getattr(self.inner, name)

@@ -99,13 +99,16 @@ class LiveBridge(Bridge):
 
     def __init__(self, session: zenoh.Session, keys: Keys, source) -> None:
         super().__init__(session, keys, [], speed=0.0, start_ns=0)
-        self.source = source
+        self.session, self.source = session, source
         self._status = Every(10.0, lambda: log.info("published %d samples | %s", self.published, source.status_line()))
 
     def spin_once(self, max_wait: float = 0.05) -> bool:
         for seq, stamp_ns, u, label in self.source.poll(max_wait):
-            if self.source.restarted:
-                self.stream, self.source.restarted = secrets.randbits(62), False
+            if self.source.restarted:  # a new stream id, and its token in place of the old one's
+                self.source.restarted = False
+                self.stream_token.undeclare()
+                self.stream = secrets.randbits(62)
+                self.stream_token = self.session.liveliness().declare_token(self.keys.stream_alive(self.stream))
             self._publish(seq, stamp_ns, u, label)
         self._status()
         return True
