@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import signal
@@ -62,9 +63,15 @@ def test_demo_prints_the_table(tmp_path):
 
 def test_up_restarts_a_killed_trainer_which_resumes(tmp_path, installed: Installed):
     """Runs the package as `pip install .` installs it (not editable), from outside the repository, with
-    a robot description given as a relative path (the services run in the run directory)."""
+    a robot description given as a relative path (the services run in the run directory). The router
+    is the secure one (every program logs in as its role, default-deny policy), and the run directory
+    starts with a garbage checkpoint: moved aside with one log line, training starts fresh."""
     port = _free_port()
     run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "trainer.ckpt").write_bytes(b"PK\x03\x04 not a zip at all")
+    roles = ("router", "sensor", "trainer", "inference", "metrics", "viewer")
+    (tmp_path / "credentials").write_text("".join(f"{r}:{r}-pw-{port}\n" for r in roles))
     robot = "launch"
     installed_robots = installed.site / "odomlearn" / "deploy" / "robots"
     description = (installed_robots / "jackal.yaml").read_text().replace("name: jackal", "name: launchbot")
@@ -88,6 +95,9 @@ def test_up_restarts_a_killed_trainer_which_resumes(tmp_path, installed: Install
             "600",
             "--trainer-args",
             "--publish-every 5 --warmup 64 --checkpoint-every 0.5",
+            "--secure",
+            "--credentials",
+            str(tmp_path / "credentials"),
         ],
         cwd=tmp_path,
         stdout=subprocess.DEVNULL,
@@ -95,7 +105,9 @@ def test_up_restarts_a_killed_trainer_which_resumes(tmp_path, installed: Install
     )
     keys = Keys(robot=robot)
     try:
-        with zenoh.open(client_config(f"tcp/127.0.0.1:{port}", wait_for_router=True)) as s:
+        viewer = client_config(f"tcp/127.0.0.1:{port}", wait_for_router=True)
+        viewer.insert_json5("transport/auth/usrpwd", json.dumps({"user": "viewer", "password": f"viewer-pw-{port}"}))
+        with zenoh.open(viewer) as s:
             before = wait_for(
                 lambda: (st := query_status(s, keys, "trainer")) and st["steps"] >= 30 and st, 120, what="trainer steps"
             )
@@ -145,6 +157,9 @@ def test_up_restarts_a_killed_trainer_which_resumes(tmp_path, installed: Install
         up.wait(60)
     assert up.returncode == 0
     assert "trainer" in (run_dir / "supervisord.log").read_text()
+    trainer_log = (run_dir / "trainer.log").read_text()
+    assert trainer_log.count("is unusable") == 1 and "moved to" in trainer_log, trainer_log[-3000:]
+    assert len(list(run_dir.glob("trainer.ckpt.bad-*"))) == 1
     # The services ran with the given description and its EKF file.
     for service in ("inference", "trainer", "bridge"):
         log = (run_dir / f"{service}.log").read_text()

@@ -116,8 +116,16 @@ def test_default_deny_with_one_allow_per_role(secure_router):
         ("metrics", corrected, b"metrics"),
         ("sensor", corrected, b"sensor"),
     ]
+    allowed = {("sensor", fused), ("trainer", weights), ("inference", corrected)}
+    pubs = {}  # the allowed ones as the services publish: declared publishers, which learn the matching
+    # subscribers from the router (and send nothing without); every other one as a bare put, sent anyway
     for who, key, payload in puts:
-        s[who].put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+        if (who, key) in allowed:
+            pub = pubs.setdefault((who, key), s[who].declare_publisher(key))
+            wait_for(lambda pub=pub: pub.matching_status, 5, what=f"{who}'s publisher to see a subscriber")
+            pub.put(payload)
+        else:
+            s[who].put(key, payload)
     barrier(*s.values())
     wait_for(lambda: b"inference" in seen["metrics"].payloads(corrected), 10, what="inference's odometry")
     wait_for(lambda: b"trainer" in seen["inference"].payloads(weights), 10, what="the trainer's weights")
@@ -142,7 +150,7 @@ def test_default_deny_with_one_allow_per_role(secure_router):
         assert got - own == {f"{R}/alive/streams/1"}, who
     # A stranger sees nothing at all.
     assert not list(r for r in s["stranger"].get(f"{R}/status/*", timeout=1.0) if r.ok)
-    for e in (*subs, *serving, *tokens):
+    for e in (*subs, *serving, *tokens, *pubs.values()):
         e.undeclare()
 
 
