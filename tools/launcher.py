@@ -325,6 +325,11 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
         # The launcher itself watches as the viewer (liveliness, status, metrics: read only).
         os.environ["ODOMLEARN_ZENOH_USER"], os.environ["ODOMLEARN_ZENOH_PASSWORD"] = "viewer", creds["viewer"]
         log.info("secure router (%s), credentials %s", router_config, dictionary)
+        if args.ros2:
+            log.warning(
+                "--secure: the router's default-deny policy has no rule for ROS 2 keys (rmw_zenoh nodes have no "
+                "account either): the ROS 2 topics stay inside odomlearn; extend the policy or pass --no-ros2"
+            )
     bridge_args = f"--profile {args.profile} --seed {args.seed} --speed {args.speed}"
     if args.duration is not None:
         bridge_args += f" --duration {args.duration}"
