@@ -39,7 +39,7 @@ def test_ros2_peer_drives_the_system_and_reads_its_odometry(services, client, ro
     fused = Collector(client, keys.fused, FusedSample)
     corrected = Collector(client, keys.corrected, Odometry)
     # The robot's drive first (CPU-bound; the services' start would slow it down).
-    messages, trace = ros2_peer.robot_messages(ros2_peer.jazzy(), 62.0)
+    messages, trace = ros2_peer.robot_messages(ros2_peer.jazzy(), 100.0)  # the player stops once done
     with zenoh.open(peer_config(router)) as session:
         peer = ros2_peer.DesignPeer(session)
         for topic, typ in ros2_peer.TOPIC_TYPES.items():
