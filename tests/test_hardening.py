@@ -1,0 +1,151 @@
+"""The attacks and faults of issue 11, against the real services on one router (default config: no
+authentication, so an attacker can put anything anywhere): forged and replayed snapshots, a hijacked
+stream, strangers' stream ids, an absurd model, and a recorder killed with SIGKILL. Outside
+subscribers count what arrives."""
+
+from __future__ import annotations
+
+import math
+import signal
+import threading
+
+import numpy as np
+import pytest
+import zenoh
+
+from odomlearn.common.learning.config import ModelConfig
+from odomlearn.common.learning.model import build_model
+from odomlearn.common.learning.normalization import Normalizer
+from odomlearn.common.learning.snapshot import checksum, to_snapshot, unsigned_fields
+from odomlearn.common.odometry.robot import default_robot
+from odomlearn.common.wire import codec
+from odomlearn.common.wire.keys import Keys
+from odomlearn.common.wire.messages import FusedSample, Odometry, WeightSnapshot
+from odomlearn.common.wire.signing import new_lineage
+from odomlearn.services.recorder import node as recorder
+from tests.conftest import alive, signed, start_core, status, wait_for
+
+pytestmark = pytest.mark.integration
+ENC = {cls: zenoh.Encoding(codec.encoding_for(cls)) for cls in (FusedSample, WeightSnapshot)}
+
+
+class Tap:
+    """Every message of one type on one key, decoded, with its arrival order (thread-safe)."""
+
+    def __init__(self, session: zenoh.Session, key: str, cls) -> None:
+        self.cls, self.lock, self.msgs = cls, threading.Lock(), []
+        self.sub = session.declare_subscriber(key, self)
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = codec.decode(sample.payload.to_bytes(), str(sample.encoding), self.cls)
+        except codec.DecodeError:
+            return
+        with self.lock:
+            self.msgs.append(msg)
+
+    def all(self) -> list:
+        with self.lock:
+            return list(self.msgs)
+
+
+def counters(client, keys, service: str) -> dict[str, int]:
+    return status(client, keys, service)["counters"]
+
+
+def model_outputs(corrected: Tap) -> int:
+    return sum(not o.fallback for o in corrected.all())
+
+
+def test_attacks_and_faults(services, client, tmp_path):
+    keys = Keys(robot=services.robot)
+    corrected = Tap(client, keys.corrected, Odometry)
+    fused = Tap(client, keys.fused, FusedSample)
+    snaps = Tap(client, keys.weights, WeightSnapshot)
+    start_core(services)
+    bag = tmp_path / "rec"
+    services.start("recorder", "-o", str(bag))
+    wait_for(lambda: {"trainer", "inference", "metrics", "recorder"} <= alive(client, keys), 60, what="services up")
+    services.start("sensor_bridge", "--duration", "600", "--speed", "8", "--seed", "4")
+    wait_for(lambda: len({s.version for s in snaps.all()}) >= 2 and model_outputs(corrected) > 20, 90, what="a model")
+
+    # 1. A forged snapshot: a real one off the wire, weights changed, checksum recomputed with the public
+    #    code, version 2⁶³−1. Refused as not signed by the trainer; the real ones keep loading.
+    real = snaps.all()[-1]
+    t0 = real.tensors[0]
+    forged = real.model_copy(
+        update={
+            "version": 2**63 - 1,
+            "tensors": [t0.model_copy(update={"data": bytes(len(t0.data))})] + real.tensors[1:],
+        }
+    )
+    forged = forged.model_copy(update={"checksum": checksum(unsigned_fields(forged))})
+    client.put(keys.weights, codec.encode(forged), encoding=ENC[WeightSnapshot])
+    # 2. A replayed snapshot: an old real one, signed and intact, but older than the loaded one.
+    client.put(keys.weights, codec.encode(snaps.all()[0]), encoding=ENC[WeightSnapshot])
+    wait_for(lambda: counters(client, keys, "inference").get("weights:rejected:bad_signature"), 20, what="forgery")
+    wait_for(lambda: counters(client, keys, "inference").get("weights:stale"), 20, what="the replay refused")
+    loaded = counters(client, keys, "inference")["weights:loaded"]
+    wait_for(
+        lambda: counters(client, keys, "inference")["weights:loaded"] > loaded, 60, what="real snapshots still load"
+    )
+    assert status(client, keys, "inference")["snapshot"]["version"] < 2**63 - 1
+
+    # 3. A hijack of the live stream: seq + 10⁹ and stamp 2⁶³−1; strangers' stream ids at 20 m/s.
+    live = fused.all()[-1]
+    for hijack in (
+        live.model_copy(update={"seq": live.seq + 10**9, "stamp": 2**63 - 1}),
+        live.model_copy(update={"seq": live.seq + 1, "stamp": 2**63 - 1}),
+        *[live.model_copy(update={"stream": 1000 + k, "v_l": 20.0, "v_r": 20.0}) for k in range(5)],
+    ):
+        client.put(keys.fused, codec.encode(hijack), encoding=ENC[FusedSample])
+    n = len(corrected.all())
+    wait_for(lambda: len(corrected.all()) > n + 100, 30, what="the pipeline carries on after the hijack")
+    for service in ("trainer", "inference", "metrics"):
+        c = wait_for(
+            lambda service=service: (c := counters(client, keys, service)).get("fused:rejected:jump", 0) >= 2 and c,
+            20,
+            what=f"{service}'s jump rejections",
+        )
+        assert c.get("fused:rejected:foreign_stream", 0) >= 5 and "fused:stream_restarts" not in c, (service, c)
+    steps = [math.hypot(b.pose.x - a.pose.x, b.pose.y - a.pose.y) for a, b in zip(corrected.all(), corrected.all()[1:])]
+    assert max(steps) < 0.5  # no 20 m/s sample ever reached the corrected pose
+
+    # 4. An absurd model, signed by the trusted key (a real trainer gone mad): every step turns 11 rad.
+    robot = default_robot()
+    cfg = ModelConfig.for_robot(robot)
+    mad = Normalizer(
+        np.zeros(cfg.C, np.float32),
+        np.ones(cfg.C, np.float32),
+        np.array([0, 0, 11], np.float32),
+        np.ones(3, np.float32),
+    )
+    absurd = signed(
+        to_snapshot(
+            build_model(cfg), cfg, mad, robot=keys.robot, version=1, step=1, samples_seen=1, lineage=new_lineage()
+        )
+    )
+    client.put(keys.weights, codec.encode(absurd), encoding=ENC[WeightSnapshot])
+    inf = wait_for(
+        lambda: (st := status(client, keys, "inference")) and st.get("model_unloaded") and st, 30, what="unloaded"
+    )
+    assert inf["model_unloaded"]["version"] == 1 and inf["counters"]["model:implausible"] >= 10
+    assert services.alive("inference")
+    loaded = inf["counters"]["weights:loaded"]
+    wait_for(
+        lambda: counters(client, keys, "inference")["weights:loaded"] > loaded, 60, what="the trainer's next model"
+    )
+    assert all(abs(o.pose.theta) <= math.pi for o in corrected.all())
+
+    # 5. The recorder killed with SIGKILL: its folder is recovered for rosbags.
+    services.procs["recorder"].send_signal(signal.SIGKILL)
+    services.procs["recorder"].wait(10)
+    assert recorder.main(["--recover", str(bag)]) == 0
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([bag]) as reader:
+        assert sum(1 for _ in reader.messages()) > 100
+
+    del services.procs["recorder"]
+    codes = services.stop_all()
+    assert all(c == 0 for c in codes.values()), codes
