@@ -35,6 +35,16 @@ from odomlearn.common.wire.messages import FusedSample, Message, Odometry, Pose2
 ROOT = Path(__file__).resolve().parent.parent
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    """One math thread per process, set before any test module imports torch or numpy (this file
+    imports neither). On this 2-core machine, shared with the services the tests start (one torch
+    thread each) and with other jobs, torch's default of one thread per core makes in-process training
+    spin and wait: under load, test_online took 115 s with 2 threads and 7 s with 1. An explicit
+    setting in the environment wins; the service processes inherit it."""
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+
+
 @pytest.fixture(scope="session", autouse=True)
 def signing_keys(tmp_path_factory):
     """One trainer key pair for the session; every service process started by a test inherits it
