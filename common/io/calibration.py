@@ -57,6 +57,10 @@ def _rpy(R: np.ndarray) -> list[float]:
     return [_deg(a, 2) for a in matrix_rpy(R)]
 
 
+def _angle_deg(R: np.ndarray) -> float:
+    return math.degrees(math.acos(max(-1.0, min(1.0, (float(np.trace(R)) - 1) / 2))))
+
+
 def _deg(a: float, digits: int) -> float:
     """Degrees, rounded, with −180 written as 180 (and −0 as 0)."""
     d = round(math.degrees(a), digits) + 0.0
@@ -126,7 +130,9 @@ def corrected_robot(
         # The track was measured with the old radius: in the new wheel speeds it is k× larger.
         scale_k = k if (k is not None and not odometry_wheels) else 1.0
         update["wheel_separation_multiplier"] = round(e["track_eff"] * scale_k / robot.track, 5)
-    if a.mount is not None:
+    # A fused file's IMU is already in some base frame (its topic map's, unknown here): only a clear
+    # correction (over 2°) is folded into the description's mount; a bag's measured mount always is.
+    if a.mount is not None and (tm is not None or _angle_deg(a.mount.correction) > 2.0):
         R0 = robot.imu_mount.matrix()
         if tm is not None and tm.imu.rotation is not None:
             R0 = tm.imu.rotation.matrix()
