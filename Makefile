@@ -10,11 +10,11 @@ MYPY_PACKAGES := -p odomlearn.common -p odomlearn.services -p odomlearn.tools
 
 .PHONY: demo test lint typecheck bench clean robot-venv
 
-$(STAMP): pyproject.toml setup.py
+$(STAMP): pyproject.toml setup.py requirements/robot.txt requirements/full.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	# torch is pinned to 2.13.0 in pyproject.toml: pip takes the local CPU wheel, not a CUDA build.
-	$(PY) -m pip install --quiet -e '.[full,test,dev]'
+	# torch is pinned to 2.13.0 (requirements/full.txt): pip takes the local CPU wheel, not a CUDA build.
+	$(PY) -m pip install --quiet -e '.[test,dev]'
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -42,7 +42,8 @@ bench: $(STAMP)
 # What a robot installs: inference (ONNX Runtime), bridge, metrics, recorder; no torch (docs/deploy.md).
 robot-venv:
 	$(PYTHON) -m venv .venv-robot
-	.venv-robot/bin/python -m pip install --quiet '.[robot]'
+	.venv-robot/bin/python -m pip install --quiet -r requirements/robot.txt
+	.venv-robot/bin/python -m pip install --quiet --no-deps .
 	.venv-robot/bin/python -c "import importlib.util as u; assert u.find_spec('torch') is None; print('robot venv: no torch')"
 
 clean:

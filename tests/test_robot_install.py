@@ -2,7 +2,8 @@
 inference service against a snapshot made here (with torch), and the other robot services import there.
 
 The venv is made with `python -m venv --without-pip` and gets exactly the distributions that
-`pip install 'odomlearn[robot]'` would install, resolved from odomlearn's own metadata (the same
+`pip install -r requirements/robot.txt && pip install --no-deps .` would install: odomlearn and the
+file's requirements, resolved transitively from the installed distributions' metadata (the same
 requirements pip reads) and linked from this environment's site-packages, so the test costs seconds,
 needs no package index, and cannot see torch. `make robot-venv` does the real pip install.
 """
@@ -35,10 +36,19 @@ from tests.test_onnx import snapshot_of
 pytestmark = pytest.mark.integration
 
 
-def install_set(extra: str, site: str) -> dict[str, importlib.metadata.Distribution]:
-    """odomlearn[extra] and everything it requires, transitively, as installed in `site`."""
+ROBOT_REQUIREMENTS = Path(__file__).resolve().parent.parent / "requirements" / "robot.txt"
+
+
+def install_set(requirements: Path, site: str) -> dict[str, importlib.metadata.Distribution]:
+    """odomlearn (without its own dependencies) plus the requirements file's distributions and everything
+    they require, transitively, as installed in `site`."""
     installed = {canonicalize_name(d.metadata["Name"]): d for d in importlib.metadata.distributions(path=[site])}
-    todo, seen = [("odomlearn", frozenset({extra}))], set()
+    lines = [ln.strip() for ln in requirements.read_text().splitlines()]
+    todo = [
+        (canonicalize_name(r.name), frozenset(r.extras))
+        for r in map(Requirement, (ln for ln in lines if ln and not ln.startswith("#")))
+    ]
+    seen = {("odomlearn", frozenset())}
     while todo:
         name, extras = todo.pop()
         if (name, extras) in seen:
@@ -53,7 +63,7 @@ def install_set(extra: str, site: str) -> dict[str, importlib.metadata.Distribut
 
 def robot_venv(path: Path) -> Path:
     site = sysconfig.get_paths()["purelib"]
-    dists = install_set("robot", site)
+    dists = install_set(ROBOT_REQUIREMENTS, site)
     assert "torch" not in dists, "the robot install set pulls torch"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(path)], check=True, timeout=60)
     py = path / "bin" / "python"

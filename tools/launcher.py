@@ -202,7 +202,7 @@ class Supervisor:
         self.run_dir, self.env = run_dir, env
         exe = shutil.which("supervisord", path=os.path.dirname(sys.executable)) or shutil.which("supervisord")
         if exe is None:
-            raise SystemExit("supervisord not found: pip install 'odomlearn[full]' (make demo does this)")
+            raise SystemExit("supervisord not found: pip install odomlearn (not the robot set; make demo does this)")
         self.exe = exe
         self.proc = subprocess.Popen(
             [exe, "-c", CONF], env=env, cwd=run_dir, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT

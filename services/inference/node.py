@@ -349,7 +349,7 @@ def main(argv: list[str] | None = None) -> int:
     args = cli.parse_args(build_parser(), argv)
     needs = {"onnx": "onnxruntime", "torch": "torch"}[args.backend]
     if importlib.util.find_spec(needs) is None:  # say so now, not at the first snapshot
-        hint = "pip install 'odomlearn[robot]'" if args.backend == "onnx" else "pip install 'odomlearn[full]'"
+        hint = "pip install -r requirements/robot.txt" if args.backend == "onnx" else "pip install odomlearn (torch)"
         raise SystemExit(f"odomlearn inference: --backend {args.backend} needs {needs}, not installed ({hint})")
     try:
         trusted = (
