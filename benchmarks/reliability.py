@@ -3,6 +3,7 @@
     python benchmarks/reliability.py faults    # kill -9 of each program and of the router during `up`
     python benchmarks/reliability.py overload  # the bridge at 50× real time: memory, shed, lag
     python benchmarks/reliability.py flood     # malformed payloads on every key: RSS before/after
+    python benchmarks/reliability.py attacks   # forged snapshot, hijacked stream, strangers' stream ids
 
 Everything runs under `odomlearn up` on loopback, with an outside Zenoh client (this process)
 counting what arrives. Lines are printed as `NAME: value` so a tool can read them; the machine is
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import json
 import os
 import re
@@ -270,6 +272,118 @@ def flood(args) -> None:
         up.stop()
 
 
+def attacks(args) -> None:
+    """The issue's table, rows 1–3, measured the same way: an attacker on the default router, outside
+    subscribers counting what arrives."""
+    import math
+
+    from odomlearn.common.learning.snapshot import checksum, unsigned_fields
+    from odomlearn.common.wire.messages import FusedSample, MetricsReport, Odometry
+
+    up = Up(speed=args.speed, duration=100000)
+    enc_w = zenoh.Encoding(codec.encoding_for(WeightSnapshot))
+    enc_f = zenoh.Encoding(codec.encoding_for(FusedSample))
+    win = args.window
+    try:
+        with session(up) as s:
+            w = Watch(s)
+            last: dict[str, object] = {}
+            reports: list[MetricsReport] = []
+            corr: list[tuple[float, Odometry]] = []
+
+            def keep(cls, store):
+                def cb(sample):
+                    with contextlib.suppress(codec.DecodeError):
+                        store(codec.decode(sample.payload.to_bytes(), str(sample.encoding), cls))
+
+                return cb
+
+            subs = [
+                s.declare_subscriber(KEYS.weights, keep(WeightSnapshot, lambda m: last.__setitem__("snap", m))),
+                s.declare_subscriber(KEYS.fused, keep(FusedSample, lambda m: last.__setitem__("fused", m))),
+                s.declare_subscriber(KEYS.metrics, keep(MetricsReport, reports.append)),
+                s.declare_subscriber(KEYS.corrected, keep(Odometry, lambda m: corr.append((time.monotonic(), m)))),
+            ]
+            wait(lambda: {"trainer", "inference", "metrics", "sensor_bridge"} <= alive_services(s, KEYS), 120, "up")
+            wait(lambda: len(w.snaps) >= 3 and sum(not o.fallback for _, o in corr) > 100, 180, "a model")
+
+            def inf() -> dict:
+                return query_status(s, KEYS, "inference", timeout=5.0) or {"counters": {}}
+
+            print(f"# attacks on the default router, bridge at {args.speed:g}x, windows of {win:g} s")
+            # 1. forged snapshot: a real one, weights changed, checksum recomputed, version 2^63-1
+            real = last["snap"]
+            t0 = real.tensors[0]  # type: ignore[attr-defined]
+            forged = real.model_copy(  # type: ignore[attr-defined]
+                update={
+                    "version": 2**63 - 1,
+                    "tensors": [t0.model_copy(update={"data": bytes(len(t0.data))})] + real.tensors[1:],
+                }  # type: ignore[attr-defined]
+            )
+            forged = forged.model_copy(update={"checksum": checksum(unsigned_fields(forged))})
+            before = inf()["counters"]
+            s.put(KEYS.weights, codec.encode(forged), encoding=enc_w)
+            time.sleep(win)  # the measurement window
+            after = inf()
+            c = after["counters"]
+            print(
+                f"forged snapshot v2^63-1: loaded {c.get('weights:loaded', 0) - before.get('weights:loaded', 0)} "
+                f"snapshots in {win:g} s, all real (loaded v{after['snapshot']['version']}); "
+                f"bad_signature {c.get('weights:rejected:bad_signature', 0)}"
+            )
+            # 2. hijack: the live stream id, seq + 1e9, stamp 2^63-1
+            live = last["fused"]
+            t_h = time.monotonic()
+            s.put(
+                KEYS.fused,
+                codec.encode(live.model_copy(update={"seq": live.seq + 10**9, "stamp": 2**63 - 1})),
+                encoding=enc_f,
+            )  # type: ignore[attr-defined]
+            time.sleep(win)  # the measurement window
+            n = w.count("corrected", t_h, time.monotonic())
+            c = inf()["counters"]
+            print(
+                f"hijack sample (seq+1e9, stamp 2^63-1): {n} corrected messages in the next {win:g} s "
+                f"({n / win:.1f}/s); inference rejected:jump {c.get('fused:rejected:jump', 0)}, "
+                f"out_of_order {c.get('fused:rejected:out_of_order', 0)}"
+            )
+            # 3. new stream ids, 1/s, then 50 samples at 20 m/s on new ids
+            t_s = time.monotonic()
+            k = 0
+            while time.monotonic() - t_s < win:
+                live = last["fused"]
+                s.put(KEYS.fused, codec.encode(live.model_copy(update={"stream": 10**6 + k})), encoding=enc_f)  # type: ignore[attr-defined]
+                k += 1
+                time.sleep(1.0)  # the attack's own rate: one new stream id per second
+            window = [o for t, o in corr if t >= t_s]
+            fb = sum(o.fallback for o in window) / max(1, len(window))
+            m = query_status(s, KEYS, "metrics", timeout=5.0) or {"counters": {}}
+            print(
+                f"new stream ids 1/s for {win:g} s: {100 * fb:.1f} % of corrected output fell back; metrics resets "
+                f"{m['counters'].get('fused:stream_restarts', 0)}; rejected foreign_stream "
+                f"{inf()['counters'].get('fused:rejected:foreign_stream', 0)}"
+            )
+            mate0 = reports[-1].sources["model"].mate_xy if reports else float("nan")
+            for i in range(50):
+                live = last["fused"]
+                s.put(
+                    KEYS.fused,
+                    codec.encode(live.model_copy(update={"stream": 2 * 10**6 + i, "v_l": 20.0, "v_r": 20.0})),
+                    encoding=enc_f,
+                )  # type: ignore[attr-defined]
+            time.sleep(win)  # the measurement window
+            mate1 = reports[-1].sources["model"].mate_xy if reports else float("nan")
+            steps = [math.hypot(b.pose.x - a.pose.x, b.pose.y - a.pose.y) for (_, a), (_, b) in zip(corr, corr[1:])]
+            print(
+                f"50 samples at 20 m/s on new ids: corrected m-ATE_xy {mate0:.3f} -> {mate1:.3f} m; "
+                f"largest corrected step {max(steps):.3f} m"
+            )
+            for e in subs:
+                e.undeclare()
+    finally:
+        up.stop()
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="what", required=True)
@@ -284,8 +398,11 @@ def main() -> None:
     fl.add_argument("--speed", type=float, default=1.0)
     fl.add_argument("--rounds", type=int, default=3)
     fl.add_argument("--count", type=int, default=20000)
+    a = sub.add_parser("attacks")
+    a.add_argument("--speed", type=float, default=1.0)
+    a.add_argument("--window", type=float, default=15.0, help="seconds observed after each attack")
     args = p.parse_args()
-    {"faults": faults, "overload": overload, "flood": flood}[args.what](args)
+    {"faults": faults, "overload": overload, "flood": flood, "attacks": attacks}[args.what](args)
 
 
 if __name__ == "__main__":

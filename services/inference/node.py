@@ -123,7 +123,7 @@ class Inference:
             FusedSample,
             self.counters,
             "fused",
-            maxsize=5000,
+            maxsize=1000,  # more than max_lag's worth even at 50× (625 samples): memory stays bounded
             robot=keys.robot,
             policy="newest",
             max_age=max_lag,

@@ -117,6 +117,7 @@ class Metrics:
         self.model_version = -1
         self._table = Every(table_every, self.log_table)
         self._publish = Every(1.0 / rate, self.publish)
+        self._publish.next = time.monotonic()  # the first report at once: a restarted service is back at once
         self.reset()
 
     def reset(self) -> None:
