@@ -239,7 +239,8 @@ def make_fused(**kw: Any) -> FusedSample:
 
 
 def make_odom(**kw: Any) -> Odometry:
-    """A valid Odometry (robot "jackal", source "model", seq 3); keyword arguments override."""
+    """A valid Odometry (robot "jackal", source "model", seq 3); keyword arguments override. A fused
+    one is dead-reckoned by the learned model 3 s after the last good VIO pose unless told otherwise."""
     base: dict[str, Any] = dict(
         robot="jackal",
         stream=7,
@@ -248,7 +249,10 @@ def make_odom(**kw: Any) -> Odometry:
         source="model",
         pose=Pose2D(x=0.0, y=0.0, theta=0.0),
         delta=Pose2D(x=0.0, y=0.0, theta=0.0),
+        covariance=[1e-4, 0.0, 0.0, 0.0, 1e-4, 0.0, 0.0, 0.0, 1e-4],
     )
+    if kw.get("source") == "fused":
+        base.update(driven_by="learned", vio_age=3.0)
     base.update(kw)
     return Odometry(**base)
 

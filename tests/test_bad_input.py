@@ -11,8 +11,8 @@ import zenoh
 
 from odomlearn.common.learning.snapshot import SnapshotError, from_snapshot
 from odomlearn.common.wire import codec
-from odomlearn.common.wire.keys import Keys
-from odomlearn.common.wire.messages import FusedSample, WeightSnapshot
+from odomlearn.common.wire.keys import ODOM_SOURCES, Keys
+from odomlearn.common.wire.messages import FusedSample, Odometry, WeightSnapshot
 from tests.conftest import alive, make_fused, make_odom, start_core, status, wait_for
 
 pytestmark = pytest.mark.integration
@@ -32,9 +32,9 @@ def replaced(d: dict, path: str, value) -> dict:
     return {**d, head: replaced(d[head], rest, value) if rest else value}
 
 
-def garbage(base: dict, schema: str, required: str, number: str) -> list[tuple[bytes, str | None]]:
+def garbage(base: dict, schema: str, required: str, number: str, version: int = 1) -> list[tuple[bytes, str | None]]:
     """Every kind of bad payload, each with the encoding it is put with."""
-    enc = f"application/msgpack;{schema}/v1"
+    enc = f"application/msgpack;{schema}/v{version}"
     pack = lambda d: msgpack.packb(d, use_bin_type=True)  # noqa: E731
     missing = {k: v for k, v in base.items() if k != required}
     return [
@@ -88,7 +88,31 @@ def test_garbage_everywhere(services, client):
 
     targets = [(keys.fused, garbage(good_fused(robot), "FusedSample", "seq", "wz"))]
     targets += [
-        (keys.odom(s), garbage(good_odom(robot, s), "Odometry", "seq", "pose.x")) for s in ("model", "wheel", "ekf")
+        (keys.odom(s), garbage(good_odom(robot, s), "Odometry", "seq", "pose.x", Odometry.VERSION))
+        for s in ODOM_SOURCES
+    ]
+    # The v2 fields: absurd, inconsistent or non-finite covariance and fused-only fields.
+    enc2 = codec.encoding_for(Odometry)
+    pack = lambda d: msgpack.packb(d, use_bin_type=True)  # noqa: E731
+    fz = good_odom(robot, "fused")
+    targets += [
+        (
+            keys.odom("fused"),
+            [
+                (pack({**fz, "covariance": [1.0, 0, 0, 0, -1.0, 0, 0, 0, 1.0]}), enc2),  # negative variance
+                (pack({**fz, "covariance": [1.0, 2.0, 0, 2.0, 1.0, 0, 0, 0, 1.0]}), enc2),  # not PSD
+                (pack({**fz, "covariance": [1.0, 0.5, 0, 0, 1.0, 0, 0, 0, 1.0]}), enc2),  # not symmetric
+                (pack({**fz, "covariance": [math.nan] * 9}), enc2),
+                (pack({**fz, "covariance": None}), enc2),  # v2: required
+                (pack({**fz, "driven_by": "gps"}), enc2),
+                (pack({**fz, "driven_by": None}), enc2),  # fused needs it
+                (pack({**fz, "vio_age": -1.0}), enc2),
+                (pack({**fz, "vio_age": math.inf}), enc2),
+                (pack({**fz, "driven_by": "vio"}), enc2),  # VIO-driven without correction_pending
+                (pack({**good_odom(robot, "fused"), "source": "fused", "fallback": True}), enc2),  # learned ≠ wheel
+                (pack({**fz, "correction_pending": {"x": 1e9, "y": 0, "theta": 0}}), enc2),
+            ],
+        )
     ]
     targets += [
         (
@@ -97,8 +121,12 @@ def test_garbage_everywhere(services, client):
             + [(p, codec.encoding_for(WeightSnapshot)) for p in forged_snapshots(robot, snaps[-1])],
         )
     ]
-    n_bad = {}
+    n_bad: dict[str, int] = {}
+    n_bad_odom = {s: 0 for s in ODOM_SOURCES}
     for key, payloads in targets:
+        for s in ODOM_SOURCES:
+            if key == keys.odom(s):
+                n_bad_odom[s] += len(payloads)
         for payload, enc in payloads:  # BLOCK: none is dropped on the way, each one must be counted
             client.put(
                 key,
@@ -124,8 +152,8 @@ def test_garbage_everywhere(services, client):
     wait_for(lambda: rejected("inference", "fused") >= n_bad[keys.fused] + 3, 20, what="inference fused rejections")
     wait_for(lambda: rejected("inference", "weights") >= n_bad[keys.weights], 20, what="inference weight rejections")
     wait_for(lambda: rejected("metrics", "fused") >= n_bad[keys.fused] + 3, 20, what="metrics fused rejections")
-    for s in ("model", "wheel", "ekf"):
-        wait_for(lambda s=s: rejected("metrics", s) >= n_bad[keys.odom(s)], 20, what=f"metrics {s} rejections")
+    for s in ODOM_SOURCES:
+        wait_for(lambda s=s: rejected("metrics", f"odom/{s}") >= n_bad_odom[s], 20, what=f"metrics odom/{s} rejections")
     for service in ("trainer", "inference", "metrics"):
         c = status(client, keys, service)["counters"]
         assert c.get("fused:rejected:out_of_order", 0) >= 3, (service, c)

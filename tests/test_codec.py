@@ -10,7 +10,16 @@ from odomlearn.common.learning.model import ModelConfig, build_model
 from odomlearn.common.learning.normalization import Normalizer
 from odomlearn.common.learning.snapshot import SnapshotError, from_snapshot, to_snapshot
 from odomlearn.common.wire import codec
-from odomlearn.common.wire.messages import FusedSample, MetricsReport, Odometry, Pose2D, SourceMetrics, WeightSnapshot
+from odomlearn.common.wire.messages import (
+    FusedSample,
+    MetricsReport,
+    Odometry,
+    OutageError,
+    OutageReport,
+    Pose2D,
+    SourceMetrics,
+    WeightSnapshot,
+)
 from tests.conftest import make_fused as fused
 
 
@@ -43,8 +52,32 @@ def test_round_trip_every_message():
         window_s=60,
         segment_lengths=[1.0, 2.0],
         sources={"model": SourceMetrics(se_xy=0.1, n_total=3), "wheel": SourceMetrics()},
+        outage_s=12.5,
+        n_outages=2,
+        outage_min_s=5.0,
+        outages=[
+            OutageReport(
+                start=1,
+                end=2,
+                duration_s=60.0,
+                distance_m=12.0,
+                errors={"fused": OutageError(xy=0.2, theta=0.03, nees=2.1), "wheel": OutageError(xy=1.0, theta=0.2)},
+            )
+        ],
     )
-    for msg in (fused(), fused(label=None, label_valid=False), odo, rep, snapshot()):
+    fz = Odometry(
+        robot="jackal",
+        seq=4,
+        stamp=5,
+        source="fused",
+        pose=Pose2D(x=1, y=2, theta=3),
+        delta=Pose2D(x=0.01, y=0, theta=0.002),
+        covariance=[1e-4, 0, 0, 0, 1e-4, 0, 0, 0, 1e-4],
+        driven_by="vio",
+        vio_age=0.0,
+        correction_pending=Pose2D(x=0.1, y=0, theta=0.01),
+    )
+    for msg in (fused(), fused(label=None, label_valid=False), odo, fz, rep, snapshot()):
         assert roundtrip(msg) == msg
 
 

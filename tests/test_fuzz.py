@@ -21,6 +21,8 @@ from odomlearn.common.wire.messages import (
     MetricsReport,
     Normalization,
     Odometry,
+    OutageError,
+    OutageReport,
     Pose2D,
     SourceMetrics,
     Tensor,
@@ -57,19 +59,38 @@ fused = st.builds(
     label=pose,
     label_valid=st.booleans(),
 )
-odometry = st.builds(
-    Odometry,
-    robot=robot,
-    stream=u63,
-    seq=u63,
-    stamp=u63,
-    source=st.sampled_from(["model", "wheel", "ekf"]),
-    fallback=st.booleans(),
-    model_version=st.integers(-1, 2**40),
-    pose=pose,
-    delta=pose,
-    covariance=st.none() | st.lists(fl(-1e9, 1e9), min_size=9, max_size=9),
-)
+
+
+@st.composite
+def covariance(draw) -> list[float]:
+    """A valid (x, y, θ) covariance: A Aᵀ of a random matrix, within the variance bounds."""
+    a = [draw(fl(-1e3, 1e3)) for _ in range(6)] + [draw(fl(-1.0, 1.0)) for _ in range(3)]
+    A = [a[0:3], a[3:6], a[6:9]]  # the θ row small: its variance stays below π²
+    return [sum(A[i][k] * A[j][k] for k in range(3)) for i in range(3) for j in range(3)]
+
+
+@st.composite
+def odometry(draw) -> Odometry:
+    source = draw(st.sampled_from(["model", "wheel", "ekf", "fused"]))
+    fused = source == "fused"
+    driven = draw(st.sampled_from(["vio", "learned", "wheel"])) if fused else None
+    return Odometry(
+        robot=draw(robot),
+        stream=draw(u63),
+        seq=draw(u63),
+        stamp=draw(u63),
+        source=source,
+        fallback=driven == "wheel" if fused else (draw(st.booleans()) and source == "model"),
+        model_version=draw(st.integers(-1, 2**40)),
+        pose=draw(pose),
+        delta=draw(pose),
+        covariance=draw(covariance()),
+        driven_by=driven,
+        vio_age=(0.0 if driven == "vio" else draw(fl(0, 1e7))) if fused else None,
+        correction_pending=draw(pose) if driven == "vio" else None,
+    )
+
+
 metric = st.none() | fl(0, 1e9)
 report = st.builds(
     MetricsReport,
@@ -79,11 +100,28 @@ report = st.builds(
     window_s=fl(1e-3, 1e6),
     segment_lengths=st.lists(fl(1e-3, 1e5), min_size=1, max_size=4),
     sources=st.dictionaries(
-        st.sampled_from(["model", "wheel", "ekf"]),
+        st.sampled_from(["model", "wheel", "ekf", "fused"]),
         st.builds(SourceMetrics, se_xy=metric, se_theta=metric, mate_xy=metric, mate_theta=metric, n_total=u63),
-        max_size=3,
+        max_size=4,
     ),
     model_version=st.integers(-1, 2**40),
+    outage_s=fl(0, 1e9),
+    n_outages=u63,
+    outages=st.lists(
+        st.builds(
+            OutageReport,
+            start=u63,
+            end=u63,
+            duration_s=fl(0, 1e7),
+            distance_m=fl(0, 1e7),
+            errors=st.dictionaries(
+                st.sampled_from(["model", "wheel", "ekf", "fused"]),
+                st.builds(OutageError, xy=fl(0, 1e7), theta=fl(0, math.pi), nees=metric),
+                max_size=4,
+            ),
+        ),
+        max_size=3,
+    ),
 )
 
 
@@ -116,7 +154,7 @@ def snapshot(draw):
     )
 
 
-STRATEGY = {FusedSample: fused, Odometry: odometry, MetricsReport: report, WeightSnapshot: snapshot()}
+STRATEGY = {FusedSample: fused, Odometry: odometry(), MetricsReport: report, WeightSnapshot: snapshot()}
 
 json_like = st.recursive(
     st.none()
@@ -214,7 +252,7 @@ def test_no_coercion_into_numbers(cls, data):
 @FUZZ
 @given(data=st.data())
 def test_nested_numbers_are_strict_too(data):
-    d = data.draw(odometry).model_dump()
+    d = data.draw(odometry()).model_dump()
     d["pose"]["x"] = data.draw(st.booleans() | st.just("0.5"))
     with pytest.raises(codec.DecodeError):
         codec.decode(msgpack.packb(d, use_bin_type=True), None, Odometry)

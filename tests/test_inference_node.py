@@ -1,7 +1,7 @@
 """Unit tests of the inference service's logic (services/inference/node.py), driven directly on a peer
 session: what each published Odometry says about where its step came from (the wheel fallback while
 no snapshot is loaded, while the window fills, after a lost sample), which model version made it, the
-EKF covariance, and where the three odometries are anchored."""
+covariances, and where the odometries are anchored."""
 
 from __future__ import annotations
 
@@ -232,19 +232,21 @@ def test_snapshots_for_another_robot_are_refused(node, outputs, peer):
     assert all(o.fallback and o.model_version == -1 for o in outputs.wait(T + 1)["model"])
 
 
-def test_ekf_covariance_only_on_the_ekf_source(node, outputs):
+def test_every_source_has_a_covariance_that_grows_open_loop(node, outputs):
     handle(node, samples(20))
     out = outputs.wait(20)
-    assert all(o.covariance is None for src in ("model", "wheel") for o in out[src])
-    ekf = out["ekf"]
-    assert ekf[0].covariance is None  # the anchor: no step taken yet
-    for o in ekf[1:]:
-        cov = np.array(o.covariance).reshape(3, 3)
-        np.testing.assert_allclose(cov, cov.T, atol=1e-15)
-        assert np.all(np.linalg.eigvalsh(cov) > 0)
-    # Open loop: the position uncertainty grows with every step.
-    var_xy = [o.covariance[0] + o.covariance[4] for o in ekf[1:]]
-    assert all(b > a for a, b in zip(var_xy, var_xy[1:]))
+    for src in ODOM_SOURCES:
+        for o in out[src]:
+            cov = np.array(o.covariance).reshape(3, 3)
+            np.testing.assert_allclose(cov, cov.T, atol=1e-15)
+            assert np.all(np.linalg.eigvalsh(cov) >= 0), src
+        # Open loop after the first sample (the only VIO pose): the position uncertainty grows.
+        var_xy = [o.covariance[0] + o.covariance[4] for o in out[src][1:]]
+        assert all(b > a for a, b in zip(var_xy, var_xy[1:])), src
+    assert out["ekf"][0].covariance == pytest.approx([1e-9, 0, 0, 0, 1e-9, 0, 0, 0, 1e-9])  # the EKF's own P0
+    fused = out["fused"]
+    assert fused[0].driven_by == "vio" and fused[0].vio_age == 0.0
+    assert all(o.driven_by == "wheel" and o.fallback and o.vio_age > 0 for o in fused[1:])  # no model loaded
 
 
 def test_spin_once_drops_duplicates_and_old_samples(node, outputs, peer):

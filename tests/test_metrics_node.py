@@ -138,7 +138,7 @@ def test_duplicate_odometry_is_scored_once(node):
     feed(node, [odom(i, (0.1, 0.0, 0.0)) for i in range(10)] + [odom(9, (5.0, 0.0, 0.0))])
     rep = node.report().sources["model"]
     assert (rep.n_total, rep.mate_xy) == pytest.approx((10, 0.1))
-    assert node.counters.snapshot()["model:rejected:out_of_order"] == 1
+    assert node.counters.snapshot()["odom/model:rejected:out_of_order"] == 1
 
 
 def test_unmatched_poses_are_forgotten_past_the_pending_limit(node):
@@ -211,7 +211,7 @@ def test_report_contents(node, peer):
     replies = peer.get(KEYS.status("metrics"), timeout=5.0)
     reply = wait_for(lambda: (node.ingest(), replies.try_recv())[1], 5, what="a status answer")
     st = msgpack.unpackb(reply.ok.payload.to_bytes())
-    assert st["last_seq"] == {"fused": 19, "model": 19, "wheel": -1, "ekf": -1}
+    assert st["last_seq"] == {"samples": 19, "odom/model": 19, "odom/wheel": -1, "odom/ekf": -1, "odom/fused": -1}
     assert st["report_seq"] == 3
 
 
@@ -222,3 +222,45 @@ def test_late_odometry_of_the_old_stream_is_not_joined_with_the_new_labels(node)
     feed(node, [odom(i, (1.0, 0.0, 0.0), stream=1) for i in range(50, 60)])  # still in flight from before
     feed(node, [label(i, stream=2) for i in range(10, 60)])
     assert node.report().sources["model"].n_total == 0  # no odometry of the new stream has arrived
+
+
+def fused_odom(i: int, outage: range, error=(0.0, 0.0, 0.0), cov=1e-4) -> Odometry:
+    """The fused odometry: VIO-driven outside `outage`, dead-reckoned (with `error`) inside it."""
+    dark = i in outage
+    return odom(
+        i,
+        error if dark else (0.0, 0.0, 0.0),
+        src="fused",
+        driven_by="learned" if dark else "vio",
+        vio_age=(i - outage.start + 1) * 0.04 if dark else 0.0,
+        correction_pending=None if dark else Pose2D(x=0.0, y=0.0, theta=0.0),
+        delta=Pose2D(x=0.02, y=0.0, theta=0.004),
+        covariance=[cov, 0.0, 0.0, 0.0, cov, 0.0, 0.0, 0.0, cov],
+    )
+
+
+def test_outages_time_and_every_source_error_at_their_end(node):
+    long, short = range(100, 350), range(400, 410)  # 10 s and 0.4 s without VIO
+    dark = set(long) | set(short)
+    n = 450
+    end = long.stop  # the first VIO pose after the long outage
+    feed(node, [label(i, valid=i not in dark) for i in range(n)])
+    msgs = [
+        fused_odom(i, long if i in long else short, error=(0.3, 0.0, 0.0) if i in long else (0.0, 0.0, 0.0))
+        for i in range(n)
+    ]
+    feed(node, msgs)
+    feed(node, [odom(i, (1.0, 0.0, 0.1) if i == end else (0.0, 0.0, 0.0), src="wheel") for i in range(n)])
+    feed(node, [odom(i, src="ekf") for i in range(n)] + [odom(i, src="model") for i in range(n)])
+    rep = node.report()
+    assert rep.n_outages == 2 and rep.outage_s == pytest.approx((len(long) + len(short)) * 0.04, abs=1e-9)
+    assert len(rep.outages) == 1  # only the long one is listed (outage_min 5 s)
+    o = rep.outages[0]
+    assert o.duration_s == pytest.approx((len(long) + 1) * 0.04) and o.end == T0 + end * DT
+    assert o.distance_m == pytest.approx(0.02 * len(long))
+    # At `end` the fused pose is VIO's (the correction begins there in the real service; here the
+    # message says so), the wheel odometry is 1 m off.
+    assert o.errors["wheel"].xy == pytest.approx(1.0) and o.errors["wheel"].theta == pytest.approx(0.1)
+    assert o.errors["fused"].xy == pytest.approx(0.0, abs=1e-12) and o.errors["ekf"].xy == pytest.approx(0.0, abs=1e-12)
+    assert o.errors["wheel"].nees == pytest.approx((1.0 + 0.01) / 1e-4)
+    assert MetricsReport.model_validate(rep.model_dump()) == rep

@@ -32,6 +32,7 @@ E = 1_700_000_000 * 10**9
 
 
 def odom(src: str, i: int, theta: float = 0.3) -> Odometry:
+    fused = src == "fused"
     return Odometry(
         robot="jackal",
         stream=5,
@@ -40,7 +41,12 @@ def odom(src: str, i: int, theta: float = 0.3) -> Odometry:
         source=src,
         pose=Pose2D(x=0.01 * i, y=-0.02 * i, theta=theta),
         delta=Pose2D(x=0.004, y=0.0001, theta=0.002),
-        covariance=[1e-4, 2e-5, 3e-6, 2e-5, 4e-4, 5e-6, 3e-6, 5e-6, 6e-3] if src == "ekf" else None,
+        covariance=[1e-4, 2e-5, 3e-6, 2e-5, 4e-4, 5e-6, 3e-6, 5e-6, 6e-3]
+        if src == "ekf"
+        else [1e-6, 0, 0, 0, 1e-6, 0, 0, 0, 1e-6],
+        driven_by="vio" if fused else None,
+        vio_age=0.0 if fused else None,
+        correction_pending=Pose2D(x=0, y=0, theta=0) if fused else None,
     )
 
 
@@ -97,7 +103,7 @@ def test_single_file_recording_reads_with_mcap_and_fused_io(tmp_path):
             ch, schema = by_topic[topic]
             assert (ch.message_encoding, schema.name, schema.encoding) == ("cdr", ODOMETRY_TYPE, "ros2msg")
             assert schema.data.decode() == ros2.msgdef() and "offered_qos_profiles" in ch.metadata
-        assert sum(summary.statistics.channel_message_counts.values()) == 400
+        assert sum(summary.statistics.channel_message_counts.values()) == 100 * (1 + len(TOPICS))
     samples = list(read_fused(str(path)))
     assert len(samples) == 100 and samples[3] == fused(3)
 
@@ -110,7 +116,7 @@ def test_folder_recording_reads_with_rosbags(tmp_path):
         write_some(w)
     assert w.fused_mode == "schemaless"
     meta = yaml.safe_load((out / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
-    assert meta["storage_identifier"] == "mcap" and meta["message_count"] == 300
+    assert meta["storage_identifier"] == "mcap" and meta["message_count"] == 100 * len(TOPICS)
     with AnyReader([out]) as reader:
         assert {t: i.msgtype for t, i in reader.topics.items()} == {t: ODOMETRY_TYPE for t in TOPICS.values()}
         conns = [c for c in reader.connections if c.topic == TOPICS["ekf"]]
@@ -126,7 +132,13 @@ def test_export_tum(tmp_path):
     with RecordingWriter(str(path)) as w:
         write_some(w)
     written = export.export(path, tmp_path / "tum")
-    assert written == {"odom_corrected.tum": 100, "odom_ekf.tum": 100, "odom_wheel.tum": 100, "vio.tum": 90}
+    assert written == {
+        "odom_corrected.tum": 100,
+        "odom_ekf.tum": 100,
+        "odom_wheel.tum": 100,
+        "odom_fused.tum": 100,
+        "vio.tum": 90,
+    }
     lines = [ln for ln in (tmp_path / "tum" / "odom_ekf.tum").read_text().splitlines() if not ln.startswith("#")]
     assert lines[1].startswith("1700000000.040000000 ")  # exact ns, not a float of 1.7e18
     rows = np.loadtxt(tmp_path / "tum" / "odom_ekf.tum")
@@ -142,15 +154,16 @@ def test_crash_loses_at_most_the_open_chunk(tmp_path):
     """A recorder that dies leaves no summary/footer: export still reads every complete chunk."""
     path = tmp_path / "crashed.mcap"
     w = RecordingWriter(str(path), chunk_size=16 * 1024)
-    write_some(w, 300)
+    write_some(w, 310)  # 310 samples leave the last 16 KiB chunk open (300 would close it exactly)
     w.flush()
     snapshot = path.read_bytes()  # what is on disk if the process died now
     w.close()
     crashed = tmp_path / "copy.mcap"
     crashed.write_bytes(snapshot)
     written = export.export(crashed, tmp_path / "tum")
-    # 16 KiB chunks hold ~20 samples × 4 messages: at most one chunk's worth is missing.
-    assert 300 - 25 <= written["odom_corrected.tum"] < 300
+    # 16 KiB chunks hold ~20 samples × 5 messages: at most one chunk's worth is missing.
+    n_odom = sum(n for name, n in written.items() if name.startswith("odom_"))
+    assert 310 * len(TOPICS) - 25 * (1 + len(TOPICS)) <= n_odom < 310 * len(TOPICS)
     assert export.main([str(crashed), "-o", str(tmp_path / "tum2")]) == 0
 
 

@@ -155,7 +155,7 @@ def test_an_absurd_model_falls_back_then_is_unloaded(peer):
         assert c["model:implausible"] == ModelHealth().max_run and c["model:unloaded"] == 1
         assert inf.predictor is None and inf.unloaded["version"] == 7 and "dθ" in inf.unloaded["last"]
         assert inf.gate.blocked[("0" * 16, "1" * 16)] == 7
-        assert inf.poses["model"] == pytest.approx(inf.poses["wheel"])  # every step came from the wheels
+        assert inf.odom.corrected.pose == pytest.approx(inf.odom.wheel.pose)  # every step came from the wheels
         assert c["published"] == 40
         sub.undeclare()
     finally:

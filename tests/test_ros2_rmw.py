@@ -148,6 +148,7 @@ def test_attachment_bytes():
 
 
 def odometry(source: str, seq: int, cov: bool = False) -> Odometry:
+    fused = source == "fused"
     return Odometry(
         robot="jackal",
         stream=1,
@@ -158,7 +159,9 @@ def odometry(source: str, seq: int, cov: bool = False) -> Odometry:
         model_version=3 if source == "model" else -1,
         pose=Pose2D(x=1.5, y=-0.25, theta=0.5),
         delta=Pose2D(x=0.01, y=0.0, theta=0.004),
-        covariance=[0.01, 0, 0, 0, 0.02, 0, 0, 0, 0.003] if cov else None,
+        covariance=[0.01, 0, 0, 0, 0.02, 0, 0, 0, 0.003] if cov else [1e-4, 0, 0, 0, 1e-4, 0, 0, 0, 1e-4],
+        driven_by="learned" if fused else None,
+        vio_age=2.0 if fused else None,
     )
 
 

@@ -261,3 +261,60 @@ def test_vio_dropouts_in_a_long_run():
     # The label is held during a dropout.
     s = starts[0]
     assert np.array_equal(tr.label[s], tr.label[s - 1])
+
+
+# ----------------------------------------------------------------------------------------------
+# Long VIO outages (dark rooms): an option that leaves the default output bit-identical
+# ----------------------------------------------------------------------------------------------
+
+#: sha256 (first 16 hex digits) of every array of a 2 × 60 s run, computed with the simulator
+#: before the outage option existed: the default output must never change.
+DEFAULT_DIGESTS = {
+    ("teleop", 0): "77d5947a33ed92c1",
+    ("teleop", 1): "5ab17b69d2437aa0",
+    ("round", 0): "08c2686e924e3292",
+    ("infinite", 1): "0d624294b614736a",
+    ("irregular", 0): "f99a3347f4a03596",
+}
+
+
+def _digest(sim: JackalSimulator) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for _ in range(2):
+        tr = sim.run(60.0)
+        for a in (tr.t, tr.u, tr.label, tr.label_valid, tr.truth, tr.truth_room, tr.twist, tr.cmd, tr.floor):
+            h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()[:16]
+
+
+@pytest.mark.parametrize("profile,seed", sorted(DEFAULT_DIGESTS))
+def test_default_output_is_unchanged_by_the_outage_option(profile, seed):
+    assert _digest(JackalSimulator(profile, seed)) == DEFAULT_DIGESTS[(profile, seed)]
+
+
+def test_long_outages_scheduled_and_random():
+    p = JackalParams(vio_outages=((20.0, 30.0),), vio_outage_rate=1 / 60, vio_outage_first_after=60.0)
+    sim = JackalSimulator("round", 4, p)
+    tr = SimTrace.concat([sim.run(130.0), sim.run(170.0)])
+    base = JackalSimulator("round", 4).run(300.0)
+    # Only the labels' validity (and the held labels) differ from the default run.
+    assert np.array_equal(tr.u, base.u) and np.array_equal(tr.truth, base.truth)
+    assert not tr.label_valid[(tr.t >= 20.0) & (tr.t < 50.0)].any()
+    assert np.all(tr.label[(tr.t >= 20.0) & (tr.t < 50.0)] == tr.label[int(20.0 / 0.04) - 1])
+    runs, start = [], None
+    for i, ok in enumerate(tr.label_valid):
+        if not ok and start is None:
+            start = i
+        elif ok and start is not None:
+            runs.append((start * 0.04, (i - start) * 0.04))
+            start = None
+    long = [r for r in runs if r[1] >= 25.0]
+    assert long[0] == pytest.approx((20.0, 30.0), abs=0.05)
+    rand = long[1:]
+    assert rand and all(r[0] >= 60.0 and 30.0 - 0.05 <= r[1] <= 120.0 + 0.05 for r in rand)
+    one = JackalSimulator("round", 4, p).run(300.0)  # chunking never changes the numbers
+    assert np.array_equal(one.label_valid, tr.label_valid) and np.array_equal(one.label, tr.label)
+    with pytest.raises(ValueError):
+        JackalParams(vio_outages=((10.0, 0.0),))

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from odomlearn.common.learning.snapshot import from_snapshot
-from odomlearn.common.wire.keys import Keys
+from odomlearn.common.wire.keys import ODOM_SOURCES, Keys
 from odomlearn.common.wire.messages import FusedSample, MetricsReport, Odometry, WeightSnapshot
 from tests.conftest import Collector, alive, start_core, status, wait_for
 
@@ -20,6 +20,7 @@ def test_end_to_end(services, client):
     corrected = Collector(client, keys.corrected, Odometry)
     wheel = Collector(client, keys.odom("wheel"), Odometry)
     ekf = Collector(client, keys.odom("ekf"), Odometry)
+    fused_odom = Collector(client, keys.odom("fused"), Odometry)
     reports = Collector(client, keys.metrics, MetricsReport)
     start_core(services)
     wait_for(lambda: {"trainer", "inference", "metrics"} <= alive(client, keys), 60, what="services up")
@@ -61,14 +62,18 @@ def test_end_to_end(services, client):
     # Metrics reports arrive with all three sources, numbers and all.
     def full_report():
         r = reports.all()
-        return r and all(r[-1].sources[s].se_xy is not None for s in ("model", "wheel", "ekf"))
+        return r and all(r[-1].sources[s].se_xy is not None for s in ODOM_SOURCES)
 
-    wait_for(full_report, 60, what="a report with SE for all three sources")
+    wait_for(full_report, 60, what="a report with SE for all four sources")
     rep = reports.all()[-1]
-    assert set(rep.sources) == {"model", "wheel", "ekf"}
+    assert set(rep.sources) == set(ODOM_SOURCES) == {"model", "wheel", "ekf", "fused"}
     for s in rep.sources.values():
         assert s.n_total > 0 and s.mate_xy is not None and np.isfinite(s.mate_xy)
-    assert len(wheel.all()) > 0 and len(ekf.all()) > 0 and ekf.all()[-1].covariance is not None
+    assert len(wheel.all()) > 0 and len(ekf.all()) > 0
+    # Every odometry has a covariance; the fused one follows VIO (m-ATE of the VIO-driven samples ~ 0).
+    assert all(o.covariance is not None for o in (*wheel.all()[-5:], *ekf.all()[-5:], *corrected.all()[-5:]))
+    assert fused_odom.all() and {o.driven_by for o in fused_odom.all()} <= {"vio", "learned", "wheel"}
+    assert rep.sources["fused"].mate_xy < rep.sources["wheel"].mate_xy
 
     codes = services.stop_all()
     assert all(c == 0 for c in codes.values()), codes

@@ -81,7 +81,8 @@ class RecordingWriter:
         }
         if metadata:
             self._w.add_metadata(METADATA_NAME, {k: str(v) for k, v in metadata.items()})
-        self.counts = {"fused": 0, **{src: 0 for src in TOPICS}}
+        # "samples": the fused input stream; the odometry sources (one of them is "fused") by name
+        self.counts = {"samples": 0, **{src: 0 for src in TOPICS}}
         self._t_min: int | None = None
         self._t_max: int | None = None
         self._closed = False
@@ -94,7 +95,7 @@ class RecordingWriter:
         if self._fused_ch is None:
             return
         add_fused(self._w, self._fused_ch, s)
-        self.counts["fused"] += 1
+        self.counts["samples"] += 1
         self._times(s.stamp)
 
     def write_odometry(self, o: Odometry) -> None:

@@ -21,10 +21,14 @@ def sim_rows(
     duration_s: float | None = None,
     chunk_s: float = 60.0,
     robot: RobotDescription | None = None,
+    **params,
 ) -> Iterator[Row]:
     """The simulated robot, generated a chunk at a time (forever when duration_s is None); robot gives
-    the simulator's nominal calibration (default: the Jackal's)."""
-    sim = JackalSimulator(profile=profile, seed=seed, params=JackalParams(robot=robot) if robot else None)
+    the simulator's nominal calibration (default: the Jackal's); params are further JackalParams
+    fields (e.g. vio_outages)."""
+    if robot is not None:
+        params["robot"] = robot
+    sim = JackalSimulator(profile=profile, seed=seed, params=JackalParams(**params) if params else None)
     done = 0.0
     while duration_s is None or done < duration_s - 1e-9:
         n = chunk_s if duration_s is None else min(chunk_s, duration_s - done)

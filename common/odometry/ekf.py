@@ -249,6 +249,14 @@ class PlanarEkf:
         """Pose ← start, velocities ← 0, covariance ← 1e-9·I."""
         self._s, self._P = _initial(np.asarray(start, dtype=float))
 
+    def restore(self, state, covariance) -> None:
+        """Continue from a saved full state (7,) and covariance (7, 7) (restart safety)."""
+        s = np.asarray(state, dtype=float).reshape(1, _N)
+        P = np.asarray(covariance, dtype=float).reshape(1, _N, _N)
+        if not (np.all(np.isfinite(s)) and np.all(np.isfinite(P))):
+            raise ValueError("EKF state: non-finite values")
+        self._s, self._P = s.copy(), 0.5 * (P + P.transpose(0, 2, 1))
+
     def _q_dt(self, dt: float) -> np.ndarray:
         if self._dt_cache is None or self._dt_cache[0] != dt:
             self._dt_cache = (dt, np.diag(self.noise.q_diag() * dt))

@@ -99,3 +99,10 @@ def compose_scalar(a: Pose, b: Pose) -> Pose:
     """compose() for one pose of plain floats (per-sample integration in the services)."""
     c, s = math.cos(a[2]), math.sin(a[2])
     return (a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], wrap_scalar(a[2] + b[2]))
+
+
+def relative_scalar(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, float, float]:
+    """relative() for two poses of plain floats: pose b in the frame of pose a."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    return (c * dx + s * dy, -s * dx + c * dy, wrap_scalar(b[2] - a[2]))

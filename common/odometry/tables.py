@@ -23,6 +23,36 @@ def format_table(rep: MetricsReport) -> str:
     return "\n".join(lines)
 
 
+#: χ² quantile of 3 degrees of freedom at 95 %: an (x, y, θ) error inside the 95 % ellipsoid has a
+#: normalised error squared (NEES) below this.
+CHI2_3_95 = 7.815
+
+
+def format_outages(rep: MetricsReport) -> str:
+    """Time in outage and one line per listed outage: every source's error at its end."""
+    lines = [
+        f"time in outage {rep.outage_s:.1f} s ({rep.n_outages} outages); "
+        f"outages of at least {rep.outage_min_s:g} s, error at their end (xy [m] / θ [rad]):"
+    ]
+    order = [s for s in ("fused", "ekf", "wheel", "model") if s in rep.sources]
+    for i, o in enumerate(rep.outages, start=1):
+        parts = []
+        for src in order:
+            e = o.errors.get(src)
+            if e is not None:
+                parts.append(f"{ODOM_NAMES[src]} {e.xy:.3f}/{e.theta:.3f}")
+        fe = o.errors.get("fused")
+        inside = ""
+        if fe is not None and fe.nees is not None:
+            inside = (
+                f"; fused {'inside' if fe.nees <= CHI2_3_95 else 'OUTSIDE'} its 95 % ellipsoid (NEES {fe.nees:.1f})"
+            )
+        lines.append(f"  outage {i}: {o.duration_s:6.1f} s, {o.distance_m:5.1f} m driven: " + ", ".join(parts) + inside)
+    if not rep.outages:
+        lines.append("  none")
+    return "\n".join(lines)
+
+
 def verdict(rep: MetricsReport) -> str:
     m, w, e = (rep.sources[s] for s in ("model", "wheel", "ekf"))
     lines = []

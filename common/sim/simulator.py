@@ -149,6 +149,13 @@ class JackalParams:
     vio_dropout_min: float = 0.5  # [s] shortest dropout
     vio_dropout_max: float = 2.0  # [s] longest dropout
     vio_first_dropout_after: float = 5.0  # [s] no dropout in the first seconds (tracking just initialised)
+    # Long outages ("dark rooms": no features for the camera), besides the short dropouts above. Off by
+    # default: the default output (and every committed data set) is unchanged.
+    vio_outages: tuple[tuple[float, float], ...] = ()  # [s] scheduled (start, duration) pairs
+    vio_outage_rate: float = 0.0  # [1/s] random ones, a Poisson process (0: none)
+    vio_outage_min: float = 30.0  # [s] shortest random outage
+    vio_outage_max: float = 120.0  # [s] longest random outage
+    vio_outage_first_after: float = 300.0  # [s] no random outage before this (let the model learn first)
 
     # --- simulation ---
     physics_rate_hz: float = 200.0  # [Hz] physics/IMU rate; an integer multiple of 25 Hz
@@ -157,6 +164,11 @@ class JackalParams:
         ratio = self.physics_rate_hz / RATE_HZ
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
             raise ValueError(f"physics_rate_hz must be a multiple of {RATE_HZ} Hz, got {self.physics_rate_hz}")
+        for start, dur in self.vio_outages:
+            if not (start >= 0.0 and dur > 0.0):
+                raise ValueError(f"VIO outage ({start}, {dur}): start must be ≥ 0 s and duration > 0 s")
+        if self.vio_outage_rate < 0.0 or not 0.0 < self.vio_outage_min <= self.vio_outage_max:
+            raise ValueError("VIO outages: rate ≥ 0 and 0 < min ≤ max are required")
 
     @property
     def steps_per_sample(self) -> int:
@@ -646,7 +658,8 @@ class JackalSimulator:
         self.seed = int(seed)
         self.p = p = params or JackalParams()
         # One generator per noise source, so chunking a run never changes its numbers.
-        names = ("profile", "imu_noise", "imu_bias", "vibration", "encoder", "vio", "dropout", "init")
+        # "outage" comes last: spawned children depend only on their index, so it leaves the others unchanged.
+        names = ("profile", "imu_noise", "imu_bias", "vibration", "encoder", "vio", "dropout", "init", "outage")
         seqs = np.random.SeedSequence([self.seed, PROFILES.index(profile)]).spawn(len(names))
         self.rng = {n: np.random.Generator(np.random.PCG64(s)) for n, s in zip(names, seqs)}
         init = self.rng["init"]
@@ -686,6 +699,12 @@ class JackalSimulator:
         self._last_label = np.zeros(3)
         self._dropouts: list[tuple[float, float]] = []  # (start, end), generated ahead
         self._next_dropout = p.vio_first_dropout_after + self._draw_gap()
+        self._outages: list[tuple[float, float]] = [(a, a + d) for a, d in p.vio_outages]  # (start, end)
+        self._next_outage = (
+            p.vio_outage_first_after + float(self.rng["outage"].exponential(1.0 / p.vio_outage_rate))
+            if p.vio_outage_rate > 0
+            else math.inf
+        )
         log.debug("simulator %s seed %d: start %s", profile, seed, self.room_start)
 
     # ------------------------------------------------------------------------------------------
@@ -898,6 +917,16 @@ class JackalSimulator:
         for start, end in self._dropouts:
             valid[(t >= start) & (t < end)] = False
         self._dropouts = [d for d in self._dropouts if d[1] > t_end]
+        # Long outages (dark rooms): scheduled ones and a Poisson process of their own.
+        r = self.rng["outage"]
+        while self._next_outage <= t_end + DT:
+            start = self._next_outage
+            end = start + float(r.uniform(p.vio_outage_min, p.vio_outage_max))
+            self._outages.append((start, end))
+            self._next_outage = end + float(r.exponential(1.0 / p.vio_outage_rate))
+        for start, end in self._outages:
+            valid[(t >= start) & (t < end)] = False
+        self._outages = [d for d in self._outages if d[1] > t_end]
         # During a dropout the consumer sees no new pose: hold the last valid one.
         idx = np.where(valid, np.arange(n), -1)
         idx = np.maximum.accumulate(idx)

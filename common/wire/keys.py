@@ -5,6 +5,7 @@
 <prefix>/<robot>/odom/corrected     Odometry from the model (wheel fallback before the first snapshot)
 <prefix>/<robot>/odom/wheel         Odometry, raw wheel baseline
 <prefix>/<robot>/odom/ekf           Odometry, EKF baseline
+<prefix>/<robot>/odom/fused         Odometry, VIO while healthy, the learned odometry through outages
 <prefix>/<robot>/metrics/se         MetricsReport, 1 Hz
 <prefix>/<robot>/alive/<service>    liveliness tokens
 <prefix>/<robot>/alive/streams/<id> liveliness token of the bridge publishing FusedSample stream <id>
@@ -23,7 +24,7 @@ DEFAULT_PREFIX = "odomlearn"
 DEFAULT_ROBOT = "jackal"
 # The odometry sources, in display order: source name (Odometry.source, MetricsReport keys) → the
 # last chunk of its key and its name in tables and ROS topics. The one list of sources.
-ODOM_NAMES = {"model": "corrected", "wheel": "wheel", "ekf": "ekf"}
+ODOM_NAMES = {"model": "corrected", "wheel": "wheel", "ekf": "ekf", "fused": "fused"}
 ODOM_SOURCES = tuple(ODOM_NAMES)
 # One chunk of a key expression: no '/', no wildcard or special characters, not starting with '@'.
 _CHUNK = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*$")

@@ -22,7 +22,8 @@ Rate = Annotated[float, Field(ge=-50.0, le=50.0)]  # rad/s
 Coord = Annotated[float, Field(ge=-1e6, le=1e6)]  # m
 Angle = Annotated[float, Field(ge=-10.0, le=10.0)]  # rad; producers send wrapped angles
 NonNeg = Annotated[int, Field(ge=0, le=2**63 - 1)]
-OdomSource = Literal[ODOM_SOURCES]  # type: ignore[valid-type]  # "model", "wheel", "ekf" (keys.ODOM_NAMES)
+OdomSource = Literal[ODOM_SOURCES]  # type: ignore[valid-type]  # "model", "wheel", "ekf", "fused" (keys.ODOM_NAMES)
+DrivenBy = Literal["vio", "learned", "wheel"]  # what moves the fused odometry (common/odometry/fused.py)
 Metric = Annotated[float, Field(ge=0.0, le=1e9)] | None  # None while not enough data
 
 
@@ -181,22 +182,79 @@ class WeightSnapshot(Message):
     signature: Annotated[bytes, Field(min_length=64, max_length=64)] | None = None  # Ed25519
 
 
+#: Largest variances a covariance may state: positions within the Coord bound, a heading beyond
+#: π² is simply unknown (producers cap it there, common/odometry/error_model.cap_heading).
+MAX_VAR_XY = 1e12  # m²
+MAX_VAR_THETA = 10.0  # rad²
+
+
+def check_covariance(values: list[float]) -> list[float]:
+    """A 3×3 (x, y, θ) covariance, row-major: symmetric, variances within bounds, positive
+    semi-definite (every principal minor ≥ 0, to rounding). Plain floats: every receiver runs this on
+    every odometry message."""
+    xx, xy, xt, yx, yy, yt, tx, ty, tt = values
+    for a, b in ((xy, yx), (xt, tx), (yt, ty)):
+        if abs(a - b) > 1e-9 * max(abs(a), abs(b)) + 1e-15:
+            raise ValueError("covariance is not symmetric")
+    if xx < 0.0 or yy < 0.0 or tt < 0.0:
+        raise ValueError("covariance has a negative variance")
+    if xx > MAX_VAR_XY or yy > MAX_VAR_XY or tt > MAX_VAR_THETA:
+        raise ValueError(f"covariance variances beyond {MAX_VAR_XY:g} m² / {MAX_VAR_THETA:g} rad²")
+    s = max(xx, yy, tt, 1e-6)  # scale of the rounding tolerance
+    m2 = (xx * yy - xy * xy, xx * tt - xt * xt, yy * tt - yt * yt)
+    det = xx * (yy * tt - yt * yt) - xy * (xy * tt - yt * xt) + xt * (xy * yt - yy * xt)
+    if min(m2) < -1e-9 * s * s or det < -1e-9 * s * s * s:
+        raise ValueError("covariance is not positive semi-definite")
+    return values
+
+
+Covariance3 = Annotated[list[Annotated[float, Field(ge=-MAX_VAR_XY, le=MAX_VAR_XY)]], Field(min_length=9, max_length=9)]
+
+
 class Odometry(Message):
-    """An odometry estimate in the odom frame (nav_msgs/Odometry-like, planar)."""
+    """An odometry estimate in the odom frame (nav_msgs/Odometry-like, planar). v2: every source
+    carries a pose covariance; the fused source says what drives it, since when VIO is missing, and
+    the correction still pending."""
 
     SCHEMA: ClassVar[str] = "Odometry"
+    VERSION: ClassVar[int] = 2
     robot: str
     stream: NonNeg = 0  # stream id of the FusedSample it was computed from
     seq: NonNeg  # seq of that FusedSample
     stamp: NonNeg  # ns, stamp of that sample
     source: OdomSource
-    fallback: bool = False  # model stream only: true while no snapshot is loaded (wheel odometry)
+    fallback: bool = False  # model: this step's δ came from the wheels; fused: driven by the wheels
     model_version: int = Field(default=-1, ge=-1)
     pose: Pose2D
-    delta: Pose2D  # this step's δx in the previous pose's frame
-    covariance: Annotated[FloatList, Field(min_length=9, max_length=9)] | None = None  # (x, y, θ) row-major
+    delta: Pose2D  # this step's motion in the previous pose's frame (fused: without the correction)
+    covariance: Covariance3  # (x, y, θ) row-major, of the pose in odom
+    driven_by: DrivenBy | None = None  # fused only: vio, learned or wheel
+    vio_age: Annotated[float, Field(ge=0.0, le=1e7)] | None = None  # fused only: s since the last good VIO pose
+    correction_pending: Pose2D | None = None  # fused only, while VIO drives it: fused − VIO still to remove
     frame_id: str = "odom"
     child_frame_id: str = "base_link"
+
+    @field_validator("covariance")
+    @classmethod
+    def _covariance(cls, v: list[float]) -> list[float]:
+        return check_covariance(v)
+
+    @model_validator(mode="after")
+    def _fields_of_the_source(self) -> Odometry:
+        fused = self.source == "fused"
+        if fused != (self.driven_by is not None):
+            raise ValueError("driven_by is set exactly on fused odometry")
+        if not fused and (self.vio_age is not None or self.correction_pending is not None):
+            raise ValueError("vio_age and correction_pending belong to fused odometry")
+        if fused and (self.driven_by == "vio") != (self.correction_pending is not None):
+            raise ValueError("correction_pending is given exactly while VIO drives the fused odometry")
+        if fused and self.driven_by == "vio" and self.vio_age != 0.0:
+            raise ValueError("a VIO-driven fused pose has vio_age 0")
+        if fused and self.fallback != (self.driven_by == "wheel"):
+            raise ValueError("fused odometry is a fallback exactly when the wheels drive it")
+        if self.fallback and self.source not in ("model", "fused"):
+            raise ValueError("only the corrected and the fused odometry have a wheel fallback")
+        return self
 
 
 class SourceMetrics(BaseModel):
@@ -210,8 +268,31 @@ class SourceMetrics(BaseModel):
     n_total: NonNeg = 0  # poses since start (m-ATE)
 
 
+class OutageError(BaseModel):
+    """One source's error against the first VIO pose after an outage."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+    xy: Annotated[float, Field(ge=0.0, le=1e7)]  # m
+    theta: Annotated[float, Field(ge=0.0, le=math.pi)]  # rad, |wrapped|
+    nees: Metric = None  # (x, y, θ) error² normalised by the source's covariance (3 DOF)
+
+
+class OutageReport(BaseModel):
+    """One VIO outage as the fused odometry lived it: not driven by VIO from start to end."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+    start: NonNeg  # ns, stamp of its first sample not driven by VIO
+    end: NonNeg  # ns, stamp of the first VIO pose after it
+    duration_s: Annotated[float, Field(ge=0.0, le=1e7)]
+    distance_m: Annotated[float, Field(ge=0.0, le=1e7)]  # driven meanwhile (fused odometry's path)
+    errors: dict[OdomSource, OutageError]  # at `end`
+
+
 class MetricsReport(Message):
+    """v2: the fused source, and the outages (time in outage, the error of every source at each end)."""
+
     SCHEMA: ClassVar[str] = "MetricsReport"
+    VERSION: ClassVar[int] = 2
     MAX_BYTES: ClassVar[int] = 65536
     robot: str
     seq: NonNeg
@@ -220,3 +301,7 @@ class MetricsReport(Message):
     segment_lengths: Annotated[list[Annotated[float, Field(gt=0, le=1e5)]], Field(min_length=1, max_length=32)]
     sources: dict[OdomSource, SourceMetrics]
     model_version: int = Field(default=-1, ge=-1)
+    outage_s: Annotated[float, Field(ge=0.0, le=1e9)] = 0.0  # time the fused odometry was not driven by VIO
+    n_outages: NonNeg = 0  # outages that ended, any length
+    outage_min_s: Annotated[float, Field(ge=0.0, le=1e6)] = 0.0  # outages listed are at least this long
+    outages: Annotated[list[OutageReport], Field(max_length=64)] = []  # the latest, oldest first

@@ -5,9 +5,16 @@ ones. Each snapshot is verified, turned into a predictor on the chosen backend (
 default: an in-memory ONNX Runtime session, no torch in this process; or `torch`) and checked against
 the trainer's torch output on the snapshot's probe before it is used (common/learning/predictor.py).
 Samples arriving meanwhile wait in the inbox, so the window fills while the first model is built.
-For every fused sample it publishes three odometries, all integrated open-loop from the first
-VIO pose it sees (the origin if none): the model's (the wheel fallback, flagged, until a snapshot is
-loaded), raw wheel odometry, and the EKF baseline.
+For every fused sample it publishes four odometries with their covariances
+(common/odometry/outputs.py), the model's first and the fused one next (what consumers wait for): the
+model's (the wheel fallback, flagged, until a snapshot is loaded), the fused odometry (VIO while
+healthy, the model through outages, common/odometry/fused.py), raw wheel odometry and the EKF
+baseline; the open-loop ones from the first VIO pose it sees (the origin if none).
+
+With --state FILE it saves what a restart needs (poses, covariances, the fused state, the error-model
+fits, the gyro bias) and continues from it on start, so that a restart mid-outage does not re-anchor
+the fused odometry: everything every 5 s and when an outage begins or ends, the part that changes
+every sample (FILE.recent, a few KB) every --state-every seconds of sensor time.
 
 Only snapshots signed by a trusted trainer key load (common/wire/signing.py), and only ones that
 are newer in their trainer's lineage (SnapshotGate: no rollback, no lock-out by an inflated
@@ -32,12 +39,14 @@ from odomlearn.common.learning.config import ModelConfig
 from odomlearn.common.learning.predictor import BACKENDS, DEFAULT_BACKEND, Predictor
 from odomlearn.common.learning.snapshot import SnapshotError
 from odomlearn.common.learning.windowing import StreamWindow
-from odomlearn.common.odometry.ekf import EkfNoise, PlanarEkf, load_ekf_config
+from odomlearn.common.odometry.ekf import EkfNoise, load_ekf_config
+from odomlearn.common.odometry.fused import FusedConfig
+from odomlearn.common.odometry.outputs import Estimate, Odometries
 from odomlearn.common.odometry.plausibility import ModelHealth, StepBound
 from odomlearn.common.odometry.robot import RobotDescription
-from odomlearn.common.odometry.se2 import as_tuple, compose_scalar, relative
+from odomlearn.common.odometry.se2 import as_tuple
 from odomlearn.common.ros2.cli import Ros2Options, add_ros2_output_args
-from odomlearn.common.runtime import cli, zconf
+from odomlearn.common.runtime import cli, statefile, zconf
 from odomlearn.common.runtime.lifecycle import run_node
 from odomlearn.common.runtime.node import (
     Counters,
@@ -54,6 +63,7 @@ from odomlearn.common.wire.keys import ODOM_SOURCES, Keys
 from odomlearn.common.wire.messages import FusedSample, Odometry, WeightSnapshot
 
 log = logging.getLogger("odomlearn.inference")
+RECENT = ".recent"  # suffix of the small, frequent part of the saved state
 
 
 class LatencyLog:
@@ -100,6 +110,11 @@ class Inference:
         max_lag: float = 0.5,
         shutdown_budget: float = 2.0,
         ros2: Ros2Options | None = None,
+        fused: FusedConfig | None = None,
+        state_path: str | None = None,
+        state_max_gap: float = 60.0,
+        state_every: float = 0.2,
+        state_full_every: float = 5.0,
     ) -> None:
         self.session, self.keys, self.robot, self.trusted = session, keys, robot, trusted
         self.backend, self.threads, self.shutdown_budget = backend, threads, shutdown_budget
@@ -115,8 +130,11 @@ class Inference:
         self.health = ModelHealth()
         self.unloaded: dict | None = None  # the last model unloaded for impossible steps (status)
         self.latency = LatencyLog()
-        self.poses: dict[str, tuple[float, float, float]] | None = None
-        self.ekf: PlanarEkf | None = None
+        self.odom = Odometries(robot, ekf_noise=self.ekf_noise, gyro_bias=gyro_bias, fused=fused)
+        self.state_path, self.state_max_gap, self.state_every = state_path, state_max_gap, state_every
+        self._fresh_start = True  # the next sample is the first this process handles
+        self._outage = False
+        self._restore()
         # Newest first: a sample that waited more than max_lag seconds is shed (counted), so the
         # output stays current when the input outruns the service; the buffer is bounded either way.
         self.fused = Inbox(
@@ -142,6 +160,8 @@ class Inference:
         self.token = session.liveliness().declare_token(keys.alive("inference"))
         self.status = StatusResponder(session, keys.status("inference"), self.counters, self._status_extra)
         self._log = Every(10.0, self._log_status)
+        self._save = Every(state_full_every, self.save_state)
+        self._saved_stamp, self._saved_wall = 0, 0.0
         self.fetch_latest(query_timeout)
 
     def _status_extra(self) -> dict:
@@ -155,6 +175,7 @@ class Inference:
             "backend": self.backend,
             "model_latency": self.latency.percentiles(),
             "backlog": len(self.fused),
+            "odometry": self.odom.status(),
         }
 
     # -- snapshots -------------------------------------------------------------------------
@@ -225,66 +246,105 @@ class Inference:
         self.counters.add("model:unloaded")
         self.predictor = None
 
+    # -- state across restarts -----------------------------------------------------------------
+    def _restore(self) -> None:
+        if not self.state_path:
+            return
+        try:
+            raw = statefile.load_json(self.state_path)
+            if raw:
+                try:
+                    recent = statefile.load_json(self.state_path + RECENT)
+                except ValueError as exc:
+                    log.warning("recent state not used: %s", exc)
+                    recent = None
+                self.odom.restore(raw, recent)
+        except ValueError as exc:
+            self.counters.add("state:unusable")
+            log.warning("state %s not used: %s; the odometries start afresh", self.state_path, exc)
+            return
+        if raw:
+            f = self.odom.fused
+            log.info(
+                "restored the odometries from %s (stream %d seq %d; fused %s, last good VIO %s s before)",
+                self.state_path,
+                self.odom.stream,
+                self.odom.seq,
+                "in an outage" if f.in_outage else "following VIO",
+                "never" if f.vio_age is None else f"{f.vio_age:.1f}",
+            )
+
+    def save_state(self, full: bool = True) -> None:
+        """full: everything, to --state (every few seconds, when an outage begins or ends, at exit);
+        else the small part that changes every sample, to --state + ".recent" (often)."""
+        if not self.state_path:
+            return
+        st = self.odom.state(models=full)
+        if st:
+            try:
+                statefile.save_json(self.state_path if full else self.state_path + RECENT, st)
+            except (OSError, ValueError) as exc:
+                self.counters.add("state:save_failed")
+                log.warning("could not save the state to %s: %s", self.state_path, exc)
+            self._saved_stamp = st["stamp"]
+
+    def _save_recent(self) -> None:
+        """The small state after at least state_every seconds of sensor time (and 50 ms of wall time)."""
+        stamp = self.odom.stamp
+        if stamp is not None and stamp - self._saved_stamp >= self.state_every * 1e9:
+            now = time.monotonic()
+            if now - self._saved_wall >= 0.05:
+                self._saved_wall = now
+                self.save_state(full=False)
+
     # -- samples -----------------------------------------------------------------------------
     def handle(self, s: FusedSample) -> None:
-        u = s.u()
-        w = self.window.push(s.seq, u)
-        zero = (0.0, 0.0, 0.0)
+        if self._fresh_start:
+            self._continue_or_not(s)
+        w = self.window.push(s.seq, s.u())
         predictor = self.predictor
         version = -1 if predictor is None else predictor.version
-        if self.poses is None:  # anchor every source at the first VIO pose seen
-            start = s.label_pose() or zero
-            self.poses = {k: start for k in ODOM_SOURCES}
-            self.ekf = PlanarEkf(self.ekf_noise, self.robot.track_eff, start=start, gyro_bias=self.gyro_bias)
-            for src in ODOM_SOURCES:
-                self._publish(s, src, zero, fallback=src == "model", version=version)
-            self.counters.add("published")
-            return
-        assert self.ekf is not None  # made with the poses
+        d_model = None  # the wheel fallback (flagged): no snapshot yet, the window still filling, or implausible
         d_wheel = as_tuple(self.robot.wheel_deltas(s.v_l, s.v_r))
-        used_model, d_model = False, d_wheel
         if predictor is not None and w is not None:
             t0 = time.perf_counter()
             d_pred = as_tuple(predictor.predict(w))
             self.latency.add(time.perf_counter() - t0)
             why = self.bound.violation(d_pred, d_wheel, s.wz)
             if why is None:
-                used_model, d_model = True, d_pred
+                d_model = d_pred
             else:  # impossible for this robot: the wheels' δ, flagged as a fallback
                 self.counters.add("model:implausible")
             if self.health.record(why):
                 self._unload()
-        # The model's odometry goes out first (what consumers wait for), the two baselines after it.
-        # Flag every step whose δ came from the wheels: no snapshot yet, or the window still filling
-        # (at start or after a lost sample).
-        self.poses["model"] = compose_scalar(self.poses["model"], d_model)
-        self._publish(s, "model", d_model, fallback=not used_model, version=version)
-        self.poses["wheel"] = compose_scalar(self.poses["wheel"], d_wheel)
-        self._publish(s, "wheel", d_wheel)
-        prev_ekf = self.poses["ekf"]
-        ekf_pose, cov = self.ekf.step(np.asarray(u), self.robot.sample_period)
-        self.poses["ekf"] = as_tuple(ekf_pose)
-        self._publish(s, "ekf", as_tuple(relative(np.asarray(prev_ekf), ekf_pose)), cov=cov)
+        # Estimates come in publishing order: the model's first, the fused one next (what consumers
+        # wait for), the two baselines after them. Each is validated before it leaves: a value outside
+        # the schema is counted and dropped, never raised.
+        for e in self.odom.step(s.stream, s.seq, s.stamp, s.u(), s.label_pose(), d_model, d_wheel):
+            self.pubs[e.source].publish(**odometry_fields(self.keys.robot, s, e, version))
         self.counters.add("published")
+        if self.odom.fused.in_outage != self._outage:  # an outage begins or ends: save now
+            self._outage = self.odom.fused.in_outage
+            self.save_state()
+        elif self.state_path:
+            self._save_recent()
 
-    def _publish(
-        self, s: FusedSample, src: str, d: tuple[float, float, float], *, fallback=False, version=-1, cov=None
-    ) -> None:
-        assert self.poses is not None
-        pose = self.poses[src]
-        # Validated before it leaves: a value outside the schema is counted and dropped, never raised.
-        self.pubs[src].publish(
-            robot=self.keys.robot,
-            stream=s.stream,
-            seq=s.seq,
-            stamp=s.stamp,
-            source=src,
-            fallback=fallback,
-            model_version=version if src == "model" else -1,
-            pose={"x": pose[0], "y": pose[1], "theta": pose[2]},
-            delta={"x": d[0], "y": d[1], "theta": d[2]},
-            covariance=None if cov is None else [float(v) for v in np.ravel(cov)],
-        )
+    def _continue_or_not(self, s: FusedSample) -> None:
+        """The first sample this process handles: continue a restored state only if it follows it."""
+        self._fresh_start = False
+        if not self.odom.restored:
+            return
+        why = self.odom.accepts(s.stream, s.seq, s.stamp, self.state_max_gap)
+        if why is not None:
+            log.warning("saved state not continued: %s; the odometries start afresh", why)
+            self.counters.add("state:not_continued")
+            self.odom = Odometries(
+                self.robot, ekf_noise=self.ekf_noise, gyro_bias=self.gyro_bias, fused=self.odom.fused_cfg
+            )
+            return
+        self.counters.add("state:continued")
+        assert self.odom.seq is not None
+        log.info("continuing the saved odometries (%d samples lost meanwhile)", max(s.seq - self.odom.seq - 1, 0))
 
     def spin_once(self, timeout: float = 0.05) -> None:
         self._load_pending_snapshots()
@@ -293,10 +353,20 @@ class Inference:
             self.handle(m)
         self.status.poll()
         self._log()
+        self._save()
 
     def _log_status(self) -> None:
         v = "none (wheel fallback)" if self.predictor is None else f"v{self.predictor.version}"
-        log.info("snapshot %s, %s | %s", v, self.latency.summary(), self.counters)
+        f = self.odom.fused.status()
+        log.info(
+            "snapshot %s, %s | fused: %s, %d VIO poses rejected, %d outages | %s",
+            v,
+            self.latency.summary(),
+            "outage" if f["outage"] else "following VIO",
+            f["rejections"],
+            f["outages"],
+            self.counters,
+        )
 
     def close(self) -> None:
         # What was accepted is still processed (for up to shutdown_budget seconds); the rest counted.
@@ -308,14 +378,36 @@ class Inference:
         if left := len(self.fused):
             self.counters.add("fused:discarded_at_shutdown", left)
             log.warning("shutdown: %d accepted samples not processed", left)
+        self.save_state()
         self._log_status()
         undeclare(self.token, self.status)
         if self.ros2 is not None:
             self.ros2.close()
 
 
+def odometry_fields(robot: str, s: FusedSample, e: Estimate, version: int) -> dict:
+    """The Odometry message fields of one source's estimate for sample s."""
+    fused = e.source == "fused"
+    c = e.correction
+    return dict(
+        robot=robot,
+        stream=s.stream,
+        seq=s.seq,
+        stamp=s.stamp,
+        source=e.source,
+        fallback=e.fallback,
+        model_version=version if e.source == "model" or (fused and e.driven_by == "learned") else -1,
+        pose={"x": e.pose[0], "y": e.pose[1], "theta": e.pose[2]},
+        delta={"x": e.delta[0], "y": e.delta[1], "theta": e.delta[2]},
+        covariance=[float(v) for v in np.ravel(e.covariance)],
+        driven_by=e.driven_by,
+        vio_age=None if e.vio_age is None else min(e.vio_age, 1e7),
+        correction_pending=None if c is None else {"x": c[0], "y": c[1], "theta": c[2]},
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = cli.parser("odomlearn inference", "Publish corrected odometry and the wheel/EKF baselines.")
+    p = cli.parser("odomlearn inference", "Publish the corrected and the fused odometry and the wheel/EKF baselines.")
     p.add_argument(
         "--ekf-config",
         default=os.environ.get("ODOMLEARN_EKF_CONFIG"),
@@ -340,9 +432,57 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--max-lag", type=float, default=0.5, help="seconds a sample may wait before it is shed (newest first)"
     )
+    p.add_argument(
+        "--state",
+        metavar="FILE",
+        default=os.environ.get("ODOMLEARN_INFERENCE_STATE"),
+        help="save the odometries' state here and continue from it on start (restart safety; "
+        "env ODOMLEARN_INFERENCE_STATE; default: none, a restart re-anchors)",
+    )
+    p.add_argument(
+        "--state-every",
+        type=float,
+        default=0.2,
+        help="seconds of sensor time between saves of the poses (FILE.recent; the whole state every 5 s of wall time)",
+    )
+    p.add_argument(
+        "--state-max-gap",
+        type=float,
+        default=60.0,
+        help="seconds of sensor time a saved state may be behind the first new sample and still be continued",
+    )
+    d = FusedConfig()
+    g = p.add_argument_group("fused odometry (VIO while healthy, the learned odometry through outages)")
+    g.add_argument("--stale-after", type=float, default=d.stale_after, help="s without a good VIO pose: an outage")
+    g.add_argument("--gate-sigma", type=float, default=d.gate_sigma, help="Mahalanobis gate of each VIO step")
+    g.add_argument(
+        "--converge-time", type=float, default=d.converge_time, help="s over which a correction is spread (0: off)"
+    )
+    g.add_argument(
+        "--converge-distance",
+        type=float,
+        default=0.0,
+        help="m of motion over which a correction is spread (0: off; with --converge-time both count)",
+    )
+    g.add_argument("--max-correction-speed", type=float, default=d.max_correction_speed, help="m/s, fastest correction")
+    g.add_argument("--max-correction-rate", type=float, default=d.max_correction_rate, help="rad/s, fastest correction")
     cli.add_robot_description(p)
     add_ros2_output_args(p)
     return p
+
+
+def fused_config(args: argparse.Namespace) -> FusedConfig:
+    try:
+        return FusedConfig(
+            stale_after=args.stale_after,
+            gate_sigma=args.gate_sigma,
+            converge_time=args.converge_time or None,
+            converge_distance=args.converge_distance or None,
+            max_correction_speed=args.max_correction_speed,
+            max_correction_rate=args.max_correction_rate,
+        )
+    except ValueError as exc:
+        raise SystemExit(f"error: fused odometry: {exc}") from None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -369,6 +509,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     robot = cli.robot_from(args)
     noise, gyro_bias = load_ekf_config(args.ekf_config or robot.ekf_path())
+    fused = fused_config(args)
     return run_node(
         args,
         lambda session: Inference(
@@ -383,5 +524,9 @@ def main(argv: list[str] | None = None) -> int:
             threads=args.threads,
             max_lag=args.max_lag,
             ros2=Ros2Options.from_args(args),
+            fused=fused,
+            state_path=args.state,
+            state_max_gap=args.state_max_gap,
+            state_every=args.state_every,
         ),
     )

@@ -4,6 +4,11 @@ Joins each odometry stream with the VIO labels by sample sequence number, keeps 
 --window seconds of joined poses per source for the rolling Segment Error and running sums for
 m-ATE since start (both from common/metrics.py), publishes a MetricsReport at 1 Hz and logs a
 compact table.
+
+Outages are read from the fused odometry: a stretch of its messages not driven by VIO. The report
+counts the time in outage and lists, for every outage of at least --outage-min seconds, the error of
+every source against the first VIO pose after it (and its normalised error squared under the
+source's own covariance).
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ import zenoh
 from odomlearn.common.odometry import metrics
 from odomlearn.common.odometry.metrics import DEFAULT_LENGTHS
 from odomlearn.common.odometry.se2 import wrap_scalar
-from odomlearn.common.odometry.tables import format_table
+from odomlearn.common.odometry.tables import format_outages, format_table
 from odomlearn.common.runtime import cli, zconf
 from odomlearn.common.runtime.lifecycle import run_node
 from odomlearn.common.runtime.node import (
@@ -35,10 +40,85 @@ from odomlearn.common.runtime.node import (
     undeclare,
 )
 from odomlearn.common.wire.keys import ODOM_SOURCES, Keys
-from odomlearn.common.wire.messages import FusedSample, MetricsReport, Odometry, SourceMetrics
+from odomlearn.common.wire.messages import (
+    FusedSample,
+    MetricsReport,
+    Odometry,
+    OutageError,
+    OutageReport,
+    SourceMetrics,
+)
 
 log = logging.getLogger("odomlearn.metrics")
 PENDING_LIMIT = 5000  # unmatched poses kept waiting for their partner (samples)
+MAX_OUTAGES = 64  # outages listed in a report (the latest)
+
+
+class Outages:
+    """Outages as the fused odometry lived them, and every source's error at the end of each."""
+
+    def __init__(self, min_s: float) -> None:
+        self.min_s = min_s
+        self.total_s = 0.0  # time not driven by VIO
+        self.n = 0  # outages ended
+        self.done: collections.deque[OutageReport] = collections.deque(maxlen=MAX_OUTAGES)
+        self.waiting: list[tuple[int, int, int, float]] = []  # (end seq, start stamp, end stamp, distance)
+        self.last_vio_stamp: int | None = None
+        self.prev_stamp: int | None = None
+        self.start: int | None = None  # stamp of the first sample of the current outage
+        self.distance = 0.0
+
+    def fused(self, o: Odometry) -> None:
+        """A fused message, in order."""
+        if self.prev_stamp is not None and o.driven_by != "vio":
+            self.total_s += max(o.stamp - self.prev_stamp, 0) * 1e-9
+        self.prev_stamp = o.stamp
+        if o.driven_by != "vio":
+            if self.start is None:
+                self.start = o.stamp
+                self.distance = 0.0
+            self.distance += float(np.hypot(o.delta.x, o.delta.y))
+            return
+        if self.start is not None:
+            begin = self.last_vio_stamp if self.last_vio_stamp is not None else self.start
+            self.n += 1
+            if (o.stamp - begin) * 1e-9 >= self.min_s:
+                self.waiting.append((o.seq, begin, o.stamp, self.distance))
+            self.start = None
+        self.last_vio_stamp = o.stamp
+
+    def resolve(self, labels: dict, recent: dict[str, dict[int, tuple]], horizon: int) -> None:
+        """Outage ends whose label and poses have all arrived (or can no longer arrive) are reported."""
+        still = []
+        for end, begin, stop, dist in self.waiting:
+            gt = labels.get(end)
+            have = {src: r[end] for src, r in recent.items() if end in r}
+            if gt is None or len(have) < len(recent):
+                if end >= horizon:
+                    still.append((end, begin, stop, dist))
+                    continue
+                if gt is None:
+                    continue  # its label is gone: the outage cannot be scored
+            errors = {src: _outage_error(gt, pose, cov) for src, (pose, cov) in have.items()}
+            self.done.append(
+                OutageReport(
+                    start=begin, end=stop, duration_s=(stop - begin) * 1e-9, distance_m=min(dist, 1e7), errors=errors
+                )
+            )
+        self.waiting = still
+
+
+def _outage_error(gt: tuple, pose: tuple, cov) -> OutageError:
+    e = np.array([gt[0] - pose[0], gt[1] - pose[1], wrap_scalar(gt[2] - pose[2])])
+    nees = None
+    if cov is not None:
+        P = np.asarray(cov, dtype=float).reshape(3, 3)
+        try:
+            v = float(e @ np.linalg.solve(P, e))
+            nees = v if np.isfinite(v) and 0 <= v <= 1e9 else None
+        except np.linalg.LinAlgError:
+            nees = None
+    return OutageError(xy=min(float(np.hypot(e[0], e[1])), 1e7), theta=abs(float(e[2])), nees=nees)
 
 
 class SourceTrack:
@@ -85,16 +165,21 @@ class Metrics:
         lengths=DEFAULT_LENGTHS,
         table_every: float = 10.0,
         rate: float = 1.0,
+        outage_min: float = 5.0,
     ) -> None:
         self.keys, self.window_s, self.lengths = keys, window_s, tuple(lengths)
+        self.outage_min = outage_min
         self.counters = Counters()
         # Every stream id is a bridge's FusedSample stream (odometry copies it): admitted by its token.
         live = StreamLiveness(session, keys)
         self.fused_guard = SequenceGuard(self.counters, "fused:", liveness=live)
-        self.odom_guards = {s: SequenceGuard(self.counters, f"{s}:", liveness=live) for s in ODOM_SOURCES}
+        # Counters per odometry as odom/<source>: one source is called "fused", like the sample stream.
+        self.odom_guards = {s: SequenceGuard(self.counters, f"odom/{s}:", liveness=live) for s in ODOM_SOURCES}
         self.fused = Inbox(FusedSample, self.counters, "fused", robot=keys.robot, guard=self.fused_guard)
         self.odom = {
-            s: Inbox(Odometry, self.counters, s, robot=keys.robot, guard=self.odom_guards[s], check=source_is(s))
+            s: Inbox(
+                Odometry, self.counters, f"odom/{s}", robot=keys.robot, guard=self.odom_guards[s], check=source_is(s)
+            )
             for s in ODOM_SOURCES
         }
         self.stream: int | None = None  # the fused stream being scored
@@ -108,7 +193,10 @@ class Metrics:
             self.counters,
             lambda: {
                 # What has been ingested (a demo waits for the last sample before its final table).
-                "last_seq": {"fused": self.fused_guard.seq, **{s: g.seq for s, g in self.odom_guards.items()}},
+                "last_seq": {
+                    "samples": self.fused_guard.seq,
+                    **{f"odom/{s}": g.seq for s, g in self.odom_guards.items()},
+                },
                 "report_seq": self.report_seq,
             },
         )
@@ -124,6 +212,8 @@ class Metrics:
         self.labels: dict[int, tuple] = {}
         self.pending: dict[str, dict[int, tuple]] = {s: {} for s in ODOM_SOURCES}
         self.tracks = {s: SourceTrack() for s in ODOM_SOURCES}
+        self.recent: dict[str, dict[int, tuple]] = {s: {} for s in ODOM_SOURCES}  # seq → (pose, covariance)
+        self.outages = Outages(self.outage_min)
         self.newest_stamp = 0
         self.newest_seq = -1
 
@@ -152,15 +242,20 @@ class Metrics:
                 if self.stream is not None and o.stream != self.stream:
                     # Computed from another bridge stream (in flight across a bridge restart): its seqs
                     # would be joined with the new stream's labels of the same numbers.
-                    self.counters.add(f"{src}:rejected:other_stream")
+                    self.counters.add(f"odom/{src}:rejected:other_stream")
                     continue
                 if src == "model" and not o.fallback:
                     self.model_version = o.model_version
-                self.pending[src][o.seq] = (o.stamp, (o.pose.x, o.pose.y, o.pose.theta))
+                pose = (o.pose.x, o.pose.y, o.pose.theta)
+                self.pending[src][o.seq] = (o.stamp, pose)
+                self.recent[src][o.seq] = (pose, o.covariance)
+                if src == "fused":
+                    self.outages.fused(o)
                 self._join(src, o.seq)
         # Forget what can no longer be joined, so memory stays bounded on a long run.
         horizon = self.newest_seq - PENDING_LIMIT
-        for d in (self.labels, *self.pending.values()):
+        self.outages.resolve(self.labels, self.recent, horizon)
+        for d in (self.labels, *self.pending.values(), *self.recent.values()):
             while d and (oldest := next(iter(d))) < horizon:  # dicts keep arrival (= seq) order
                 del d[oldest]
         self.status.poll()
@@ -179,6 +274,10 @@ class Metrics:
             segment_lengths=list(self.lengths),
             sources={s: t.report(self.lengths) for s, t in self.tracks.items()},
             model_version=self.model_version,
+            outage_s=self.outages.total_s,
+            n_outages=self.outages.n,
+            outage_min_s=self.outage_min,
+            outages=list(self.outages.done),
         )
         self.last_report = rep
         return rep
@@ -195,7 +294,7 @@ class Metrics:
 
     def log_table(self) -> None:
         if self.last_report is not None:
-            log.info("\n%s\n%s", format_table(self.last_report), self.counters)
+            log.info("\n%s\n%s\n%s", format_table(self.last_report), format_outages(self.last_report), self.counters)
 
     def spin_once(self, period: float = 0.02) -> None:
         time.sleep(period)  # metrics are not latency-critical: batch whatever arrived
@@ -218,6 +317,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--rate", type=float, default=1.0, help="reports per second (wall clock)")
     p.add_argument("--table-every", type=float, default=10.0, help="seconds between logged tables")
+    p.add_argument(
+        "--outage-min", type=float, default=5.0, help="outages at least this long (s) are listed with their end errors"
+    )
     return p
 
 
@@ -239,5 +341,6 @@ def main(argv: list[str] | None = None) -> int:
             lengths=parse_lengths(args.segment_lengths),
             table_every=args.table_every,
             rate=args.rate,
+            outage_min=args.outage_min,
         ),
     )

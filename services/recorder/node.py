@@ -90,10 +90,10 @@ class Recorder:
         self.counters = Counters()
         live = StreamLiveness(session, keys)
         self.guards = {
-            "fused": SequenceGuard(self.counters, "fused:", liveness=live),
+            "samples": SequenceGuard(self.counters, "fused:", liveness=live),  # "fused" is an odometry
             **{src: SequenceGuard(self.counters, f"odom/{src}:", liveness=live) for src in TOPICS},
         }
-        self.fused = Inbox(FusedSample, self.counters, name="fused", robot=keys.robot, guard=self.guards["fused"])
+        self.fused = Inbox(FusedSample, self.counters, name="fused", robot=keys.robot, guard=self.guards["samples"])
         self.odom = {
             src: Inbox(
                 Odometry,

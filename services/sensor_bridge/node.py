@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import secrets
 import sys
 import time
@@ -181,6 +182,26 @@ def build_parser() -> argparse.ArgumentParser:
         "--duration", type=float, default=None, help="seconds of data to publish, then exit (default: run forever)"
     )
     p.add_argument("--speed", type=float, default=1.0, help="playback speed factor (0: as fast as possible)")
+    g = p.add_argument_group("simulated long VIO outages (dark rooms; off by default)")
+    g.add_argument(
+        "--vio-outage",
+        action="append",
+        default=[],
+        type=outage_spec,
+        metavar="START:DURATION",
+        help="no VIO from START for DURATION seconds of data (repeatable)",
+    )
+    g.add_argument("--vio-outage-rate", type=float, default=0.0, help="random dark rooms per hour (0: none)")
+    g.add_argument(
+        "--vio-outage-range",
+        type=outage_spec,
+        default=(30.0, 120.0),
+        metavar="MIN:MAX",
+        help="duration range of the random ones [s]",
+    )
+    g.add_argument(
+        "--vio-outage-after", type=float, default=300.0, help="no random dark room in the first seconds of data"
+    )
     cli.add_robot_description(p)
     g = p.add_argument_group("ROS 2 input (--source ros2)")
     add_ros2_input_args(g)
@@ -194,10 +215,41 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def outage_spec(text: str) -> tuple[float, float]:
+    """ "A:B" → (A, B) in seconds, both finite and ≥ 0."""
+    try:
+        a, b = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected two numbers A:B (seconds)") from None
+    if not (math.isfinite(a) and math.isfinite(b) and a >= 0 and b > 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected A ≥ 0 and B > 0 seconds")
+    return a, b
+
+
+def outage_params(args: argparse.Namespace) -> dict:
+    """The simulator's long-outage parameters from the command line ({} when off: default output)."""
+    out: dict = {}
+    if args.vio_outage:
+        out["vio_outages"] = tuple(args.vio_outage)
+    if args.vio_outage_rate > 0:
+        lo, hi = args.vio_outage_range
+        if lo > hi:
+            raise SystemExit("error: --vio-outage-range MIN:MAX needs MIN ≤ MAX")
+        out.update(
+            vio_outage_rate=args.vio_outage_rate / 3600.0,
+            vio_outage_min=lo,
+            vio_outage_max=hi,
+            vio_outage_first_after=args.vio_outage_after,
+        )
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = cli.parse_args(parser, argv)
     start_ns = None
+    if args.source != "sim" and (args.vio_outage or args.vio_outage_rate > 0):
+        parser.error("--vio-outage* simulate dark rooms: only with --source sim")
     if args.source == "ros2":
         if args.path:
             parser.error("--source ros2 takes no PATH (the topic map names the topics)")
@@ -209,10 +261,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.source == "sim":
         if args.path:
             parser.error("PATH is only for --source bag or --source mcap")
+        outages = outage_params(args)
         items: Iterable[tuple[int, Row]] = enumerate(
-            sim_rows(args.profile, args.seed, args.duration, robot=cli.robot_from(args))
+            sim_rows(args.profile, args.seed, args.duration, robot=cli.robot_from(args), **outages)
         )
         what = f"simulating profile {args.profile!r} seed {args.seed}"
+        if outages:
+            what += f" with long VIO outages {outages}"
     else:
         if not args.path:
             parser.error(f"--source {args.source} needs a PATH")

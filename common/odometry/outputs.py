@@ -1,0 +1,300 @@
+"""Every odometry the inference service publishes, per sample, as pure code (no Zenoh, no torch).
+
+    corrected  the learned δx (the wheel δ, flagged, while no model is loaded), open-loop
+    wheel      the robot description's stock wheel odometry, open-loop
+    ekf        the planar EKF baseline (common/odometry/ekf.py) with its own covariance
+    fused      VIO while healthy, the learned δx through outages (common/odometry/fused.py)
+
+All start at the first VIO pose seen (the origin if the first sample has none); a new stream (a
+restarted bridge: a new odom frame) starts them afresh. The covariance of the corrected and wheel
+odometries is their online-fitted error model (common/odometry/error_model.py) propagated from the
+anchor; the fits use only VIO poses the fused odometry accepted (a VIO jump never enters them).
+The gyro-bias estimator (common/odometry/gyro_bias.py) is fed the same accepted VIO headings and is
+frozen while VIO is out.
+
+state() / restore() carry everything across a restart of the service (saved as JSON by the node):
+poses, propagations (covariances), the EKF, the error-model fits, the fused state machine and the
+bias estimate. A restored state applies only to the stream it was saved from, and only if the
+first new sample follows it; samples lost in between add the motion they may hide to every
+covariance (the robot's velocity limits), they are never invented.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from odomlearn.common.odometry.ekf import EkfNoise, PlanarEkf
+from odomlearn.common.odometry.error_model import (
+    LEARNED_PRIOR,
+    WHEEL_PRIOR,
+    ErrorModel,
+    ErrorModelConfig,
+    Propagation,
+    publishable,
+)
+from odomlearn.common.odometry.fused import FusedConfig, FusedOdometry
+from odomlearn.common.odometry.gyro_bias import GyroBiasConfig, GyroBiasEstimator
+from odomlearn.common.odometry.robot import RobotDescription
+from odomlearn.common.odometry.se2 import as_tuple, relative_scalar
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Estimate", "Odometries", "STATE_FORMAT"]
+
+Pose = tuple[float, float, float]
+STATE_FORMAT = 1
+_LEARNED, _WHEEL = 0, 1  # Propagation kinds of the corrected odometry's steps
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """One source's estimate for one sample (the fields of an Odometry message)."""
+
+    source: str  # common/wire/keys.ODOM_SOURCES
+    pose: Pose
+    delta: Pose
+    covariance: np.ndarray  # 3×3 (x, y, θ)
+    fallback: bool = False
+    driven_by: str | None = None  # fused only
+    vio_age: float | None = None  # fused only
+    correction: Pose | None = None  # fused only
+
+
+class Odometries:
+    """The four odometries of one robot (module docstring)."""
+
+    def __init__(
+        self,
+        robot: RobotDescription,
+        *,
+        ekf_noise: EkfNoise | None = None,
+        gyro_bias: float = 0.0,
+        fused: FusedConfig | None = None,
+        error_model: ErrorModelConfig | None = None,
+        bias: GyroBiasConfig | None = None,
+    ) -> None:
+        self.robot = robot
+        self.dt = robot.sample_period
+        self.ekf_noise, self.gyro_bias = ekf_noise or EkfNoise(), gyro_bias
+        self.em_cfg = error_model or ErrorModelConfig(dt=self.dt)
+        self.fused_cfg = fused or FusedConfig()
+        self.bias_cfg = bias or GyroBiasConfig()
+        # Without limits in the description, the paper's indoor limits bound the motion lost samples hide.
+        lim = robot.limits
+        self.v_max, self.w_max = (lim.v_max, lim.w_max) if lim is not None else (0.4, 1.0)
+        self.lost_samples = 0
+        self.restored = False
+        self._fresh()
+
+    def _fresh(self) -> None:
+        self.stream: int | None = None
+        self.seq: int | None = None
+        self.stamp: int | None = None
+        self.models = {
+            "learned": ErrorModel(LEARNED_PRIOR, self.em_cfg),
+            "wheel": ErrorModel(WHEEL_PRIOR, self.em_cfg),
+        }
+        self.fused = FusedOdometry(self.fused_cfg, self.models, v_max=self.v_max, w_max=self.w_max, dt=self.dt)
+        self.bias = GyroBiasEstimator(self.bias_cfg, self.dt)
+        self.corrected: Propagation | None = None
+        self.wheel: Propagation | None = None
+        self.ekf: PlanarEkf | None = None
+
+    # -- per sample ----------------------------------------------------------------------------
+    def step(
+        self,
+        stream: int,
+        seq: int,
+        stamp: int,
+        u,
+        label: Pose | None,
+        d_model: Pose | None,
+        d_wheel: Pose | None = None,
+    ) -> Iterator[Estimate]:
+        """One accepted (in-order) sample: u the 8 channels, label the VIO pose or None, d_model the
+        learned δx or None when no model could predict it (the corrected odometry then takes the
+        wheel δ, flagged), d_wheel the sample's wheel δ if the caller has it already. Yields the
+        estimates in publishing order — the corrected one as soon as it is known, then the fused one,
+        then wheel and EKF — and must be run to its end."""
+        if self.stream is not None and stream != self.stream:
+            log.info("new stream %d (was %d): every odometry starts afresh", stream, self.stream)
+            self._fresh()
+        missing = 0 if self.seq is None else max(seq - self.seq - 1, 0)
+        self.stream, self.seq, self.stamp = stream, seq, stamp
+        t = stamp * 1e-9
+        if d_wheel is None:
+            d_wheel = as_tuple(self.robot.wheel_deltas(float(u[0]), float(u[1])))
+        fallback = d_model is None
+        d_corr = d_wheel if d_model is None else as_tuple(d_model)
+        zero = (0.0, 0.0, 0.0)
+        first = self.corrected is None
+        if first:  # anchor every odometry at the first VIO pose seen (the origin if none)
+            start = label or zero
+            self.corrected = Propagation(start, 2, self.dt)
+            self.wheel = Propagation(start, 1, self.dt)
+            self.ekf = PlanarEkf(self.ekf_noise, self.robot.track_eff, start=start, gyro_bias=self.gyro_bias)
+        assert self.corrected is not None and self.wheel is not None and self.ekf is not None
+        if missing:
+            self.lost_samples += missing
+            lost = self.fused.lost_motion(missing)
+            self.corrected.inject(lost)
+            self.wheel.inject(lost)
+            for m in self.models.values():
+                m.reset_windows()
+        if not first:
+            self.corrected.step(d_corr, _WHEEL if fallback else _LEARNED)
+        yield Estimate("model", self.corrected.pose, zero if first else d_corr, self._cov_corrected(), fallback)
+        fe = self.fused.step(t, label, d_corr, "wheel" if fallback else "learned", missing)
+        yield Estimate(
+            "fused",
+            fe.pose,
+            fe.delta,
+            publishable(fe.covariance),
+            fallback=fe.driven_by == "wheel",
+            driven_by=fe.driven_by,
+            vio_age=fe.vio_age,
+            correction=fe.correction,
+        )
+        good = label if fe.driven_by == "vio" else None  # only what the fused odometry accepted
+        self.bias.frozen = fe.outage
+        self.bias.update(u, None if good is None else good[2], contiguous=missing == 0)
+        if first:
+            yield Estimate("wheel", self.wheel.pose, zero, self._cov_wheel())
+            yield Estimate("ekf", as_tuple(self.ekf.pose), zero, self.ekf.covariance)
+            return
+        self.models["learned"].observe(t, self.corrected, good, kind=_LEARNED)
+        self.wheel.step(d_wheel)
+        self.models["wheel"].observe(t, self.wheel, good)
+        yield Estimate("wheel", self.wheel.pose, d_wheel, self._cov_wheel())
+        prev_ekf = as_tuple(self.ekf.pose)
+        ekf_pose, ekf_cov = self.ekf.step(np.asarray(u, dtype=float), self.dt * (missing + 1))
+        pose = as_tuple(ekf_pose)
+        # The EKF's own covariance, its heading variance capped at π² like every other (beyond that
+        # the heading is unknown; its open-loop P grows without bound).
+        yield Estimate("ekf", pose, relative_scalar(prev_ekf, pose), publishable(ekf_cov))
+
+    def _cov_corrected(self) -> np.ndarray:
+        assert self.corrected is not None
+        th = [self.models["learned"].theta, self.models["wheel"].theta]
+        return publishable(self.corrected.covariance(th, intercept=self.models["learned"].label_noise))
+
+    def _cov_wheel(self) -> np.ndarray:
+        assert self.wheel is not None
+        m = self.models["wheel"]
+        return publishable(self.wheel.covariance([m.theta], intercept=m.label_noise))
+
+    # -- status --------------------------------------------------------------------------------
+    def status(self) -> dict:
+        return {
+            "fused": self.fused.status(),
+            "error_model": {k: m.status() for k, m in self.models.items()},
+            "gyro_bias": self.bias.status(),
+            "lost_samples": self.lost_samples,
+            "restored": self.restored,
+        }
+
+    # -- persistence ---------------------------------------------------------------------------
+    def state(self, models: bool = True) -> dict[str, Any]:
+        """JSON-able state of everything ({} before the first sample). models=False leaves out the
+        error-model fits: the small part that changes every sample (a service saves it often and
+        the whole state now and then; restore() takes the whole, then the newer small part)."""
+        if self.corrected is None or self.wheel is None or self.ekf is None:
+            return {}
+        st = {
+            "format": STATE_FORMAT,
+            "robot": self.robot.name,
+            "stream": self.stream,
+            "seq": self.seq,
+            "stamp": self.stamp,
+            "corrected": self.corrected.state(),
+            "wheel": self.wheel.state(),
+            "ekf_state": self.ekf.state.tolist(),
+            "ekf_cov": self.ekf.full_covariance.ravel().tolist(),
+            "fused": self.fused.state(),
+            "bias": self.bias.state(),
+            "lost_samples": self.lost_samples,
+        }
+        if models:
+            st["models"] = {k: m.state() for k, m in self.models.items()}
+        return st
+
+    def restore(self, raw: dict, recent: dict | None = None) -> None:
+        """Continue from state(); recent: a newer state(models=False) of the same stream, applied over
+        it (ignored if it is not newer). Raises ValueError (one line) if the state cannot be used."""
+        st = _validated(raw)
+        saved_models = st.models
+        if saved_models is None:
+            raise ValueError("no error models in the state")
+        if st.robot != self.robot.name:
+            raise ValueError(f"saved for robot {st.robot!r}, this is {self.robot.name!r}")
+        if recent:
+            r = _validated(recent)
+            if r.robot == st.robot and r.stream == st.stream and r.seq > st.seq:
+                st = r
+        try:
+            models = {k: ErrorModel.from_state(v) for k, v in saved_models.items()}
+            if set(models) != {"learned", "wheel"}:
+                raise ValueError("error models missing")
+            fused = FusedOdometry(self.fused_cfg, models, v_max=self.v_max, w_max=self.w_max, dt=self.dt)
+            fused.restore(st.fused)
+            corrected, wheel = Propagation.from_state(st.corrected), Propagation.from_state(st.wheel)
+            ekf = PlanarEkf(self.ekf_noise, self.robot.track_eff, gyro_bias=self.gyro_bias)
+            ekf.restore(st.ekf_state, st.ekf_cov)
+            bias = GyroBiasEstimator.from_state(st.bias)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"inconsistent ({exc})") from None
+        self.models, self.fused, self.bias = models, fused, bias
+        self.corrected, self.wheel, self.ekf = corrected, wheel, ekf
+        self.stream, self.seq, self.stamp = st.stream, st.seq, st.stamp
+        self.lost_samples = st.lost_samples
+        self.restored = True
+
+    def accepts(self, stream: int, seq: int, stamp: int, max_gap_s: float) -> str | None:
+        """Whether a restored state may continue with this first sample; None if yes, else why not."""
+        if self.stream is None or self.seq is None or self.stamp is None:
+            return None
+        if stream != self.stream:
+            return f"saved for stream {self.stream}, the data is stream {stream}"
+        if seq <= self.seq or stamp <= self.stamp:
+            return f"saved at seq {self.seq}, the data is at seq {seq} (older)"
+        gap = (stamp - self.stamp) * 1e-9
+        if gap > max_gap_s:
+            return f"saved {gap:.1f} s of sensor time before this sample (more than {max_gap_s:g} s)"
+        return None
+
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class SavedState(BaseModel):
+    """The saved state's top level, validated before any part of it is used."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    format: Literal[1]
+    robot: str
+    stream: Annotated[int, Field(ge=0)]
+    seq: Annotated[int, Field(ge=0)]
+    stamp: Annotated[int, Field(ge=0)]
+    corrected: dict[str, Any]
+    wheel: dict[str, Any]
+    ekf_state: Annotated[list[Finite], Field(min_length=7, max_length=7)]
+    ekf_cov: Annotated[list[Finite], Field(min_length=49, max_length=49)]
+    models: dict[str, dict[str, Any]] | None = None  # absent in the small, frequent part
+    fused: dict[str, Any]
+    bias: dict[str, Any]
+    lost_samples: Annotated[int, Field(ge=0)] = 0
+
+
+def _validated(raw: dict) -> SavedState:
+    try:
+        return SavedState.model_validate(raw)
+    except ValidationError as exc:  # summarised in one line
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first.get("loc", ()))
+        raise ValueError(f"malformed ({where}: {first.get('msg')})") from None

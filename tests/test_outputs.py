@@ -1,0 +1,98 @@
+"""Every odometry of the inference service as pure code (common/odometry/outputs.py): covariances on
+all of them, restart safety through state()/restore(), streams and lost samples."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from odomlearn.common.learning.prior import prior_deltas
+from odomlearn.common.odometry.outputs import Odometries
+from odomlearn.common.odometry.robot import default_robot
+from odomlearn.common.sim.simulator import JackalParams, JackalSimulator
+from odomlearn.common.wire.keys import ODOM_SOURCES
+
+E = 1_700_000_000 * 10**9
+
+
+@pytest.fixture(scope="module")
+def drive():
+    """60 s of teleop with a dark room from 30 to 50 s; the gyro-wheel prior stands in for the model."""
+    robot = default_robot()
+    tr = JackalSimulator("teleop", 3, JackalParams(vio_outages=((30.0, 20.0),))).run(60.0)
+    d = prior_deltas(tr.u[:, None, :], "gyro_wheel", robot.track_eff, robot.sample_period)
+    labels = [tuple(tr.label[i]) if tr.label_valid[i] else None for i in range(len(tr))]
+    return robot, tr, d, labels
+
+
+def feed(od: Odometries, drive, lo: int, hi: int, stream: int = 9, skip=()):
+    _, tr, d, labels = drive
+    out = {}
+    for i in range(lo, hi):
+        if i in skip:
+            continue
+        ests = od.step(stream, i, E + i * 40_000_000, tr.u[i], labels[i], tuple(d[i]) if i > 20 else None)
+        out[i] = {e.source: e for e in ests}
+    return out
+
+
+def test_every_source_has_a_covariance_and_the_fused_one_follows_vio(drive):
+    robot, tr, _, labels = drive
+    out = feed(Odometries(robot), drive, 0, len(tr))
+    for ests in out.values():
+        assert list(ests) == ["model", "fused", "wheel", "ekf"] and set(ests) == set(ODOM_SOURCES)
+        for e in ests.values():
+            P = e.covariance
+            assert P.shape == (3, 3) and np.allclose(P, P.T) and np.linalg.eigvalsh(P)[0] >= 0
+    fused = [out[i]["fused"] for i in range(len(tr))]
+    i_out = int(30 / 0.04)
+    assert fused[i_out - 1].driven_by == "vio" and fused[i_out - 1].pose == labels[i_out - 1]
+    assert fused[i_out + 10].driven_by == "learned" and fused[i_out + 10].vio_age > 0.4
+    assert out[10]["model"].fallback and not out[100]["model"].fallback  # the model's window had to fill
+    corrected = [out[i]["model"].covariance[0, 0] for i in range(len(tr))]
+    assert corrected[-1] > corrected[100] > 0  # open-loop: grows
+
+
+def test_restart_continues_exactly_in_the_middle_of_an_outage(drive):
+    robot, tr, _, _ = drive
+    ref = feed(Odometries(robot), drive, 0, len(tr))
+    a = Odometries(robot)
+    feed(a, drive, 0, 900)  # 36 s: 6 s into the dark room
+    saved = json.loads(json.dumps(a.state()))  # what the state file holds
+    b = Odometries(robot)
+    b.restore(saved)
+    assert b.accepts(9, 900, E + 900 * 40_000_000, 60.0) is None
+    rest = feed(b, drive, 900, len(tr))
+    for i in (900, 1300, len(tr) - 1):
+        for e, r in zip(rest[i].values(), ref[i].values()):
+            assert e.pose == r.pose and e.driven_by == r.driven_by and e.vio_age == r.vio_age
+            assert np.allclose(e.covariance, r.covariance, rtol=1e-9, atol=1e-15)
+
+
+def test_a_restored_state_only_continues_its_own_stream(drive):
+    robot, *_ = drive
+    a = Odometries(robot)
+    feed(a, drive, 0, 200)
+    b = Odometries(robot)
+    b.restore(a.state())
+    assert "stream" in b.accepts(10, 200, E + 200 * 40_000_000, 60.0)
+    assert "older" in b.accepts(9, 150, E + 150 * 40_000_000, 60.0)
+    assert "sensor time" in b.accepts(9, 10_000, E + 10_000 * 40_000_000, 60.0)
+    for bad in (
+        {**a.state(), "seq": -1},
+        {**a.state(), "robot": "husky"},
+        {"format": 1},
+        {**a.state(), "ekf_cov": [1.0] * 3},
+    ):
+        with pytest.raises(ValueError):
+            Odometries(robot).restore(bad)
+
+
+def test_lost_samples_widen_every_dead_reckoned_covariance(drive):
+    robot, tr, _, _ = drive
+    full = feed(Odometries(robot), drive, 0, 1000)
+    gap = feed(Odometries(robot), drive, 0, 1000, skip=range(900, 950))
+    for k in ("model", "wheel", "fused"):  # all dead-reckoned here (the fused one in the dark room)
+        assert gap[999][k].covariance[0, 0] > full[999][k].covariance[0, 0] + (0.4 * 2.0) ** 2 / 3 * 0.5
