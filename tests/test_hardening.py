@@ -102,8 +102,14 @@ def test_attacks_and_faults(services, client, tmp_path):
     n = len(corrected.all())
     wait_for(lambda: len(corrected.all()) > n + 100, 30, what="the pipeline carries on after the hijack")
     for service in ("trainer", "inference", "metrics"):
+        # seq + 10⁹ is a jump; seq + 1 with stamp 2⁶³−1 a jump too, or out of order if the real seq + 1
+        # got there first
         c = wait_for(
-            lambda service=service: (c := counters(client, keys, service)).get("fused:rejected:jump", 0) >= 2 and c,
+            lambda service=service: (
+                (c := counters(client, keys, service)).get("fused:rejected:jump", 0) >= 1
+                and c.get("fused:rejected:jump", 0) + c.get("fused:rejected:out_of_order", 0) >= 2
+                and c
+            ),
             20,
             what=f"{service}'s jump rejections",
         )
