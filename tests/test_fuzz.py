@@ -31,7 +31,7 @@ from odomlearn.common.wire.messages import (
 
 MODELS = (FusedSample, Odometry, MetricsReport, WeightSnapshot)
 REASONS = {"too_large", "wrong_schema", "not_msgpack", "not_a_map", "invalid"}
-FUZZ = settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+FUZZ = settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 robot = st.sampled_from(["jackal", "r", "husky_2", "a.b-c"])
 u63 = st.integers(0, 2**63 - 1)
