@@ -23,6 +23,7 @@ from odomlearn.common.wire.keys import Keys
 from odomlearn.common.wire.messages import FusedSample, Odometry, WeightSnapshot
 from odomlearn.common.wire.signing import new_lineage
 from odomlearn.services.recorder import node as recorder
+from odomlearn.tools import status as status_tool
 from tests.conftest import alive, signed, start_core, status, wait_for
 
 pytestmark = pytest.mark.integration
@@ -57,7 +58,7 @@ def model_outputs(corrected: Tap) -> int:
     return sum(not o.fallback for o in corrected.all())
 
 
-def test_attacks_and_faults(services, client, tmp_path):
+def test_attacks_and_faults(services, client, tmp_path, capsys):
     keys = Keys(robot=services.robot)
     corrected = Tap(client, keys.corrected, Odometry)
     fused = Tap(client, keys.fused, FusedSample)
@@ -142,6 +143,14 @@ def test_attacks_and_faults(services, client, tmp_path):
         lambda: counters(client, keys, "inference")["weights:loaded"] > loaded, 60, what="the trainer's next model"
     )
     assert all(abs(o.pose.theta) <= math.pi for o in corrected.all())
+
+    # The operator's view: every service alive, its counters (the rejections above among them),
+    # the snapshot inference runs and the stream rates.
+    assert status_tool.main(["--connect", services.endpoint, "--robot", services.robot, "--window", "1"]) == 0
+    screen = capsys.readouterr().out
+    for service in ("trainer", "inference", "metrics", "recorder", "sensor_bridge"):
+        assert f"  {service} " in screen, screen
+    assert "fused.jump=" in screen and "sensors/fused" in screen and "odom/corrected" in screen, screen
 
     # 5. The recorder killed with SIGKILL: its folder is recovered for rosbags.
     services.procs["recorder"].send_signal(signal.SIGKILL)
