@@ -6,6 +6,7 @@ import json
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -14,14 +15,31 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from odomlearn.common.io.sources import sim_rows
 from odomlearn.common.runtime.client import query_status
 from odomlearn.common.wire.keys import Keys
+from odomlearn.tools import launcher
 from tests.conftest import ROOT, Installed, _free_port, client_config, wait_for
 
 pytestmark = pytest.mark.integration
 
 
+def test_router_port_prefers_7447_then_any_free_port(monkeypatch):
+    with socket.socket() as held:  # a port this test holds plays 7447 taken by someone else
+        held.bind(("127.0.0.1", 0))
+        taken = held.getsockname()[1]
+        monkeypatch.setattr(launcher, "DEFAULT_PORT", taken)
+        other = launcher.router_port(None)
+        assert other != taken and other > 0
+    free = _free_port()
+    monkeypatch.setattr(launcher, "DEFAULT_PORT", free)
+    assert launcher.router_port(None) == free  # free: the README's port
+    assert launcher.router_port(5555) == 5555  # asked for: that one, taken or not
+
+
 def test_demo_prints_the_table(tmp_path):
+    # Its own port and robot name: on a shared machine another run may hold 7447 or talk to it.
+    port, robot = _free_port(), f"demo{os.getpid()}"
     run_dir = tmp_path / "run"
     r = subprocess.run(
         [
@@ -29,10 +47,18 @@ def test_demo_prints_the_table(tmp_path):
             "-m",
             "odomlearn.tools.cli",
             "demo",
+            "--port",
+            str(port),
+            "--robot",
+            robot,
             "--duration",
             "90",
             "--speed",
             "15",
+            "--profile",
+            "teleop",
+            "--seed",
+            "1",
             "--run-dir",
             str(run_dir),
             "--trainer-args",
@@ -44,6 +70,7 @@ def test_demo_prints_the_table(tmp_path):
         timeout=240,
     )
     assert r.returncode == 0, r.stdout + r.stderr
+    assert f"router on tcp/127.0.0.1:{port}" in r.stdout  # the exact connect line for a Zenoh client
     rows = {
         m.group(1): m.groups()[1:]
         for m in re.finditer(
@@ -51,7 +78,15 @@ def test_demo_prints_the_table(tmp_path):
         )
     }
     assert set(rows) == {"corrected", "wheel", "ekf"}, r.stdout
-    assert int(rows["wheel"][-1]) > 0.9 * 90 * 25  # nearly every sample scored (labels drop out briefly)
+    # The table is made once metrics has ingested the last sample of every stream (the launcher says
+    # so otherwise). The three odometries come from the same inference steps: the same poses are
+    # scored for each, and nearly every labelled one (the same drive, simulated here); inference may
+    # shed a few samples on a loaded machine (counted in its status).
+    diagnostics = r.stdout + r.stderr[-3000:]
+    assert "did not ingest every stream" not in r.stderr, diagnostics
+    labelled = sum(label is not None for _t, _u, label in sim_rows("teleop", 1, 90.0))
+    scored = {int(row[-1]) for row in rows.values()}
+    assert len(scored) == 1 and 0.9 * labelled < scored.pop() <= labelled, diagnostics
     assert "corrected vs raw wheel odometry" in r.stdout
     log = (run_dir / "supervisord.log").read_text()
     # Router started first and stopped last; every program stopped cleanly on SIGTERM.
