@@ -199,6 +199,10 @@ def test_outputs_on_the_graph_and_the_wire(peers):
             got.append((str(sample.key_expr), sample.payload.to_bytes(), sample.attachment.to_bytes()))
 
     sub = ros.declare_subscriber("5/**", on)
+    # Publish only once our session has learnt of that subscriber (else the first samples go nowhere).
+    probe = ours.declare_publisher("5/probe")
+    wait_for(lambda: probe.matching_status.matching, 10, what="the ROS subscriber, seen from our session")
+    probe.undeclare()
     tokens = wait_for(
         lambda: (
             (t := [str(r.ok.key_expr) for r in ros.liveliness().get("@ros2_lv/5/**") if r.ok])
