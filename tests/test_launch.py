@@ -17,7 +17,7 @@ import zenoh
 
 from odomlearn.common.io.sources import sim_rows
 from odomlearn.common.runtime.client import query_status
-from odomlearn.common.wire.keys import Keys
+from odomlearn.common.wire.keys import ODOM_NAMES, Keys
 from odomlearn.tools import launcher
 from tests.conftest import ROOT, Installed, _free_port, client_config, wait_for
 
@@ -74,15 +74,22 @@ def test_demo_prints_the_table(tmp_path):
     rows = {
         m.group(1): m.groups()[1:]
         for m in re.finditer(
-            r"^(corrected|wheel|ekf)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s+(\d+)\s+(\d+)$", r.stdout, re.M
+            rf"^({'|'.join(ODOM_NAMES.values())})\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s+(\d+)\s+(\d+)$",
+            r.stdout,
+            re.M,
         )
     }
-    assert set(rows) == {"corrected", "wheel", "ekf"}, r.stdout
+    assert set(rows) == set(ODOM_NAMES.values()), r.stdout  # a row per odometry source
     # The table is made once metrics has ingested the last sample of every stream (the launcher says
-    # so otherwise). The three odometries come from the same inference steps: the same poses are
-    # scored for each, and nearly every labelled one (the same drive, simulated here); inference may
-    # shed a few samples on a loaded machine (counted in its status).
-    diagnostics = r.stdout + r.stderr[-3000:]
+    # so otherwise). The odometries come from the same inference steps: the same poses are scored for
+    # each, and nearly every labelled one (the same drive, simulated here).
+    diagnostics = (
+        r.stdout
+        + r.stderr[-3000:]
+        + "".join(  # the services' last lines hold their counters
+            f"\n--- {name}.log\n" + (run_dir / f"{name}.log").read_text()[-1500:] for name in ("inference", "metrics")
+        )
+    )
     assert "did not ingest every stream" not in r.stderr, diagnostics
     labelled = sum(label is not None for _t, _u, label in sim_rows("teleop", 1, 90.0))
     scored = {int(row[-1]) for row in rows.values()}
