@@ -5,31 +5,26 @@ the zenoh-bridge-ros2dds layout on in-process sessions."""
 from __future__ import annotations
 
 import re
-import socket
 import threading
 
 import numpy as np
 import pytest
 import zenoh
 
+from odomlearn.common.runtime import zconf
 from odomlearn.common.runtime.client import alive_services
 from odomlearn.common.wire.keys import ODOM_NAMES, Keys
 from odomlearn.common.wire.messages import FusedSample, Odometry
 from tests import ros2_peer
-from tests.conftest import Collector, wait_for
+from tests.conftest import Collector, _free_port, wait_for
 
 ODOM_HASH = "RIHS01_3cc97dc7fb7502f8714462c526d369e35b603cfc34d946e3f2eda2766dfec6e0"
 QOS = "::,10:,:,:,,"
-NO_SCOUT = "scouting: {multicast: {enabled: false}}"
 
 
 def peer_config(endpoint: str) -> zenoh.Config:
     """A ROS 2 node's session: a peer connecting to the router (rmw_zenoh's default), no multicast."""
-    c = zenoh.Config()
-    c.insert_json5("mode", '"peer"')
-    c.insert_json5("connect/endpoints", f'["{endpoint}"]')
-    c.insert_json5("scouting/multicast/enabled", "false")
-    return c
+    return zconf.config("peer", connect=[endpoint])
 
 
 @pytest.mark.integration
@@ -148,12 +143,6 @@ def test_ros2_peer_drives_the_system_and_reads_its_odometry(services, client, ro
     assert all(c == 0 for c in codes.values()), codes
 
 
-def _free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
-
-
 def test_ros2dds_layout_same_fusion_as_a_bag():
     """zenoh-bridge-ros2dds keys (the topic under the bridge namespace, raw CDR, no attachment, no type
     in the key): Ros2Source gives the samples fuse() gives for the same messages decoded as a bag's."""
@@ -181,9 +170,9 @@ def test_ros2dds_layout_same_fusion_as_a_bag():
         }
     )
     robot = default_robot()
-    ep = _free_endpoint()
+    ep = f"tcp/127.0.0.1:{_free_port()}"
     with (
-        zenoh.open(zenoh.Config.from_json5(f'{{mode: "peer", listen: {{endpoints: ["{ep}"]}}, {NO_SCOUT}}}')) as dds,
+        zenoh.open(zconf.config("peer", listen=[ep])) as dds,
         zenoh.open(peer_config(ep)) as ours,
     ):
         source = Ros2Source(ours, tm, robot, Layout("ros2dds", namespace="/bot1"), check=False)

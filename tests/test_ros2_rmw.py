@@ -4,7 +4,6 @@ ROS 2 outputs on in-process peer sessions (no router)."""
 
 from __future__ import annotations
 
-import socket
 import struct
 import threading
 
@@ -16,9 +15,10 @@ import zenoh.ext
 from odomlearn.common.ros2 import rmw
 from odomlearn.common.ros2.msgs import ODOMETRY_TYPE, TF_TYPE, jazzy_typestore
 from odomlearn.common.ros2.outputs import Ros2Outputs
+from odomlearn.common.runtime import zconf
 from odomlearn.common.wire.keys import ODOM_NAMES
 from odomlearn.common.wire.messages import Odometry, Pose2D
-from tests.conftest import wait_for
+from tests.conftest import _free_port, wait_for
 
 # The table of ../shared/notes/ros2-zenoh.md (Jazzy hashes).
 HASHES = {
@@ -165,25 +165,11 @@ def odometry(source: str, seq: int, cov: bool = False) -> Odometry:
     )
 
 
-def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture
 def peers():
     """Two peer sessions connected directly (no router)."""
-    ep = f"tcp/127.0.0.1:{_port()}"
-
-    def conf(listen: bool) -> zenoh.Config:
-        c = zenoh.Config()
-        c.insert_json5("mode", '"peer"')
-        c.insert_json5("scouting/multicast/enabled", "false")
-        c.insert_json5("listen/endpoints" if listen else "connect/endpoints", f'["{ep}"]')
-        return c
-
-    with zenoh.open(conf(True)) as a, zenoh.open(conf(False)) as b:
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    with zenoh.open(zconf.config("peer", listen=[ep])) as a, zenoh.open(zconf.config("peer", connect=[ep])) as b:
         yield a, b
 
 
