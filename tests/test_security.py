@@ -122,7 +122,7 @@ def test_default_deny_with_one_allow_per_role(secure_router):
     for who, key, payload in puts:
         if (who, key) in allowed:
             pub = pubs.setdefault((who, key), s[who].declare_publisher(key))
-            wait_for(lambda pub=pub: pub.matching_status, 5, what=f"{who}'s publisher to see a subscriber")
+            wait_for(lambda pub=pub: pub.matching_status.matching, 5, what=f"{who}'s publisher to see a subscriber")
             pub.put(payload)
         else:
             s[who].put(key, payload)
