@@ -4,6 +4,8 @@ trainer, newest-first for inference) with the guard applied in the loop."""
 
 from __future__ import annotations
 
+import time
+
 import zenoh
 
 from odomlearn.common.runtime import zconf
@@ -142,3 +144,36 @@ def test_stream_liveness_through_a_router(router):
         wait_for(lambda: live.alive(11), 5, what="the stream token")
         tok.undeclare()
         wait_for(lambda: not live.alive(11), 5, what="the token gone")
+
+
+def test_a_gap_below_the_ceiling_is_not_a_jump():
+    """Odometry computed from samples: when its producer sheds 300 samples under load, the next
+    odometry arrives a few ms after the last one; the sample stream (the ceiling) says those seqs
+    exist, so it is a gap. A seq above the ceiling is still a jump."""
+    c = Counters()
+    g = SequenceGuard(c, "o:", ceiling=lambda: 450)
+    assert all(feed(g, 1, range(100), dt=0.001))
+    assert g.accept(1, 400, 400 * P, 0.1) and c.snapshot()["o:missing"] == 300
+    assert not g.accept(1, 10**6, 10**6 * P, 0.101) and c.snapshot()["o:rejected:jump"] == 1
+    # Without a ceiling, the same gap that soon after the last message is judged by wall time: a jump.
+    g = SequenceGuard(Counters())
+    feed(g, 1, range(100), dt=0.001)
+    assert not g.accept(1, 400, 400 * P, 0.1)
+
+
+def test_shed_messages_advance_the_guard():
+    """Samples the inbox sheds for waiting too long still pass the order check, so the next delivered
+    sample continues the line: no gap, no jump, only the shed count."""
+    c = Counters()
+    box = Inbox(FusedSample, c, "fused", maxsize=1000, policy="newest", max_age=0.5, guard=SequenceGuard(c, "fused:"))
+    for i in range(10):
+        box.put(sample(i))
+    assert [m.seq for m in box.drain()] == list(range(10))
+    now = time.monotonic()
+    for i in range(10, 210):
+        box.put(sample(i), at=now - 10.0 + 0.001 * i)  # a backlog that waited far more than max_age
+    for i in range(210, 220):
+        box.put(sample(i), at=now - 10.0 + 0.001 * i + 9.9)  # fresh: the last 0.1 s
+    assert [m.seq for m in box.drain()] == list(range(210, 220))
+    counts = c.snapshot()
+    assert counts["fused:shed"] == 200 and "fused:gaps" not in counts and "fused:rejected:jump" not in counts

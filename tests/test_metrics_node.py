@@ -264,3 +264,16 @@ def test_outages_time_and_every_source_error_at_their_end(node):
     assert o.errors["fused"].xy == pytest.approx(0.0, abs=1e-12) and o.errors["ekf"].xy == pytest.approx(0.0, abs=1e-12)
     assert o.errors["wheel"].nees == pytest.approx((1.0 + 0.01) / 1e-4)
     assert MetricsReport.model_validate(rep.model_dump()) == rep
+
+
+def test_gaps_left_by_shedding_inference_are_scored_not_rejected(node):
+    """Inference under load sheds samples (newest first): its odometry jumps 150 seqs within a few
+    ms. The samples exist (metrics has their labels), so the odometry after the gap is scored."""
+    feed(node, [label(i) for i in range(300)])
+    t = T0 * 1e-9  # the odometry arrives back to back, 1 ms apart, whatever its seqs
+    for k, i in enumerate([*range(100), *range(250, 300)]):
+        node.odom["model"].put(odom(i), at=t + 0.001 * k)
+    node.ingest()
+    counts = node.counters.snapshot()
+    assert "odom/model:rejected:jump" not in counts and counts["odom/model:missing"] == 150
+    assert node.tracks["model"].n == 150

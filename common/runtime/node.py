@@ -94,6 +94,9 @@ class StreamLiveness:
         return stream in self._alive
 
 
+OVERTAKE = 50  # samples a computed stream (odometry) may run ahead of the stream it comes from
+
+
 class SequenceGuard:
     """Per-stream order check that a stranger can neither reset nor freeze.
 
@@ -113,6 +116,11 @@ class SequenceGuard:
 
     Times are arrival times (Inbox records them), so a backlog drained in one go is judged by when
     its messages arrived, not when the loop got to them.
+
+    ``ceiling`` (optional) bounds a stream computed from another one, e.g. odometry from samples:
+    it returns the highest seq that can exist now (the newest sample seq seen, plus slack). With it, a
+    forward jump is plausible whenever its stamp fits and its seq is not above the ceiling, however
+    little wall time passed: the gap is samples the producer shed, not samples from the future.
     """
 
     def __init__(
@@ -128,8 +136,9 @@ class SequenceGuard:
         takeover_after: float = 1.0,
         resync_after: int = 25,
         resync_quiet: float = 0.5,
+        ceiling: Callable[[], int] | None = None,
     ) -> None:
-        self.counters, self.prefix, self.liveness = counters, prefix, liveness
+        self.counters, self.prefix, self.liveness, self._bound = counters, prefix, liveness, ceiling
         self.rate_hz, self.max_rate, self.factor, self.slack = rate_hz, rate_hz * max_speed, factor, slack
         self.period_ns = 1e9 / rate_hz
         self.takeover_after, self.resync_after, self.resync_quiet = takeover_after, resync_after, resync_quiet
@@ -175,9 +184,11 @@ class SequenceGuard:
             self._count("rejected:out_of_order")
             return False
         rate = min(max(self.rate, self.rate_hz), self.max_rate)
-        plausible = self._stamp_fits(dseq, dstamp) and (
-            dseq == 1 or dseq <= self.slack + self.factor * rate * max(0.0, at - self.at)
-        )
+        if self._bound is not None:
+            in_time = seq <= self._bound()
+        else:
+            in_time = dseq <= self.slack + self.factor * rate * max(0.0, at - self.at)
+        plausible = self._stamp_fits(dseq, dstamp) and (dseq == 1 or in_time)
         if not plausible and not self._resync(seq, stamp, at):
             self._count("rejected:jump")
             return False
@@ -189,6 +200,12 @@ class SequenceGuard:
         if at - t0 >= 2.0:  # the observed rate over the last ≥ 2 s of arrivals
             self.rate, self._rate_ref = (seq - s0) / (at - t0), (at, seq)
         return True
+
+    def ceiling(self) -> int:
+        """For the guard of a stream computed from this one (odometry from samples): the highest seq
+        that can exist there now. A little above this stream's newest, since a computed message may
+        overtake its sample on another path."""
+        return self.seq + OVERTAKE
 
     def _resync(self, seq: int, stamp: int, at: float) -> bool:
         c = self._cand
@@ -280,27 +297,31 @@ class Inbox(Generic[M]):
         with self._cv:
             return bool(self._q) or self._cv.wait_for(lambda: bool(self._q), timeout)
 
-    def _pop(self, limit: int) -> list[tuple[float, M]]:
+    def _pop(self, limit: int) -> list[M]:
+        """Up to limit messages in arrival order, order-checked; the ones older than max_age are shed
+        after the check: they advance the guard, so shedding a backlog never looks like a jump to it.
+        (Past maxsize the oldest are shed before the guard sees them: at such rates the guard adopts
+        the new line after its resync run.)"""
         with self._cv:
             items = [self._q.popleft() for _ in range(min(limit, len(self._q)))]
-        if self.max_age is not None and items:
-            now = time.monotonic()
-            fresh = [it for it in items if now - it[0] <= self.max_age]
-            if len(fresh) < len(items):
-                self.counters.add(f"{self.name}:shed", len(items) - len(fresh))
-            items = fresh
-        return items
-
-    def _guarded(self, items: list[tuple[float, M]]) -> list[M]:
         g = self.guard
-        if g is None:
-            return [m for _, m in items]
-        return [m for at, m in items if g.accept(m.stream, m.seq, m.stamp, at)]  # type: ignore[attr-defined]
+        now = time.monotonic()
+        out, stale = [], 0
+        for at, m in items:
+            if g is not None and not g.accept(m.stream, m.seq, m.stamp, at):  # type: ignore[attr-defined]
+                continue
+            if self.max_age is not None and now - at > self.max_age:
+                stale += 1
+                continue
+            out.append(m)
+        if stale:
+            self.counters.add(f"{self.name}:shed", stale)
+        return out
 
     def get(self, timeout: float) -> M | None:
         deadline = time.monotonic() + timeout
         while self.wait(max(0.0, deadline - time.monotonic())):
-            out = self._guarded(self._pop(1))
+            out = self._pop(1)
             if out:
                 return out[0]
             if time.monotonic() >= deadline:
@@ -308,7 +329,7 @@ class Inbox(Generic[M]):
         return None
 
     def drain(self, limit: int = 10_000) -> list[M]:
-        return self._guarded(self._pop(limit))
+        return self._pop(limit)
 
 
 def source_is(source: str) -> Callable[[Message], str | None]:

@@ -174,7 +174,12 @@ class Metrics:
         live = StreamLiveness(session, keys)
         self.fused_guard = SequenceGuard(self.counters, "fused:", liveness=live)
         # Counters per odometry as odom/<source>: one source is called "fused", like the sample stream.
-        self.odom_guards = {s: SequenceGuard(self.counters, f"odom/{s}:", liveness=live) for s in ODOM_SOURCES}
+        # Odometry exists only for samples that exist: its seq is bounded by the sample stream's, so
+        # the gaps inference leaves when it sheds load are not jumps (runtime/node.SequenceGuard).
+        self.odom_guards = {
+            s: SequenceGuard(self.counters, f"odom/{s}:", liveness=live, ceiling=self.fused_guard.ceiling)
+            for s in ODOM_SOURCES
+        }
         self.fused = Inbox(FusedSample, self.counters, "fused", robot=keys.robot, guard=self.fused_guard)
         self.odom = {
             s: Inbox(

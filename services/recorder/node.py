@@ -89,9 +89,14 @@ class Recorder:
         )
         self.counters = Counters()
         live = StreamLiveness(session, keys)
+        samples = SequenceGuard(self.counters, "fused:", liveness=live)  # "fused" is also an odometry
         self.guards = {
-            "samples": SequenceGuard(self.counters, "fused:", liveness=live),  # "fused" is an odometry
-            **{src: SequenceGuard(self.counters, f"odom/{src}:", liveness=live) for src in TOPICS},
+            "samples": samples,
+            # odometry is bounded by the samples it is computed from: gaps left by shedding are no jumps
+            **{
+                src: SequenceGuard(self.counters, f"odom/{src}:", liveness=live, ceiling=samples.ceiling)
+                for src in TOPICS
+            },
         }
         self.fused = Inbox(FusedSample, self.counters, name="fused", robot=keys.robot, guard=self.guards["samples"])
         self.odom = {
