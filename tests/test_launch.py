@@ -63,6 +63,8 @@ def test_demo_prints_the_table(tmp_path):
             str(run_dir),
             "--trainer-args",
             "--publish-every 5 --warmup 64",
+            "--vio-outages",
+            "50:20",
         ],
         cwd=ROOT,
         capture_output=True,
@@ -91,10 +93,19 @@ def test_demo_prints_the_table(tmp_path):
         )
     )
     assert "did not ingest every stream" not in r.stderr, diagnostics
-    labelled = sum(label is not None for _t, _u, label in sim_rows("teleop", 1, 90.0))
+    labelled = sum(label is not None for _t, _u, label in sim_rows("teleop", 1, 90.0, vio_outages=((50.0, 20.0),)))
     scored = {int(row[-1]) for row in rows.values()}
     assert len(scored) == 1 and 0.9 * labelled < scored.pop() <= labelled, diagnostics
     assert "corrected vs raw wheel odometry" in r.stdout
+    # The dark room: one outage line with every source's error at its end, and the figure.
+    line = re.search(r"^  outage 1: +(\d+\.\d) s, .* fused ([\d.]+)/([\d.]+), ekf .* wheel .*$", r.stdout, re.M)
+    assert line and abs(float(line.group(1)) - 20.0) < 1.0, r.stdout
+    png = re.search(r"^trajectories: (.+\.png)$", r.stdout, re.M)
+    assert (
+        png
+        and (run_dir / "trajectories.png").stat().st_size > 10_000
+        and png.group(1) == str(run_dir / "trajectories.png")
+    )
     log = (run_dir / "supervisord.log").read_text()
     # Router started first and stopped last; every program stopped cleanly on SIGTERM.
     started = re.findall(r"success: (\w+) entered RUNNING", log)

@@ -251,7 +251,8 @@ def test_outages_time_and_every_source_error_at_their_end(node):
     ]
     feed(node, msgs)
     feed(node, [odom(i, (1.0, 0.0, 0.1) if i == end else (0.0, 0.0, 0.0), src="wheel") for i in range(n)])
-    feed(node, [odom(i, src="ekf") for i in range(n)] + [odom(i, src="model") for i in range(n)])
+    # The EKF drifted 5 m before the outage and not at all during it: it dead-reckoned the outage perfectly.
+    feed(node, [odom(i, (5.0, 0.0, 0.0), src="ekf") for i in range(n)] + [odom(i, src="model") for i in range(n)])
     rep = node.report()
     assert rep.n_outages == 2 and rep.outage_s == pytest.approx((len(long) + len(short)) * 0.04, abs=1e-9)
     assert len(rep.outages) == 1  # only the long one is listed (outage_min 5 s)
@@ -259,10 +260,11 @@ def test_outages_time_and_every_source_error_at_their_end(node):
     assert o.duration_s == pytest.approx((len(long) + 1) * 0.04) and o.end == T0 + end * DT
     assert o.distance_m == pytest.approx(0.02 * len(long))
     # At `end` the fused pose is VIO's (the correction begins there in the real service; here the
-    # message says so), the wheel odometry is 1 m off.
+    # message says so), the wheel odometry is 1 m off; every source is dead-reckoned from VIO's pose
+    # at the outage's begin, so what counts is its error across the outage, not since the start.
     assert o.errors["wheel"].xy == pytest.approx(1.0) and o.errors["wheel"].theta == pytest.approx(0.1)
     assert o.errors["fused"].xy == pytest.approx(0.0, abs=1e-12) and o.errors["ekf"].xy == pytest.approx(0.0, abs=1e-12)
-    assert o.errors["wheel"].nees == pytest.approx((1.0 + 0.01) / 1e-4)
+    assert o.errors["wheel"].nees is None and o.errors["fused"].nees == pytest.approx(0.0, abs=1e-9)
     assert MetricsReport.model_validate(rep.model_dump()) == rep
 
 

@@ -34,7 +34,7 @@ from typing import Any, cast
 import zenoh
 
 from odomlearn import deploy
-from odomlearn.common.odometry.tables import format_table, verdict
+from odomlearn.common.odometry.tables import format_outages, format_table, verdict
 from odomlearn.common.runtime import cli, zconf
 from odomlearn.common.runtime.client import alive_services, query_status
 from odomlearn.common.runtime.lifecycle import install_stop_handlers
@@ -42,6 +42,7 @@ from odomlearn.common.wire import codec, signing
 from odomlearn.common.wire.channels import RATE_HZ
 from odomlearn.common.wire.keys import Keys
 from odomlearn.common.wire.messages import MetricsReport
+from odomlearn.tools import demo_plot
 
 log = logging.getLogger("odomlearn.launcher")
 CONF = deploy.path("supervisord.conf")
@@ -60,6 +61,9 @@ CRASH_LIMIT, CRASH_WINDOW = 5, 120.0
 
 
 DEFAULT_PORT = 7447
+#: The demo's dark rooms (s of data: start:duration): VIO is lost twice in the last third of the drive,
+#: when the model has learned, for 90 s and 60 s.
+DEMO_OUTAGES = "1200:90,1560:60"
 
 
 def free_port() -> int:
@@ -269,6 +273,13 @@ def build_parser(command: str) -> argparse.ArgumentParser:
         "role (credentials from --credentials, else random ones written to RUN_DIR/credentials)",
     )
     p.add_argument("--credentials", metavar="FILE", default=None, help="--secure: the user:password dictionary")
+    p.add_argument(
+        "--vio-outages",
+        default=DEMO_OUTAGES if command == "demo" else "",
+        metavar="START:DURATION,...",
+        help="simulated dark rooms: no VIO from START for DURATION seconds of data (demo: two, after the "
+        "model has learned; '' for none)",
+    )
     p.add_argument("--bridge-args", default="", help="extra arguments for the bridge")
     p.add_argument("--trainer-args", default="", help="extra arguments for the trainer")
     p.add_argument("--inference-args", default="", help="extra arguments for the inference service")
@@ -314,6 +325,7 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
     host = "localhost" if proto == "tls" else "127.0.0.1"  # a TLS certificate names a host, not an address
     endpoint = f"{proto}/{host}:{router_port(args.port)}"
     run_dir = os.path.abspath(args.run_dir or os.path.join("var", f"{command}-{time.strftime('%Y%m%d-%H%M%S')}"))
+    args.run_dir_abs = run_dir
     os.makedirs(run_dir, exist_ok=True)
     auth: dict[str, str] = {f"ODOMLEARN_{k}_{r.upper()}": "" for r in ROLES for k in ("USER", "PASSWORD")}
     auth["ODOMLEARN_DICTIONARY"] = ""
@@ -333,6 +345,8 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
     bridge_args = f"--profile {args.profile} --seed {args.seed} --speed {args.speed}"
     if args.duration is not None:
         bridge_args += f" --duration {args.duration}"
+    for spec in filter(None, (v.strip() for v in args.vio_outages.split(","))):
+        bridge_args += f" --vio-outage {spec}"
     env = dict(
         os.environ,
         ODOMLEARN_RUN_DIR=run_dir,
@@ -383,6 +397,8 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
     try:
         with zenoh.open(zconf.config("client", connect=[endpoint], file=args.config)) as session:
             sub = session.declare_subscriber(keys.metrics, on_report)
+            # The demo's figure: VIO and every odometry, collected as they fly by.
+            traj = demo_plot.Trajectories(session, keys) if command == "demo" else None
             if not wait_alive(session, keys, SERVICES, 120.0, stop, watch):
                 if not stop.is_set():
                     log.error("services did not come up; see logs in %s", run_dir)
@@ -397,7 +413,7 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
                         log.error("supervisord exited")
                         return 1
             else:
-                code = run_demo(session, keys, sup, reports, args, stop, watch)
+                code = run_demo(session, keys, sup, reports, args, stop, watch, traj)
             sub.undeclare()
     finally:
         sup.stop()
@@ -405,7 +421,9 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
     return code
 
 
-def run_demo(session, keys: Keys, sup: Supervisor, reports: list[MetricsReport], args, stop, watch=None) -> int:
+def run_demo(
+    session, keys: Keys, sup: Supervisor, reports: list[MetricsReport], args, stop, watch=None, traj=None
+) -> int:
     from tqdm import tqdm
 
     total = int(round(args.duration * RATE_HZ))  # the bridge publishes seq 0 … total − 1
@@ -433,7 +451,19 @@ def run_demo(session, keys: Keys, sup: Supervisor, reports: list[MetricsReport],
         return 1
     print()
     print(format_table(final))
+    print(format_outages(final))
     print(verdict(final))
+    if traj is not None:
+        traj.close()
+        png = demo_plot.plot(
+            traj,
+            os.path.join(args.run_dir_abs, "trajectories.png"),
+            f"odomlearn demo: {args.profile} seed {args.seed}, {args.duration / 60:g} min at {args.speed:g}×, "
+            f"model v{final.model_version}; VIO outages shaded",
+            min_outage_s=final.outage_min_s,
+        )
+        if png:
+            print(f"trajectories: {png}")
     return 0
 
 

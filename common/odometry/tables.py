@@ -32,7 +32,8 @@ def format_outages(rep: MetricsReport) -> str:
     """Time in outage and one line per listed outage: every source's error at its end."""
     lines = [
         f"time in outage {rep.outage_s:.1f} s ({rep.n_outages} outages); "
-        f"outages of at least {rep.outage_min_s:g} s, error at their end (xy [m] / θ [rad]):"
+        f"outages of at least {rep.outage_min_s:g} s, error at their end, each source dead-reckoned from the last "
+        "VIO pose before it (xy [m] / θ [rad]):"
     ]
     order = [s for s in ("fused", "ekf", "wheel", "model") if s in rep.sources]
     for i, o in enumerate(rep.outages, start=1):

@@ -24,7 +24,7 @@ import zenoh
 
 from odomlearn.common.odometry import metrics
 from odomlearn.common.odometry.metrics import DEFAULT_LENGTHS
-from odomlearn.common.odometry.se2 import wrap_scalar
+from odomlearn.common.odometry.se2 import compose_scalar, relative_scalar, wrap_scalar
 from odomlearn.common.odometry.tables import format_outages, format_table
 from odomlearn.common.runtime import cli, zconf
 from odomlearn.common.runtime.lifecycle import run_node
@@ -55,17 +55,28 @@ MAX_OUTAGES = 64  # outages listed in a report (the latest)
 
 
 class Outages:
-    """Outages as the fused odometry lived them, and every source's error at the end of each."""
+    """Outages as the fused odometry lived them, and every source's dead-reckoning error across each.
+
+    An outage runs from the last VIO-driven fused sample before it (`begin`) to the first after it
+    (`end`). Each source is scored as if it had dead-reckoned from VIO's pose at `begin`: its own motion
+    from begin to end, composed on that pose, against VIO's pose at `end` — what the fused odometry
+    does, and a fair measure for the open-loop sources too (their error since the start of the drive
+    would mostly be older drift). The fused one is scored as published (it starts from VIO's pose,
+    unless a correction was still pending), with its NEES under its covariance, which describes
+    exactly that error.
+    """
 
     def __init__(self, min_s: float) -> None:
         self.min_s = min_s
         self.total_s = 0.0  # time not driven by VIO
         self.n = 0  # outages ended
         self.done: collections.deque[OutageReport] = collections.deque(maxlen=MAX_OUTAGES)
-        self.waiting: list[tuple[int, int, int, float]] = []  # (end seq, start stamp, end stamp, distance)
-        self.last_vio_stamp: int | None = None
+        # (begin seq, end seq, begin stamp, end stamp, distance) of outages to score
+        self.waiting: list[tuple[int, int, int, int, float]] = []
+        self.anchors: dict[int, dict[str, tuple]] = {}  # begin seq → its label ("vio") and every source's pose
+        self.last_vio: tuple[int, int] | None = None  # (seq, stamp) of the last VIO-driven fused sample
         self.prev_stamp: int | None = None
-        self.start: int | None = None  # stamp of the first sample of the current outage
+        self.begin: tuple[int, int] | None = None  # the current outage's begin (seq, stamp)
         self.distance = 0.0
 
     def fused(self, o: Odometry) -> None:
@@ -74,41 +85,57 @@ class Outages:
             self.total_s += max(o.stamp - self.prev_stamp, 0) * 1e-9
         self.prev_stamp = o.stamp
         if o.driven_by != "vio":
-            if self.start is None:
-                self.start = o.stamp
+            if self.begin is None:
+                self.begin = self.last_vio or (o.seq, o.stamp)
+                self.anchors.setdefault(self.begin[0], {})
                 self.distance = 0.0
             self.distance += float(np.hypot(o.delta.x, o.delta.y))
             return
-        if self.start is not None:
-            begin = self.last_vio_stamp if self.last_vio_stamp is not None else self.start
+        if self.begin is not None:
             self.n += 1
-            if (o.stamp - begin) * 1e-9 >= self.min_s:
-                self.waiting.append((o.seq, begin, o.stamp, self.distance))
-            self.start = None
-        self.last_vio_stamp = o.stamp
+            if (o.stamp - self.begin[1]) * 1e-9 >= self.min_s:
+                self.waiting.append((self.begin[0], o.seq, self.begin[1], o.stamp, self.distance))
+            else:
+                self.anchors.pop(self.begin[0], None)
+            self.begin = None
+        self.last_vio = (o.seq, o.stamp)
 
     def resolve(self, labels: dict, recent: dict[str, dict[int, tuple]], horizon: int) -> None:
-        """Outage ends whose label and poses have all arrived (or can no longer arrive) are reported."""
+        """Outages whose labels and poses (at begin and end) have all arrived, or can no longer arrive,
+        are reported."""
+        for b, anchor in self.anchors.items():  # keep the begin poses: an outage may outlast `recent`
+            if b in labels:
+                anchor.setdefault("vio", labels[b])
+            for src, r in recent.items():
+                if b in r:
+                    anchor.setdefault(src, r[b][0])
         still = []
-        for end, begin, stop, dist in self.waiting:
+        for begin, end, t0, t1, dist in self.waiting:
+            anchor = self.anchors.get(begin, {})
             gt = labels.get(end)
-            have = {src: r[end] for src, r in recent.items() if end in r}
-            if gt is None or len(have) < len(recent):
+            have = {src: r[end] for src, r in recent.items() if end in r and src in anchor}
+            if gt is None or "vio" not in anchor or len(have) < len(recent):
                 if end >= horizon:
-                    still.append((end, begin, stop, dist))
+                    still.append((begin, end, t0, t1, dist))
                     continue
-                if gt is None:
-                    continue  # its label is gone: the outage cannot be scored
-            errors = {src: _outage_error(gt, pose, cov) for src, (pose, cov) in have.items()}
+                if gt is None or "vio" not in anchor:
+                    self.anchors.pop(begin, None)
+                    continue  # its labels are gone: the outage cannot be scored
+            errors = {
+                src: _outage_error(gt, pose, cov)  # the fused odometry: as published
+                if src == "fused"
+                else _outage_error(gt, compose_scalar(anchor["vio"], relative_scalar(anchor[src], pose)))
+                for src, (pose, cov) in have.items()
+            }
             self.done.append(
-                OutageReport(
-                    start=begin, end=stop, duration_s=(stop - begin) * 1e-9, distance_m=min(dist, 1e7), errors=errors
-                )
+                OutageReport(start=t0, end=t1, duration_s=(t1 - t0) * 1e-9, distance_m=min(dist, 1e7), errors=errors)
             )
+            self.anchors.pop(begin, None)
         self.waiting = still
 
 
-def _outage_error(gt: tuple, pose: tuple, cov) -> OutageError:
+def _outage_error(gt: tuple, pose: tuple, cov=None) -> OutageError:
+    """Error of pose against the VIO pose gt, and its NEES under cov if given."""
     e = np.array([gt[0] - pose[0], gt[1] - pose[1], wrap_scalar(gt[2] - pose[2])])
     nees = None
     if cov is not None:
