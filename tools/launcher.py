@@ -453,6 +453,15 @@ def run_demo(
     print(format_table(final))
     print(format_outages(final))
     print(verdict(final))
+    st = query_status(session, keys, "inference")
+    shed = 0 if st is None else int(st.get("counters", {}).get("fused:shed", 0))
+    if shed:
+        # Shed samples are motion the open-loop odometries never integrated: their rows are off.
+        print(
+            f"WARNING: inference shed {shed} samples ({100 * shed / max(total, 1):.1f} %): this machine did not keep "
+            f"up with --speed {args.speed:g}; the open-loop rows (corrected, wheel, ekf) miss that motion. "
+            "Run on a quieter machine or lower --speed."
+        )
     if traj is not None:
         traj.close()
         png = demo_plot.plot(
