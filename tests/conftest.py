@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import pytest
+import torch
 import zenoh
 
 from odomlearn.common.runtime import zconf
@@ -33,6 +34,10 @@ from odomlearn.common.wire.keys import Keys
 from odomlearn.common.wire.messages import FusedSample, Message, Odometry, Pose2D, WeightSnapshot
 
 ROOT = Path(__file__).resolve().parent.parent
+
+# In-process training and inference on one thread, as the services and `odomlearn eval` run by default:
+# on a loaded 2-core machine two torch threads contend (measured: 1.67 s vs 0.12 s per Adam step).
+torch.set_num_threads(1)
 
 
 def pytest_configure(config: pytest.Config) -> None:

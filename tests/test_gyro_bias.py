@@ -126,8 +126,9 @@ def test_array_helper_is_the_streaming_path_and_state_round_trips():
         out.append(est.update(u[i], float(theta[i]) if valid[i] else None, contiguous=contiguous))
     np.testing.assert_array_equal(track.bias, out)
     assert track.still.sum() == 300 - 10
+    np.testing.assert_array_equal(track.applied, np.concatenate([[0.0], out[:-1]]))  # the estimate before each
     frozen = track.frozen_from(800)
-    assert (frozen[801:] == track.bias[800]).all() and (frozen[:801] == track.bias[:801]).all()
+    assert (frozen[801:] == track.bias[800]).all() and (frozen[:801] == track.applied[:801]).all()
 
 
 def test_non_finite_samples_do_not_corrupt_the_estimate():
@@ -157,8 +158,8 @@ def test_simulated_session_with_vio_tracks_the_true_bias():
     residual (wz − true yaw rate) to a fraction of a mrad/s."""
     from odomlearn.common.sim.simulator import simulate
 
-    tr = simulate("teleop", 240.0, seed=11)
+    tr = simulate("teleop", 150.0, seed=11)
     track = estimate_bias(tr.u, tr.label[:, 2], tr.label_valid)
     resid = tr.u[1:, WZ] - np.diff(np.unwrap(tr.truth[:, 2])) / DT
-    late = slice(3000, None)  # the last 2 minutes
+    late = slice(1500, None)  # the last 90 s
     assert abs(np.mean(track.bias[1:][late]) - np.mean(resid[late])) < 3e-4

@@ -58,6 +58,12 @@ def test_end_to_end(services, client):
     assert all(o.fallback for o in late_out[:9]) and not any(o.fallback for o in late_out[9:])
     assert late.poll() is None
     assert status(client, keys, "inference")["counters"].get("weights:from_query", 0) >= 1
+    # Trainer and inference run the shared gyro-bias estimator live, from the VIO heading too.
+    for name, b in (
+        ("trainer", status(client, keys, "trainer")["gyro_bias"]),
+        ("inference", status(client, keys, "inference")["odometry"]["gyro_bias"]),
+    ):
+        assert b["n_vio"] > 0 and np.isfinite(b["bias"]) and b["std"] > 0, (name, b)
 
     # Metrics reports arrive with all three sources, numbers and all.
     def full_report():

@@ -15,6 +15,8 @@ from odomlearn.common.learning.prior import PRIORS
 from odomlearn.common.odometry.robot import RobotDescription, default_robot
 
 ARCHS = ("remnet2d", "ffnn")
+INPUTS = ("bias_compensated", "raw")
+HEADINGS = ("gyro", "learned")
 
 
 @dataclass(frozen=True)
@@ -30,10 +32,22 @@ class ModelConfig:
     hidden: int = 256  # FFNN hidden units per layer
     layers: int = 3  # FFNN hidden layers
     prior: str = "gyro_wheel"  # what the output corrects (common/learning/prior.py); "none" = the paper's direct δx
+    # What the window holds: "bias_compensated" = every sample's wz minus the shared gyro-bias estimate
+    # (common/odometry/gyro_bias.py) at that sample, as the trainer and inference compute it live;
+    # "raw" = the sensor values (before issue 8). The snapshot carries it: inference compensates the same.
+    inputs: str = "bias_compensated"
+    # Who owns the heading change: "gyro" = the (compensated) gyro's wz·dt of the gyro_wheel prior, the
+    # network corrects dx, dy only (its dθ output row stays zero: the loss leaves it out, correction_mask);
+    # "learned" = the network corrects dθ too (the paper, and before issue 8). docs/model.md, "Gyro bias".
+    heading: str = ""  # "" = the prior's default: "gyro" with the gyro_wheel prior, else "learned"
     # The robot's effective track [m] and sample period [s], for the prior: from the robot description
     # (ModelConfig.for_robot); the default is the default robot's. The snapshot carries them.
     track_eff: float = field(default_factory=lambda: default_robot().track_eff)
     dt: float = field(default_factory=lambda: default_robot().sample_period)
+
+    def __post_init__(self) -> None:
+        if not self.heading:
+            object.__setattr__(self, "heading", "gyro" if self.prior == "gyro_wheel" else "learned")
 
     @classmethod
     def for_robot(cls, robot: RobotDescription, **kw) -> ModelConfig:
@@ -56,11 +70,24 @@ class ModelConfig:
             raise ValueError(f"unknown architecture {self.arch!r}; known: {sorted(ARCHS)}")
         if self.prior not in PRIORS:
             raise ValueError(f"unknown prior {self.prior!r}; known: {PRIORS}")
+        if self.inputs not in INPUTS:
+            raise ValueError(f"unknown inputs {self.inputs!r}; known: {INPUTS}")
+        if self.heading not in HEADINGS:
+            raise ValueError(f"unknown heading {self.heading!r}; known: {HEADINGS}")
+        if self.heading == "gyro" and self.prior != "gyro_wheel":
+            raise ValueError(f"heading 'gyro' needs the gyro_wheel prior (prior {self.prior!r} has no gyro heading)")
         sizes = {"T": self.T, "C": self.C, "F": self.F, "R": self.R, "K": self.K, "hidden": self.hidden}
         bad = [k for k, v in sizes.items() if not 1 <= v <= 4096] + [k for k in ("N", "layers") if getattr(self, k) < 0]
         if bad:
             raise ValueError(f"sizes out of range: {', '.join(f'{k}={getattr(self, k)}' for k in bad)}")
         return self
+
+
+def correction_mask(cfg: ModelConfig) -> tuple[float, float, float]:
+    """Which components of (dx, dy, dθ) the network corrects: with heading "gyro" not dθ. The training
+    loss leaves the others out, so their output row keeps its zero initialisation (build_model) and every
+    backend predicts a zero correction there without a mask of its own."""
+    return (1.0, 1.0, 0.0 if cfg.heading == "gyro" else 1.0)
 
 
 def reduced_length(cfg: ModelConfig) -> int:

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from odomlearn.common.learning.config import ModelConfig, reduced_length, tensor_shapes
+from odomlearn.common.learning.config import ModelConfig, correction_mask, reduced_length, tensor_shapes
 
 __all__ = ["ModelConfig", "OdomNet", "FFNN", "TorchNet", "build_model", "parameter_count", "tensor_shapes"]
 
@@ -117,6 +117,18 @@ def build_model(cfg: ModelConfig | None = None, seed: int | None = 0) -> nn.Modu
         nn.init.zeros_(model.output.weight)
         nn.init.zeros_(model.output.bias)
     return model
+
+
+class CorrectionLoss(nn.Module):
+    """The paper's mean absolute error, over the components the network corrects (correction_mask):
+    with every component it is torch.nn.L1Loss; with heading "gyro" dθ is left out."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.mask = torch.tensor(correction_mask(cfg))
+
+    def forward(self, out: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        return (torch.abs(out - target) * self.mask).sum() / (self.mask.sum() * len(out))
 
 
 def parameter_count(model: nn.Module) -> int:

@@ -37,6 +37,17 @@ class Normalizer:
             np.maximum(targets.std(0), TARGET_STD_FLOOR).astype(np.float32),
         )
 
+    @classmethod
+    def fit_correction(cls, cfg, windows: np.ndarray, targets: np.ndarray) -> Normalizer:
+        """The learners' rule: fit on the correction targets − prior (ModelConfig cfg); where the
+        gyro owns the heading (cfg.heading == "gyro") the dθ correction is 0, so its mean is too."""
+        from odomlearn.common.learning.prior import prior_of
+
+        norm = cls.fit(windows, targets - prior_of(cfg, windows))
+        if getattr(cfg, "heading", "learned") == "gyro":
+            norm.target_mean[2] = 0.0
+        return norm
+
     def inputs(self, windows: np.ndarray) -> np.ndarray:
         return ((windows - self.input_mean) / self.input_std).astype(np.float32)
 

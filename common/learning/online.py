@@ -4,6 +4,12 @@ Samples arrive one at a time; labelled windows queue up in arrival order; every 
 32 makes one Adam step on the MAE loss (lr 7e-5, β 0.9/0.999, ε 1e-8). The first ``warmup`` pairs
 also fit the frozen normalisation (common/normalization.py) before the first step. The network
 learns δx − δx_prior (common/prior.py); with prior "none" that is δx itself.
+
+With ``ModelConfig.inputs == "bias_compensated"`` (the default) the learner owns the session's
+gyro-bias estimator (common/odometry/gyro_bias.py): every sample updates it (standstill, and the VIO
+heading of the sample's label) and enters the window with wz minus the estimate, exactly as the
+inference service compensates its samples. ``learner.bias`` is that estimator. The loss is
+model.CorrectionLoss: with ``heading == "gyro"`` (the default) dθ is the gyro's and is not learned.
 """
 
 from __future__ import annotations
@@ -20,11 +26,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from odomlearn.common.learning.model import ModelConfig, build_model
+from odomlearn.common.learning.model import CorrectionLoss, ModelConfig, build_model
 from odomlearn.common.learning.normalization import Normalizer
 from odomlearn.common.learning.prior import prior_of
 from odomlearn.common.learning.snapshot import to_snapshot
 from odomlearn.common.learning.windowing import LabelledStream
+from odomlearn.common.odometry.gyro_bias import GyroBiasConfig, GyroBiasEstimator, compensate
 from odomlearn.common.wire.messages import FusedSample, WeightSnapshot
 from odomlearn.common.wire.signing import new_lineage
 
@@ -53,9 +60,18 @@ class OnlineConfig:
 
 
 class OnlineLearner:
-    def __init__(self, model_cfg: ModelConfig | None = None, cfg: OnlineConfig | None = None) -> None:
+    def __init__(
+        self,
+        model_cfg: ModelConfig | None = None,
+        cfg: OnlineConfig | None = None,
+        bias_cfg: GyroBiasConfig | None = None,
+    ) -> None:
         self.model_cfg = model_cfg or ModelConfig()
         self.cfg = cfg or OnlineConfig()
+        self.bias: GyroBiasEstimator | None = None
+        if self.model_cfg.inputs == "bias_compensated":
+            self.bias = GyroBiasEstimator(bias_cfg, self.model_cfg.dt)
+        self._last_seq: int | None = None
         self.model = build_model(self.model_cfg, seed=self.cfg.seed)
         # foreach: one multi-tensor update for all 24 parameters instead of a Python loop over them; the same
         # arithmetic per element (losses identical, benchmarks/latency.py train_step vs train_step_loop).
@@ -66,7 +82,7 @@ class OnlineLearner:
             eps=self.cfg.eps,
             foreach=True,
         )
-        self.loss_fn = torch.nn.L1Loss()
+        self.loss_fn = CorrectionLoss(self.model_cfg)
         self.stream = LabelledStream(self.model_cfg.T)
         self.pending: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque()
         self.norm: Normalizer | None = None
@@ -81,7 +97,15 @@ class OnlineLearner:
     def add(self, sample: FusedSample) -> bool:
         """Offers one validated, in-order sample; returns True if it produced a training pair."""
         self.samples_seen += 1
-        pair = self.stream.push(sample)
+        u = None
+        if self.bias is not None:
+            pose = sample.label_pose()
+            label = None if pose is None else pose[2]
+            contiguous = self._last_seq is not None and sample.seq == self._last_seq + 1
+            u = compensate(sample.u(), self.bias.bias)  # the estimate before this sample, as inference does
+            self.bias.update(sample.u(), label, contiguous=contiguous)
+        self._last_seq = sample.seq
+        pair = self.stream.push(sample, u)
         if pair is None:
             return False
         self.pairs_seen += 1
@@ -92,7 +116,7 @@ class OnlineLearner:
         if self.norm is None and len(self.pending) >= self.cfg.warmup:
             w = np.stack([p[0] for p in self.pending])
             t = np.stack([p[1] for p in self.pending])
-            self.norm = Normalizer.fit(w, t - prior_of(self.model_cfg, w))
+            self.norm = Normalizer.fit_correction(self.model_cfg, w, t)
             log.info("normalisation fitted on %d pairs", len(self.pending))
         return True
 
@@ -153,6 +177,7 @@ class OnlineLearner:
             "pairs_seen": self.pairs_seen,
             "version": version,
             "lineage": self.lineage,
+            "bias": None if self.bias is None else self.bias.state(),
         }
         if with_pending and self.pending:
             state["pending_windows"] = torch.from_numpy(np.stack([p[0] for p in self.pending]))
@@ -230,4 +255,9 @@ class OnlineLearner:
         self.steps, self.samples_seen, self.pairs_seen = counters
         self.lineage = str(state.get("lineage") or new_lineage())
         self.pending.extend(pending)
+        if self.bias is not None and state.get("bias"):
+            try:
+                self.bias = GyroBiasEstimator.from_state(state["bias"])
+            except (KeyError, TypeError, ValueError) as exc:  # keep the fresh estimator: it re-converges
+                log.warning("checkpoint %s: gyro-bias state not restored (%s)", path, exc)
         return version

@@ -75,8 +75,9 @@ class LabelledStream:
         self.window = StreamWindow(T)
         self.prev_label: tuple[int, np.ndarray] | None = None  # (seq, pose) of the last valid label
 
-    def push(self, s: FusedSample) -> tuple[np.ndarray, np.ndarray] | None:
-        w = self.window.push(s.seq, s.u())
+    def push(self, s: FusedSample, u=None) -> tuple[np.ndarray, np.ndarray] | None:
+        """u: the sample's channels as the model sees them (bias-compensated), default s.u()."""
+        w = self.window.push(s.seq, s.u() if u is None else u)
         pair = None
         if s.label_valid and s.label is not None:
             pose = np.array([s.label.x, s.label.y, s.label.theta])

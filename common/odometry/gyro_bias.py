@@ -25,11 +25,13 @@ Both updates are gated at ``gate_sigma`` standard deviations of the innovation. 
 the b row is ever updated and the filter is a recursive mean of the standstill samples, shrunk
 toward ``initial_bias`` with the turn-on uncertainty ``initial_std``.
 
-Pure numpy/float arithmetic, no torch: the inference service imports it. Use
+Pure numpy/float arithmetic, no torch: the inference service imports it. Sample n is compensated
+with the estimate *before* it (from samples 0 … n−1), then fed to the estimator — the order every
+consumer can follow, whatever else it decides about the sample first:
 
     est = GyroBiasEstimator(GyroBiasConfig(), dt)
-    b = est.update(u, label_theta)   # per sample: u the 8 channels, label_theta the VIO yaw or None
-    u_c = compensate(u, b)           # wz − b: what the network, the prior and the EKF consume
+    u_c = compensate(u, est.bias)    # wz − b: what the network, the prior and the EKF consume
+    est.update(u, label_theta)       # then the sample: u the 8 channels, label_theta the VIO yaw or None
     track = estimate_bias(u, label_theta, valid)   # the same, causally over arrays (evaluation)
 """
 
@@ -90,9 +92,9 @@ class GyroBiasConfig:
 class GyroBiasEstimator:
     """Streaming estimator; one instance per IMU power-up (per session). See the module docstring.
 
-    update() takes one sample and returns the estimate that compensates *that* sample (it already
-    includes the sample: what a service can do on arrival). ``frozen = True`` stops every update
-    (the estimate is held, e.g. during a VIO outage); counters keep running.
+    update() takes one sample and returns the estimate after it, the one that compensates the *next*
+    sample (compensate a sample with ``bias`` read before its update). ``frozen = True`` stops every
+    update (the estimate is held, e.g. during a VIO outage); counters keep running.
     """
 
     def __init__(self, cfg: GyroBiasConfig | None = None, dt: float = DT) -> None:
@@ -264,21 +266,29 @@ def compensate(u, bias) -> np.ndarray:
 
 @dataclass
 class BiasTrack:
-    """The estimator run causally over a recording: row n is the estimate after sample n."""
+    """The estimator run causally over a recording: bias[n] is the estimate after sample n, applied[n]
+    the one before it (what compensates sample n: bias[n − 1], the prior for n = 0)."""
 
     bias: np.ndarray  # (N,) rad/s
     std: np.ndarray  # (N,) rad/s
     still: np.ndarray  # (N,) bool, sample n was fused as a standstill measurement
     used_labels: bool  # whether VIO headings were given
     final: dict[str, Any]  # the estimator's status after the last sample
+    initial: float = 0.0  # the estimate before sample 0
+
+    @property
+    def applied(self) -> np.ndarray:
+        """(N,) the estimate each sample is compensated with."""
+        return np.concatenate([[self.initial], self.bias[:-1]]) if len(self.bias) else self.bias.copy()
 
     def compensated(self, u) -> np.ndarray:
-        return compensate(u, self.bias)
+        return compensate(u, self.applied)
 
     def frozen_from(self, n0: int) -> np.ndarray:
-        """(N,) the estimate with everything after sample n0 replaced by the estimate at n0."""
-        b = self.bias.copy()
-        b[n0 + 1 :] = b[n0]
+        """(N,) the applied estimates when the estimator is frozen right after sample n0 (an outage
+        that begins after it): every later sample gets the estimate after n0."""
+        b = self.applied
+        b[n0 + 1 :] = self.bias[n0]
         return b
 
 
@@ -301,6 +311,7 @@ def estimate_bias(
     u = np.asarray(u, dtype=np.float64).reshape(-1, len(CHANNELS))
     n = len(u)
     est = estimator if estimator is not None else GyroBiasEstimator(cfg, dt)
+    initial = est.bias
     use = label_theta is not None
     ths: list[float | None] = [None] * n
     if label_theta is not None:
@@ -321,4 +332,4 @@ def estimate_bias(
         bias[i] = est.update(row, ths[i], contiguous=conts[i])
         std[i] = est.std
         still[i] = est.n_still > before
-    return BiasTrack(bias, std, still, use, est.status())
+    return BiasTrack(bias, std, still, use, est.status(), initial)

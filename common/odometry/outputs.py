@@ -10,7 +10,8 @@ restarted bridge: a new odom frame) starts them afresh. The covariance of the co
 odometries is their online-fitted error model (common/odometry/error_model.py) propagated from the
 anchor; the fits use only VIO poses the fused odometry accepted (a VIO jump never enters them).
 The gyro-bias estimator (common/odometry/gyro_bias.py) is fed the same accepted VIO headings and is
-frozen while VIO is out.
+frozen while VIO is out; its estimate before each sample compensates that sample's wz for the EKF (and,
+in the service, for the model's window), as everywhere else (docs/model.md).
 
 state() / restore() carry everything across a restart of the service (saved as JSON by the node):
 poses, propagations (covariances), the EKF, the error-model fits, the fused state machine and the
@@ -39,7 +40,7 @@ from odomlearn.common.odometry.error_model import (
     publishable,
 )
 from odomlearn.common.odometry.fused import FusedConfig, FusedOdometry
-from odomlearn.common.odometry.gyro_bias import GyroBiasConfig, GyroBiasEstimator
+from odomlearn.common.odometry.gyro_bias import GyroBiasConfig, GyroBiasEstimator, compensate
 from odomlearn.common.odometry.robot import RobotDescription
 from odomlearn.common.odometry.se2 import as_tuple, relative_scalar
 
@@ -132,6 +133,7 @@ class Odometries:
             d_wheel = as_tuple(self.robot.wheel_deltas(float(u[0]), float(u[1])))
         fallback = d_model is None
         d_corr = d_wheel if d_model is None else as_tuple(d_model)
+        u_comp = compensate(u, self.bias.bias)  # wz − the estimate before this sample: the EKF's input
         zero = (0.0, 0.0, 0.0)
         first = self.corrected is None
         if first:  # anchor every odometry at the first VIO pose seen (the origin if none)
@@ -173,7 +175,7 @@ class Odometries:
         self.models["wheel"].observe(t, self.wheel, good)
         yield Estimate("wheel", self.wheel.pose, d_wheel, self._cov_wheel())
         prev_ekf = as_tuple(self.ekf.pose)
-        ekf_pose, ekf_cov = self.ekf.step(np.asarray(u, dtype=float), self.dt * (missing + 1))
+        ekf_pose, ekf_cov = self.ekf.step(u_comp, self.dt * (missing + 1))
         pose = as_tuple(ekf_pose)
         # The EKF's own covariance, its heading variance capped at π² like every other (beyond that
         # the heading is unknown; its open-loop P grows without bound).

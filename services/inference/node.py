@@ -41,6 +41,7 @@ from odomlearn.common.learning.snapshot import SnapshotError
 from odomlearn.common.learning.windowing import StreamWindow
 from odomlearn.common.odometry.ekf import EkfNoise, load_ekf_config
 from odomlearn.common.odometry.fused import FusedConfig
+from odomlearn.common.odometry.gyro_bias import compensate
 from odomlearn.common.odometry.outputs import Estimate, Odometries
 from odomlearn.common.odometry.plausibility import ModelHealth, StepBound
 from odomlearn.common.odometry.robot import RobotDescription
@@ -301,7 +302,8 @@ class Inference:
     def handle(self, s: FusedSample) -> None:
         if self._fresh_start:
             self._continue_or_not(s)
-        w = self.window.push(s.seq, s.u())
+        # The model sees wz minus the shared gyro-bias estimate (before this sample), as in training.
+        w = self.window.push(s.seq, compensate(s.u(), self.odom.bias.bias))
         predictor = self.predictor
         version = -1 if predictor is None else predictor.version
         d_model = None  # the wheel fallback (flagged): no snapshot yet, the window still filling, or implausible

@@ -159,18 +159,21 @@ class Trainer:
             "version": self.version,
             "snapshot": {"version": self.version, "step": self.last_published_step, "lineage": lr.lineage},
             "trainer_key": self.signer.key_id,
+            "gyro_bias": None if lr.bias is None else lr.bias.status(),
         }
 
     def _log_status(self) -> None:
         lr = self.learner
+        bias = "" if lr.bias is None else f", gyro bias {1e3 * lr.bias.bias:+.2f} ± {1e3 * lr.bias.std:.2f} mrad/s"
         log.info(
-            "step %d, samples %d, pairs %d, pending %d, loss %.4f, snapshot v%d | %s",
+            "step %d, samples %d, pairs %d, pending %d, loss %.4f, snapshot v%d%s | %s",
             lr.steps,
             lr.samples_seen,
             lr.pairs_seen,
             len(lr.pending),
             lr.last_loss,
             self.version,
+            bias,
             self.counters,
         )
 
