@@ -13,6 +13,7 @@ import logging
 import time
 
 from odomlearn.common.odometry.ekf import tune_ekf
+from odomlearn.common.odometry.gyro_bias import GyroBiasConfig, estimate_bias
 from odomlearn.common.odometry.robot import RobotDescription
 from odomlearn.common.runtime import cli
 
@@ -32,10 +33,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def tune_to_dict(u, labels, valid, robot: RobotDescription, source: dict) -> dict:
-    noise, report = tune_ekf(u, labels, valid, track_eff=robot.track_eff)
+    """Tune on the samples as the inference service feeds its EKF: wz minus the shared gyro-bias
+    estimate (common/odometry/gyro_bias.py; standstill and VIO heading, labels being training data)."""
+    track = estimate_bias(u, labels[:, 2], valid, cfg=GyroBiasConfig())
+    noise, report = tune_ekf(track.compensated(u), labels, valid, track_eff=robot.track_eff, gyro_bias=0.0)
     return {
         "noise": noise.to_dict(),
-        "gyro_bias": float(report["gyro_bias"]),
+        "gyro_bias": 0.0,
+        "inputs": "bias_compensated",
         "robot": robot.name,
         "source": source,
         "tuning": {k: report[k] for k in ("default_score", "best_score", "n_windows", "seconds") if k in report},

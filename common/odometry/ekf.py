@@ -41,7 +41,7 @@ from odomlearn.common.wire.channels import DT
 
 log = logging.getLogger(__name__)
 
-__all__ = ["EkfNoise", "PlanarEkf", "run_ekf", "tune_ekf", "load_ekf_config", "STATE"]
+__all__ = ["EkfNoise", "PlanarEkf", "run_ekf", "run_ekf_batch", "tune_ekf", "load_ekf_config", "STATE"]
 
 STATE = ("x", "y", "theta", "vx", "vy", "vyaw", "ax")
 _X, _Y, _TH, _VX, _VY, _W, _AX = range(7)
@@ -344,6 +344,30 @@ def _run_batch(
     return out
 
 
+def run_ekf_batch(
+    u_win,
+    starts,
+    noise: EkfNoise | None,
+    track_eff: float,
+    gyro_bias: float = 0.0,
+    first=None,
+    dt: float = DT,
+) -> np.ndarray:
+    """B independent filters over u_win (B, T, 8), each from its start pose (B, 3). The velocity state
+    starts from the readings of `first` (B, 8), the sample that ended at the start pose (wheel vx,
+    vy = 0, wz − gyro_bias, ax = 0), or at rest if None. Returns poses (B, T, 3) after each sample of
+    u_win; the same arithmetic as PlanarEkf."""
+    u_win = np.asarray(u_win, dtype=float)
+    if u_win.ndim != 3 or u_win.shape[2] != 8:
+        raise ValueError("u_win must be (B, T, 8)")
+    v0 = np.zeros((len(u_win), 4))
+    if first is not None:
+        first = np.asarray(first, dtype=float).reshape(len(u_win), 8)
+        v0[:, 0], _ = wheel_twist(first[:, _C_VL], first[:, _C_VR], track_eff)
+        v0[:, 2] = first[:, _C_WZ] - gyro_bias
+    return _run_batch(u_win, np.asarray(starts, dtype=float), v0, noise or EkfNoise(), track_eff, gyro_bias, dt)
+
+
 # --------------------------------------------------------------------------------------------
 # Tuning on training data.
 
@@ -569,11 +593,16 @@ def tune_ekf(
     heading_weight: float = 1.0,
     passes: int = 2,
     factors: tuple[float, ...] = (0.1, 0.3, 3.0, 10.0),
+    gyro_bias: float | None = None,
+    not_fused: tuple[str, ...] = (),
 ) -> tuple[EkfNoise, dict[str, Any]]:
     """Tune the EKF noise on TRAINING data (never on test sets).
 
     u (N, 8) samples, labels (N, 3) label poses at the same instants (sample n's motion is the
-    label motion n-1 → n), valid (N,) label validity.
+    label motion n-1 → n), valid (N,) label validity. gyro_bias: None = measure one constant bias
+    (step 1); a number = use it (0 for samples the shared estimator, common/odometry/gyro_bias.py,
+    already compensated). not_fused: measurement variances (EkfNoise r_* names) that are never fused,
+    by the defaults nor by any candidate (e.g. ("r_wheel_vyaw",): yaw rate from the gyro only).
 
     1. Gyro bias (_gyro_bias): mean(wz − label yaw rate) over still periods, else over all valid samples.
     2. Measurement variances (_measurement_variances) from residuals against the label twist.
@@ -588,21 +617,29 @@ def tune_ekf(
     returned noise never scores worse than the defaults (they are candidates too).
     """
     t0 = time.perf_counter()
+    unknown = [k for k in not_fused if not (k.startswith("r_") and k in EkfNoise.__dataclass_fields__)]
+    if unknown:
+        raise ValueError(f"not_fused: unknown measurement variances {unknown}")
+    off: dict[str, Any] = dict.fromkeys(not_fused)  # name → None: not fused
     data = _TrainingData.of(u, labels, valid, dt)
-    gyro_bias, bias_from_still = _gyro_bias(data, dt)
+    bias_given = gyro_bias is not None
+    if gyro_bias is None:
+        gyro_bias, bias_from_still = _gyro_bias(data, dt)
+    else:
+        gyro_bias, bias_from_still = float(gyro_bias), False
     variances = _measurement_variances(data, track_eff, gyro_bias, dt)
     windows = _tuning_windows(data.valid, segment_s, dt)
     score = _Scorer(
         data, windows, _window_velocities(data.u, windows, track_eff, gyro_bias), track_eff, dt, heading_weight
     )
 
-    default = EkfNoise()
+    default = replace(EkfNoise(), **off)
     default_score = score(default, 0.0, "default, no bias")
     default_bias_score = score(default, gyro_bias, "default, estimated bias")
     scales, best_score = _coordinate_search(
-        lambda k, label: score(k.noise(variances), gyro_bias, label), tuple(factors), passes
+        lambda k, label: score(replace(k.noise(variances), **off), gyro_bias, label), tuple(factors), passes
     )
-    best_noise, best_bias = scales.noise(variances), gyro_bias
+    best_noise, best_bias = replace(scales.noise(variances), **off), gyro_bias
     for cand_noise, cand_bias, cand_score in ((default, 0.0, default_score), (default, gyro_bias, default_bias_score)):
         if cand_score < best_score:  # the defaults win: keep them rather than a worse tuned set
             best_noise, best_bias, best_score = cand_noise, cand_bias, cand_score
@@ -611,6 +648,8 @@ def tune_ekf(
         "gyro_bias": best_bias,
         "gyro_bias_estimate": gyro_bias,
         "gyro_bias_from_still": bias_from_still,
+        "gyro_bias_given": bias_given,
+        "not_fused": list(not_fused),
         "variances_from_data": variances,
         "track_eff": float(track_eff),
         "track_eff_lsq": _track_lsq(data),
@@ -637,10 +676,20 @@ def tune_ekf(
 
 
 def load_ekf_config(path: str | None) -> tuple[EkfNoise, float]:
-    """EKF noise and gyro bias, as written by `odomlearn tune-ekf` (the robot description names the file)."""
+    """EKF noise and the constant gyro bias to subtract on top of the shared estimator's compensation
+    (0 in files written by `odomlearn tune-ekf`; the robot description names the file)."""
     if not path or not os.path.exists(path):
         log.warning("no EKF config at %s: using default noise (untuned)", path)
         return EkfNoise(), 0.0
     with open(path) as f:
         d = json.load(f)
+    if d.get("inputs") != "bias_compensated":
+        # Tuned on raw samples with one constant bias: the shared estimator compensates now, and
+        # subtracting that constant too would count the bias twice.
+        log.warning(
+            "EKF config %s was tuned on raw gyro samples: its constant gyro bias is ignored; re-run "
+            "`odomlearn tune-ekf`",
+            path,
+        )
+        return EkfNoise.from_dict(d["noise"]), 0.0
     return EkfNoise.from_dict(d["noise"]), float(d.get("gyro_bias", 0.0))
