@@ -116,6 +116,19 @@ def test_profile_runs_in_limits_and_in_room(runs, profile):
     assert np.allclose(se2.relative(np.array(tr.info["room_start"]), tr.truth_room), tr.truth, atol=1e-9)
 
 
+def test_session_profile_has_an_operators_pauses(runs):
+    """The outage protocol's sessions: teleop plus 5–30 s pauses with the deadman released (wheels
+    exactly still, the body at rest), about every 2 minutes."""
+    tr = runs["session"]
+    still = (tr.u[:, 0] == 0) & (tr.u[:, 1] == 0)
+    run = np.zeros(len(still), dtype=int)
+    for i in range(len(still)):
+        run[i] = run[i - 1] + 1 if still[i] and i else int(still[i])
+    assert run.max() * DT >= 5.0 and 0.05 < still.mean() < 0.4
+    late = np.flatnonzero(run * DT > 2.0)  # well inside a pause
+    assert np.abs(tr.twist[late]).max() < 1e-3
+
+
 def test_floors_all_visited(runs):
     floors = np.concatenate([tr.floor for tr in runs.values()])
     counts = np.bincount(floors, minlength=len(P.floors()))

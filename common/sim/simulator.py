@@ -41,7 +41,7 @@ from odomlearn.common.wire.channels import DT, N_CHANNELS, RATE_HZ
 log = logging.getLogger(__name__)
 
 SIMULATOR_VERSION = "1.0"
-PROFILES = ("teleop", "round", "infinite", "irregular")
+PROFILES = ("teleop", "round", "infinite", "irregular", "session")
 TWO_PI = 2.0 * math.pi
 
 
@@ -400,6 +400,39 @@ class _Teleop(_Profile):
         return self.vc, self.wc
 
 
+class _Session(_Teleop):
+    """A working teleoperation session (the outage protocol): teleop, plus the operator's pauses.
+
+    Besides teleop's short stops, about once in 40 segments (every ≈ 2 min) the operator stops for
+    5–30 s (looks around, talks, re-plans) and releases the deadman: once the smoothed stick is
+    near zero the command is exactly zero, as a teleop node sends when the button is let go.
+    """
+
+    PAUSE_PROB = 0.025
+    PAUSE_S = (5.0, 30.0)
+
+    def __init__(self, p, rng):
+        super().__init__(p, rng)
+        self.pausing = False
+
+    def _new_segment(self, t, x, y, th):
+        self.pausing = False
+        if not self.then_stop and self.rng.random() < self.PAUSE_PROB:
+            self.pausing = True
+            self.vt = self.wt = 0.0
+            self.tau = 0.3
+            self.seg_end = t + self.rng.uniform(*self.PAUSE_S)
+            return
+        super()._new_segment(t, x, y, th)
+
+    def command(self, t, x, y, th):
+        v, w = super().command(t, x, y, th)
+        if self.pausing and not self.avoiding and abs(v) < 0.02 and abs(w) < 0.05:
+            self.vc = self.wc = 0.0  # deadman released
+            return 0.0, 0.0
+        return v, w
+
+
 class _PathFollower(_Profile):
     """Follows a polyline (5 cm spacing) with pure pursuit on the true pose, speed limited by curvature."""
 
@@ -640,7 +673,13 @@ class _Irregular(_Profile):
         return self.vc, self.wc
 
 
-_PROFILE_CLASSES = {"teleop": _Teleop, "round": _Round, "infinite": _Infinite, "irregular": _Irregular}
+_PROFILE_CLASSES = {
+    "teleop": _Teleop,
+    "round": _Round,
+    "infinite": _Infinite,
+    "irregular": _Irregular,
+    "session": _Session,
+}
 
 
 # ----------------------------------------------------------------------------------------------
