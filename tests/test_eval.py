@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import math
 import re
 
@@ -11,7 +12,7 @@ import pytest
 
 from odomlearn.common.io.fused import from_arrays, write_fused
 from odomlearn.tools.evaluation import datasets, report
-from odomlearn.tools.evaluation.methods import METHODS, integrate_from_start, padded_windows
+from odomlearn.tools.evaluation.methods import DEFAULT_METHODS, METHODS, integrate_from_start, padded_windows
 from odomlearn.tools.evaluation.report import OVERALL, SeqResult, aggregate, mean_std, table1
 
 
@@ -30,14 +31,18 @@ def test_quick_run_writes_the_report(quick_report):
     # Table 1: every method of every group, with finite "mean ± std" cells.
     table = md.split("## Table 1")[1].split("\n## ")[0]
     rows = [r for r in table.splitlines() if r.startswith("|") and "±" in r]
-    assert len(rows) == 4 * len(METHODS)  # A, B, C, Overall
-    for name in METHODS.values():
-        assert sum(name in r for r in rows) >= 4, name
+    assert len(rows) == 4 * len(DEFAULT_METHODS)  # A, B, C, Overall
+    for m in DEFAULT_METHODS:
+        assert sum(f"| {METHODS[m]} |" in r or f"**{METHODS[m]}**" in r for r in rows) == 4, m
     for r in rows:
         cells = re.findall(r"(-?\d+\.\d+) ± (\d+\.\d+)", r)
         assert len(cells) == 4 and all(math.isfinite(float(a)) and math.isfinite(float(b)) for a, b in cells)
-    assert "Overall (3 seq.)" in md and "Compared with the EKF baseline" in md and "ours | paper" in md
-    for png in ("fig5_trajectories.png", "fig6_errors_over_time.png", "fig4_se_histograms_B.png", "learning_curve.png"):
+    assert "Overall (3 seq.)" in md and "Compared with the better of the two EKFs" in md and "ours | paper" in md
+    assert (
+        "## What each method knows" in md and "## Goals (issue 8)" in md and "## What the bias handling changed" in md
+    )
+    figures = ("fig5_trajectories.png", "fig6_errors_over_time.png", "fig4_se_histograms_B.png", "learning_curve.png")
+    for png in figures + ("outage_errors.png",):
         p = quick_report / png
         assert p.exists() and p.stat().st_size > 10_000 and p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert f"]({png})" in md
@@ -46,19 +51,37 @@ def test_quick_run_writes_the_report(quick_report):
 def test_quick_run_numbers_and_exports(quick_report):
     with open(quick_report / "per_sequence.csv") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 3 * len(METHODS)
+    assert len(rows) == 3 * len(DEFAULT_METHODS)
     for r in rows:
         for k in report.METRIC_KEYS:
             assert math.isfinite(float(r[k])) and float(r[k]) >= 0
     seqs = {r["sequence"] for r in rows}
     for s in seqs:
-        for m in list(METHODS) + ["vio"]:
+        for m in list(DEFAULT_METHODS) + ["vio"]:
             lines = [
                 ln for ln in (quick_report / "traj" / s / f"{m}.tum").read_text().splitlines() if not ln.startswith("#")
             ]
             assert len(lines) > 900 and len(lines[0].split(" ")) == 8
     assert (quick_report / ".gitignore").read_text().split() == ["data/", "traj/"]
     assert any((quick_report / "data").glob("*.mcap"))
+
+
+def test_quick_run_outage_protocol(quick_report):
+    """results.json "outage": {seconds: {method: {median_xy, p90_xy, median_theta, p90_theta}}}."""
+    res = json.loads((quick_report / "results.json").read_text())
+    table = res["outage"]
+    assert list(table) == ["30", "60", "120", "300"]
+    for by in table.values():
+        assert set(by) == {"wheel", "ekf", "ekf_stock", "prior", "online", "batch"}
+        for v in by.values():
+            assert set(v) == {"median_xy", "p90_xy", "median_theta", "p90_theta"}
+            assert all(math.isfinite(x) and x >= 0 for x in v.values()) and v["p90_xy"] >= v["median_xy"]
+    proto = res["outage_protocol"]
+    assert proto["counts"] == {d: len(proto["trials"]) for d in table} and len(proto["trials"]) >= 3
+    assert all(t["t0"] * 0.04 >= proto["config"]["warmup_s"] for t in proto["trials"])
+    assert proto["online"][0]["steps"] > 0  # the learner continued on the session's own stream
+    md = (quick_report / "report.md").read_text()
+    assert "## Deployment protocol: VIO outages" in md and "](outage_errors.png)" in md
 
 
 def test_aggregation_mean_std_by_hand():
@@ -79,8 +102,9 @@ def test_aggregation_mean_std_by_hand():
     assert o["n"] == 4 and o["duration"] == 300
     assert o["mate_xy"] == pytest.approx((2.75, np.std([1, 2, 3, 5])))
     text = table1(agg)
-    assert "| A (3 seq.) | 250 | EKF | 2.000 ± 0.816 | 0.200 ± 0.082 | 0.030 ± 0.016 | 0.003 ± 0.002 |" in text
-    assert "| Overall (4 seq.) | 300 | EKF | 2.750 ± 1.479 |" in text
+    ekf = "EKF (careful: gyro ω, wheel vx)"
+    assert f"| A (3 seq.) | 250 | {ekf} | 2.000 ± 0.816 | 0.200 ± 0.082 | 0.030 ± 0.016 | 0.003 ± 0.002 |" in text
+    assert f"| Overall (4 seq.) | 300 | {ekf} | 2.750 ± 1.479 |" in text
     assert mean_std([1.0, float("nan"), 3.0]) == (2.0, 1.0)
     assert all(math.isnan(v) for v in mean_std([]))
 

@@ -39,7 +39,13 @@ from odomlearn.common.odometry import (
 from odomlearn.common.odometry.robot import default_robot  # noqa: E402
 from odomlearn.common.sim.simulator import simulate  # noqa: E402
 from odomlearn.tools.evaluation import evo_check  # noqa: E402
-from odomlearn.tools.evaluation.methods import ekf_trajectory, fit_ekf, wheel_trajectory  # noqa: E402
+from odomlearn.tools.evaluation.methods import (  # noqa: E402
+    ekf_trajectory,
+    fit_ekf,
+    sequence_inputs,
+    training_inputs,
+    wheel_trajectory,
+)
 from odomlearn.tools.evaluation.report import evaluation_pairs, write_tum  # noqa: E402
 
 JACKAL = default_robot()
@@ -94,7 +100,7 @@ def _sim_case(profile: str, seed: int):
     from odomlearn.common.io.fused import FusedArrays
 
     data = FusedArrays(t=tr.t, u=tr.u, label=tr.label, valid=tr.label_valid, seq=np.arange(len(tr.t)))
-    _, gt, est = evaluation_pairs(data, wheel_trajectory(data, JACKAL))
+    _, gt, est = evaluation_pairs(data, wheel_trajectory(sequence_inputs(data), JACKAL))
     return data, tr.t[tr.label_valid], gt, est
 
 
@@ -121,10 +127,13 @@ def test_exported_tum_files_give_our_mate_in_evo(tmp_path):
     from odomlearn.common.io.fused import FusedArrays
 
     ekf = fit_ekf(
-        FusedArrays(t=train.t, u=train.u, label=train.label, valid=train.label_valid, seq=np.arange(len(train.t))),
+        training_inputs(
+            FusedArrays(t=train.t, u=train.u, label=train.label, valid=train.label_valid, seq=np.arange(len(train.t)))
+        ),
         JACKAL,
     )
-    for name, traj in (("wheel", wheel_trajectory(data, JACKAL)), ("ekf", ekf_trajectory(data, ekf))):
+    inp = sequence_inputs(data)
+    for name, traj in (("wheel", wheel_trajectory(inp, JACKAL)), ("ekf", ekf_trajectory(inp, ekf))):
         write_tum(str(tmp_path / "vio.tum"), t, gt)
         write_tum(str(tmp_path / f"{name}.tum"), data.t[n - len(traj) :], traj)
         ref = file_interface.read_tum_trajectory_file(str(tmp_path / "vio.tum"))
@@ -143,7 +152,7 @@ def test_exported_tum_files_give_our_mate_in_evo(tmp_path):
 )
 def test_evo_ape_cli_on_exported_files(tmp_path):
     data, t, gt, est_eval = _sim_case("round", 4)
-    traj = wheel_trajectory(data, JACKAL)
+    traj = wheel_trajectory(sequence_inputs(data), JACKAL)
     write_tum(str(tmp_path / "vio.tum"), t, gt)
     write_tum(str(tmp_path / "wheel.tum"), data.t[len(data.t) - len(traj) :], traj)
     exe = os.path.join(os.path.dirname(sys.executable), "evo_ape")

@@ -12,6 +12,7 @@ Simulated data is cached in DIR/data (or --data) as fused MCAP. See docs/evaluat
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import logging
@@ -32,14 +33,19 @@ from tqdm import tqdm
 from odomlearn.common.learning.model import ModelConfig
 from odomlearn.common.learning.online import OnlineConfig
 from odomlearn.common.odometry import metrics
+from odomlearn.common.odometry.gyro_bias import GyroBiasConfig
 from odomlearn.common.odometry.metrics import DEFAULT_LENGTHS
 from odomlearn.common.odometry.robot import RobotDescription
 from odomlearn.common.runtime import cli
-from odomlearn.tools.evaluation import datasets, evo_check, methods, plots, report
-from odomlearn.tools.evaluation.methods import METHODS
+from odomlearn.tools.evaluation import datasets, evo_check, methods, outage, plots, report
+from odomlearn.tools.evaluation.methods import DEFAULT_METHODS, METHODS
 
 log = logging.getLogger("odomlearn.eval")
 
+#: Methods drawn in the trajectory, error-over-time and histogram figures (the others only in the tables).
+FIGURE_METHODS = ("ekf_stock", "ekf", "online", "batch", "ffnn", "wheel", "prior", "online_raw")
+#: Online variants with a learning curve (each costs ≈ 25 s in the full run).
+CURVE_METHODS = ("online", "online_noprior")
 FULL_MAX_EPOCHS = 10  # batch learning / FFNN: with patience 3 this fits the 30-minute budget
 QUICK_MAX_EPOCHS = 1
 FULL_CURVE_EVERY = 5000  # samples between learning-curve snapshots
@@ -84,7 +90,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=list(DEFAULT_LENGTHS),
         help="Segment Error lengths [m] (the metrics service's default)",
     )
-    p.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS), help="methods to run")
+    p.add_argument(
+        "--methods",
+        nargs="+",
+        default=list(DEFAULT_METHODS),
+        choices=list(METHODS),
+        help=f"methods to run (default: all but {', '.join(m for m in METHODS if m not in DEFAULT_METHODS)})",
+    )
     p.add_argument(
         "--max-epochs",
         type=int,
@@ -103,6 +115,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--regenerate", action="store_true", help="simulate again even if the cache is valid")
     p.add_argument("--no-tum", action="store_true", help="do not export TUM trajectories")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--no-outage", action="store_true", help="skip the VIO-outage (deployment) protocol")
+    p.add_argument(
+        "--outage-sessions",
+        type=int,
+        default=None,
+        help=f"sessions of the outage protocol (default {outage.OutageConfig.sessions}, quick {outage.QUICK.sessions})",
+    )
     cli.add_robot_description(p)
     return p
 
@@ -146,8 +165,13 @@ class Run:
     tests: list[datasets.TestSequence] = field(default_factory=list)
     subset: list[datasets.TestSequence] = field(default_factory=list)  # learning-curve sequences
     fig_seq: datasets.TestSequence | None = None
+    # what the methods see: samples plus the shared gyro-bias estimate (training: standstill + VIO;
+    # test sequences: standstill only)
+    train_inputs: methods.SeqInputs | None = None
+    seq_inputs: dict[str, methods.SeqInputs] = field(default_factory=dict)
     # fitted methods
     traj_fns: dict[str, Callable] = field(default_factory=dict)
+    models: dict[str, object] = field(default_factory=dict)  # EkfModel / TrainResult per method
     fitted: dict[str, Any] = field(default_factory=dict)  # per method its settings; "_…" keys: report extras
     curves: dict[str, list] = field(default_factory=dict)
     # results
@@ -156,6 +180,7 @@ class Run:
     seg_b: dict[str, list[np.ndarray]] = field(default_factory=dict)
     tum_files: dict[str, dict[str, str]] = field(default_factory=dict)
     drift: dict = field(default_factory=dict)
+    outage: outage.OutageResult | None = None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -182,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
         else (QUICK_CURVE_EVERY if args.quick else FULL_CURVE_EVERY),
         progress=not args.no_progress,
     )
-    for stage in (load_data, fit_methods, evaluate, make_figures, evo_crosscheck):
+    for stage in (load_data, fit_methods, evaluate, outage_protocol, make_figures, evo_crosscheck):
         t0 = time.monotonic()
         stage(run)
         run.timings[stage.__name__] = time.monotonic() - t0
@@ -190,7 +215,15 @@ def main(argv: list[str] | None = None) -> int:
     agg = write_outputs(run)
     print("\n" + report.table1(agg) + "\n")
     print(report.improvement_sentence(agg))
+    if run.outage is not None:
+        print("\nVIO outages, end-of-outage errors (median / p90):\n" + report.outage_table(run.outage.table()))
+    truth = None if run.outage is None else run.outage.to_dict()["against_truth"]
+    print("\n" + report.goals_table(report.paper_goals(agg) + report.outage_goals(_outage_table(run), truth)))
     return 0
+
+
+def _outage_table(run: Run) -> dict:
+    return {} if run.outage is None else run.outage.table()
 
 
 def load_data(run: Run) -> None:
@@ -227,6 +260,8 @@ def load_data(run: Run) -> None:
     # Learning-curve subset: the first sequence of each test group (fixed before anything is trained).
     run.subset = [next(s for s in run.tests if s.test_type == g) for g in groups]
     run.fig_seq = next((s for s in run.tests if s.test_type == "B"), run.tests[0])
+    run.train_inputs = methods.training_inputs(run.train.data)
+    run.seq_inputs = {s.name: methods.sequence_inputs(s.data) for s in run.tests}
     log.info(
         "training stream %d samples; %d test sequences (%s); curve subset %s",
         len(run.train.data),
@@ -236,96 +271,127 @@ def load_data(run: Run) -> None:
     )
 
 
-def _subset_metrics(subset, trajectory_fn, lengths) -> dict[str, float]:
+def _subset_metrics(run: Run, trajectory_fn) -> dict[str, float]:
     """Mean over the curve subset of the per-sequence metrics of one method."""
     vals = []
-    for seq in subset:
-        _, gt, est = report.evaluation_pairs(seq.data, trajectory_fn(seq.data))
-        vals.append(report.sequence_metrics(gt, est, lengths))
+    for seq in run.subset:
+        _, gt, est = report.evaluation_pairs(seq.data, trajectory_fn(run.seq_inputs[seq.name]))
+        vals.append(report.sequence_metrics(gt, est, run.lengths))
     return {k: float(np.nanmean([v[k] for v in vals])) for k in report.METRIC_KEYS}
 
 
-def fit_methods(run: Run) -> None:
-    """Every method, fitted on the training stream only."""
+def _fit_wheel(run: Run, key: str, settings: dict) -> None:
+    robot = run.robot
+    run.traj_fns[key] = lambda inp: methods.wheel_trajectory(inp, robot)
+    run.fitted[key] = {"track_eff": robot.track_eff, "robot": robot.name}
+
+
+def _fit_prior(run: Run, key: str, settings: dict) -> None:
+    cfg = ModelConfig.for_robot(run.robot, **settings)
+    run.traj_fns[key] = lambda inp: methods.prior_trajectory(inp, cfg)
+    run.fitted[key] = {"prior": cfg.prior, "track_eff": cfg.track_eff, "inputs": cfg.inputs}
+
+
+def _fit_ekf(run: Run, key: str, settings: dict) -> None:
+    assert run.train_inputs is not None
+    t0 = time.monotonic()
+    log.info("tuning %s on the training stream", METHODS[key])
+    ekf = methods.fit_ekf(run.train_inputs, run.robot, **settings)
+    run.timings[f"tune_{key}"] = time.monotonic() - t0
+    run.traj_fns[key] = lambda inp, e=ekf: methods.ekf_trajectory(inp, e)
+    run.models[key] = ekf
+    keep = ("default_score", "best_score", "n_windows", "scale_factors", "segment_s", "score", "not_fused")
+    run.fitted[key] = {
+        "noise": ekf.noise.to_dict(),
+        "gyro_bias": ekf.gyro_bias,
+        "track_eff": ekf.track_eff,
+        "inputs": ekf.inputs,
+        "fusion": ekf.fusion,
+        "seconds": run.timings[f"tune_{key}"],
+        **{k: ekf.report[k] for k in keep},
+    }
+
+
+def _fit_online(run: Run, key: str, settings: dict) -> None:
     assert run.train is not None
-    robot, train, want = run.robot, run.train, run.run_methods
+    cfg = ModelConfig.for_robot(run.robot, **settings)
+    online_cfg = OnlineConfig(seed=run.args.seed)
 
     def curve_fn(p):
-        return _subset_metrics(run.subset, lambda d: methods.predictor_trajectory(d, p), run.lengths)
+        return _subset_metrics(run, lambda inp: methods.predictor_trajectory(inp, p))
 
-    if "wheel" in want:
-        run.traj_fns["wheel"] = lambda d: methods.wheel_trajectory(d, robot)
-        run.fitted["wheel"] = {"track_eff": robot.track_eff, "robot": robot.name}
-    if "prior" in want:
-        cfg = ModelConfig.for_robot(robot)
-        run.traj_fns["prior"] = lambda d: methods.prior_trajectory(d, cfg)
-        run.fitted["prior"] = {"prior": cfg.prior, "track_eff": cfg.track_eff}
-    if "ekf" in want:
-        t0 = time.monotonic()
-        log.info("tuning the EKF on the training stream")
-        ekf = methods.fit_ekf(train.data, robot)
-        run.timings["ekf_tuning"] = time.monotonic() - t0
-        run.traj_fns["ekf"] = lambda d, e=ekf: methods.ekf_trajectory(d, e)
-        run.fitted["ekf"] = {
-            "noise": ekf.noise.to_dict(),
-            "gyro_bias": ekf.gyro_bias,
-            "track_eff": ekf.track_eff,
-            **{
-                k: ekf.report[k]
-                for k in ("default_score", "best_score", "n_windows", "scale_factors", "segment_s", "score")
-            },
-        }
-    online_cfg = OnlineConfig(seed=run.args.seed)
-    for key, cfg in (
-        ("online", ModelConfig.for_robot(robot)),
-        ("online_noprior", ModelConfig.for_robot(robot, prior="none")),
-    ):
-        if key not in want:
-            continue
-        res = methods.train_online(
-            train.samples,
-            cfg,
-            online_cfg,
-            total=len(train.samples),
-            curve_every=run.curve_every,
-            curve_fn=curve_fn if run.curve_every else None,
-            desc=METHODS[key],
-            progress=run.progress,
-        )
-        run.timings[f"train_{key}"] = res.seconds
-        run.traj_fns[key] = lambda d, p=res.predictor: methods.predictor_trajectory(d, p)
-        run.fitted[key] = {
-            **res.info,
-            "seconds": res.seconds,
-            "arch": cfg.to_dict(),
-            "ms_per_step": 1e3 * res.seconds / max(1, res.steps),
-        }
-        run.curves[key] = res.curve
+    res = methods.train_online(
+        run.train.samples,
+        cfg,
+        online_cfg,
+        total=len(run.train.samples),
+        curve_every=run.curve_every,
+        curve_fn=curve_fn if run.curve_every and key in CURVE_METHODS else None,
+        desc=METHODS[key],
+        progress=run.progress,
+    )
+    run.timings[f"train_{key}"] = res.seconds
+    run.traj_fns[key] = lambda inp, p=res.predictor: methods.predictor_trajectory(inp, p)
+    run.models[key] = res
+    run.fitted[key] = {
+        **res.info,
+        "seconds": res.seconds,
+        "arch": cfg.to_dict(),
+        "ms_per_step": 1e3 * res.seconds / max(1, res.steps),
+    }
+    run.curves[key] = res.curve
+    run.fitted["_configs"]["online_cfg"] = asdict(online_cfg)
+
+
+def _fit_batch(run: Run, key: str, settings: dict) -> None:
+    assert run.train_inputs is not None
+    cfg = ModelConfig.for_robot(run.robot, **settings)
     batch_cfg = methods.BatchConfig(max_epochs=run.max_epochs, patience=run.args.patience, seed=run.args.seed)
-    for key, cfg in (("batch", ModelConfig.for_robot(robot)), ("ffnn", ModelConfig.for_robot(robot, arch="ffnn"))):
-        if key not in want:
-            continue
-        res = methods.train_batch(train.data, cfg, batch_cfg, desc=METHODS[key], progress=run.progress)
-        run.timings[f"train_{key}"] = res.seconds
-        run.traj_fns[key] = lambda d, p=res.predictor: methods.predictor_trajectory(d, p)
-        run.fitted[key] = {**res.info, "seconds": res.seconds, "arch": cfg.to_dict()}
-    run.fitted["_configs"] = {"online_cfg": asdict(online_cfg), "batch_cfg": asdict(batch_cfg)}
+    res = methods.train_batch(run.train_inputs, cfg, batch_cfg, desc=METHODS[key], progress=run.progress)
+    run.timings[f"train_{key}"] = res.seconds
+    run.traj_fns[key] = lambda inp, p=res.predictor: methods.predictor_trajectory(inp, p)
+    run.models[key] = res
+    run.fitted[key] = {**res.info, "seconds": res.seconds, "arch": cfg.to_dict()}
+    run.fitted["_configs"]["batch_cfg"] = asdict(batch_cfg)
+
+
+FITTERS: dict[str, Callable[[Run, str, dict], None]] = {
+    "wheel": _fit_wheel,
+    "prior": _fit_prior,
+    "ekf": _fit_ekf,
+    "online": _fit_online,
+    "batch": _fit_batch,
+}
+
+
+def fit_methods(run: Run) -> None:
+    """Every method, fitted on the training stream only (methods.VARIANTS says how each row is built)."""
+    assert run.train_inputs is not None
+    run.fitted["_configs"] = {"bias_cfg": GyroBiasConfig().to_dict()}
+    run.fitted["_bias_train"] = run.train_inputs.bias.final
+    for key in run.run_methods:
+        family, settings = methods.VARIANTS[key]
+        FITTERS[family](run, key, dict(settings))
 
 
 def evaluate(run: Run) -> None:
     """Every method on every test sequence: metrics, heading drift, B's segment errors, TUM files."""
-    assert run.train is not None
+    assert run.train is not None and run.train_inputs is not None
     run.seg_b = {m: [] for m in run.traj_fns}
     run.drift = {
         "methods": {m: {} for m in run.run_methods},
         "types": {s.name: s.test_type for s in run.tests},
         "gyro_bias": {s.name: report.gyro_bias_of(s.data) for s in run.tests},
+        "bias_removed": {s.name: float(np.mean(run.seq_inputs[s.name].bias.bias)) for s in run.tests},
+        "still_fraction": {s.name: float(np.mean(run.seq_inputs[s.name].bias.still)) for s in run.tests},
         "train_gyro_bias": report.gyro_bias_of(run.train.data),
+        "train_bias_removed": float(np.mean(run.train_inputs.bias.bias)),
     }
     for seq in tqdm(run.tests, desc="evaluate", unit="seq", disable=not run.progress):
+        inp = run.seq_inputs[seq.name]
         run.trajs[seq.name] = {}
         for m in run.run_methods:
-            est = run.traj_fns[m](seq.data)
+            est = run.traj_fns[m](inp)
             run.trajs[seq.name][m] = est
             idx_m, gt, e = report.evaluation_pairs(seq.data, est)
             run.drift["methods"][m][seq.name] = report.heading_drift(seq.data.t[idx_m], gt, e)
@@ -339,6 +405,28 @@ def evaluate(run: Run) -> None:
             )
 
 
+def outage_protocol(run: Run) -> None:
+    """The deployment protocol (tools/evaluation/outage.py): VIO outages in long sessions."""
+    args = run.args
+    if args.no_outage or args.test or args.train:
+        if not args.no_outage:
+            log.info("outage protocol skipped: it simulates its own sessions (not with --train/--test recordings)")
+        return
+    cfg = outage.QUICK if args.quick else outage.OutageConfig()
+    if args.outage_sessions:
+        cfg = dataclasses.replace(cfg, sessions=args.outage_sessions)
+    models: dict[str, object] = {m: run.models[m] for m in ("ekf", "ekf_stock", "online", "batch") if m in run.models}
+    run.outage = outage.run_outages(
+        cfg,
+        args.data or os.path.join(run.out, "data"),
+        run.robot,
+        models,
+        ModelConfig.for_robot(run.robot),
+        regenerate=args.regenerate,
+        progress=run.progress,
+    )
+
+
 def make_figures(run: Run) -> None:
     """The paper's Fig. 4/5/6 and the learning curve."""
     fig_seq, out, lengths = run.fig_seq, run.out, run.lengths
@@ -346,7 +434,8 @@ def make_figures(run: Run) -> None:
     figures: dict[str, str] = {}
     trajs = run.trajs[fig_seq.name]
     idx, gt_fig, _ = report.evaluation_pairs(fig_seq.data, next(iter(trajs.values())))
-    ests_fig = {m: report.evaluation_pairs(fig_seq.data, trajs[m])[2] for m in run.run_methods}
+    shown = [m for m in run.run_methods if m in FIGURE_METHODS]
+    ests_fig = {m: report.evaluation_pairs(fig_seq.data, trajs[m])[2] for m in shown}
     figures["trajectories"] = "fig5_trajectories.png"
     run.fitted["_cut"] = plots.trajectories(
         os.path.join(out, figures["trajectories"]),
@@ -367,12 +456,12 @@ def make_figures(run: Run) -> None:
             os.path.join(out, figures["histograms"]),
             f"Segment errors of test B (all sequences, all starts, lengths {', '.join(f'{L:g}' for L in lengths)} m "
             "pooled)",
-            {m: np.concatenate(v) if v else np.zeros((0, 2)) for m, v in run.seg_b.items()},
+            {m: np.concatenate(v) if v else np.zeros((0, 2)) for m, v in run.seg_b.items() if m in shown},
         )
     references: dict[str, dict[str, float]] = {}
     if run.curves:
         names = {s.name for s in run.subset}
-        for m in ("ekf", "batch", "prior", "wheel"):
+        for m in ("ekf_stock", "ekf", "batch", "prior", "wheel"):
             if m in run.traj_fns:
                 rows = [r for r in run.results if r.method == m and r.sequence in names]
                 references[m] = {k: float(np.nanmean([getattr(r, k) for r in rows])) for k in report.METRIC_KEYS}
@@ -384,18 +473,28 @@ def make_figures(run: Run) -> None:
             run.curves,
             references,
         )
+    if run.outage is not None and run.outage.trials:
+        figures["outage"] = "outage_errors.png"
+        plots.outage_errors(
+            os.path.join(out, figures["outage"]),
+            f"VIO outages: error against time since the outage began ({len(run.outage.sessions)} session(s), "
+            f"{len(run.outage.trials)} outages of {max(run.outage.cfg.durations)} s)",
+            run.outage.curves,
+            list(run.outage.cfg.durations),
+        )
     run.fitted["_figures"], run.fitted["_curve_references"] = figures, references
 
 
 def evo_crosscheck(run: Run) -> None:
     """evo's APE on the exported files against our m-ATE (every sequence), RPE on the figure sequence."""
     evo: dict[str, Any] = {"available": evo_check.available() and not run.args.no_tum}
+    checked = [m for m in run.run_methods if m in FIGURE_METHODS]  # the no-bias rows share the same code
     if evo["available"]:
         by_key = {(r.sequence, r.method): r for r in run.results}
         d_xy, d_th = [], []
         for seq in tqdm(run.tests, desc="evo APE check", unit="seq", disable=not run.progress):
             f = run.tum_files[seq.name]
-            for m in run.run_methods:
+            for m in checked:
                 a_xy, a_th = evo_check.ape_files(f["vio"], f[m])
                 d_xy.append(abs(a_xy - by_key[(seq.name, m)].mate_xy))
                 d_th.append(abs(a_th - by_key[(seq.name, m)].mate_th))
@@ -403,7 +502,7 @@ def evo_crosscheck(run: Run) -> None:
         rpe = {}
         assert run.fig_seq is not None
         f = run.tum_files[run.fig_seq.name]
-        for m in run.run_methods:
+        for m in checked:
             r = by_key[(run.fig_seq.name, m)]
             e_xy, e_th = evo_check.rpe_files(f["vio"], f[m], run.lengths)
             rpe[m] = {"evo_se_xy": e_xy, "evo_se_th": e_th, "se_xy": r.se_xy, "se_th": r.se_th}
@@ -465,6 +564,8 @@ def write_outputs(run: Run) -> dict:
         "threads": args.threads,
         "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, {args.threads} thread(s)",
         "curves": run.curves,
+        "outage": _outage_table(run),
+        "outage_protocol": None if run.outage is None else run.outage.to_dict(),
         "curve_references": extras.get("_curve_references", {}),
         "aggregate": {g: {m: dict(a) for m, a in by.items()} for g, by in agg.items()},
         "per_sequence": [r.to_dict() for r in run.results],

@@ -4,8 +4,18 @@ Every method starts at the first valid VIO pose of a sequence (index s0) and int
 pose increments over the whole sequence, never corrected by VIO: est[0] = label[s0] and
 est[k] = est[k-1] ⊞ δ(sample s0+k) (common/se2.integrate), so est[k] is the pose at sample s0+k.
 
+Gyro bias (common/odometry/gyro_bias.py): every method that integrates the gyro sees the same
+bias-compensated samples (wz minus the shared estimator's estimate at each sample). On the training
+stream the estimator uses standstills and the VIO heading (labels are training data); on a test
+sequence of the paper protocol it uses standstills only (test labels are reference, never input).
+The "no bias handling" rows (`*_raw`) are the methods as they were before: raw samples, and the EKF
+subtracting the bias tune_ekf measured on the training stream.
+
 - Wheel odometry: the robot description's stock wheel odometry (common/odometry/robot.py).
-- EKF: common/odometry/ekf.tune_ekf on the training stream, run_ekf on each sequence.
+- EKF, careful: common/odometry/ekf.tune_ekf on the training stream fusing gyro ω, wheel vx, vy = 0
+  and (if the tuning keeps it) accelerometer ax, never the wheel ω; run_ekf on each sequence.
+- EKF, stock: robot_localization's documented planar recipe (wheel vx, vy = 0, wheel ω, gyro ω,
+  accelerometer ax), tuned the same way: what the Jackal runs out of the box.
 - Prior only: the gyro-wheel kinematic prior the network corrects (common/prior.py), no network.
 - Networks (online, batch, FFNN, online without prior): common/predictor.Predictor on the window
   of the last T samples ending at each sample. The first T-1 samples of a sequence have no full
@@ -36,7 +46,7 @@ import torch
 from tqdm import tqdm
 
 from odomlearn.common.io.fused import FusedArrays
-from odomlearn.common.learning.model import ModelConfig, build_model
+from odomlearn.common.learning.model import CorrectionLoss, ModelConfig, build_model
 from odomlearn.common.learning.normalization import Normalizer
 from odomlearn.common.learning.online import OnlineConfig, OnlineLearner
 from odomlearn.common.learning.predictor import Predictor
@@ -45,22 +55,57 @@ from odomlearn.common.learning.snapshot import to_snapshot
 from odomlearn.common.learning.windowing import make_windows, training_pairs
 from odomlearn.common.odometry import se2
 from odomlearn.common.odometry.ekf import EkfNoise, run_ekf, tune_ekf
+from odomlearn.common.odometry.gyro_bias import BiasTrack, GyroBiasConfig, estimate_bias
 from odomlearn.common.odometry.robot import RobotDescription
-from odomlearn.common.wire.messages import FusedSample
+from odomlearn.common.wire.messages import FusedSample, WeightSnapshot
 
 log = logging.getLogger("odomlearn.eval.methods")
 
 #: key → display name, in the order of the report's tables (the paper's four rows first).
 METHODS: dict[str, str] = {
-    "ekf": "EKF",
+    "ekf_stock": "EKF (stock: wheel vx, vy, ω + gyro ω)",
+    "ekf": "EKF (careful: gyro ω, wheel vx)",
     "online": "Online learning",
     "batch": "Batch learning",
     "ffnn": "FFNN",
     "wheel": "Wheel odometry (raw)",
     "prior": "Prior only (gyro-wheel)",
+    "ekf_stock_raw": "EKF (stock), no bias handling",
+    "online_raw": "Online learning, no bias handling",
+    "prior_raw": "Prior only, raw gyro",
+    "batch_raw": "Batch learning, no bias handling",
+    "ffnn_raw": "FFNN, no bias handling",
     "online_noprior": "Online learning, no prior (paper formulation)",
 }
-PAPER_METHODS = ("ekf", "online", "batch", "ffnn")
+#: What `odomlearn eval` runs unless --methods says otherwise (the last three cost ≈ 8 min more).
+DEFAULT_METHODS = tuple(m for m in METHODS if m not in ("batch_raw", "ffnn_raw", "online_noprior"))
+#: The two EKFs; "the EKF" a method must beat is the better of them, metric by metric.
+EKFS = ("ekf_stock", "ekf")
+#: The rows compared with the paper's Table 1 (its EKF is a stock-style one).
+PAPER_METHODS = {"ekf": "ekf_stock", "online": "online", "batch": "batch", "ffnn": "ffnn"}
+#: Windows per forward pass in the evaluation: with one thread, measured 1.4× (ONNX Runtime) to 2.4×
+#: (torch) faster than chunks of 4096 (the (chunk, 64, 10, 8) activations stay in cache).
+PREDICT_CHUNK = 512
+#: Rows that see raw samples (before issue 8), and the bias-handled row each one stands beside.
+RAW_OF = {"ekf_stock_raw": "ekf_stock", "online_raw": "online", "prior_raw": "prior", "batch_raw": "batch"}
+RAW_OF |= {"ffnn_raw": "ffnn", "online_noprior": "online"}
+#: How each row is built: (family, settings). Families: wheel, prior, ekf, online, batch; settings
+#: are ModelConfig fields for the networks and the prior, (fusion, inputs) for the EKFs.
+VARIANTS: dict[str, tuple[str, dict[str, str]]] = {
+    "ekf_stock": ("ekf", {"fusion": "stock", "inputs": "bias_compensated"}),
+    "ekf": ("ekf", {"fusion": "careful", "inputs": "bias_compensated"}),
+    "online": ("online", {}),
+    "batch": ("batch", {}),
+    "ffnn": ("batch", {"arch": "ffnn"}),
+    "wheel": ("wheel", {}),
+    "prior": ("prior", {}),
+    "ekf_stock_raw": ("ekf", {"fusion": "stock", "inputs": "raw"}),
+    "online_raw": ("online", {"inputs": "raw", "heading": "learned"}),
+    "prior_raw": ("prior", {"inputs": "raw"}),
+    "batch_raw": ("batch", {"inputs": "raw", "heading": "learned"}),
+    "ffnn_raw": ("batch", {"arch": "ffnn", "inputs": "raw", "heading": "learned"}),
+    "online_noprior": ("online", {"prior": "none", "inputs": "raw", "heading": "learned"}),
+}
 
 
 def start_index(valid: np.ndarray) -> int:
@@ -68,6 +113,40 @@ def start_index(valid: np.ndarray) -> int:
     if len(idx) == 0:
         raise ValueError("sequence has no valid label")
     return int(idx[0])
+
+
+@dataclass
+class SeqInputs:
+    """A recording as the methods see it: the samples and the shared gyro-bias estimate along it."""
+
+    data: FusedArrays
+    bias: BiasTrack
+    _u_comp: np.ndarray | None = field(default=None, init=False, repr=False)
+
+    @property
+    def u_comp(self) -> np.ndarray:
+        """(N, 8) samples with wz minus the bias estimate at each sample."""
+        if self._u_comp is None:
+            self._u_comp = self.bias.compensated(self.data.u)
+        return self._u_comp
+
+    def u_for(self, inputs: str) -> np.ndarray:
+        """The samples a method with ModelConfig.inputs-style `inputs` consumes."""
+        if inputs == "bias_compensated":
+            return self.u_comp
+        if inputs == "raw":
+            return self.data.u
+        raise ValueError(f"unknown inputs {inputs!r}")
+
+
+def training_inputs(data: FusedArrays, cfg: GyroBiasConfig | None = None) -> SeqInputs:
+    """The training stream: the estimator sees standstills and the VIO heading (labels are training data)."""
+    return SeqInputs(data, estimate_bias(data.u, data.label[:, 2], data.valid, seq=data.seq, cfg=cfg))
+
+
+def sequence_inputs(data: FusedArrays, cfg: GyroBiasConfig | None = None) -> SeqInputs:
+    """A test sequence of the paper protocol: standstills only (its labels are reference, never input)."""
+    return SeqInputs(data, estimate_bias(data.u, seq=data.seq, cfg=cfg))
 
 
 def integrate_from_start(data: FusedArrays, deltas: np.ndarray) -> np.ndarray:
@@ -87,39 +166,60 @@ def padded_windows(u: np.ndarray, T: int) -> np.ndarray:
 # Trajectories
 
 
-def wheel_trajectory(data: FusedArrays, robot: RobotDescription) -> np.ndarray:
+def wheel_trajectory(inp: SeqInputs, robot: RobotDescription) -> np.ndarray:
+    data = inp.data
     return integrate_from_start(data, robot.wheel_deltas(data.u[:, 0], data.u[:, 1]))
 
 
-def prior_trajectory(data: FusedArrays, cfg: ModelConfig) -> np.ndarray:
-    return integrate_from_start(data, prior_of(cfg, padded_windows(data.u, cfg.T)))
+def prior_trajectory(inp: SeqInputs, cfg: ModelConfig) -> np.ndarray:
+    return integrate_from_start(inp.data, prior_of(cfg, padded_windows(inp.u_for(cfg.inputs), cfg.T)))
 
 
-def predictor_trajectory(data: FusedArrays, predictor: Predictor) -> np.ndarray:
+def predictor_trajectory(inp: SeqInputs, predictor: Predictor) -> np.ndarray:
+    data = inp.data
     s0 = start_index(data.valid)
-    windows = padded_windows(data.u, predictor.cfg.T)
+    windows = padded_windows(inp.u_for(predictor.cfg.inputs), predictor.cfg.T)
     deltas = np.zeros((len(data), 3))
-    deltas[s0 + 1 :] = predictor.predict_batch(windows[s0 + 1 :])
+    deltas[s0 + 1 :] = predictor.predict_batch(windows[s0 + 1 :], batch=PREDICT_CHUNK)
     return integrate_from_start(data, deltas)
 
 
 @dataclass
 class EkfModel:
     noise: EkfNoise
-    gyro_bias: float
+    gyro_bias: float  # constant subtracted from wz on top of `inputs` (0 for compensated samples)
     track_eff: float
     report: dict
+    inputs: str = "bias_compensated"
+    fusion: str = "careful"
 
 
-def fit_ekf(train: FusedArrays, robot: RobotDescription) -> EkfModel:
-    noise, report = tune_ekf(train.u, train.label, train.valid, track_eff=robot.track_eff)
-    return EkfModel(noise, float(report["gyro_bias"]), robot.track_eff, report)
+#: What each EKF configuration never fuses (tune_ekf's `not_fused`): the careful one trusts the gyro
+#: for yaw rate (the wheels' ω is wrong by the floor-dependent track on a skid-steer robot).
+EKF_FUSIONS: dict[str, tuple[str, ...]] = {"careful": ("r_wheel_vyaw",), "stock": ()}
 
 
-def ekf_trajectory(data: FusedArrays, ekf: EkfModel) -> np.ndarray:
+def fit_ekf(train: SeqInputs, robot: RobotDescription, fusion: str = "careful", inputs: str = "bias_compensated"):
+    """tune_ekf on the training stream. Compensated inputs: the shared estimator removed the bias, so
+    tuning keeps it at 0; raw inputs (before issue 8): tune_ekf measures one constant bias on it."""
+    d = train.data
+    noise, report = tune_ekf(
+        train.u_for(inputs),
+        d.label,
+        d.valid,
+        track_eff=robot.track_eff,
+        gyro_bias=0.0 if inputs == "bias_compensated" else None,
+        not_fused=EKF_FUSIONS[fusion],
+    )
+    return EkfModel(noise, float(report["gyro_bias"]), robot.track_eff, report, inputs, fusion)
+
+
+def ekf_trajectory(inp: SeqInputs, ekf: EkfModel) -> np.ndarray:
+    data = inp.data
     s0 = start_index(data.valid)
     start = data.label[s0]
-    poses = run_ekf(data.u[s0 + 1 :], ekf.noise, ekf.track_eff, start=start, gyro_bias=ekf.gyro_bias)
+    u = inp.u_for(ekf.inputs)[s0 + 1 :]
+    poses = run_ekf(u, ekf.noise, ekf.track_eff, start=start, gyro_bias=ekf.gyro_bias)
     return np.concatenate([start[None, :], poses])
 
 
@@ -135,6 +235,13 @@ class TrainResult:
     info: dict = field(default_factory=dict)
     curve: list[tuple[int, dict]] = field(default_factory=list)  # (samples seen, metrics)
     losses: list[float] = field(default_factory=list)
+    learner: OnlineLearner | None = None  # online learning: the learner itself (the outage protocol continues it)
+
+
+def batch_predictor(snap: WeightSnapshot, cfg: ModelConfig) -> Predictor:
+    """A snapshot as the evaluation predicts with it: Predictor.from_snapshot, the inference service's
+    path (ONNX Runtime by default), checked on the snapshot's probe."""
+    return Predictor.from_snapshot(snap, expected=cfg)
 
 
 def snapshot_predictor(
@@ -143,7 +250,7 @@ def snapshot_predictor(
     """Model → WeightSnapshot → Predictor: the path a published snapshot takes to inference."""
     model.eval()
     snap = to_snapshot(model, cfg, norm, robot="eval", version=version, step=step, samples_seen=samples_seen)
-    return Predictor.from_snapshot(snap, expected=cfg)
+    return batch_predictor(snap, cfg)
 
 
 def train_online(
@@ -174,7 +281,7 @@ def train_online(
             train_s += time.perf_counter() - t0
             version += 1
             snap = learner.snapshot("eval", version)
-            curve.append((i, curve_fn(Predictor.from_snapshot(snap, expected=model_cfg))))
+            curve.append((i, curve_fn(batch_predictor(snap, model_cfg))))
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.3f}" if losses else "-", refresh=False)
             t0 = time.perf_counter()
     train_s += time.perf_counter() - t0
@@ -183,10 +290,10 @@ def train_online(
         raise ValueError("the training stream has fewer labelled windows than the warm-up: nothing learned")
     version += 1
     snap = learner.snapshot("eval", version)
-    predictor = Predictor.from_snapshot(snap, expected=model_cfg)
+    predictor = batch_predictor(snap, model_cfg)
     if curve_fn is not None and (not curve or curve[-1][0] != learner.samples_seen):
         curve.append((learner.samples_seen, curve_fn(predictor)))
-    info = {
+    info: dict[str, Any] = {
         "samples_seen": learner.samples_seen,
         "pairs_seen": learner.pairs_seen,
         "steps": learner.steps,
@@ -198,7 +305,9 @@ def train_online(
         "warmup": online_cfg.warmup,
     }
     log.info("%s: %d steps on %d samples in %.1f s", desc, learner.steps, learner.samples_seen, train_s)
-    return TrainResult(predictor, train_s, learner.steps, info, curve, losses)
+    if learner.bias is not None:
+        info["bias_final"] = learner.bias.status()
+    return TrainResult(predictor, train_s, learner.steps, info, curve, losses, learner)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -218,13 +327,15 @@ class BatchConfig:
     eps: float = 1e-8
 
 
-def stream_pairs(data: FusedArrays, T: int) -> tuple[np.ndarray, np.ndarray]:
-    """training_pairs of a recording, split at sequence gaps (no window spans a lost sample)."""
+def stream_pairs(data: FusedArrays, T: int, u: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """training_pairs of a recording, split at sequence gaps (no window spans a lost sample);
+    u: the samples the model sees (default data.u)."""
+    u = data.u if u is None else u
     breaks = np.flatnonzero(np.diff(data.seq) != 1) + 1
     ws, ts = [], []
     for idx in np.split(np.arange(len(data)), breaks):
         if len(idx) >= T:
-            w, t = training_pairs(data.u[idx], data.label[idx], data.valid[idx], T)
+            w, t = training_pairs(u[idx], data.label[idx], data.valid[idx], T)
             ws.append(w)
             ts.append(t)
     if not ws:
@@ -232,33 +343,35 @@ def stream_pairs(data: FusedArrays, T: int) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(ws), np.concatenate(ts)
 
 
-def _l1(model: torch.nn.Module, x: np.ndarray, y: np.ndarray, chunk: int = 4096) -> float:
+def _l1(model: torch.nn.Module, x: np.ndarray, y: np.ndarray, loss: CorrectionLoss, chunk: int = 4096) -> float:
+    """The training loss (CorrectionLoss) over a whole set, in chunks."""
     model.eval()
     total = 0.0
     with torch.inference_mode():
         for i in range(0, len(x), chunk):
-            out = model(torch.from_numpy(x[i : i + chunk]))
-            total += float(torch.abs(out - torch.from_numpy(y[i : i + chunk])).sum())
-    return total / (len(x) * y.shape[1])
+            xb, yb = torch.from_numpy(x[i : i + chunk]), torch.from_numpy(y[i : i + chunk])
+            total += float(loss(model(xb), yb)) * len(xb)
+    return total / len(x)
 
 
 def train_batch(
-    data: FusedArrays, model_cfg: ModelConfig, cfg: BatchConfig, *, desc: str = "batch learning", progress: bool = True
+    train: SeqInputs, model_cfg: ModelConfig, cfg: BatchConfig, *, desc: str = "batch learning", progress: bool = True
 ) -> TrainResult:
     t_start = time.perf_counter()
-    windows, targets = stream_pairs(data, model_cfg.T)
+    data = train.data
+    windows, targets = stream_pairs(data, model_cfg.T, train.u_for(model_cfg.inputs))
     n_train = int(round(len(windows) * (1.0 - cfg.val_fraction)))
     if n_train < cfg.batch_size or len(windows) - n_train < 1:
         raise ValueError(f"{len(windows)} pairs are too few for an 80/20 split with batch {cfg.batch_size}")
     w_tr, w_va = windows[:n_train], windows[n_train:]
     r_tr = targets[:n_train] - prior_of(model_cfg, w_tr)
     r_va = targets[n_train:] - prior_of(model_cfg, w_va)
-    norm = Normalizer.fit(w_tr, r_tr)  # the online learner's rule, on the training part
+    norm = Normalizer.fit_correction(model_cfg, w_tr, targets[:n_train])  # the online learner's rule
     x_tr, y_tr = norm.inputs(w_tr), norm.targets(r_tr)
     x_va, y_va = norm.inputs(w_va), norm.targets(r_va)
     model = build_model(model_cfg, seed=cfg.seed)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=(cfg.beta1, cfg.beta2), eps=cfg.eps, foreach=True)
-    loss_fn = torch.nn.L1Loss()
+    loss_fn = CorrectionLoss(model_cfg)
     rng = np.random.default_rng(cfg.seed)
     torch.manual_seed(cfg.seed)  # dropout masks
     xt, yt = torch.from_numpy(x_tr), torch.from_numpy(y_tr)
@@ -293,7 +406,7 @@ def train_batch(
             if b % 100 == 0:
                 losses.append(lv)
         bar.close()
-        val = _l1(model, x_va, y_va)
+        val = _l1(model, x_va, y_va, loss_fn)
         history.append(
             {"epoch": epoch, "train_loss": total / n_train, "val_loss": val, "seconds": time.perf_counter() - t0}
         )

@@ -16,14 +16,21 @@ from odomlearn.tools.evaluation.methods import METHODS  # noqa: E402
 COLORS = {
     "vio": "black",
     "ekf": "tab:red",
+    "ekf_stock": "tab:brown",
     "online": "tab:blue",
     "batch": "tab:green",
     "ffnn": "tab:orange",
     "wheel": "tab:gray",
     "prior": "tab:purple",
-    "online_noprior": "tab:cyan",
+    "ekf_stock_raw": "tab:pink",
+    "online_raw": "tab:cyan",
+    "prior_raw": "tab:olive",
+    "batch_raw": "lime",
+    "ffnn_raw": "gold",
+    "online_noprior": "teal",
 }
-STYLES = {"wheel": ":", "prior": "--", "online_noprior": "-."}
+STYLES = {"wheel": ":", "prior": "--", "ekf_stock": "--"}
+STYLES |= {m: "-." for m in ("ekf_stock_raw", "online_raw", "prior_raw", "batch_raw", "ffnn_raw", "online_noprior")}
 
 
 def _label(m: str) -> str:
@@ -171,6 +178,36 @@ def learning_curves(
         ax.grid(alpha=0.3, which="both")
     axes[0, 0].legend(fontsize=7)
     fig.suptitle(_title(title), fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def outage_errors(path: str, title: str, curves: dict[str, np.ndarray], durations: list[int]) -> None:
+    """Error against time since the outage began, from the trials' open-loop runs: median (solid) and
+    90th percentile (dotted) over the trials, markers at the reported durations; position left,
+    heading right, log-log. curves[m]: (trials, seconds, 2), row k = error after k + 1 s."""
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8))
+    for ax, j, unit in ((axes[0], 0, "position error [m]"), (axes[1], 1, "heading error [rad]")):
+        for m, c in curves.items():
+            t = np.arange(1, c.shape[1] + 1)
+            med = np.nanmedian(c[..., j], axis=0)
+            p90 = np.nanpercentile(c[..., j], 90, axis=0)
+            st = _style(m)
+            ax.plot(t, med, label=f"{_label(m)}", **st)
+            ax.plot(t, p90, color=st["color"], linestyle=":", linewidth=0.9, alpha=0.8)
+            at = [d - 1 for d in durations if d <= c.shape[1]]
+            ax.plot(t[at], med[at], "o", color=st["color"], markersize=4)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xticks(durations)
+        ax.set_xticklabels([f"{d:g}" for d in durations])
+        ax.set_xlim(5, max(durations) * 1.05)
+        ax.set_xlabel("time since the outage began [s]")
+        ax.set_ylabel(unit)
+        ax.grid(alpha=0.3, which="both")
+    axes[0].legend(fontsize=7, loc="upper left")
+    fig.suptitle(_title(title + "; solid: median over the trials, dotted: 90th percentile"), fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)

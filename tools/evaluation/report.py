@@ -19,7 +19,7 @@ from odomlearn.common.io import tum
 from odomlearn.common.io.fused import FusedArrays
 from odomlearn.common.odometry import metrics
 from odomlearn.common.odometry.se2 import wrap
-from odomlearn.tools.evaluation.methods import METHODS, PAPER_METHODS, start_index
+from odomlearn.tools.evaluation.methods import EKFS, METHODS, PAPER_METHODS, RAW_OF, start_index
 
 METRIC_KEYS = ("mate_xy", "mate_th", "se_xy", "se_th")
 METRIC_HEADERS = ("m-ATE_(x,y) [m]", "m-ATE_θ [rad]", "SE_(x,y) [m]", "SE_θ [rad]")
@@ -173,7 +173,7 @@ def table1(agg: dict[str, dict[str, dict]]) -> str:
 
 
 def side_by_side(agg: dict[str, dict[str, dict]]) -> str:
-    """Our numbers next to the paper's for the paper's four methods, per group present in both."""
+    """Our numbers next to the paper's for the paper's four methods (its EKF ↔ our stock EKF)."""
     lines = [
         "| Test | Method | " + " | ".join(f"{h} ours | paper" for h in METRIC_HEADERS) + " |",
         "|---|---|" + "---|---|" * len(METRIC_HEADERS),
@@ -181,25 +181,41 @@ def side_by_side(agg: dict[str, dict[str, dict]]) -> str:
     for g, by_method in agg.items():
         if g not in PAPER_TABLE1:
             continue
-        for m in PAPER_METHODS:
+        for paper_key, m in PAPER_METHODS.items():
             if m not in by_method:
                 continue
             ours = by_method[m]
-            paper = PAPER_TABLE1[g][m]
+            paper = PAPER_TABLE1[g][paper_key]
             cells = [f"{fmt(ours[k])} | {fmt(p)}" for k, p in zip(METRIC_KEYS, paper)]
             dur = f"{g} ({ours['duration']:.0f} s / {PAPER_DURATIONS[g]} s)"
             lines.append(f"| {dur} | {METHODS[m]} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
-def change_vs(agg_group: dict[str, dict], method: str, reference: str = "ekf") -> tuple[float, ...] | None:
+BEST_EKF = "best_ekf"  # reference: the better of the two EKFs, metric by metric
+
+
+def reference_means(agg_group: dict[str, dict], reference: str) -> tuple[float, ...] | None:
+    """The reference's Overall means per metric; BEST_EKF = the lower of the EKFs present, per metric."""
+    if reference == BEST_EKF:
+        present = [m for m in EKFS if m in agg_group]
+        if not present:
+            return None
+        return tuple(min(agg_group[m][k][0] for m in present) for k in METRIC_KEYS)
+    if reference not in agg_group:
+        return None
+    return tuple(agg_group[reference][k][0] for k in METRIC_KEYS)
+
+
+def change_vs(agg_group: dict[str, dict], method: str, reference: str = BEST_EKF) -> tuple[float, ...] | None:
     """Relative change of the mean of each metric, 100·(method − reference)/reference [%]."""
-    if method not in agg_group or reference not in agg_group:
+    ref = reference_means(agg_group, reference)
+    if method not in agg_group or ref is None:
         return None
     out = []
-    for k in METRIC_KEYS:
-        ref, val = agg_group[reference][k][0], agg_group[method][k][0]
-        out.append(100.0 * (val - ref) / ref if ref and math.isfinite(ref) and math.isfinite(val) else float("nan"))
+    for k, r in zip(METRIC_KEYS, ref):
+        val = agg_group[method][k][0]
+        out.append(100.0 * (val - r) / r if r and math.isfinite(r) and math.isfinite(val) else float("nan"))
     return tuple(out)
 
 
@@ -207,41 +223,83 @@ def pct(v: float) -> str:
     return "n/a" if not math.isfinite(v) else f"{v:+.1f} %".replace("-", "−")
 
 
-def improvement_sentence(agg: dict[str, dict[str, dict]], method: str = "online") -> str:
-    ch = change_vs(agg.get(OVERALL, {}), method)
+def _ref_name(reference: str) -> str:
+    return "the better of the two EKFs (per metric)" if reference == BEST_EKF else METHODS.get(reference, reference)
+
+
+def improvement_sentence(agg: dict[str, dict[str, dict]], method: str = "online", reference: str = BEST_EKF) -> str:
+    ch = change_vs(agg.get(OVERALL, {}), method, reference)
     if ch is None:
-        return f"({METHODS.get(method, method)} or the EKF was not run: no improvement to state.)"
+        return f"({METHODS.get(method, method)} or {_ref_name(reference)} was not run: no improvement to state.)"
     line = (
-        f"Compared with the EKF baseline (Overall), {METHODS[method].lower()} changes the m-ATE by "
+        f"Compared with {_ref_name(reference)} (Overall), {METHODS[method].lower()} changes the m-ATE by "
         f"{pct(ch[0])} on the position and {pct(ch[1])} on the orientation, and the Segment Error by "
-        f"{pct(ch[2])} on the position and {pct(ch[3])} on the orientation (negative = lower error "
-        f"than the EKF)."
+        f"{pct(ch[2])} on the position and {pct(ch[3])} on the orientation (negative = lower error)."
     )
     if method in PAPER_IMPROVEMENTS:
         p = PAPER_IMPROVEMENTS[method]
         line += (
-            f" The paper states improvements of {p[0]} % and {p[1]} % (m-ATE) and {p[2]} % and "
+            f" The paper states improvements over its EKF of {p[0]} % and {p[1]} % (m-ATE) and {p[2]} % and "
             f"{p[3]} % (SE), i.e. {pct(-p[0])}, {pct(-p[1])}, {pct(-p[2])}, {pct(-p[3])}."
         )
     return line
 
 
-def improvements_table(agg: dict[str, dict[str, dict]]) -> str:
+def improvements_table(agg: dict[str, dict[str, dict]], reference: str = BEST_EKF) -> str:
+    """Every method's relative change against the reference, per group."""
     lines = [
-        "| Test | Method | " + " | ".join(f"{h} vs EKF" for h in METRIC_HEADERS) + " | paper (Overall) |",
-        "|---|---|" + "---|" * (len(METRIC_HEADERS) + 1),
+        "| Test | Method | " + " | ".join(f"{h}" for h in METRIC_HEADERS) + " |",
+        "|---|---|" + "---|" * len(METRIC_HEADERS),
     ]
     for g, by_method in agg.items():
         for m in _ordered(by_method):
-            if m == "ekf":
+            if m == reference:
                 continue
-            ch = change_vs(by_method, m)
-            if ch is None:
-                continue
-            paper = ""
-            if g == OVERALL and m in PAPER_IMPROVEMENTS:
-                paper = ", ".join(pct(-v) for v in PAPER_IMPROVEMENTS[m])
-            lines.append(f"| {g} | {METHODS.get(m, m)} | " + " | ".join(pct(v) for v in ch) + f" | {paper} |")
+            ch = change_vs(by_method, m, reference)
+            if ch is not None:
+                lines.append(f"| {g} | {METHODS.get(m, m)} | " + " | ".join(pct(v) for v in ch) + " |")
+    return "\n".join(lines)
+
+
+def paper_ratios_table(agg: dict[str, dict[str, dict]]) -> str:
+    """Overall change of online/batch/FFNN against each EKF and the better one, beside the paper's."""
+    group = agg.get(OVERALL, {})
+    refs = [r for r in (*EKFS, BEST_EKF) if reference_means(group, r) is not None]
+    lines = [
+        "| Method | against | " + " | ".join(METRIC_HEADERS) + " |",
+        "|---|---|" + "---|" * len(METRIC_HEADERS),
+    ]
+    for m in ("online", "batch", "ffnn"):
+        if m not in group:
+            continue
+        for r in refs:
+            ch = change_vs(group, m, r)
+            if ch is not None:
+                lines.append(f"| {METHODS[m]} | {_ref_name(r)} | " + " | ".join(pct(v) for v in ch) + " |")
+        if m in PAPER_IMPROVEMENTS:
+            lines.append(
+                f"| {METHODS[m]} | the paper's EKF (paper's numbers) | "
+                + " | ".join(pct(-v) for v in PAPER_IMPROVEMENTS[m])
+                + " |"
+            )
+    return "\n".join(lines)
+
+
+def bias_handling_table(agg: dict[str, dict[str, dict]]) -> str:
+    """Overall: each no-bias-handling row beside its bias-handled counterpart, and the change."""
+    group = agg.get(OVERALL, {})
+    lines = [
+        "| Method | " + " | ".join(f"{h} before → with bias handling" for h in METRIC_HEADERS) + " |",
+        "|---|" + "---|" * len(METRIC_HEADERS),
+    ]
+    for raw, new in RAW_OF.items():
+        if raw not in group or new not in group or raw == "online_noprior":
+            continue
+        cells = []
+        for k in METRIC_KEYS:
+            a, b = group[raw][k][0], group[new][k][0]
+            cells.append(f"{_f(a)} → {_f(b)} ({pct(100.0 * (b - a) / a) if a else 'n/a'})")
+        lines.append(f"| {METHODS[new]} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -250,27 +308,174 @@ def ranking(agg_group: dict[str, dict], key: str) -> str:
     return " < ".join(f"{METHODS.get(m, m)} {agg_group[m][key][0]:.3f}" for m in order)
 
 
-def drift_table(
-    drifts: dict[str, dict[str, float]], seq_types: dict[str, str], bias: dict[str, float], train_bias: float | None
-) -> str:
-    """Signed heading drift [mrad/s] per group, mean ± std over sequences, with the sequences' gyro bias."""
+def drift_table(drift: dict) -> str:
+    """Signed heading drift [mrad/s] per group, mean ± std over sequences, with the sequences' gyro bias
+    (from VIO, reference only) and the bias the shared estimator removed (standstill only)."""
+    seq_types = drift["types"]
     groups = [g for g in dict.fromkeys(seq_types.values())] + [OVERALL]
     lines = ["| | " + " | ".join(groups) + " |", "|---|" + "---|" * len(groups)]
 
-    def row(name: str, per_seq: dict[str, float]) -> str:
+    def row(name: str, per_seq: dict[str, float], scale: float = 1e3, digits: int = 2) -> str:
         cells = []
         for g in groups:
-            ms = mean_std(1e3 * v for s, v in per_seq.items() if g == OVERALL or seq_types[s] == g)
-            cells.append(f"{ms[0]:+.2f} ± {ms[1]:.2f}".replace("-", "−") if math.isfinite(ms[0]) else "n/a")
+            ms = mean_std(scale * v for s, v in per_seq.items() if g == OVERALL or seq_types[s] == g)
+            cell = f"{ms[0]:+.{digits}f} ± {ms[1]:.{digits}f}".replace("-", "−")
+            cells.append(cell if math.isfinite(ms[0]) else "n/a")
         return f"| {name} | " + " | ".join(cells) + " |"
 
-    lines.append(row("gyro bias of the test sequences (wz − VIO yaw rate)", bias))
-    for m in _ordered(drifts):
-        lines.append(row(METHODS.get(m, m), drifts[m]))
-    if train_bias is not None and math.isfinite(train_bias):
+    lines.append(row("gyro bias of the test sequences (wz − VIO yaw rate; reference only)", drift["gyro_bias"]))
+    if "bias_removed" in drift:
         lines.append(
-            f"\nGyro bias of the training stream (wz − VIO yaw rate): {1e3 * train_bias:+.2f} mrad/s.".replace("-", "−")
+            row("bias removed by the shared estimator (standstill only; mean over the sequence)", drift["bias_removed"])
         )
+        lines.append(row("fraction of samples fused as standstill [%]", drift["still_fraction"], 100.0, 1))
+    for m in _ordered(drift["methods"]):
+        lines.append(row(METHODS.get(m, m), drift["methods"][m]))
+    tb = drift.get("train_gyro_bias")
+    if tb is not None and math.isfinite(tb):
+        text = f"\nGyro bias of the training stream (wz − VIO yaw rate): {1e3 * tb:+.2f} mrad/s"
+        if "train_bias_removed" in drift:
+            removed = 1e3 * drift["train_bias_removed"]
+            text += f"; the shared estimator (standstill + VIO heading) removed {removed:+.2f} mrad/s on average"
+        lines.append((text + ".").replace("-", "−"))
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# Goals of issue 8 (benchmark figures, not test assertions)
+
+
+@dataclass
+class Goal:
+    protocol: str
+    text: str
+    met: bool | None  # None: not measured in this run
+    detail: str
+
+
+def _mean(group: dict, m: str, k: str) -> float:
+    return group[m][k][0] if m in group else float("nan")
+
+
+def paper_goals(agg: dict[str, dict[str, dict]]) -> list[Goal]:
+    g = agg.get(OVERALL, {})
+    out = []
+    ref = reference_means(g, BEST_EKF)
+    if "online" in g and ref is not None:
+        cells = [f"{h} {_f(_mean(g, 'online', k))} vs {_f(r)}" for h, k, r in zip(METRIC_HEADERS, METRIC_KEYS, ref)]
+        met = all(_mean(g, "online", k) < r for k, r in zip(METRIC_KEYS, ref))
+        out.append(
+            Goal(
+                "paper", "online learning better than the better EKF on all four Overall numbers", met, "; ".join(cells)
+            )
+        )
+    else:
+        out.append(
+            Goal("paper", "online learning better than the better EKF on all four Overall numbers", None, "not run")
+        )
+    if "online" in g and "prior" in g:
+        ks = ("mate_xy", "se_xy")
+        met = all(_mean(g, "online", k) < _mean(g, "prior", k) for k in ks)
+        detail = "; ".join(
+            f"{METRIC_HEADERS[METRIC_KEYS.index(k)]} {_f(_mean(g, 'online', k))} vs {_f(_mean(g, 'prior', k))}"
+            for k in ks
+        )
+        out.append(Goal("paper", "online learning better than the prior alone on m-ATE_xy and SE_xy", met, detail))
+    if "online" in g and "batch" in g:
+        o, b = _mean(g, "online", "mate_xy"), _mean(g, "batch", "mate_xy")
+        out.append(
+            Goal(
+                "paper",
+                "online learning within 15 % of batch learning on m-ATE_xy",
+                o <= 1.15 * b,
+                f"{_f(o)} vs {_f(b)} ({pct(100 * (o - b) / b)})",
+            )
+        )
+    return out
+
+
+def outage_goals(
+    table: dict[str, dict[str, dict[str, float]]], truth: dict[str, dict[str, dict[str, float]]] | None = None
+) -> list[Goal]:
+    """The outage goals on the VIO-referenced table; `truth` (the diagnostic against the simulator's
+    true motion) adds VIO's own error, the floor of any comparison with VIO."""
+    out = []
+    if not table:
+        return [Goal("outage", "VIO-outage protocol", None, "not run")]
+    t60 = table.get("60", {})
+    if "online" in t60 and any(m in t60 for m in EKFS):
+        best = min(t60[m]["median_xy"] for m in EKFS if m in t60)
+        o = t60["online"]["median_xy"]
+        detail = f"{_f(o)} m vs {_f(best)} m (ratio {o / best:.2f})"
+        if truth and "vio" in truth.get("60", {}):
+            floor = truth["60"]["vio"]["median_xy"]
+            detail += f"; VIO's own error at 60 s, what a perfect odometry scores against it: {_f(floor)} m"
+            if "online" in truth["60"] and all(m in truth["60"] for m in EKFS):
+                ot = truth["60"]["online"]["median_xy"]
+                bt = min(truth["60"][m]["median_xy"] for m in EKFS)
+                detail += f"; against the true motion {_f(ot)} m vs {_f(bt)} m (ratio {ot / bt:.2f})"
+        out.append(
+            Goal(
+                "outage",
+                "online median end-of-outage position error at 60 s at most half the better EKF's",
+                o <= 0.5 * best,
+                detail,
+            )
+        )
+    worse = []
+    for d, by in table.items():
+        if "online" not in by:
+            continue
+        for m in (*EKFS, "prior"):
+            if m in by and not by["online"]["median_xy"] < by[m]["median_xy"]:
+                worse.append(
+                    f"{d} s: {METHODS.get(m, m)} {_f(by[m]['median_xy'])} ≤ online {_f(by['online']['median_xy'])}"
+                )
+    if any("online" in by for by in table.values()):
+        out.append(
+            Goal(
+                "outage",
+                "online better than both EKFs and the prior at every duration (median position error)",
+                not worse,
+                "; ".join(worse) if worse else "at " + ", ".join(f"{d} s" for d in table),
+            )
+        )
+    return out
+
+
+def goals_table(goals: Sequence[Goal]) -> str:
+    lines = ["| protocol | goal | met | measured |", "|---|---|---|---|"]
+    for gl in goals:
+        met = "n/a" if gl.met is None else ("**yes**" if gl.met else "**no**")
+        lines.append(f"| {gl.protocol} | {gl.text} | {met} | {gl.detail} |")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# The outage protocol's tables
+
+OUTAGE_KEYS = ("median_xy", "p90_xy", "median_theta", "p90_theta")
+
+
+def outage_table(table: dict[str, dict[str, dict[str, float]]]) -> str:
+    """Median and p90 end-of-outage errors, one row per method, one column pair per duration."""
+    durs = list(table)
+    methods_ = _ordered(dict.fromkeys(m for by in table.values() for m in by))
+    head = " | ".join(f"{d} s xy median / p90 [m] | {d} s θ median / p90 [rad]" for d in durs)
+    lines = [f"| method | {head} |", "|---|" + "---|---|" * len(durs)]
+    for m in methods_:
+        cells = []
+        for d in durs:
+            r = table[d].get(m)
+            if r is None:
+                cells += ["–", "–"]
+                continue
+            cells.append(f"{_f(r['median_xy'])} / {_f(r['p90_xy'])}")
+            cells.append(f"{_f(r['median_theta'])} / {_f(r['p90_theta'])}")
+        name = f"**{METHODS.get(m, m)}**" if m == "online" else METHODS.get(m, m)
+        if m == "vio":
+            name = "VIO itself (the reference's own error)"
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -319,32 +524,26 @@ def _f(v, digits: int = 3) -> str:
     return "n/a" if not math.isfinite(v) else f"{v:.{digits}f}"
 
 
-def render_markdown(ctx: dict, agg: dict[str, dict[str, dict]]) -> str:
-    L = ", ".join(f"{v:g}" for v in ctx["segment_lengths"])
-    fitted, timings, tests = ctx["fitted"], ctx["timings"], ctx["tests"]
+def _lines(*parts: str | None) -> list[str]:
+    """A section as paragraphs: each part followed by a blank line (None parts are skipped)."""
     out: list[str] = []
-    w = out.append
-    w(
-        "# Offline evaluation: the paper's Table 1 and figures"
-        + (" (QUICK RUN: not the real numbers)" if ctx["quick"] else "")
+    for p in parts:
+        if p is not None:
+            out += [p, ""]
+    return out
+
+
+def _header(ctx: dict) -> list[str]:
+    L = ", ".join(f"{v:g}" for v in ctx["segment_lengths"])
+    tests, tm = ctx["tests"], ctx["train_meta"]
+    title = "# Offline evaluation: the paper's Table 1, and VIO outages" + (
+        " (QUICK RUN: not the real numbers)" if ctx["quick"] else ""
     )
-    w("")
-    w(
-        f"Reproduce from the repository root with `{ctx['command']}` (add `--data DIR` to reuse a cache). "
-        f"Written {ctx['date']} at commit {ctx['git']}; {ctx['machine']}; wall time "
-        f"{timings['total'] / 60:.1f} min."
-    )
-    w("")
-    tm = ctx["train_meta"]
     src = (
         f"simulated random teleoperation, simulator version {tm.get('simulator_version', '?')}, seed "
         f"{tm.get('seed', '?')}"
         if tm.get("source") == "simulator"
         else f"recording `{ctx['train_path']}`"
-    )
-    w(
-        f"- **Training stream**: {ctx['train_samples']:,} samples at 25 Hz ({ctx['train_samples'] * 0.04:.0f} s; "
-        f"{ctx['train_valid']:,} with a valid VIO label), {src}. Every method is fitted on it only."
     )
     dur = sum(t["duration"] for t in tests)
     per_group = ", ".join(
@@ -353,246 +552,385 @@ def render_markdown(ctx: dict, agg: dict[str, dict[str, dict]]) -> str:
         for g in dict.fromkeys(t["type"] for t in tests)
     )
     seeds = [t["seed"] for t in tests if t.get("seed")]
-    w(
-        f"- **Test set**: {len(tests)} sequences, {dur:.0f} s ({per_group}); "
-        + (
-            f"simulator seeds {min(seeds, key=int)}–{max(seeds, key=int)} (one per sequence, distinct from the "
-            f"training seed), simulator version {ctx['simulator_version']}."
-            if seeds
-            else "recordings."
-        )
+    test_src = (
+        f"simulator seeds {min(seeds, key=int)}–{max(seeds, key=int)} (one per sequence, distinct from the "
+        f"training seed), simulator version {ctx['simulator_version']}."
+        if seeds
+        else "recordings."
     )
-    w(
-        "- **Protocol**: every method starts at the first valid VIO pose of a sequence and integrates open-loop "
-        "over the whole sequence (no VIO correction); errors are taken against VIO at every sample with a valid "
-        "label."
-    )
-    w(
-        f"- **Metrics** (common/metrics.py): m-ATE without alignment; Segment Error over segment lengths "
-        f"**{L} m** (absolute errors, averaged over every start, then over the lengths). Each cell is mean ± "
-        "standard deviation (population, ddof 0) over the sequences of the group; Overall pools all sequences."
-    )
-    w(
+    seeds_txt = (
         f"- **Seeds**: network initialisation and shuffling {ctx['seed']}"
         + (f", training drive {ctx['train_seed']}" if ctx["train_seed"] is not None else "")
         + (f", test sequence i uses {ctx['test_seed']} + i" if ctx["test_seed"] is not None else "")
         + "."
     )
-    w("")
-    w("## Table 1 (the paper's layout)")
-    w("")
-    w(table1(agg))
-    w("")
-    w(
-        "The last three rows of each group are not in the paper: raw wheel odometry, the kinematic prior the "
-        "network corrects integrated without any network, and online learning with the paper's direct "
-        "formulation (no prior), so that one sees what the network adds."
+    return _lines(
+        title,
+        f"Reproduce from the repository root with `{ctx['command']}` (add `--data DIR` to reuse a cache). "
+        f"Written {ctx['date']} at commit {ctx['git']}; {ctx['machine']}; wall time "
+        f"{ctx['timings']['total'] / 60:.1f} min.",
+        "\n".join(
+            [
+                f"- **Training stream**: {ctx['train_samples']:,} samples at 25 Hz ({ctx['train_samples'] * 0.04:.0f} "
+                f"s; {ctx['train_valid']:,} with a valid VIO label), {src}. Every method is fitted on it only.",
+                f"- **Test set (paper protocol)**: {len(tests)} sequences, {dur:.0f} s ({per_group}); {test_src}",
+                "- **Paper protocol**: every method starts at the first valid VIO pose of a sequence and integrates "
+                "open-loop over the whole sequence (no VIO correction); errors are taken against VIO at every sample "
+                "with a valid label.",
+                "- **Deployment protocol** (VIO outages): see its section below.",
+                f"- **Metrics** (common/metrics.py): m-ATE without alignment; Segment Error over segment lengths "
+                f"**{L} m** (absolute errors, averaged over every start, then over the lengths). Each cell is mean ± "
+                "standard deviation (population, ddof 0) over the sequences of the group; Overall pools all sequences.",
+                seeds_txt,
+            ]
+        ),
     )
-    w("")
-    w("## Online learning vs the EKF")
-    w("")
-    w(improvement_sentence(agg, "online"))
-    w("")
-    w("Relative change of each mean against the EKF, 100·(method − EKF)/EKF:")
-    w("")
-    w(improvements_table(agg))
-    w("")
-    w("## Our numbers next to the paper's")
-    w("")
-    w(
-        "Cells are *ours | paper* (mean ± std). The paper's data are a real Jackal with a T265 in one room; "
-        f"ours are simulated (docs/simulator.md), and the paper does not state its segment lengths (ours: {L} m), "
-        "nor whether its ± is over sequences or over segments: compare orders of magnitude and rankings, not digits."
+
+
+def _knowledge_section(ctx: dict) -> list[str]:
+    """Which information each method was allowed to use."""
+    rows = [
+        ("Wheel odometry (raw)", "nothing (stock calibration)", "no gyro", "–"),
+        ("Prior only (gyro-wheel)", "nothing (stock calibration)", "compensated", "–"),
+        (
+            "EKF (stock / careful)",
+            "noise tuned by tune_ekf on the compensated training stream",
+            "compensated",
+            "–",
+        ),
+        ("Online / batch learning, FFNN", "the compensated training stream and its labels", "compensated", "–"),
+        (
+            "… no bias handling (before issue 8)",
+            "the raw training stream; the EKF subtracts one bias measured on it",
+            "raw",
+            "–",
+        ),
+    ]
+    lines = [
+        "| method | what it learned / was tuned from | gyro samples it integrates | test labels |",
+        "|---|---|---|---|",
+    ]
+    lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in rows]
+    return ["## What each method knows", ""] + _lines(
+        "One gyro-bias estimator (common/odometry/gyro_bias.py, docs/model.md) gives every method that integrates "
+        "the gyro the same bias-compensated samples (wz minus the estimate at each sample). On the training stream "
+        "it uses standstills and the VIO heading (labels are training data there). On a test sequence of the paper "
+        "protocol it uses **standstills only**: test labels are reference, no method sees them. In the outage "
+        "protocol it uses standstills and the VIO heading while VIO is healthy, and is frozen at the outage start.",
+        "\n".join(lines),
     )
-    w("")
-    w(side_by_side(agg))
-    w("")
+
+
+def _table1_section(agg: dict) -> list[str]:
+    return ["## Table 1 (the paper's layout)", ""] + _lines(
+        table1(agg),
+        "Rows: the stock-style EKF (fusing wheel ω like the Jackal's robot_localization setup) and a careful "
+        "EKF (gyro yaw rate, wheel vx; the wheels' ω is never fused), both with the shared bias compensation; "
+        "online, batch learning and the FFNN on compensated inputs; raw wheel odometry and the prior the networks "
+        "correct. The rows marked *no bias handling* are the methods as they were before (raw gyro samples; the "
+        "EKF subtracting the training stream's bias), for comparison. The networks' heading change is the "
+        "compensated gyro's (docs/model.md, `heading=\"gyro\"`): their θ columns equal the prior's by construction, "
+        "what they add is in the (x, y) columns.",
+    )
+
+
+def _goals_section(ctx: dict, agg: dict) -> list[str]:
+    proto = ctx.get("outage_protocol") or {}
+    goals = paper_goals(agg) + outage_goals(ctx.get("outage") or {}, proto.get("against_truth"))
+    return ["## Goals (issue 8)", ""] + _lines(
+        'Benchmark figures of this run, not test assertions. "The EKF" is the better of the two EKFs, metric by '
+        "metric (Overall means of the paper protocol; medians of the outage protocol).",
+        goals_table(goals),
+    )
+
+
+def _vs_ekf_section(agg: dict) -> list[str]:
+    return ["## Online learning vs the EKFs", ""] + _lines(
+        improvement_sentence(agg, "online"),
+        "Overall change of the learned methods against each EKF, 100·(method − EKF)/EKF, beside the paper's "
+        "(its EKF is much weaker than ours: 0.738 m m-ATE_xy):",
+        paper_ratios_table(agg),
+        "Every method against the better EKF (per metric), per group:",
+        improvements_table(agg),
+    )
+
+
+def _bias_section(agg: dict) -> list[str]:
+    if not any(r in agg.get(OVERALL, {}) for r in RAW_OF):
+        return []
+    return ["## What the bias handling changed", ""] + _lines(
+        "Overall means without (before issue 8) and with the shared bias handling:", bias_handling_table(agg)
+    )
+
+
+def _paper_section(ctx: dict, agg: dict) -> list[str]:
+    L = ", ".join(f"{v:g}" for v in ctx["segment_lengths"])
+    out = ["## Our numbers next to the paper's", ""] + _lines(
+        "Cells are *ours | paper* (mean ± std); the paper's EKF row is set against our stock-style EKF. The paper's "
+        "data are a real Jackal with a T265 in one room; ours are simulated (docs/simulator.md), and the paper does "
+        f"not state its segment lengths (ours: {L} m), nor whether its ± is over sequences or over segments: compare "
+        "orders of magnitude and rankings, not digits.",
+        side_by_side(agg),
+    )
     if OVERALL in agg:
-        w("## Rankings (Overall means, lower is better)")
-        w("")
-        for k, h in zip(METRIC_KEYS, METRIC_HEADERS):
-            w(f"- {h}: {ranking(agg[OVERALL], k)}")
-        w("")
-    if ctx.get("drift"):
-        d = ctx["drift"]
-        w("## Heading drift (diagnostic)")
-        w("")
-        w(
-            "Signed heading drift of each method [mrad/s]: the least-squares slope of θ_est − θ_VIO against time, "
-            "mean ± std over sequences. The first row is each test sequence's own gyro bias (mean of wz − VIO yaw "
-            "rate): integrating the raw gyro (the prior) drifts by exactly that. In the simulator every run draws "
-            "its own turn-on gyro bias (docs/simulator.md), so a bias learned on the training stream does not carry "
-            "over to a test sequence."
-        )
-        w("")
-        w(drift_table(d["methods"], d["types"], d["gyro_bias"], d.get("train_gyro_bias")))
-        if "ekf" in fitted:
-            w(
-                f"The EKF subtracts the bias tune_ekf estimated on the training stream, "
-                f"{1e3 * fitted['ekf']['gyro_bias']:+.2f} mrad/s.".replace("-", "−")
-            )
-        w("")
-    w("## Figures")
-    w("")
-    fig = ctx["figures"]
-    cut = ", ".join(METHODS.get(m, m) for m in ctx["cut"])
-    w(
-        f"**Trajectories** on {ctx['figure_sequence']} (paper Fig. 5): every method integrated open-loop from the "
-        "first VIO pose." + (f" Axes are cut at the VIO extent ± 1.5 m; {cut} leave(s) that area." if cut else "")
+        out += ["## Rankings (Overall means, lower is better)", ""]
+        out += [f"- {h}: {ranking(agg[OVERALL], k)}" for k, h in zip(METRIC_KEYS, METRIC_HEADERS)] + [""]
+    return out
+
+
+def _drift_section(ctx: dict) -> list[str]:
+    if not ctx.get("drift"):
+        return []
+    return ["## Heading drift (diagnostic)", ""] + _lines(
+        "Signed heading drift of each method [mrad/s]: the least-squares slope of θ_est − θ_VIO against time, mean ± "
+        "std over sequences. The first row is each test sequence's own gyro bias (mean of wz − VIO yaw rate; "
+        "reference only): integrating the raw gyro drifts by exactly that. In the simulator every run draws its own "
+        "turn-on gyro bias (docs/simulator.md), so a bias learned on the training stream does not carry over. The "
+        "shared estimator can only use a test sequence's standstills: the round (A) and infinite-shaped (B) drives "
+        "never stop, so there every gyro-integrating method drifts by the sequence's full bias; the irregular (C) "
+        "drives stop and go.",
+        drift_table(ctx["drift"]),
     )
-    w("")
-    w(f"![trajectories]({fig['trajectories']})")
-    w("")
-    w("**Absolute position and orientation error over time** on the same sequence (paper Fig. 6).")
-    w("")
-    w(f"![errors]({fig['errors']})")
-    w("")
+
+
+def _outage_section(ctx: dict) -> list[str]:
+    table, proto = ctx.get("outage"), ctx.get("outage_protocol")
+    if not table or not proto:
+        return []
+    c = proto["config"]
+    sess = proto["sessions"]
+    counts = f"{len(proto['trials'])} starts, each an outage of " + ", ".join(f"{d}" for d in proto["counts"]) + " s"
+    s_lines = ["| session | seed | profile | duration [s] | valid labels | standstill fused | final bias estimate |"]
+    s_lines.append("|---|---|---|---|---|---|---|")
+    for x in sess:
+        b = x["bias_final"]
+        s_lines.append(
+            f"| {x['name']} | {x['seed']} | {x['profile']} | {x['duration_s']:.0f} | {100 * x['label_valid']:.1f} % | "
+            f"{100 * x['still_fraction']:.1f} % | {1e3 * b['bias']:+.2f} ± {1e3 * b['std']:.2f} mrad/s |".replace(
+                "-", "−"
+            )
+        )
+    on = proto.get("online") or []
+    online_txt = None
+    if on:
+        steps = sum(o["steps"] for o in on)
+        online_txt = (
+            f"Online learning on the sessions' own labelled streams: {steps:,} Adam steps in all "
+            f"({steps / len(on):.0f} per session), {proto['seconds'].get('online_learning', 0):.0f} s."
+        )
+    out = ["## Deployment protocol: VIO outages", ""] + _lines(
+        f"{len(sess)} sessions of {c['session_s']:g} s (profile `{c['profile']}`: random teleoperation with an "
+        "operator's 5–30 s pauses, docs/simulator.md; a new power-up each, seeds "
+        f"{c['session_seed']}–{c['session_seed'] + len(sess) - 1}). While VIO is healthy the online learner "
+        "continues on the session's labelled stream through the trainer's code path, starting from the snapshot "
+        "trained on the training stream, and the shared bias estimator runs on standstills and the VIO heading. "
+        f"Outages ({counts}: the durations share their starts, a 30 s outage is the first 30 s of the 300 s one) "
+        f"start at uniformly drawn samples after the first {c['warmup_s']:g} s (numpy default_rng([{c['trial_seed']}, "
+        "session index]); a start with an invalid label at the start or at the end of any duration is drawn again). "
+        "Each start is an independent trial from the VIO pose there, every method's state frozen then (the online "
+        "snapshot at that sample, the bias estimate held for the whole outage); errors are against VIO at the end "
+        "of each duration. The batch-learned model is the paper protocol's (trained once, not per session).",
+        "End-of-outage position error [m] and heading error [rad] against VIO, median / 90th percentile over the "
+        "trials:",
+        outage_table(table),
+        None
+        if not proto.get("against_truth")
+        else "Diagnostic (simulated sessions only): the same outages against the simulator's true motion since the "
+        "outage start, and VIO's own error over the same intervals. VIO drifts too (docs/simulator.md: a position "
+        "walk of 5 mm/√m and a yaw walk of 1 mrad/√m driven): its row is what a perfect odometry would score in the "
+        "table above, the floor under every method there.",
+        None if not proto.get("against_truth") else outage_table(proto["against_truth"]),
+        "![outage errors](" + ctx["figures"].get("outage", "outage_errors.png") + ")",
+        online_txt,
+        "\n".join(s_lines),
+    )
+    return out
+
+
+def _figures_section(ctx: dict) -> list[str]:
+    fig = ctx["figures"]
+    L = ", ".join(f"{v:g}" for v in ctx["segment_lengths"])
+    cut = ", ".join(METHODS.get(m, m) for m in ctx["cut"])
+    out = ["## Figures", ""] + _lines(
+        f"**Trajectories** on {ctx['figure_sequence']} (paper Fig. 5): every method integrated open-loop from the "
+        "first VIO pose." + (f" Axes are cut at the VIO extent ± 1.5 m; {cut} leave(s) that area." if cut else ""),
+        f"![trajectories]({fig['trajectories']})",
+        "**Absolute position and orientation error over time** on the same sequence (paper Fig. 6).",
+        f"![errors]({fig['errors']})",
+    )
     if "histograms" in fig:
-        w(
+        out += _lines(
             f"**Histograms of the Segment Errors of test B** (paper Fig. 4): every start of every B sequence, "
-            f"lengths {L} m pooled; position left, orientation right."
+            f"lengths {L} m pooled; position left, orientation right.",
+            f"![histograms]({fig['histograms']})",
         )
-        w("")
-        w(f"![histograms]({fig['histograms']})")
-        w("")
     if "learning_curve" in fig:
-        w(
-            f"**Learning curve**: the online learner's snapshot every {ctx['curve_every']:,} training samples, "
-            f"evaluated (same protocol and metrics) on a fixed subset of the test set, the first sequence of each "
-            f"group ({', '.join(ctx['curve_subset'])}); horizontal lines are the methods trained once, on the same "
-            "subset."
+        out += _curve_section(ctx)
+    return out
+
+
+def _curve_section(ctx: dict) -> list[str]:
+    out = _lines(
+        f"**Learning curve**: the online learner's snapshot every {ctx['curve_every']:,} training samples, "
+        f"evaluated (same protocol and metrics) on a fixed subset of the test set, the first sequence of each "
+        f"group ({', '.join(ctx['curve_subset'])}); horizontal lines are the methods trained once, on the same "
+        "subset.",
+        f"![learning curve]({ctx['figures']['learning_curve']})",
+    )
+    for m, c in ctx["curves"].items():
+        if not c:
+            continue
+        rows = ["| samples seen | " + " | ".join(METRIC_HEADERS) + " |", "|---|" + "---|" * len(METRIC_HEADERS)]
+        picks = c if len(c) <= 12 else [c[i] for i in np.unique(np.linspace(0, len(c) - 1, 12).round().astype(int))]
+        rows += [f"| {n:,} | " + " | ".join(_f(v[k]) for k in METRIC_KEYS) + " |" for n, v in picks]
+        out += _lines(f"{METHODS.get(m, m)} on the curve subset:", "\n".join(rows))
+    refs = ctx.get("curve_references") or {}
+    if refs:
+        out += _lines(
+            "Reference methods on the same subset: "
+            + "; ".join(f"{METHODS.get(m, m)} " + ", ".join(_f(v[k]) for k in METRIC_KEYS) for m, v in refs.items())
+            + " (m-ATE_xy, m-ATE_θ, SE_xy, SE_θ)."
         )
-        w("")
-        w(f"![learning curve]({fig['learning_curve']})")
-        w("")
-        for m, c in ctx["curves"].items():
-            if not c:
-                continue
-            w(f"{METHODS.get(m, m)} on the curve subset:")
-            w("")
-            w("| samples seen | " + " | ".join(METRIC_HEADERS) + " |")
-            w("|---|" + "---|" * len(METRIC_HEADERS))
-            picks = c if len(c) <= 12 else [c[i] for i in np.unique(np.linspace(0, len(c) - 1, 12).round().astype(int))]
-            for n, v in picks:
-                w(f"| {n:,} | " + " | ".join(_f(v[k]) for k in METRIC_KEYS) + " |")
-            w("")
-        refs = ctx.get("curve_references") or {}
-        if refs:
-            w(
-                "Reference methods on the same subset: "
-                + "; ".join(f"{METHODS.get(m, m)} " + ", ".join(_f(v[k]) for k in METRIC_KEYS) for m, v in refs.items())
-                + " (m-ATE_xy, m-ATE_θ, SE_xy, SE_θ)."
+    return out
+
+
+def _method_lines(ctx: dict) -> list[str]:
+    """One bullet per method as run."""
+    fitted, out = ctx["fitted"], []
+    for key, f in fitted.items():
+        if key not in METHODS:
+            continue
+        name = METHODS[key]
+        if key == "wheel":
+            out.append(
+                f"- **{name}**: common/kinematics.wheel_deltas with the stock effective track "
+                f"{f['track_eff']:.5f} m (robot description {f.get('robot', 'jackal')}), exact arcs."
             )
-            w("")
-    w("## The methods as run")
-    w("")
-    if "wheel" in fitted:
-        w(
-            f"- **Wheel odometry (raw)**: common/kinematics.wheel_deltas with the stock effective track "
-            f"{fitted['wheel']['track_eff']:.5f} m (robot description {fitted['wheel'].get('robot', 'jackal')}), "
-            "exact arcs."
-        )
-    if "ekf" in fitted:
-        e = fitted["ekf"]
-        noise = ", ".join(f"{k} {v:.3g}" for k, v in e["noise"].items() if v is not None)
-        off = [k for k, v in e["noise"].items() if v is None]
-        w(
-            f"- **EKF** (common/ekf.py, robot_localization-style planar filter fusing wheel vx, vy = 0, wheel ω, "
-            f"gyro ω and accelerometer ax): noise tuned by `tune_ekf` on the training stream only "
-            f"({e['n_windows']} windows of {e['segment_s']:g} s, score = {e['score']}: default "
-            f"{_f(e['default_score'], 4)} → tuned {_f(e['best_score'], 4)}); gyro bias {e['gyro_bias']:.5f} rad/s; "
-            f"{noise}"
-            + (f"; not fused: {', '.join(off)}" if off else "")
-            + f". Tuning took {timings.get('ekf_tuning', 0):.0f} s."
-        )
-    if "prior" in fitted:
-        w(
-            "- **Prior only (gyro-wheel)**: common/prior.py's gyro-wheel prior (wheel translation along an arc whose "
-            "heading change is the raw gyro wz·dt, no bias removed), integrated without any network: what the "
-            "networks with a prior start from."
-        )
-    for key in ("online", "online_noprior"):
-        if key in fitted:
-            o = fitted[key]
-            w(
-                f"- **{METHODS[key]}**: common/online.OnlineLearner (the trainer service's loop), prior "
-                f"`{o['arch']['prior']}`, lr {o['lr']:g}, batch {o['batch_size']}, normalisation fitted on the first "
-                f"{o['warmup']} pairs; one pass in recording order over {o['samples_seen']:,} samples = "
-                f"{o['pairs_seen']:,} labelled windows → {o['steps']:,} Adam steps ({o['pairs_unused']} pairs left "
-                f"waiting for a batch), {o['seconds']:.0f} s of training ({o['ms_per_step']:.1f} ms per step incl. "
-                f"sample handling); mean loss of the last 100 steps {_f(o['final_loss_mean_last_100'])} "
-                "(standardised MAE). The final snapshot is evaluated through WeightSnapshot → Predictor."
+        elif "noise" in f:
+            noise = ", ".join(f"{k} {v:.3g}" for k, v in f["noise"].items() if v is not None)
+            off = [k for k, v in f["noise"].items() if v is None]
+            bias = (
+                "samples compensated by the shared estimator (no constant bias)"
+                if f["inputs"] == "bias_compensated"
+                else f"raw samples, constant gyro bias {f['gyro_bias']:.5f} rad/s measured on the training stream"
             )
-    for key in ("batch", "ffnn"):
-        if key in fitted:
-            b = fitted[key]
-            arch = b["arch"]
+            out.append(
+                f"- **{name}** (common/ekf.py, planar robot_localization-style filter; {bias}): noise tuned by "
+                f"`tune_ekf` on the training stream only ({f['n_windows']} windows of {f['segment_s']:g} s, score = "
+                f"{f['score']}: default {_f(f['default_score'], 4)} → tuned {_f(f['best_score'], 4)}); {noise}"
+                + (f"; not fused: {', '.join(off)}" if off else "")
+                + f". Tuning took {f.get('seconds', 0):.0f} s."
+            )
+        elif "prior" in f and "arch" not in f:
+            gyro = "the compensated gyro" if f.get("inputs") == "bias_compensated" else "the raw gyro"
+            out.append(
+                f"- **{name}**: common/prior.py's gyro-wheel prior (wheel translation along an arc whose heading "
+                f"change is {gyro} wz·dt), integrated without any network: what the networks start from."
+            )
+        elif "steps" in f and "pairs_seen" in f:
+            out.append(
+                f"- **{name}**: common/online.OnlineLearner (the trainer service's loop), prior "
+                f"`{f['arch']['prior']}`, "
+                f"inputs `{f['arch'].get('inputs', 'raw')}`, lr {f['lr']:g}, batch {f['batch_size']}, normalisation "
+                f"fitted on the first {f['warmup']} pairs; one pass in recording order over {f['samples_seen']:,} "
+                f"samples = {f['pairs_seen']:,} labelled windows → {f['steps']:,} Adam steps "
+                f"({f['pairs_unused']} pairs left waiting for a batch), {f['seconds']:.0f} s of training "
+                f"({f['ms_per_step']:.1f} ms per step incl. "
+                f"sample handling); mean loss of the last 100 steps {_f(f['final_loss_mean_last_100'])} (standardised "
+                "MAE). The final snapshot is evaluated through WeightSnapshot → Predictor."
+            )
+        elif "history" in f:
+            arch = f["arch"]
             desc = (
                 "the paper's network (ModelConfig())"
                 if arch["arch"] == "remnet2d"
                 else f"MLP {arch['layers']} × {arch['hidden']} on the flattened window (ModelConfig(arch='ffnn'))"
             )
-            hist = "; ".join(f"{h['epoch']}: {h['train_loss']:.4f} / {h['val_loss']:.4f}" for h in b["history"])
-            w(
-                f"- **{METHODS[key]}**: {desc}, prior `{arch['prior']}`; {b['n_train']:,} training / {b['n_val']:,} "
-                f"validation pairs (contiguous 80/20 split in time, the training part shuffled every epoch); Adam lr "
-                f"{b['lr']:g}, batch {b['batch_size']}, MAE; at most {b['max_epochs']} epochs, early stopping with "
-                f"patience {b['patience']} on the validation loss, best weights restored: {b['epochs_run']} epoch(s) "
-                f"run, best epoch {b['best_epoch']}, {b['seconds']:.0f} s. Epoch: train / validation loss "
-                f"(standardised MAE): {hist}."
+            hist = "; ".join(f"{h['epoch']}: {h['train_loss']:.4f} / {h['val_loss']:.4f}" for h in f["history"])
+            out.append(
+                f"- **{name}**: {desc}, prior `{arch['prior']}`, inputs `{arch.get('inputs', 'raw')}`; "
+                f"{f['n_train']:,} training / {f['n_val']:,} validation pairs (contiguous 80/20 split in time, the "
+                f"training part shuffled every epoch); Adam lr {f['lr']:g}, batch {f['batch_size']}, MAE; at most "
+                f"{f['max_epochs']} epochs, early stopping with patience {f['patience']} on the validation loss, best "
+                f"weights restored: {f['epochs_run']} epoch(s) run, best epoch {f['best_epoch']}, "
+                f"{f['seconds']:.0f} s. "
+                f"Epoch: train / validation loss (standardised MAE): {hist}."
             )
-    w("")
+    return out
+
+
+def _methods_section(ctx: dict) -> list[str]:
+    return ["## The methods as run", ""] + _method_lines(ctx) + [""]
+
+
+def _evo_section(ctx: dict) -> list[str]:
     ev = ctx["evo"]
-    w("## evo cross-check of this report")
-    w("")
-    if ev.get("available"):
-        w(
-            f"The exported TUM files were read back with evo and compared with our metrics. evo APE "
-            f"(translation_part / rotation_angle_rad, mean, no alignment) vs our m-ATE over every sequence and "
-            f"method: largest absolute difference {ev['ape_max_abs_diff_xy']:.1e} m and "
-            f"{ev['ape_max_abs_diff_th']:.1e} rad (rounding of the TUM text)."
+    L = ", ".join(f"{v:g}" for v in ctx["segment_lengths"])
+    if not ev.get("available"):
+        return ["## evo cross-check of this report", ""] + _lines(
+            "Skipped: evo is not installed (`pip install -e .[test]`) or the TUM export was disabled."
         )
-        w("")
-        w(
-            f"evo RPE (delta {L} m, all pairs, pairs from the reference, rel_delta_tol 0.1, averaged over the "
-            f"lengths) vs our Segment Error on {ev['rpe_sequence']}; the two differ by the segment-end rule "
-            "(docs/evaluation.md):"
-        )
-        w("")
-        w("| method | SE_xy ours | evo RPE | SE_θ ours | evo RPE |")
-        w("|---|---|---|---|---|")
-        for m, r in ev["rpe"].items():
-            w(
-                f"| {METHODS.get(m, m)} | {_f(r['se_xy'], 4)} | {_f(r['evo_se_xy'], 4)} | {_f(r['se_th'], 4)} | "
-                f"{_f(r['evo_se_th'], 4)} |"
-            )
-    else:
-        w("Skipped: evo is not installed (`pip install -e .[test]`) or the TUM export was disabled.")
-    w("")
-    w("## Test sequences")
-    w("")
-    w("| sequence | test | profile | seed | duration [s] | samples | VIO path length [m] | valid labels |")
-    w("|---|---|---|---|---|---|---|---|")
-    for t in tests:
-        w(
-            f"| {t['name']} | {t['type']} | {t.get('profile') or '-'} | {t.get('seed') or '-'} | {t['duration']:.0f} | "
-            f"{t['samples']:,} | {t['path_length']:.1f} | {100 * t['label_valid']:.1f} % |"
-        )
-    w("")
-    w("## Timings and files")
-    w("")
-    w("Seconds: " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items()) + ".")
-    w("")
-    w(
-        "- `per_sequence.csv`: every metric of every method on every sequence; `results.json`: everything above "
-        "(configuration, fitted parameters, learning curves, aggregates)."
+    rows = ["| method | SE_xy ours | evo RPE | SE_θ ours | evo RPE |", "|---|---|---|---|---|"]
+    rows += [
+        f"| {METHODS.get(m, m)} | {_f(r['se_xy'], 4)} | {_f(r['evo_se_xy'], 4)} | {_f(r['se_th'], 4)} | "
+        f"{_f(r['evo_se_th'], 4)} |"
+        for m, r in ev["rpe"].items()
+    ]
+    return ["## evo cross-check of this report", ""] + _lines(
+        f"The exported TUM files were read back with evo and compared with our metrics. evo APE "
+        f"(translation_part / rotation_angle_rad, mean, no alignment) vs our m-ATE over every sequence and "
+        f"method: largest absolute difference {ev['ape_max_abs_diff_xy']:.1e} m and "
+        f"{ev['ape_max_abs_diff_th']:.1e} rad (rounding of the TUM text).",
+        f"evo RPE (delta {L} m, all pairs, pairs from the reference, rel_delta_tol 0.1, averaged over the "
+        f"lengths) vs our Segment Error on {ev['rpe_sequence']}; the two differ by the segment-end rule "
+        "(docs/evaluation.md):",
+        "\n".join(rows),
     )
-    w(
+
+
+def _tests_section(ctx: dict) -> list[str]:
+    rows = [
+        "| sequence | test | profile | seed | duration [s] | samples | VIO path length [m] | valid labels |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    rows += [
+        f"| {t['name']} | {t['type']} | {t.get('profile') or '-'} | {t.get('seed') or '-'} | {t['duration']:.0f} | "
+        f"{t['samples']:,} | {t['path_length']:.1f} | {100 * t['label_valid']:.1f} % |"
+        for t in ctx["tests"]
+    ]
+    return ["## Test sequences", ""] + _lines("\n".join(rows))
+
+
+def _timings_section(ctx: dict) -> list[str]:
+    return ["## Timings and files", ""] + _lines(
+        "Seconds: " + ", ".join(f"{k} {v:.0f}" for k, v in ctx["timings"].items()) + ".",
+        "- `per_sequence.csv`: every metric of every method on every sequence; `results.json`: everything above "
+        "(configuration, fitted parameters, learning curves, aggregates; `outage`: the outage table, "
+        "`outage_protocol`: its settings, sessions and every trial).\n"
         "- `traj/<sequence>/<method>.tum` and `traj/<sequence>/vio.tum`: trajectories in TUM format "
         "(timestamp x y z qx qy qz qw; z = 0, yaw quaternion; timestamps in s from the sequence start), e.g. "
         "`evo_ape tum traj/S/vio.tum traj/S/online.tum` and `evo_rpe tum traj/S/vio.tum traj/S/online.tum "
         "--delta 1 --delta_unit m --all_pairs --pairs_from_reference`. With `data/`, they are not committed "
-        "(`.gitignore`): rerun the command to get them."
+        "(`.gitignore`): rerun the command to get them.",
     )
-    w("")
-    return "\n".join(out)
+
+
+def render_markdown(ctx: dict, agg: dict[str, dict[str, dict]]) -> str:
+    """report.md: the sections in order."""
+    sections = [
+        _header(ctx),
+        _knowledge_section(ctx),
+        _table1_section(agg),
+        _goals_section(ctx, agg),
+        _vs_ekf_section(agg),
+        _bias_section(agg),
+        _paper_section(ctx, agg),
+        _drift_section(ctx),
+        _outage_section(ctx),
+        _figures_section(ctx),
+        _methods_section(ctx),
+        _evo_section(ctx),
+        _tests_section(ctx),
+        _timings_section(ctx),
+    ]
+    return "\n".join(line for sec in sections for line in sec)
