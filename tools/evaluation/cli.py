@@ -181,6 +181,7 @@ class Run:
     tum_files: dict[str, dict[str, str]] = field(default_factory=dict)
     drift: dict = field(default_factory=dict)
     outage: outage.OutageResult | None = None
+    load: tuple[float, float] | None = None  # 1-minute load average at the start and the end
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -188,6 +189,7 @@ def main(argv: list[str] | None = None) -> int:
     args = cli.parse_args(build_parser(), argv)
     torch.set_num_threads(max(1, args.threads))
     t_wall = time.monotonic()
+    load_start = os.getloadavg()[0]
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, ".gitignore"), "w") as f:  # recordings and trajectories stay out of git
         f.write("data/\ntraj/\n")
@@ -212,6 +214,7 @@ def main(argv: list[str] | None = None) -> int:
         stage(run)
         run.timings[stage.__name__] = time.monotonic() - t0
     run.timings["total"] = time.monotonic() - t_wall
+    run.load = (load_start, os.getloadavg()[0])
     agg = write_outputs(run)
     print("\n" + report.table1(agg) + "\n")
     print(report.improvement_sentence(agg))
@@ -492,7 +495,11 @@ def evo_crosscheck(run: Run) -> None:
     if evo["available"]:
         by_key = {(r.sequence, r.method): r for r in run.results}
         d_xy, d_th = [], []
-        for seq in tqdm(run.tests, desc="evo APE check", unit="seq", disable=not run.progress):
+        # The curve subset (one sequence per group): every row goes through the same metric and TUM code,
+        # so this checks that code; all 19 sequences took ≈ 75 s of the 20-minute budget.
+        ape_seqs = run.subset or run.tests
+        evo["ape_sequences"], evo["ape_methods"] = [s.name for s in ape_seqs], checked
+        for seq in tqdm(ape_seqs, desc="evo APE check", unit="seq", disable=not run.progress):
             f = run.tum_files[seq.name]
             for m in checked:
                 a_xy, a_th = evo_check.ape_files(f["vio"], f[m])
@@ -562,6 +569,7 @@ def write_outputs(run: Run) -> dict:
         "patience": args.patience,
         **extras.get("_configs", {}),
         "threads": args.threads,
+        "load": run.load,
         "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, {args.threads} thread(s)",
         "curves": run.curves,
         "outage": _outage_table(run),

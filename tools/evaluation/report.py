@@ -315,11 +315,11 @@ def drift_table(drift: dict) -> str:
     groups = [g for g in dict.fromkeys(seq_types.values())] + [OVERALL]
     lines = ["| | " + " | ".join(groups) + " |", "|---|" + "---|" * len(groups)]
 
-    def row(name: str, per_seq: dict[str, float], scale: float = 1e3, digits: int = 2) -> str:
+    def row(name: str, per_seq: dict[str, float], scale: float = 1e3, digits: int = 2, sign: str = "+") -> str:
         cells = []
         for g in groups:
             ms = mean_std(scale * v for s, v in per_seq.items() if g == OVERALL or seq_types[s] == g)
-            cell = f"{ms[0]:+.{digits}f} ± {ms[1]:.{digits}f}".replace("-", "−")
+            cell = f"{ms[0]:{sign}.{digits}f} ± {ms[1]:.{digits}f}".replace("-", "−")
             cells.append(cell if math.isfinite(ms[0]) else "n/a")
         return f"| {name} | " + " | ".join(cells) + " |"
 
@@ -328,7 +328,7 @@ def drift_table(drift: dict) -> str:
         lines.append(
             row("bias removed by the shared estimator (standstill only; mean over the sequence)", drift["bias_removed"])
         )
-        lines.append(row("fraction of samples fused as standstill [%]", drift["still_fraction"], 100.0, 1))
+        lines.append(row("fraction of samples fused as standstill [%]", drift["still_fraction"], 100.0, 1, ""))
     for m in _ordered(drift["methods"]):
         lines.append(row(METHODS.get(m, m), drift["methods"][m]))
     tb = drift.get("train_gyro_bias")
@@ -568,7 +568,14 @@ def _header(ctx: dict) -> list[str]:
         title,
         f"Reproduce from the repository root with `{ctx['command']}` (add `--data DIR` to reuse a cache). "
         f"Written {ctx['date']} at commit {ctx['git']}; {ctx['machine']}; wall time "
-        f"{ctx['timings']['total'] / 60:.1f} min.",
+        f"{ctx['timings']['total'] / 60:.1f} min"
+        + (
+            f" (1-minute load average {ctx['load'][0]:.1f} at the start, {ctx['load'][1]:.1f} at the end: the machine "
+            "is shared)"
+            if ctx.get("load")
+            else ""
+        )
+        + ".",
         "\n".join(
             [
                 f"- **Training stream**: {ctx['train_samples']:,} samples at 25 Hz ({ctx['train_samples'] * 0.04:.0f} "
@@ -815,29 +822,30 @@ def _method_lines(ctx: dict) -> list[str]:
                 else f"raw samples, constant gyro bias {f['gyro_bias']:.5f} rad/s measured on the training stream"
             )
             out.append(
-                f"- **{name}** (common/ekf.py, planar robot_localization-style filter; {bias}): noise tuned by "
-                f"`tune_ekf` on the training stream only ({f['n_windows']} windows of {f['segment_s']:g} s, score = "
-                f"{f['score']}: default {_f(f['default_score'], 4)} → tuned {_f(f['best_score'], 4)}); {noise}"
+                f"- **{name}** (common/odometry/ekf.py, planar robot_localization-style filter; {bias}): noise "
+                f"tuned by `tune_ekf` on the training stream only ({f['n_windows']} windows of {f['segment_s']:g} s, "
+                f"score = {f['score']}: default {_f(f['default_score'], 4)} → tuned {_f(f['best_score'], 4)}); {noise}"
                 + (f"; not fused: {', '.join(off)}" if off else "")
                 + f". Tuning took {f.get('seconds', 0):.0f} s."
             )
         elif "prior" in f and "arch" not in f:
             gyro = "the compensated gyro" if f.get("inputs") == "bias_compensated" else "the raw gyro"
             out.append(
-                f"- **{name}**: common/prior.py's gyro-wheel prior (wheel translation along an arc whose heading "
-                f"change is {gyro} wz·dt), integrated without any network: what the networks start from."
+                f"- **{name}**: common/learning/prior.py's gyro-wheel prior (wheel translation along an arc whose "
+                f"heading change is {gyro} wz·dt), integrated without any network: what the networks start from."
             )
         elif "steps" in f and "pairs_seen" in f:
             out.append(
-                f"- **{name}**: common/online.OnlineLearner (the trainer service's loop), prior "
-                f"`{f['arch']['prior']}`, "
+                f"- **{name}**: common/learning/online.OnlineLearner (the trainer service's loop), prior "
+                f"`{f['arch']['prior']}`, heading `{f['arch'].get('heading', 'learned')}`, "
                 f"inputs `{f['arch'].get('inputs', 'raw')}`, lr {f['lr']:g}, batch {f['batch_size']}, normalisation "
                 f"fitted on the first {f['warmup']} pairs; one pass in recording order over {f['samples_seen']:,} "
                 f"samples = {f['pairs_seen']:,} labelled windows → {f['steps']:,} Adam steps "
                 f"({f['pairs_unused']} pairs left waiting for a batch), {f['seconds']:.0f} s of training "
                 f"({f['ms_per_step']:.1f} ms per step incl. "
                 f"sample handling); mean loss of the last 100 steps {_f(f['final_loss_mean_last_100'])} (standardised "
-                "MAE). The final snapshot is evaluated through WeightSnapshot → Predictor."
+                "MAE over the corrected components). The final snapshot is evaluated through WeightSnapshot → "
+                "Predictor (ONNX Runtime, the inference service's backend)."
             )
         elif "history" in f:
             arch = f["arch"]
@@ -848,13 +856,14 @@ def _method_lines(ctx: dict) -> list[str]:
             )
             hist = "; ".join(f"{h['epoch']}: {h['train_loss']:.4f} / {h['val_loss']:.4f}" for h in f["history"])
             out.append(
-                f"- **{name}**: {desc}, prior `{arch['prior']}`, inputs `{arch.get('inputs', 'raw')}`; "
+                f"- **{name}**: {desc}, prior `{arch['prior']}`, inputs `{arch.get('inputs', 'raw')}`, heading "
+                f"`{arch.get('heading', 'learned')}`; "
                 f"{f['n_train']:,} training / {f['n_val']:,} validation pairs (contiguous 80/20 split in time, the "
                 f"training part shuffled every epoch); Adam lr {f['lr']:g}, batch {f['batch_size']}, MAE; at most "
                 f"{f['max_epochs']} epochs, early stopping with patience {f['patience']} on the validation loss, best "
                 f"weights restored: {f['epochs_run']} epoch(s) run, best epoch {f['best_epoch']}, "
                 f"{f['seconds']:.0f} s. "
-                f"Epoch: train / validation loss (standardised MAE): {hist}."
+                f"Epoch: train / validation loss (standardised MAE over the corrected components): {hist}."
             )
     return out
 
@@ -878,8 +887,10 @@ def _evo_section(ctx: dict) -> list[str]:
     ]
     return ["## evo cross-check of this report", ""] + _lines(
         f"The exported TUM files were read back with evo and compared with our metrics. evo APE "
-        f"(translation_part / rotation_angle_rad, mean, no alignment) vs our m-ATE over every sequence and "
-        f"method: largest absolute difference {ev['ape_max_abs_diff_xy']:.1e} m and "
+        f"(translation_part / rotation_angle_rad, mean, no alignment) vs our m-ATE on "
+        f"{', '.join(ev.get('ape_sequences', ['every sequence']))}, for "
+        f"{', '.join(METHODS.get(m, m) for m in ev.get('ape_methods', []))} (one metric code for every row): "
+        f"largest absolute difference {ev['ape_max_abs_diff_xy']:.1e} m and "
         f"{ev['ape_max_abs_diff_th']:.1e} rad (rounding of the TUM text).",
         f"evo RPE (delta {L} m, all pairs, pairs from the reference, rel_delta_tol 0.1, averaged over the "
         f"lengths) vs our Segment Error on {ev['rpe_sequence']}; the two differ by the segment-end rule "
