@@ -134,21 +134,17 @@ EPOCH_NS = 1_750_000_000 * 10**9
 
 
 def _rpy(roll, pitch, yaw) -> np.ndarray:
-    cr, sr, cp, sp, cy, sy = (
-        math.cos(roll),
-        math.sin(roll),
-        math.cos(pitch),
-        math.sin(pitch),
-        math.cos(yaw),
-        math.sin(yaw),
-    )
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
+    """Rz(yaw) Ry(pitch) Rx(roll) composed from the three elementary rotations (an independent
+    spelling of odomlearn's rotations.rpy_matrix: this peer is the test's oracle)."""
+
+    def about(axis: int, a: float) -> np.ndarray:
+        i, j = [k for k in range(3) if k != axis]
+        m = np.eye(3)
+        m[i, i] = m[j, j] = math.cos(a)
+        m[i, j], m[j, i] = -math.sin(a), math.sin(a)
+        return m.T if axis == 1 else m  # Ry's sines sit the other way round
+
+    return about(2, yaw) @ about(1, pitch) @ about(0, roll)
 
 
 def robot_messages(

@@ -131,6 +131,14 @@ class GyroBiasEstimator:
         self.p_dd = 0.0
         self.p_bd = 0.0
 
+    def _link(self, label_theta: float) -> None:
+        """Begin a link at this VIO heading: d is the offset between VIO and the raw gyro integral."""
+        self.linked = True
+        self.phi = 0.0
+        self.d = -float(label_theta)
+        self.p_dd = self._r_vio
+        self.p_bd = 0.0
+
     # -- properties -----------------------------------------------------------------------
     @property
     def bias(self) -> float:
@@ -180,22 +188,14 @@ class GyroBiasEstimator:
             if self.linked:
                 self._unlink()
         elif not self.linked:
-            self.linked = True
-            self.phi = 0.0
-            self.d = -float(label_theta)
-            self.p_dd = self._r_vio
-            self.p_bd = 0.0
+            self._link(label_theta)
         else:
             nu = (self.phi - float(label_theta) - self.d + math.pi) % _TWO_PI - math.pi
             s = self.p_dd + self._r_vio
             if nu * nu > c.gate_sigma**2 * s:
                 self.rejected_vio += 1  # a VIO heading jump (relocalisation): restart the link
                 self.link_restarts += 1
-                self.linked = True
-                self.phi = 0.0
-                self.d = -float(label_theta)
-                self.p_dd = self._r_vio
-                self.p_bd = 0.0
+                self._link(label_theta)
             else:
                 k_d, k_b = self.p_dd / s, self.p_bd / s
                 self.d += k_d * nu
