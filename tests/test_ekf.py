@@ -1,6 +1,7 @@
 """Planar EKF baseline: kinematics, covariance health, gating, batch/single agreement, tuning."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -136,8 +137,9 @@ def test_tune_ekf_on_synthetic_data():
     valid = np.ones(len(u), dtype=bool)
     valid[700:720] = False  # a label dropout splits the windows
     noise, report = tune_ekf(u, labels, valid, TRACK, segment_s=15.0)
-    vals = [v for v in noise.to_dict().values() if v is not None]
+    vals = [v for k, v in noise.to_dict().items() if v is not None and k != "rates_over_interval"]
     assert all(math.isfinite(v) and v > 0 for v in vals)
+    assert noise.rates_over_interval is False  # the default order unless asked
     assert report["best_score"] <= report["default_score"]
     assert math.isfinite(report["best_score"])
     assert report["gyro_bias_estimate"] == pytest.approx(0.01, abs=2e-3)
@@ -145,3 +147,43 @@ def test_tune_ekf_on_synthetic_data():
     tuned = mate(labels, run_ekf(u, noise, TRACK, start=labels[0], gyro_bias=report["gyro_bias"]))
     default = mate(labels, run_ekf(u, None, TRACK, start=labels[0]))
     assert tuned[0] + tuned[1] < default[0] + default[1]
+
+
+def test_rates_over_interval_removes_the_one_sample_lag():
+    # Noise-free drive whose yaw rate changes: the label heading after sample n includes sample n's
+    # rate. robot_localization's order integrates it one step later; fusing first does not.
+    n = 500
+    t = np.arange(n) * DT
+    w = 0.8 * np.sin(2 * math.pi * t / 4.0)
+    u = np.zeros((n, 8))
+    u[:, 0] = 0.5 - w * TRACK / 2
+    u[:, 1] = 0.5 + w * TRACK / 2
+    u[:, 4] = 9.81
+    u[:, 7] = w
+    labels = integrate((0.0, 0.0, 0.0), np.column_stack([0.5 * DT * np.ones(n), np.zeros(n), w * DT]))[1:]
+    gyro_only = EkfNoise(r_wheel_vyaw=None, r_accel_ax=None, r_gyro_vyaw=1e-8)
+    lagged = run_ekf(u, gyro_only, TRACK)
+    interval = run_ekf(u, EkfNoise(**{**gyro_only.to_dict(), "rates_over_interval": True}), TRACK)
+    err_lagged = np.abs(wrap(lagged[:, 2] - labels[:, 2]))
+    err_interval = np.abs(wrap(interval[:, 2] - labels[:, 2]))
+    assert err_interval.max() < 1e-4
+    # The lag's heading error is one sample's rotation: up to |w|·dt = 0.032 rad here.
+    assert err_lagged.max() > 0.02
+    # Batch and single filters agree in both orders.
+    for noise in (gyro_only, replace(gyro_only, rates_over_interval=True)):
+        batch = _run_batch(u[None], np.zeros((1, 3)), np.zeros((1, 4)), noise, TRACK, 0.0, DT)
+        np.testing.assert_allclose(batch[0], run_ekf(u, noise, TRACK), atol=1e-12)
+
+
+def test_rates_over_interval_round_trips_and_is_checked():
+    noise = EkfNoise(rates_over_interval=True)
+    assert EkfNoise.from_dict(noise.to_dict()) == noise
+    assert EkfNoise.from_dict({"q_x": 0.1}).rates_over_interval is False  # files written before it
+    with pytest.raises(ValueError, match="rates_over_interval"):
+        EkfNoise.from_dict({"rates_over_interval": 1.0})
+
+
+def test_tune_ekf_keeps_the_timing_it_was_given():
+    u, labels = _synthetic(3000, seed=3)
+    noise, report = tune_ekf(u, labels, None, TRACK, segment_s=20.0, passes=1, rates_over_interval=True)
+    assert noise.rates_over_interval is True and report["rates_over_interval"] is True

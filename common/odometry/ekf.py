@@ -9,6 +9,9 @@ state s = (x, y, θ, vx, vy, ω, ax) with the velocities and the acceleration in
 
 (ay is dropped: the robot is non-holonomic and vy is pinned by the vy = 0 pseudo-measurement.)
 Prediction P ← F P Fᵀ + dt·Q with F the Jacobian; initial covariance 1e-9·I as robot_localization.
+Order per sample: robot_localization's, predict to the sample's stamp and then fuse it (the pose
+integrates the previous sample's velocities), or with EkfNoise.rates_over_interval fuse first and then
+integrate over the interval the sample's rates were averaged over.
 
 Measurements of one 25 Hz sample are fused in one stacked linear update z = H s in Joseph form,
 P ← (I − K H) P (I − K H)ᵀ + K R Kᵀ, R diagonal (equal to sequential scalar updates, with fewer
@@ -75,6 +78,12 @@ class EkfNoise:
     r_wheel_vyaw: float | None = 0.03
     r_gyro_vyaw: float | None = 1e-4
     r_accel_ax: float | None = 1e-2
+    # Timing of a sample's rates. False: robot_localization's order, predict to the sample's stamp
+    # with the state's velocities, then fuse the sample (so the pose lags the rates by one sample,
+    # 40 ms at 25 Hz). True: a fused sample's rates are averages over the interval it ends
+    # (common/wire/channels.py), so fuse them first and then integrate the updated state over that
+    # interval, as the prior and wheel odometry do.
+    rates_over_interval: bool = False
 
     def q_diag(self) -> np.ndarray:
         return np.array([self.q_x, self.q_y, self.q_yaw, self.q_vx, self.q_vy, self.q_vyaw, self.q_ax])
@@ -91,8 +100,13 @@ class EkfNoise:
         unset = sorted(k for k, v in d.items() if v is None and not k.startswith("r_"))
         if unset:  # only a measurement can be "not fused"; process noise must have a value
             raise ValueError(f"EkfNoise process noise cannot be null: {unset}")
-        values: dict[str, Any] = {k: (None if v is None else float(v)) for k, v in d.items()}
-        return cls(**values)
+        flag = d.get("rates_over_interval", False)
+        if not isinstance(flag, bool):
+            raise ValueError(f"EkfNoise rates_over_interval must be true or false, not {flag!r}")
+        values: dict[str, Any] = {
+            k: (None if v is None else float(v)) for k, v in d.items() if k != "rates_over_interval"
+        }
+        return cls(**values, rates_over_interval=flag)
 
 
 # --------------------------------------------------------------------------------------------
@@ -263,7 +277,17 @@ class PlanarEkf:
         return self._dt_cache[1]
 
     def step(self, u, dt: float = DT) -> tuple[np.ndarray, np.ndarray]:
-        _predict(self._s, self._P, dt, self._q_dt(dt))
+        interval = self.noise.rates_over_interval
+        if not interval:
+            _predict(self._s, self._P, dt, self._q_dt(dt))
+        self._fuse(u)
+        if interval:
+            _predict(self._s, self._P, dt, self._q_dt(dt))
+        # Joseph form keeps P symmetric in exact arithmetic; remove rounding asymmetry each step.
+        self._P[0] = 0.5 * (self._P[0] + self._P[0].T)
+        return self.pose, self.covariance
+
+    def _fuse(self, u) -> None:
         f = self._fused
         z = f.z_one(u)
         if self.gate is None:
@@ -276,9 +300,6 @@ class PlanarEkf:
             for i in np.nonzero(~ok)[0]:
                 self.rejected[f.names[i]] = self.rejected.get(f.names[i], 0) + 1
             _update(self._s, self._P, z[:, ok], f.idx[ok], f.H[ok], f.R[np.ix_(ok, ok)])
-        # Joseph form keeps P symmetric in exact arithmetic; remove rounding asymmetry each step.
-        self._P[0] = 0.5 * (self._P[0] + self._P[0].T)
-        return self.pose, self.covariance
 
     @property
     def pose(self) -> np.ndarray:
@@ -336,9 +357,13 @@ def _run_batch(
     out = np.empty((B, T, 3))
     f = _Fused(noise, track_eff, gyro_bias)
     z = f.z(u_win)
+    interval = noise.rates_over_interval
     for t in range(T):
-        _predict(s, P, dt, q_dt)
+        if not interval:
+            _predict(s, P, dt, q_dt)
         _update(s, P, z[:, t], f.idx, f.H, f.R)
+        if interval:
+            _predict(s, P, dt, q_dt)
         P[:] = 0.5 * (P + P.transpose(0, 2, 1))
         out[:, t] = s[:, :3]
     return out
@@ -595,6 +620,7 @@ def tune_ekf(
     factors: tuple[float, ...] = (0.1, 0.3, 3.0, 10.0),
     gyro_bias: float | None = None,
     not_fused: tuple[str, ...] = (),
+    rates_over_interval: bool = False,
 ) -> tuple[EkfNoise, dict[str, Any]]:
     """Tune the EKF noise on TRAINING data (never on test sets).
 
@@ -603,6 +629,7 @@ def tune_ekf(
     (step 1); a number = use it (0 for samples the shared estimator, common/odometry/gyro_bias.py,
     already compensated). not_fused: measurement variances (EkfNoise r_* names) that are never fused,
     by the defaults nor by any candidate (e.g. ("r_wheel_vyaw",): yaw rate from the gyro only).
+    rates_over_interval: the timing every candidate uses (EkfNoise.rates_over_interval).
 
     1. Gyro bias (_gyro_bias): mean(wz − label yaw rate) over still periods, else over all valid samples.
     2. Measurement variances (_measurement_variances) from residuals against the label twist.
@@ -620,7 +647,8 @@ def tune_ekf(
     unknown = [k for k in not_fused if not (k.startswith("r_") and k in EkfNoise.__dataclass_fields__)]
     if unknown:
         raise ValueError(f"not_fused: unknown measurement variances {unknown}")
-    off: dict[str, Any] = dict.fromkeys(not_fused)  # name → None: not fused
+    # Held fixed in every candidate: the measurements never fused (name → None) and the timing.
+    off: dict[str, Any] = {**dict.fromkeys(not_fused), "rates_over_interval": bool(rates_over_interval)}
     data = _TrainingData.of(u, labels, valid, dt)
     bias_given = gyro_bias is not None
     if gyro_bias is None:
@@ -650,6 +678,7 @@ def tune_ekf(
         "gyro_bias_from_still": bias_from_still,
         "gyro_bias_given": bias_given,
         "not_fused": list(not_fused),
+        "rates_over_interval": bool(rates_over_interval),
         "variances_from_data": variances,
         "track_eff": float(track_eff),
         "track_eff_lsq": _track_lsq(data),

@@ -13,7 +13,8 @@ subtracting the bias tune_ekf measured on the training stream.
 
 - Wheel odometry: the robot description's stock wheel odometry (common/odometry/robot.py).
 - EKF, careful: common/odometry/ekf.tune_ekf on the training stream fusing gyro ω, wheel vx, vy = 0
-  and (if the tuning keeps it) accelerometer ax, never the wheel ω; run_ekf on each sequence.
+  and (if the tuning keeps it) accelerometer ax, never the wheel ω, each sample's rates fused before
+  they are integrated over their interval (EkfNoise.rates_over_interval); run_ekf on each sequence.
 - EKF, stock: robot_localization's documented planar recipe (wheel vx, vy = 0, wheel ω, gyro ω,
   accelerometer ax), tuned the same way: what the Jackal runs out of the box.
 - Prior only: the gyro-wheel kinematic prior the network corrects (common/prior.py), no network.
@@ -197,6 +198,10 @@ class EkfModel:
 #: What each EKF configuration never fuses (tune_ekf's `not_fused`): the careful one trusts the gyro
 #: for yaw rate (the wheels' ω is wrong by the floor-dependent track on a skid-steer robot).
 EKF_FUSIONS: dict[str, tuple[str, ...]] = {"careful": ("r_wheel_vyaw",), "stock": ()}
+#: Whether each configuration fuses a sample's rates before integrating them over the sample's interval
+#: (EkfNoise.rates_over_interval): the careful one knows the fused samples' timing convention; the stock
+#: one keeps robot_localization's predict-then-fuse order, whose pose lags the rates by one sample.
+EKF_RATES_OVER_INTERVAL: dict[str, bool] = {"careful": True, "stock": False}
 
 
 def fit_ekf(train: SeqInputs, robot: RobotDescription, fusion: str = "careful", inputs: str = "bias_compensated"):
@@ -210,6 +215,7 @@ def fit_ekf(train: SeqInputs, robot: RobotDescription, fusion: str = "careful", 
         track_eff=robot.track_eff,
         gyro_bias=0.0 if inputs == "bias_compensated" else None,
         not_fused=EKF_FUSIONS[fusion],
+        rates_over_interval=EKF_RATES_OVER_INTERVAL[fusion],
     )
     return EkfModel(noise, float(report["gyro_bias"]), robot.track_eff, report, inputs, fusion)
 

@@ -632,7 +632,9 @@ def _table1_section(agg: dict) -> list[str]:
     return ["## Table 1 (the paper's layout)", ""] + _lines(
         table1(agg),
         "Rows: the stock-style EKF (fusing wheel ω like the Jackal's robot_localization setup) and a careful "
-        "EKF (gyro yaw rate, wheel vx; the wheels' ω is never fused), both with the shared bias compensation; "
+        "EKF (gyro yaw rate, wheel vx; the wheels' ω is never fused; each sample's rates fused before they are "
+        "integrated over the 40 ms they were measured in, where robot_localization's predict-then-fuse order makes "
+        "the stock EKF's pose lag the rates by one sample), both with the shared bias compensation; "
         "online, batch learning and the FFNN on compensated inputs; raw wheel odometry and the prior the networks "
         "correct. The rows marked *no bias handling* are the methods as they were before (raw gyro samples; the "
         "EKF subtracting the training stream's bias), for comparison. The networks' heading change is the "
