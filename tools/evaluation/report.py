@@ -357,16 +357,32 @@ def _mean(group: dict, m: str, k: str) -> float:
     return group[m][k][0] if m in group else float("nan")
 
 
+#: A method is "better" than another on a number only if lower by more than this fraction: the
+#: methods that integrate the same compensated gyro differ in the θ columns by rounding, and a
+#: 1e-8 rad difference is a tie, not a win (the spread over sequences is far larger still).
+TIE = 0.01
+
+
+def _versus(a: float, b: float) -> tuple[bool, str]:
+    """(a better than b, "a vs b" with a tie marked and enough digits to see the difference)."""
+    if abs(a - b) <= TIE * abs(b):
+        return False, f"{_f(a, 4)} vs {_f(b, 4)} (tie: within {100 * TIE:g} %)"
+    return a < b, f"{_f(a)} vs {_f(b)}"
+
+
 def paper_goals(agg: dict[str, dict[str, dict]]) -> list[Goal]:
     g = agg.get(OVERALL, {})
     out = []
     ref = reference_means(g, BEST_EKF)
     if "online" in g and ref is not None:
-        cells = [f"{h} {_f(_mean(g, 'online', k))} vs {_f(r)}" for h, k, r in zip(METRIC_HEADERS, METRIC_KEYS, ref)]
-        met = all(_mean(g, "online", k) < r for k, r in zip(METRIC_KEYS, ref))
+        vs = [_versus(_mean(g, "online", k), r) for k, r in zip(METRIC_KEYS, ref)]
+        cells = [f"{h} {text}" for h, (_, text) in zip(METRIC_HEADERS, vs)]
         out.append(
             Goal(
-                "paper", "online learning better than the better EKF on all four Overall numbers", met, "; ".join(cells)
+                "paper",
+                f"online learning better than the better EKF on all four Overall numbers (by more than {100 * TIE:g} %)",
+                all(better for better, _ in vs),
+                "; ".join(cells),
             )
         )
     else:
@@ -375,11 +391,9 @@ def paper_goals(agg: dict[str, dict[str, dict]]) -> list[Goal]:
         )
     if "online" in g and "prior" in g:
         ks = ("mate_xy", "se_xy")
-        met = all(_mean(g, "online", k) < _mean(g, "prior", k) for k in ks)
-        detail = "; ".join(
-            f"{METRIC_HEADERS[METRIC_KEYS.index(k)]} {_f(_mean(g, 'online', k))} vs {_f(_mean(g, 'prior', k))}"
-            for k in ks
-        )
+        vs = [_versus(_mean(g, "online", k), _mean(g, "prior", k)) for k in ks]
+        met = all(better for better, _ in vs)
+        detail = "; ".join(f"{METRIC_HEADERS[METRIC_KEYS.index(k)]} {text}" for k, (_, text) in zip(ks, vs))
         out.append(Goal("paper", "online learning better than the prior alone on m-ATE_xy and SE_xy", met, detail))
     if "online" in g and "batch" in g:
         o, b = _mean(g, "online", "mate_xy"), _mean(g, "batch", "mate_xy")
@@ -650,6 +664,15 @@ def _goals_section(ctx: dict, agg: dict) -> list[str]:
         'Benchmark figures of this run, not test assertions. "The EKF" is the better of the two EKFs, metric by '
         "metric (Overall means of the paper protocol; medians of the outage protocol).",
         goals_table(goals),
+        None
+        if not any("tie" in gl.detail for gl in goals)
+        else "Why the heading columns tie: the networks leave the heading change to the compensated gyro "
+        '(docs/model.md, `heading="gyro"`), and the careful EKF, fusing the same compensated gyro with a small '
+        "variance, integrates it too. Neither can do better than the gyro on heading without an absolute "
+        "reference; what the learned correction adds over the EKFs and the prior is translation (the (x, y) "
+        "columns). Before the careful EKF fused each sample's rates before integrating them, its pose lagged "
+        "by one sample and it lost on heading by a factor of 2 in SE_θ: that was the filter's timing, not "
+        "the network.",
     )
 
 
