@@ -380,7 +380,8 @@ def paper_goals(agg: dict[str, dict[str, dict]]) -> list[Goal]:
         out.append(
             Goal(
                 "paper",
-                f"online learning better than the better EKF on all four Overall numbers (by more than {100 * TIE:g} %)",
+                "online learning better than the better EKF on all four Overall numbers "
+                f"(by more than {100 * TIE:g} %)",
                 all(better for better, _ in vs),
                 "; ".join(cells),
             )
