@@ -16,6 +16,7 @@ import zenoh
 from odomlearn.common.learning.model import ModelConfig, build_model
 from odomlearn.common.learning.normalization import Normalizer
 from odomlearn.common.learning.snapshot import to_snapshot
+from odomlearn.common.odometry.kinematics import arc_deltas, wheel_twist
 from odomlearn.common.odometry.robot import default_robot
 from odomlearn.common.odometry.se2 import integrate
 from odomlearn.common.wire import codec
@@ -119,14 +120,24 @@ def delta(o: Odometry) -> tuple[float, float, float]:
     return (o.delta.x, o.delta.y, o.delta.theta)
 
 
-def test_without_a_snapshot_the_model_is_the_flagged_wheel_fallback(node, outputs):
+def prior_delta(s: FusedSample) -> tuple[float, float, float]:
+    """The kinematic fallback of a sample while the gyro-bias estimate is 0 (no standstill, no VIO
+    heading yet): the wheels' translation along an arc with the gyro's turn."""
+    dt = ROBOT.sample_period
+    v, _ = wheel_twist(s.v_l, s.v_r, ROBOT.track_eff)
+    return tuple(float(x) for x in arc_deltas(v * dt, s.wz * dt))
+
+
+def test_without_a_snapshot_the_model_is_the_flagged_kinematic_fallback(node, outputs):
     msgs = samples(30)
     handle(node, msgs)
     out = outputs.wait(30)
     model, wheel = out["model"], out["wheel"]
     assert all(o.fallback and o.model_version == -1 for o in model)
-    assert [delta(o) for o in model] == [delta(o) for o in wheel]
-    assert [pose(o) for o in model] == [pose(o) for o in wheel]
+    # The gyro-wheel prior of each sample, integrated from the anchor.
+    prior = [prior_delta(s) for s in msgs[1:]]
+    np.testing.assert_allclose([delta(o) for o in model[1:]], prior, atol=1e-12)
+    np.testing.assert_allclose([pose(o) for o in model], integrate(START, np.array(prior)), atol=1e-9)
     # Wheel odometry: the robot description's wheel deltas, integrated from the anchor by se2.integrate.
     d = np.array([ROBOT.wheel_deltas(s.v_l, s.v_r) for s in msgs[1:]])
     np.testing.assert_allclose([pose(o) for o in wheel], integrate(START, d), atol=1e-9)
@@ -168,12 +179,14 @@ def test_a_snapshot_takes_over_once_the_window_is_full(node, outputs, peer):
     handle(node, msgs)
     out = outputs.wait(2 * T)
     model, wheel = out["model"], out["wheel"]
-    # The anchor and the samples before the first full window are the wheels', flagged, but already
-    # carry the loaded version; from sample T-1 on every step is the model's.
+    # The anchor and the samples before the first full window are the kinematic fallback's, flagged,
+    # but already carry the loaded version; from sample T-1 on every step is the model's.
     assert [o.fallback for o in model] == [True] * (T - 1) + [False] * (T + 1)
     assert all(o.model_version == 3 for o in model)
     assert all(o.model_version == -1 and not o.fallback for src in ("wheel", "ekf") for o in out[src])
-    assert [delta(o) for o in model[: T - 1]] == [delta(o) for o in wheel[: T - 1]]
+    np.testing.assert_allclose(
+        [delta(o) for o in model[1 : T - 1]], [prior_delta(s) for s in msgs[1 : T - 1]], atol=1e-12
+    )
     # A model step is the predictor's output for the last T samples, composed onto the pose.
     assert len(calls) == T + 1
     for k, i in enumerate(range(T - 1, 2 * T)):

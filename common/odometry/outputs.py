@@ -1,6 +1,6 @@
 """Every odometry the inference service publishes, per sample, as pure code (no Zenoh, no torch).
 
-    corrected  the learned δx (the wheel δ, flagged, while no model is loaded), open-loop
+    corrected  the learned δx (the kinematic fallback, flagged, while no model can predict), open-loop
     wheel      the robot description's stock wheel odometry, open-loop
     ekf        the planar EKF baseline (common/odometry/ekf.py) with its own covariance
     fused      VIO while healthy, the learned δx through outages (common/odometry/fused.py)
@@ -30,6 +30,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from odomlearn.common.learning.prior import prior_deltas
 from odomlearn.common.odometry.ekf import EkfNoise, PlanarEkf
 from odomlearn.common.odometry.error_model import (
     LEARNED_PRIOR,
@@ -108,6 +109,15 @@ class Odometries:
         self.ekf: PlanarEkf | None = None
 
     # -- per sample ----------------------------------------------------------------------------
+    def fallback_delta(self, u_comp) -> Pose:
+        """The step the corrected and fused odometries take when no model can predict (no snapshot yet,
+        its window filling, an implausible prediction): the gyro-wheel prior of the bias-compensated
+        sample, i.e. what an untrained model predicts (its last layer starts at zero). Not the raw
+        wheel δ: the wheels' heading drifts (a skid-steer robot's effective track changes with the
+        floor), and an open-loop odometry keeps every early heading error for good."""
+        u = np.asarray(u_comp, dtype=np.float64)[None, None, :]
+        return as_tuple(prior_deltas(u, "gyro_wheel", self.robot.track_eff, self.dt)[0])
+
     def step(
         self,
         stream: int,
@@ -120,7 +130,8 @@ class Odometries:
     ) -> Iterator[Estimate]:
         """One accepted (in-order) sample: u the 8 channels, label the VIO pose or None, d_model the
         learned δx or None when no model could predict it (the corrected odometry then takes the
-        wheel δ, flagged), d_wheel the sample's wheel δ if the caller has it already. Yields the
+        kinematic fallback, flagged: see fallback_delta), d_wheel the sample's wheel δ if the caller
+        has it already. Yields the
         estimates in publishing order — the corrected one as soon as it is known, then the fused one,
         then wheel and EKF — and must be run to its end."""
         if self.stream is not None and stream != self.stream:
@@ -132,8 +143,8 @@ class Odometries:
         if d_wheel is None:
             d_wheel = as_tuple(self.robot.wheel_deltas(float(u[0]), float(u[1])))
         fallback = d_model is None
-        d_corr = d_wheel if d_model is None else as_tuple(d_model)
         u_comp = compensate(u, self.bias.bias)  # wz − the estimate before this sample: the EKF's input
+        d_corr = self.fallback_delta(u_comp) if d_model is None else as_tuple(d_model)
         zero = (0.0, 0.0, 0.0)
         first = self.corrected is None
         if first:  # anchor every odometry at the first VIO pose seen (the origin if none)

@@ -7,7 +7,8 @@ the trainer's torch output on the snapshot's probe before it is used (common/lea
 Samples arriving meanwhile wait in the inbox, so the window fills while the first model is built.
 For every fused sample it publishes four odometries with their covariances
 (common/odometry/outputs.py), the model's first and the fused one next (what consumers wait for): the
-model's (the wheel fallback, flagged, until a snapshot is loaded), the fused odometry (VIO while
+model's (the kinematic fallback, flagged, until a snapshot is loaded: the gyro-wheel prior, what an
+untrained model predicts), the fused odometry (VIO while
 healthy, the model through outages, common/odometry/fused.py), raw wheel odometry and the EKF
 baseline; the open-loop ones from the first VIO pose it sees (the origin if none).
 
@@ -18,7 +19,7 @@ every sample (FILE.recent, a few KB) every --state-every seconds of sensor time.
 
 Only snapshots signed by a trusted trainer key load (common/wire/signing.py), and only ones that
 are newer in their trainer's lineage (SnapshotGate: no rollback, no lock-out by an inflated
-version). A predicted step the robot cannot physically make falls back to the wheel δ (flagged,
+version). A predicted step the robot cannot physically make falls back to that prior (flagged,
 counted); a model that keeps doing it is unloaded and reported. Past what it can process it sheds
 the oldest samples (newest first: the output stays current), counted in its status. Every outgoing
 message is validated: one that fails its schema is counted and dropped.
@@ -306,7 +307,7 @@ class Inference:
         w = self.window.push(s.seq, compensate(s.u(), self.odom.bias.bias))
         predictor = self.predictor
         version = -1 if predictor is None else predictor.version
-        d_model = None  # the wheel fallback (flagged): no snapshot yet, the window still filling, or implausible
+        d_model = None  # the kinematic fallback (flagged): no snapshot yet, the window still filling, or implausible
         d_wheel = as_tuple(self.robot.wheel_deltas(s.v_l, s.v_r))
         if predictor is not None and w is not None:
             t0 = time.perf_counter()
@@ -358,7 +359,7 @@ class Inference:
         self._save()
 
     def _log_status(self) -> None:
-        v = "none (wheel fallback)" if self.predictor is None else f"v{self.predictor.version}"
+        v = "none (kinematic fallback)" if self.predictor is None else f"v{self.predictor.version}"
         f = self.odom.fused.status()
         log.info(
             "snapshot %s, %s | fused: %s, %d VIO poses rejected, %d outages | %s",
