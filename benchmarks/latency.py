@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -41,12 +42,13 @@ from odomlearn.common.io.fused import from_arrays  # noqa: E402
 from odomlearn.common.learning.model import ModelConfig  # noqa: E402
 from odomlearn.common.learning.online import OnlineConfig, OnlineLearner  # noqa: E402
 from odomlearn.common.learning.predictor import BACKENDS, Predictor  # noqa: E402
-from odomlearn.common.learning.snapshot import verify  # noqa: E402
+from odomlearn.common.learning.snapshot import signed, verify  # noqa: E402
 from odomlearn.common.learning.windowing import make_windows  # noqa: E402
 from odomlearn.common.odometry.ekf import load_ekf_config  # noqa: E402
 from odomlearn.common.odometry.robot import default_robot  # noqa: E402
 from odomlearn.common.runtime import zconf  # noqa: E402
 from odomlearn.common.sim.simulator import simulate  # noqa: E402
+from odomlearn.common.wire import signing  # noqa: E402
 from odomlearn.common.wire.keys import Keys  # noqa: E402
 from odomlearn.services.inference.node import Inference  # noqa: E402
 
@@ -71,16 +73,23 @@ def trained_learner(trace, n_samples: int) -> OnlineLearner:
     return learner
 
 
-def in_process(trace, snap, backend: str, n: int, paced: int) -> None:
+def in_process(trace, snap, trusted: signing.TrustStore, backend: str, n: int, paced: int) -> None:
     """Inference.handle per sample, back-to-back (n samples) and then paced at 25 Hz (paced samples)."""
     robot = default_robot()
     noise, bias = load_ekf_config(robot.ekf_path())
     samples = list(from_arrays(trace.t[: n + paced], trace.u, trace.label, trace.label_valid, robot="bench", stream=1))
     with zenoh.open(zconf.config("peer", listen=[])) as session:
         node = Inference(
-            session, Keys(robot="bench"), robot, ekf_noise=noise, gyro_bias=bias, query_timeout=0.1, backend=backend
+            session,
+            Keys(robot="bench"),
+            robot,
+            trusted=trusted,
+            ekf_noise=noise,
+            gyro_bias=bias,
+            query_timeout=0.1,
+            backend=backend,
         )
-        node.snapshots.queue.put(snap)
+        node.snapshots.put(snap)
         node._load_pending_snapshots()
         steps = []
         for s in samples[:n]:
@@ -163,8 +172,15 @@ def wake_control(snap, n: int = 250) -> None:
 
 
 def live_runs(trace, learner: OnlineLearner, seconds: float, restarts: int) -> None:
+    keys = tempfile.mkdtemp(prefix="odomlearn-bench-keys-")
+    key, pub = signing.write_keypair(keys)  # inference loads only snapshots its trusted key signed
+    signer = signing.Signer.from_file(key)
     for backend in BACKENDS[::-1]:  # torch first, as before
-        system = live.LiveSystem(trace, lambda robot: learner.snapshot(robot, 1), ("--backend", backend))
+        system = live.LiveSystem(
+            trace,
+            lambda robot: signed(learner.snapshot(robot, 1), signer),
+            ("--backend", backend, "--trusted-keys", str(pub)),
+        )
         try:
             line(f"sensor_to_corrected_{backend}", live.sensor_to_corrected(system, seconds), "outside client, router")
             first_any, first_model = live.restart_times(system, restarts)
@@ -197,9 +213,11 @@ def main() -> int:
     )
     trace = simulate("teleop", 600, seed=42)
     learner = trained_learner(trace, 3000)
-    snap = learner.snapshot("bench", 1)
+    signer = signing.Signer.generate()
+    trusted = signing.TrustStore([signer.private.public_key()])
+    snap = signed(learner.snapshot("bench", 1), signer)
     for backend in BACKENDS[::-1]:
-        in_process(trace, snap, backend, args.samples, args.paced)
+        in_process(trace, snap, trusted, backend, args.samples, args.paced)
     for backend in BACKENDS[::-1]:
         batch_throughput(trace, snap, backend)
     training(trace, args.train_steps)
