@@ -255,7 +255,7 @@ def build_parser(command: str) -> argparse.ArgumentParser:
         default=default_duration,
         help="seconds of simulated driving (demo: 1800; up: forever)",
     )
-    p.add_argument("--speed", type=float, default=12.0 if command == "demo" else 1.0, help="playback speed factor")
+    p.add_argument("--speed", type=float, default=8.0 if command == "demo" else 1.0, help="playback speed factor")
     p.add_argument("--seed", type=int, default=1, help="simulator seed")
     p.add_argument("--profile", default="teleop", help="simulated drive profile")
     p.add_argument("--port", type=int, default=None, help="router port (default: 7447 if free, else a free one)")
