@@ -64,6 +64,9 @@ class LiveSystem:
         self.sub = self.session.declare_subscriber(self.keys.corrected, self._on_corrected)
         self.inference: subprocess.Popen | None = None
         self._stop = threading.Event()
+        # A bridge declares a liveliness token for its stream; services admit only such a stream.
+        self.stream = int.from_bytes(os.urandom(4), "little")
+        self.token = self.session.liveliness().declare_token(self.keys.stream_alive(self.stream))
         self._feeder = threading.Thread(target=self._feed, name="sensor", daemon=True)
         self._feeder.start()
 
@@ -82,7 +85,7 @@ class LiveSystem:
     def _feed(self) -> None:
         """The sensor: one FusedSample every 40 ms (absolute schedule, no drift), looping over the trace."""
         tr, n = self.trace, len(self.trace.t)
-        stream = int.from_bytes(os.urandom(4), "little")
+        stream = self.stream
         seq, nxt = 0, time.perf_counter()
         while not self._stop.is_set():
             i = seq % n
@@ -134,7 +137,7 @@ class LiveSystem:
         self._stop.set()
         self._feeder.join(2)
         self.kill_inference()
-        for e in (self.sub, self.queryable):
+        for e in (self.sub, self.queryable, self.token):
             e.undeclare()
         self.pub.undeclare()
         self.session.close()
