@@ -15,6 +15,7 @@ from odomlearn.common.odometry.error_model import (
     ErrorModel,
     ErrorModelConfig,
     Propagation,
+    RateWalk,
     covariance,
     publishable,
 )
@@ -134,3 +135,32 @@ def test_state_round_trip_and_publishable():
     assert Propagation.from_state(prop.state()).sums == prop.sums
     P = publishable(np.array([[1.0, 1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 50.0]]) + np.diag([0, -1e-12, 0]))
     assert np.linalg.eigvalsh(P)[0] >= -1e-15 and P[2, 2] == math.pi**2
+
+
+def test_rate_walk_is_its_definition_and_its_constant_part_the_bias_basis():
+    """RateWalk's O(1) sums against the double sum that defines it (a random drive, a fifth of its
+    steps not gyro-driven), and its constant part against the propagation's heading-rate-bias basis."""
+    rng = np.random.default_rng(4)
+    n, p, q = 300, 2e-8, 9e-10
+    d = np.column_stack([rng.uniform(0, 0.016, n), rng.normal(0, 1e-3, n), rng.normal(0, 0.02, n)])
+    gyro = rng.random(n) > 0.2
+    start = (30.0, -20.0, 0.7)  # far from the origin: the sums are kept relative to the start
+    walk, prop, poses = RateWalk(start), Propagation(start), []
+    for k in range(n):
+        poses.append(prop.step(d[k]))
+        walk.step(poses[-1], DT, DT if gyro[k] else 0.0)
+    X, Y = poses[-1][:2]
+    v = np.array([[-(Y - y), X - x, 1.0] for x, y, _ in poses])
+    g = np.where(gyro, DT, 0.0)
+    S = [(g[m:, None] * v[m:]).sum(0) for m in range(n)]
+    ref = p * np.outer(S[0], S[0]) + q * sum(DT * np.outer(s, s) for s in S)
+    assert np.allclose(walk.covariance(poses[-1], p, q), ref, rtol=1e-9, atol=1e-18)
+    everywhere, prop = RateWalk(start), Propagation(start)
+    for k in range(n):
+        everywhere.step(prop.step(d[k]), DT, DT)
+    b_tt = covariance(np.eye(N_PARAMS)[PARAMS.index("b_tt")], prop.basis_since(None))
+    assert np.allclose(everywhere.covariance(prop.pose, 1.0, 0.0), b_tt, rtol=1e-9, atol=1e-15)
+    assert (
+        RateWalk.from_state(walk.state()).covariance(poses[-1], p, q).tolist()
+        == walk.covariance(poses[-1], p, q).tolist()
+    )

@@ -42,9 +42,11 @@ class Drive:
         return len(self.t)
 
 
-def machine(**cfg) -> FusedOdometry:
+def machine(rate_walk: float = 0.0, rate_var: float = 0.0, **cfg) -> FusedOdometry:
     models = {"learned": ErrorModel(LEARNED_PRIOR), "wheel": ErrorModel(WHEEL_PRIOR)}
-    return FusedOdometry(FusedConfig(**cfg), models, v_max=V_MAX, w_max=W_MAX)
+    fz = FusedOdometry(FusedConfig(**cfg), models, v_max=V_MAX, w_max=W_MAX, rate_walk=rate_walk)
+    fz.rate_var = rate_var
+    return fz
 
 
 def run(fz: FusedOdometry, drive: Drive, vio_of, fit: bool = True, driver: str = "learned"):
@@ -192,9 +194,9 @@ def test_config_needs_a_way_to_converge():
 def test_state_round_trip_continues_exactly():
     drive = Drive(40.0, seed=6)
     vio_of = lambda i: None if 400 <= i < 700 else drive.vio[i]  # noqa: E731
-    a = machine()
+    a = machine(rate_walk=9e-10, rate_var=1e-8)
     ref = run(a, drive, vio_of)
-    b = machine()
+    b = machine(rate_walk=9e-10, rate_var=1e-8)
     part = Drive(40.0, seed=6)
     n = 500  # in the middle of the outage
     prop = Propagation(part.truth[0], 2)
@@ -210,8 +212,27 @@ def test_state_round_trip_continues_exactly():
         {"learned": ErrorModel.from_state(b.models["learned"].state()), "wheel": ErrorModel(WHEEL_PRIOR)},
         v_max=V_MAX,
         w_max=W_MAX,
+        rate_walk=9e-10,
     )
     c.restore(saved)
     e = c.step(part.t[n], vio_of(n), tuple(part.learned_d[n]), "learned")
     assert e.pose == ref[n].pose and e.vio_age == ref[n].vio_age
     assert np.allclose(e.covariance, ref[n].covariance, rtol=1e-9, atol=0)
+
+
+def test_a_frozen_bias_estimate_widens_the_outage_heading_as_t2_and_t3():
+    """Dead-reckoning with the learned δx (the compensated gyro's heading): the bias estimate's
+    variance p frozen at the outage's start adds p·t², its random walk q adds q·t³/3 to the heading
+    variance; VIO-driven samples and the wheel fallback add nothing."""
+    drive = Drive(40.0, seed=2)
+    vio_of = lambda i: None if 400 <= i < 900 else drive.vio[i]  # noqa: E731
+    p, q = 1e-8, 9e-10
+    plain = run(machine(), drive, vio_of, fit=False)
+    walk = run(machine(rate_walk=q, rate_var=p), drive, vio_of, fit=False)
+    t = 499 * DT  # the last dead-reckoned sample, 499 steps after the first
+    extra = walk[898].covariance[2, 2] - plain[898].covariance[2, 2]
+    assert extra == pytest.approx(p * (t + DT) ** 2 + q * (t + DT) ** 3 / 3, rel=0.02)
+    assert walk[300].covariance.tolist() == plain[300].covariance.tolist()
+    wheel = run(machine(rate_walk=q, rate_var=p), drive, vio_of, fit=False, driver="wheel")
+    plain_wheel = run(machine(), drive, vio_of, fit=False, driver="wheel")
+    assert np.allclose(wheel[898].covariance, plain_wheel[898].covariance, rtol=1e-12, atol=0)

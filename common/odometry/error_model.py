@@ -30,7 +30,9 @@ gives the observed error E = (relative VIO motion) − (relative source motion) 
 frame, and E Eᵀ ≈ Σ_j θ_j B_j(window). White and persistent parts separate because they grow
 differently with the horizon (∝ H and ∝ H²). The 6 distinct entries of each window enter a
 weighted least-squares problem (weights 1/(P_ii P_jj + P_ij²), the variance of E_i E_j for a
-Gaussian E) with exponential forgetting over sensor time, solved with non-negative parameters
+Gaussian E, times the horizon's start spacing, so that every horizon weighs the same per unit of
+time and the many short windows do not decide alone how errors grow over an outage) with
+exponential forgetting over sensor time, solved with non-negative parameters
 (NNLS) and a weak pull toward the prior, which also carries the model before any window closed.
 Windows do not span lost samples (the source did not integrate them).
 """
@@ -51,6 +53,7 @@ __all__ = [
     "ErrorModelConfig",
     "ErrorModel",
     "Propagation",
+    "RateWalk",
     "PARAMS",
     "N_PARAMS",
     "covariance",
@@ -290,6 +293,81 @@ class Propagation:
         return p
 
 
+class RateWalk:
+    """The heading-rate error of a *frozen* gyro-bias estimate through one dead-reckoning, which the
+    fitted model cannot see (while VIO is healthy the estimator tracks the bias, so its windows show
+    no persistent rate error): a constant part β₀ (variance p: the estimate's own when it froze) and a
+    random walk (spectral density q [rad²/s³]: the estimator's bias walk), on the steps whose heading
+    comes from the compensated gyro. With β_n = β₀ + Σ_{m≤n} η_m, η_m ~ N(0, q·w_m) (w_m the time of
+    step m), the pose error at the end (X, Y) is Σ_n g_n β_n v_n, v_n = (−(Y − y_n), X − x_n, 1), g_n
+    the duration of step n if its heading is the gyro's (else 0), so
+
+        P = p·S Sᵀ + q·Σ_m w_m S_m S_mᵀ,   S_m = Σ_{n≥m} g_n v_n,  S = S_1,
+
+    in O(1) from 13 prefix sums (positions relative to the start, against cancellation). The constant
+    part alone grows as t², the walk as t³ (σ_θ = √(q t³ / 3) for a pure-gyro heading)."""
+
+    __slots__ = ("origin", "s")
+
+    def __init__(self, origin=(0.0, 0.0, 0.0), sums: list[float] | None = None) -> None:
+        self.origin = (float(origin[0]), float(origin[1]))
+        self.s = [0.0] * 13 if sums is None else [float(v) for v in sums]
+        if len(self.s) != 13 or not all(math.isfinite(v) for v in self.s):
+            raise ValueError("rate walk: 13 finite sums expected")
+
+    def step(self, pose_after, w: float, g: float) -> None:
+        """One step: pose after it (odom frame), w its duration [s], g its duration if its heading is
+        the gyro's (else 0)."""
+        s = self.s
+        A, Ax, Ay = s[0], s[1], s[2]  # Σ g, Σ g x, Σ g y before this step (η_m acts from step m on)
+        s[3] += w
+        s[4] += w * A
+        s[5] += w * Ax
+        s[6] += w * Ay
+        s[7] += w * A * A
+        s[8] += w * A * Ax
+        s[9] += w * A * Ay
+        s[10] += w * Ax * Ax
+        s[11] += w * Ay * Ay
+        s[12] += w * Ax * Ay
+        x, y = float(pose_after[0]) - self.origin[0], float(pose_after[1]) - self.origin[1]
+        s[0] += g
+        s[1] += g * x
+        s[2] += g * y
+
+    def covariance(self, pose, p: float, q: float) -> np.ndarray:
+        """3×3 at the current pose (odom frame) for the constant part's variance p [(rad/s)²] and the
+        walk's density q [rad²/s³]."""
+        X, Y = float(pose[0]) - self.origin[0], float(pose[1]) - self.origin[1]
+        A, Ax, Ay, W, WA, WAx, WAy, WAA, WAAx, WAAy, WAxAx, WAyAy, WAxAy = self.s
+        # Σ w a², Σ w a ax, … with a_m = A − A'_m etc. (A'_m: the sums before step m)
+        aa = A * A * W - 2 * A * WA + WAA
+        a_ax = A * Ax * W - A * WAx - Ax * WA + WAAx
+        a_ay = A * Ay * W - A * WAy - Ay * WA + WAAy
+        axax = Ax * Ax * W - 2 * Ax * WAx + WAxAx
+        ayay = Ay * Ay * W - 2 * Ay * WAy + WAyAy
+        axay = Ax * Ay * W - Ax * WAy - Ay * WAx + WAxAy
+        # S_m = (−u_m, r_m, a_m), u = Y a − ay, r = X a − ax
+        uu = Y * Y * aa - 2 * Y * a_ay + ayay
+        rr = X * X * aa - 2 * X * a_ax + axax
+        ur = X * Y * aa - Y * a_ax - X * a_ay + axay
+        ua = Y * aa - a_ay
+        ra = X * aa - a_ax
+        walk = np.array([[uu, -ur, -ua], [-ur, rr, ra], [-ua, ra, aa]])
+        S = np.array([-(Y * A - Ay), X * A - Ax, A])
+        return p * np.outer(S, S) + q * walk
+
+    def state(self) -> dict:
+        return {"origin": list(self.origin), "sums": list(self.s)}
+
+    @classmethod
+    def from_state(cls, d: dict) -> RateWalk:
+        o = d["origin"]
+        if len(o) != 2 or not all(math.isfinite(float(v)) for v in o):
+            raise ValueError("rate walk: bad origin")
+        return cls((float(o[0]), float(o[1]), 0.0), d["sums"])
+
+
 def basis(d, X: float, Y: float) -> np.ndarray:
     """Basis matrices (unique entries, (N_PARAMS, 6)) from summed features d and the end position."""
     B = np.zeros((N_PARAMS, 6))
@@ -477,7 +555,11 @@ class ErrorModel:
         for h in self.cfg.horizons:
             if t >= self.next_start[h]:
                 self.windows.append(_Window(h, t, prop.mark(), label))
-                self.next_start[h] = t + max(h / self.cfg.starts_per_horizon, self.cfg.min_spacing)
+                self.next_start[h] = t + self._spacing(h)
+
+    def _spacing(self, h: float) -> float:
+        """Seconds between the starts of two windows of horizon h."""
+        return max(h / self.cfg.starts_per_horizon, self.cfg.min_spacing)
 
     def _close(self, w: _Window, t: float, prop: Propagation, label, kind: int) -> None:
         pose0 = w.mark[2]
@@ -490,7 +572,10 @@ class ErrorModel:
         P = to_matrix(self.theta @ Bs)
         d = np.sqrt(np.maximum(np.diag(P), 1e-18))
         Pii, Pjj = d[_IU[0]] ** 2, d[_IU[1]] ** 2
-        wgt = 1.0 / (Pii * Pjj + P[_IU] ** 2)
+        # Each horizon counts as much per unit of time as any other: windows of horizon H start every
+        # spacing(H) seconds, so their equations weigh spacing(H) / min_spacing (else the many short
+        # windows decide alone how the error grows over an outage).
+        wgt = self._spacing(w.horizon) / self.cfg.min_spacing / (Pii * Pjj + P[_IU] ** 2)
         X = Bs.T * self.prior  # (6, N_PARAMS) in normalised parameters
         f = self.fit
         lam = 1.0 if f.t is None else math.exp(-max(t - f.t, 0.0) / self.cfg.forget_s)

@@ -28,8 +28,11 @@ the dead-reckoning step: the odom frame never jumps, whatever VIO does.
 **Covariance.** Following VIO: diag(vio_std²) plus the square of what is still to be corrected.
 Dead-reckoning: the covariance when it began, propagated with its lever arm, plus the error model
 of each step's source propagated through the integration (common/odometry/error_model.Propagation),
-plus the VIO noise of the pose it will be compared with; lost samples add the motion the robot could
-have made (its velocity limits) in the time they cover.
+plus the VIO noise of the pose it will be compared with, plus the heading-rate error of the gyro-bias
+estimate frozen for the outage (error_model.RateWalk: the estimate's own variance when dead-reckoning
+began, ``rate_var``, and the estimator's bias random walk, ``rate_walk``, on the learned steps, whose
+heading is the compensated gyro's); lost samples add the motion the robot could have made (its
+velocity limits) in the time they cover.
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
-from odomlearn.common.odometry.error_model import ErrorModel, Propagation, cap_heading
+from odomlearn.common.odometry.error_model import ErrorModel, Propagation, RateWalk, cap_heading
 from odomlearn.common.odometry.se2 import compose_scalar, relative_scalar, wrap_scalar
 from odomlearn.common.wire.channels import DT
 
@@ -118,8 +121,13 @@ class FusedOdometry:
         v_max: float,
         w_max: float,
         dt: float = DT,
+        rate_walk: float = 0.0,
     ) -> None:
         self.cfg = cfg or FusedConfig()
+        # [rad²/s³] the gyro-bias random walk's density (the estimator's model); rate_var [(rad/s)²] is
+        # the estimate's variance, set by the owner before each step and latched when dead-reckoning begins.
+        self.rate_walk = float(rate_walk)
+        self.rate_var = 0.0
         self.models = models
         self.v_max, self.w_max, self.dt = float(v_max), float(w_max), float(dt)
         c = self.cfg
@@ -140,6 +148,8 @@ class FusedOdometry:
         self.t_vio_prev: float | None = None
         self.gate: Propagation | None = None  # dead-reckoned since vio_prev
         self.dr: Propagation | None = None  # dead-reckoned since following stopped (None: following)
+        self.walk: RateWalk | None = None  # the frozen bias estimate's error over dr
+        self.walk_p = 0.0  # rate_var when dr began
         self.following = False  # the previous sample was an accepted VIO pose
         self.trusted = True  # False after a rejection until VIO has requalified
         self.qualify = 0.0  # [s] of consistent VIO since the last rejection
@@ -220,7 +230,7 @@ class FusedOdometry:
             assert vio is not None
             pending, motion = self._follow(t, vio, delta, dt_s)
         else:
-            pending, motion = None, self._dead_reckon(delta, kind)
+            pending, motion = None, self._dead_reckon(delta, kind, self.dt * (missing + 1))
         outage = self.t_good is None or (t - self.t_good) > c.stale_after + 1e-9
         if outage and not self.in_outage and self.t_good is not None:
             self.outages += 1
@@ -290,19 +300,24 @@ class FusedOdometry:
         if math.hypot(left[0], left[1]) < c.done_xy and abs(left[2]) < c.done_theta:
             pose, self.progress = vio, 1.0
         self.pose = pose
-        self.t_good, self._vio_last, self.following, self.dr = t, vio, True, None
+        self.t_good, self._vio_last, self.following, self.dr, self.walk = t, vio, True, None, None
         pending = (pose[0] - vio[0], pose[1] - vio[1], wrap_scalar(pose[2] - vio[2]))
         self.cov = self.P_vio + np.diag(np.square(pending))
         return pending, motion
 
-    def _dead_reckon(self, delta: Pose, kind: int) -> Pose:
+    def _dead_reckon(self, delta: Pose, kind: int, w: float) -> Pose:
         assert self.pose is not None
         if self.dr is None:  # following stopped: propagate from the covariance we had
             self.dr = Propagation(self.pose, len(DEAD_RECKONING), self.dt)
             self.dr.inject(self.cov)
+            self.walk, self.walk_p = RateWalk(self.pose), self.rate_var
         self.following = False
         self.pose = self.dr.step(delta, kind)
-        self.cov = cap_heading(self.dr.covariance(self._thetas(), intercept=self._noise()))
+        P = self.dr.covariance(self._thetas(), intercept=self._noise())
+        if self.walk is not None:
+            self.walk.step(self.pose, w, self.dt if kind == 0 else 0.0)
+            P += self.walk.covariance(self.pose, self.walk_p, self.rate_walk)
+        self.cov = cap_heading(P)
         return delta
 
     # -- status and persistence ----------------------------------------------------------------
@@ -331,6 +346,8 @@ class FusedOdometry:
             "vio_last": pose(self._vio_last),
             "gate": prop(self.gate),
             "dr": prop(self.dr),
+            "walk": None if self.walk is None else self.walk.state(),
+            "walk_p": self.walk_p,
             "following": self.following,
             "trusted": self.trusted,
             "qualify": self.qualify,
@@ -351,6 +368,11 @@ class FusedOdometry:
         self.vio_prev, self.t_vio_prev = tup(d["vio_prev"]), d["t_vio_prev"]
         self._vio_last = tup(d["vio_last"])
         self.gate, self.dr = prop(d["gate"]), prop(d["dr"])
+        walk = d.get("walk")  # absent in states saved before it existed: no bias-walk term for that outage
+        self.walk = None if walk is None else RateWalk.from_state(walk)
+        self.walk_p = float(d.get("walk_p", 0.0))
+        if not (math.isfinite(self.walk_p) and self.walk_p >= 0.0):
+            raise ValueError("fused state: bad walk_p")
         self.following, self.trusted = bool(d["following"]), bool(d["trusted"])
         self.qualify, self.progress = float(d["qualify"]), float(d["progress"])
         self.in_outage = bool(d["in_outage"])

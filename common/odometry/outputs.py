@@ -94,6 +94,10 @@ class Odometries:
         self.restored = False
         self._fresh()
 
+    def _rate_walk(self) -> float:
+        """[rad²/s³] the gyro-bias random walk the estimator assumes: a frozen estimate drifts by it."""
+        return self.bias_cfg.bias_walk**2
+
     def _fresh(self) -> None:
         self.stream: int | None = None
         self.seq: int | None = None
@@ -102,7 +106,9 @@ class Odometries:
             "learned": ErrorModel(LEARNED_PRIOR, self.em_cfg),
             "wheel": ErrorModel(WHEEL_PRIOR, self.em_cfg),
         }
-        self.fused = FusedOdometry(self.fused_cfg, self.models, v_max=self.v_max, w_max=self.w_max, dt=self.dt)
+        self.fused = FusedOdometry(
+            self.fused_cfg, self.models, v_max=self.v_max, w_max=self.w_max, dt=self.dt, rate_walk=self._rate_walk()
+        )
         self.bias = GyroBiasEstimator(self.bias_cfg, self.dt)
         self.corrected: Propagation | None = None
         self.wheel: Propagation | None = None
@@ -163,6 +169,7 @@ class Odometries:
         if not first:
             self.corrected.step(d_corr, _WHEEL if fallback else _LEARNED)
         yield Estimate("model", self.corrected.pose, zero if first else d_corr, self._cov_corrected(), fallback)
+        self.fused.rate_var = self.bias.std**2  # what an outage beginning now freezes with the estimate
         fe = self.fused.step(t, label, d_corr, "wheel" if fallback else "learned", missing)
         yield Estimate(
             "fused",
@@ -254,7 +261,9 @@ class Odometries:
             models = {k: ErrorModel.from_state(v) for k, v in saved_models.items()}
             if set(models) != {"learned", "wheel"}:
                 raise ValueError("error models missing")
-            fused = FusedOdometry(self.fused_cfg, models, v_max=self.v_max, w_max=self.w_max, dt=self.dt)
+            fused = FusedOdometry(
+                self.fused_cfg, models, v_max=self.v_max, w_max=self.w_max, dt=self.dt, rate_walk=self._rate_walk()
+            )
             fused.restore(st.fused)
             corrected, wheel = Propagation.from_state(st.corrected), Propagation.from_state(st.wheel)
             ekf = PlanarEkf(self.ekf_noise, self.robot.track_eff, gyro_bias=self.gyro_bias)
