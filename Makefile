@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed-stamp
 TYPECHECK := build/typecheck
 MYPY_PACKAGES := -p odomlearn.common -p odomlearn.services -p odomlearn.tools
 
-.PHONY: demo test lint typecheck bench clean robot-venv
+.PHONY: demo test lint typecheck bench bench-outage clean robot-venv
 
 $(STAMP): pyproject.toml setup.py requirements/robot.txt requirements/full.txt
 	$(PYTHON) -m venv $(VENV)
@@ -38,6 +38,12 @@ typecheck: $(STAMP)
 bench: $(STAMP)
 	$(PY) benchmarks/compute.py
 	$(PY) benchmarks/latency.py
+
+# The fused odometry's covariance at the end of VIO outages (about 12 min, so not in bench; docs/fused.md).
+bench-outage: $(STAMP)
+	@mkdir -p var
+	nice -n 5 $(PY) benchmarks/outage_calibration.py --seeds 1 2 3 --json var/outage_calibration.json \
+		--plot var/outage_calibration.png
 
 # What a robot installs: inference (ONNX Runtime), bridge, metrics, recorder; no torch (docs/deploy.md).
 robot-venv:
