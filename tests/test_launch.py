@@ -54,7 +54,7 @@ def test_demo_prints_the_table(tmp_path):
             "--duration",
             "90",
             "--speed",
-            "15",
+            "8",  # what make demo runs: at 15x a loaded machine shed most samples (the table then means nothing)
             "--profile",
             "teleop",
             "--seed",
