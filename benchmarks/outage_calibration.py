@@ -15,7 +15,8 @@ the bias estimate frozen as the service freezes it; at the end it is compared wi
 sharing their starts) on the live service's state, whose covariance it checks. Three dead-reckonings per outage:
 
     fused (learned)  the fused odometry as it is, driven by the learned δx
-    fused (wheel)    the same state driven by the wheel δ (what it does without a model)
+    fused (wheel)    the same state driven by the raw wheel δ (a worst case: without a model the
+                     service now dead-reckons with the gyro-wheel prior, which is better)
     EKF              the EKF baseline restarted at the last VIO pose with its own covariance
 
 Reported per duration: the fraction of end-of-outage errors inside the 95 % ellipsoid of the
