@@ -368,18 +368,18 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
     log.info("run directory %s", run_dir)
     print(
         f"router on {endpoint}: follow the outputs with any Zenoh client in client mode, "
-        f'connect/endpoints ["{endpoint}"], e.g. key {Keys(args.robot, args.prefix).corrected}',
+        f'connect/endpoints ["{endpoint}"], e.g. key {Keys(args.robot, args.prefix).odom("fused")} '
+        "(the one to drive on)",
         flush=True,
     )
     if args.ros2:
         from odomlearn.common.ros2.cli import check_robot_name, domain_from_env
         from odomlearn.common.ros2.outputs import odom_topic
-        from odomlearn.common.wire.keys import ODOM_NAMES
 
         check_robot_name(args.robot)
         print(
             f"ROS 2 (rmw_zenoh, ROS_DOMAIN_ID={domain_from_env()}): ros2 topic echo "
-            f"{odom_topic(args.robot, next(iter(ODOM_NAMES)))} (nodes connect to {endpoint}; docs/ros2.md)",
+            f"{odom_topic(args.robot, 'fused')} (nodes connect to {endpoint}; docs/ros2.md)",
             flush=True,
         )
     sup = Supervisor(run_dir, env)
