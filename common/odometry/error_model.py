@@ -539,7 +539,7 @@ class ErrorModel:
     def observe(self, t: float, prop: Propagation, label, kind: int = 0) -> None:
         """Sample at sensor time t [s], after the source's step (prop: the source's trajectory, whose
         steps of `kind` this model describes); label = VIO (x, y, θ) or None. A window in which the
-        trajectory took steps of another kind (e.g. the wheel fallback) or had covariance injected
+        trajectory took steps of another kind (e.g. the kinematic fallback) or had covariance injected
         is not scored."""
         if label is None:
             return

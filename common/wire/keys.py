@@ -2,7 +2,7 @@
 
 <prefix>/<robot>/sensors/fused      FusedSample, 25 Hz (sensor bridge → trainer, inference, metrics)
 <prefix>/<robot>/model/weights      WeightSnapshot (trainer → inference); the trainer answers `get` too
-<prefix>/<robot>/odom/corrected     Odometry from the model (wheel fallback before the first snapshot)
+<prefix>/<robot>/odom/corrected     Odometry from the model (the gyro-wheel fallback before the first snapshot)
 <prefix>/<robot>/odom/wheel         Odometry, raw wheel baseline
 <prefix>/<robot>/odom/ekf           Odometry, EKF baseline
 <prefix>/<robot>/odom/fused         Odometry, VIO while healthy, the learned odometry through outages

@@ -253,7 +253,7 @@ class Odometry(Message):
         if fused and self.fallback != (self.driven_by == "wheel"):
             raise ValueError("fused odometry is a fallback exactly when the wheels drive it")
         if self.fallback and self.source not in ("model", "fused"):
-            raise ValueError("only the corrected and the fused odometry have a wheel fallback")
+            raise ValueError("only the corrected and the fused odometry have a fallback")
         return self
 
 
