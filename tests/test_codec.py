@@ -13,7 +13,6 @@ from odomlearn.common.wire import codec
 from odomlearn.common.wire.messages import (
     FusedSample,
     MetricsReport,
-    Odometry,
     OutageError,
     OutageReport,
     Pose2D,
@@ -21,6 +20,7 @@ from odomlearn.common.wire.messages import (
     WeightSnapshot,
 )
 from tests.conftest import make_fused as fused
+from tests.conftest import make_odom
 
 
 def snapshot(version=1) -> WeightSnapshot:
@@ -35,16 +35,7 @@ def roundtrip(msg):
 
 
 def test_round_trip_every_message():
-    odo = Odometry(
-        robot="jackal",
-        seq=4,
-        stamp=5,
-        source="model",
-        fallback=True,
-        pose=Pose2D(x=1, y=2, theta=3),
-        delta=Pose2D(x=0.01, y=0, theta=0.002),
-        covariance=[0.0] * 9,
-    )
+    odo = make_odom(fallback=True, pose=Pose2D(x=1, y=2, theta=3), covariance=[0.0] * 9)
     rep = MetricsReport(
         robot="jackal",
         seq=1,
@@ -65,18 +56,7 @@ def test_round_trip_every_message():
             )
         ],
     )
-    fz = Odometry(
-        robot="jackal",
-        seq=4,
-        stamp=5,
-        source="fused",
-        pose=Pose2D(x=1, y=2, theta=3),
-        delta=Pose2D(x=0.01, y=0, theta=0.002),
-        covariance=[1e-4, 0, 0, 0, 1e-4, 0, 0, 0, 1e-4],
-        driven_by="vio",
-        vio_age=0.0,
-        correction_pending=Pose2D(x=0.1, y=0, theta=0.01),
-    )
+    fz = make_odom(source="fused", driven_by="vio", vio_age=0.0, correction_pending=Pose2D(x=0.1, y=0, theta=0.01))
     for msg in (fused(), fused(label=None, label_valid=False), odo, fz, rep, snapshot()):
         assert roundtrip(msg) == msg
 
