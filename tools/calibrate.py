@@ -53,6 +53,15 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
 
+def _emit(text: str, path: str | None, what: str, flag: str) -> None:
+    """Write one result file, or print it to stdout with a header saying how to use it."""
+    if path:
+        Path(path).write_text(text)
+        print(f"wrote {path} ({what}: use {flag} {path})")
+    else:
+        print(f"\n# --- {what} (save it and pass {flag} FILE)\n" + text)
+
+
 def run(args, robot: RobotDescription) -> int:
     if args.source == "ros2":
         from odomlearn.common.ros2.source import capture_from_args
@@ -169,19 +178,14 @@ def report(cal: calibration.Calibration, args) -> None:
     print("checks with the calibration applied:" if cal.after is not None else "checks:")
     for f in findings:
         print(f"  {f.level}: {f.message}")
-    text = calibration.robot_yaml(cal.robot, source)
-    if args.output:
-        Path(args.output).write_text(text)
-        print(f"wrote {args.output} (robot description {cal.robot.name}: use --robot-description {args.output})")
-    else:
-        print("\n# --- robot description (save it and pass --robot-description FILE)\n" + text)
+    _emit(
+        calibration.robot_yaml(cal.robot, source),
+        args.output,
+        f"robot description {cal.robot.name}",
+        "--robot-description",
+    )
     if cal.topic_map is not None:
-        tm_text = calibration.topic_map_yaml(cal.topic_map, source)
-        if args.topic_map_out:
-            Path(args.topic_map_out).write_text(tm_text)
-            print(f"wrote {args.topic_map_out} (topic map: use --topic-map {args.topic_map_out})")
-        else:
-            print("# --- topic map (save it and pass --topic-map FILE)\n" + tm_text)
+        _emit(calibration.topic_map_yaml(cal.topic_map, source), args.topic_map_out, "topic map", "--topic-map")
     if any(f.level == "refuse" for f in findings):
         log.error("the calibrated data still fails a check: see above")
 
