@@ -648,7 +648,7 @@ def tune_ekf(
     if unknown:
         raise ValueError(f"not_fused: unknown measurement variances {unknown}")
     # Held fixed in every candidate: the measurements never fused (name → None) and the timing.
-    off: dict[str, Any] = {**dict.fromkeys(not_fused), "rates_over_interval": bool(rates_over_interval)}
+    fixed: dict[str, Any] = {**dict.fromkeys(not_fused), "rates_over_interval": bool(rates_over_interval)}
     data = _TrainingData.of(u, labels, valid, dt)
     bias_given = gyro_bias is not None
     if gyro_bias is None:
@@ -661,13 +661,13 @@ def tune_ekf(
         data, windows, _window_velocities(data.u, windows, track_eff, gyro_bias), track_eff, dt, heading_weight
     )
 
-    default = replace(EkfNoise(), **off)
+    default = replace(EkfNoise(), **fixed)
     default_score = score(default, 0.0, "default, no bias")
     default_bias_score = score(default, gyro_bias, "default, estimated bias")
     scales, best_score = _coordinate_search(
-        lambda k, label: score(replace(k.noise(variances), **off), gyro_bias, label), tuple(factors), passes
+        lambda k, label: score(replace(k.noise(variances), **fixed), gyro_bias, label), tuple(factors), passes
     )
-    best_noise, best_bias = replace(scales.noise(variances), **off), gyro_bias
+    best_noise, best_bias = replace(scales.noise(variances), **fixed), gyro_bias
     for cand_noise, cand_bias, cand_score in ((default, 0.0, default_score), (default, gyro_bias, default_bias_score)):
         if cand_score < best_score:  # the defaults win: keep them rather than a worse tuned set
             best_noise, best_bias, best_score = cand_noise, cand_bias, cand_score

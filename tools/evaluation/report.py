@@ -363,9 +363,13 @@ def _mean(group: dict, m: str, k: str) -> float:
 TIE = 0.01
 
 
+def _tie(a: float, b: float) -> bool:
+    return abs(a - b) <= TIE * abs(b)
+
+
 def _versus(a: float, b: float) -> tuple[bool, str]:
     """(a better than b, "a vs b" with a tie marked and enough digits to see the difference)."""
-    if abs(a - b) <= TIE * abs(b):
+    if _tie(a, b):
         return False, f"{_f(a, 4)} vs {_f(b, 4)} (tie: within {100 * TIE:g} %)"
     return a < b, f"{_f(a)} vs {_f(b)}"
 
@@ -661,12 +665,16 @@ def _table1_section(agg: dict) -> list[str]:
 def _goals_section(ctx: dict, agg: dict) -> list[str]:
     proto = ctx.get("outage_protocol") or {}
     goals = paper_goals(agg) + outage_goals(ctx.get("outage") or {}, proto.get("against_truth"))
+    g, ref = agg.get(OVERALL, {}), reference_means(agg.get(OVERALL, {}), BEST_EKF)
+    heading_ties = ref is not None and any(
+        _tie(_mean(g, "online", k), r) for k, r in zip(METRIC_KEYS, ref) if k in ("mate_th", "se_th")
+    )
     return ["## Goals (issue 8)", ""] + _lines(
         'Benchmark figures of this run, not test assertions. "The EKF" is the better of the two EKFs, metric by '
         "metric (Overall means of the paper protocol; medians of the outage protocol).",
         goals_table(goals),
         None
-        if not any("tie" in gl.detail for gl in goals)
+        if not heading_ties
         else "Why the heading columns tie: the networks leave the heading change to the compensated gyro "
         '(docs/model.md, `heading="gyro"`), and the careful EKF, fusing the same compensated gyro with a small '
         "variance, integrates it too. Neither can do better than the gyro on heading without an absolute "
