@@ -51,7 +51,7 @@ def test_learner_compensates_with_the_shared_estimator(tmp_path):
     windows = []
     for s in _samples(u, labels):
         if learner.add(s):
-            windows.append(learner.pending[-1][0])
+            windows.append(learner.intake.holding[-1][1][0])
     track = estimate_bias(u, labels[:, 2], np.ones(len(u), dtype=bool))
     assert learner.bias is not None and learner.bias.bias == pytest.approx(track.bias[-1], abs=1e-12)
     assert abs(learner.bias.bias - BIAS) < 5e-4

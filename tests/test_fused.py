@@ -1,7 +1,8 @@
 """The fused odometry's hand-over on scripted streams (common/odometry/fused.py, pure, no Zenoh).
 
 A robot drives smooth arcs; VIO is the truth plus 1 mm / 1 mrad noise; the "learned" δx is the true
-step with a heading-rate bias and a scale error, so dead-reckoning drifts the way a model does.
+step with a heading-rate bias and a scale error, so dead-reckoning drifts the way a model does. The
+robot's own sensors (wheel speed, yaw rate: what the label check compares VIO with) say the same.
 """
 
 from __future__ import annotations
@@ -41,6 +42,10 @@ class Drive:
     def __len__(self) -> int:
         return len(self.t)
 
+    def sensor(self, i: int) -> tuple[float, float]:
+        """The robot's own measurement of sample i: wheel forward speed and yaw rate."""
+        return (float(self.learned_d[i, 0]) / DT, float(self.learned_d[i, 2]) / DT)
+
 
 def machine(rate_walk: float = 0.0, rate_var: float = 0.0, **cfg) -> FusedOdometry:
     models = {"learned": ErrorModel(LEARNED_PRIOR), "wheel": ErrorModel(WHEEL_PRIOR)}
@@ -56,7 +61,7 @@ def run(fz: FusedOdometry, drive: Drive, vio_of, fit: bool = True, driver: str =
     out = []
     for i in range(len(drive)):
         d = tuple(drive.learned_d[i])
-        est = fz.step(drive.t[i], vio_of(i), d, driver)
+        est = fz.step(drive.t[i], vio_of(i), d, driver, sensor=drive.sensor(i))
         if i > 0:
             prop.step(d, 0)
         if fit:
@@ -129,13 +134,15 @@ def test_an_injected_vio_jump_is_gated_counted_and_handed_over_smoothly():
     at = int(20 / DT)
     jump = (0.12, 0.05, 0.0)
     vio = [p if i < at else (p[0] + jump[0], p[1] + jump[1], p[2]) for i, p in enumerate(drive.vio)]
-    fz = machine(requalify=0.4, converge_time=2.0)
+    fz = machine(converge_time=2.0)
     out = run(fz, drive, lambda i: vio[i])
     assert out[at].rejected and fz.rejections == 1 and out[at].driven_by == "learned"
+    assert out[at].verdict == "jump" and fz.rejected_by == {"jump": 1}
     assert not out[at - 1].rejected and not any(e.rejected for e in out[at + 1 :])
-    # Not followed until VIO has been consistent for `requalify` seconds, then handed over smoothly.
+    # Not followed until the new line has been judged consistent over the shortest horizon, then
+    # handed over smoothly.
     back = next(i for i in range(at, len(out)) if out[i].driven_by == "vio")
-    assert (back - at) * DT == pytest.approx(0.4, abs=DT + 1e-9)
+    assert (back - at) * DT == pytest.approx(fz.check.cfg.horizons[0], abs=DT + 1e-9)
     assert jumps(out, vio, at + 1, len(out)).max() <= 0.1 * DT + 1e-9
     assert out[-1].pose == vio[-1]  # it ends on the (relocalised) VIO, having never jumped to it
     assert jumps(out, vio, at, at + 1)[0] > 0.1  # at the jump itself the fused pose did not follow
@@ -174,13 +181,15 @@ def test_lost_samples_add_the_motion_they_may_hide():
 def test_distance_convergence_waits_while_standing_still():
     drive = Drive(30.0, seed=5)
     n0, n1 = 300, 500
-    still = n1 + 5  # from here on the robot stands still and VIO keeps reporting the same pose
+    still = n1 + 20  # from here on the robot stands still and VIO keeps reporting the same pose
     drive.learned_d[still + 1 :] = 0.0
     vio = [drive.vio[min(i, still)] for i in range(len(drive))]
     fz = machine(converge_time=None, converge_distance=0.5)
     out = run(fz, drive, lambda i: None if n0 <= i < n1 else vio[i], fit=False)
     pend = [e.correction for e in out[still + 1 :]]
-    assert all(e.driven_by == "vio" for e in out[n1:]) and math.hypot(*out[n1].correction[:2]) > 1e-3
+    back = next(i for i in range(n1, len(out)) if out[i].driven_by == "vio")
+    assert back <= still and all(e.driven_by == "vio" for e in out[back:])
+    assert math.hypot(*out[back].correction[:2]) > 1e-3
     assert pend[0] != (0.0, 0.0, 0.0) and pend[-1] == pend[0]  # standing still: nothing moves
 
 
@@ -202,7 +211,7 @@ def test_state_round_trip_continues_exactly():
     prop = Propagation(part.truth[0], 2)
     for i in range(n):
         d = tuple(part.learned_d[i])
-        est = b.step(part.t[i], vio_of(i), d, "learned")
+        est = b.step(part.t[i], vio_of(i), d, "learned", sensor=part.sensor(i))
         if i > 0:
             prop.step(d, 0)
         b.models["learned"].observe(part.t[i], prop, vio_of(i) if est.driven_by == "vio" else None)
@@ -215,7 +224,7 @@ def test_state_round_trip_continues_exactly():
         rate_walk=9e-10,
     )
     c.restore(saved)
-    e = c.step(part.t[n], vio_of(n), tuple(part.learned_d[n]), "learned")
+    e = c.step(part.t[n], vio_of(n), tuple(part.learned_d[n]), "learned", sensor=part.sensor(n))
     assert e.pose == ref[n].pose and e.vio_age == ref[n].vio_age
     assert np.allclose(e.covariance, ref[n].covariance, rtol=1e-9, atol=0)
 

@@ -70,8 +70,9 @@ def test_checkpoint_resumes_exactly(tmp_path):
     assert b.load_checkpoint(path) == 3
     assert (b.steps, b.samples_seen) == (a.steps, a.samples_seen)
     # The optimiser state came back too: the same next steps leave the same weights. (Pairs still
-    # waiting for a batch are not checkpointed; hand them over so both continue alike.)
-    b.pending, b.stream = copy.deepcopy(a.pending), copy.deepcopy(a.stream)
+    # waiting for a batch or for their labels' verdict are not checkpointed; hand them over so both
+    # continue alike.)
+    b.pending, b.intake = copy.deepcopy(a.pending), copy.deepcopy(a.intake)
     for learner in (a, b):
         torch.manual_seed(0)  # dropout masks
         for s in stream[800:1000]:

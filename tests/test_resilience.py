@@ -112,7 +112,7 @@ def test_trainer_checkpoints_at_every_publish(tmp_path, peer):
         checkpoint_every=1e9,
     )
     try:
-        for s in kinematic_stream(260):
+        for s in kinematic_stream(400):  # the last labels' 5 s wait for their verdict
             lr.add(s)
             while lr.ready():
                 lr.step()

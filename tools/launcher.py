@@ -453,15 +453,7 @@ def run_demo(
     print(format_table(final))
     print(format_outages(final))
     print(verdict(final))
-    st = query_status(session, keys, "inference")
-    shed = 0 if st is None else int(st.get("counters", {}).get("fused:shed", 0))
-    if shed:
-        # Shed samples are motion the open-loop odometries never integrated: their rows are off.
-        print(
-            f"WARNING: inference shed {shed} samples ({100 * shed / max(total, 1):.1f} %): this machine did not keep "
-            f"up with --speed {args.speed:g}; the open-loop rows (corrected, wheel, ekf) miss that motion. "
-            "Run on a quieter machine or lower --speed."
-        )
+    print(keep_up_line(query_status(session, keys, "inference"), total, args.speed))
     if traj is not None:
         traj.close()
         png = demo_plot.plot(
@@ -474,6 +466,25 @@ def run_demo(
         if png:
             print(f"trajectories: {png}")
     return 0
+
+
+def keep_up_line(st: dict | None, total: int, speed: float) -> str:
+    """One line: did inference keep up with the replay speed, and if not, what speed would."""
+    if st is None:
+        return "inference did not answer its status query: whether it kept up is unknown"
+    smp = st.get("samples", {})
+    late, shed, integrated = int(smp.get("late", 0)), int(smp.get("shed", 0)), int(smp.get("integrated", 0))
+    if not late and not shed:
+        return f"inference kept up at {speed:g}×: every one of {integrated} samples had its model prediction in time"
+    # What it managed at this speed, with a 20 % margin: the speed this machine sustains as loaded now.
+    on_time = max(0.0, 1.0 - (late + shed) / max(total, 1))
+    fits = max(1, int(speed * on_time * 0.8))
+    lost = f", {shed} lost (an overflowing inbox: a gap in every odometry)" if shed else ""
+    return (
+        f"WARNING: this machine could not keep up at --speed {speed:g}: {late} of {total} samples "
+        f"({100 * late / max(total, 1):.1f} %) came too late for the model and got the kinematic step "
+        f"(integrated, not published){lost}; --speed {fits} would keep up as it is loaded now"
+    )
 
 
 def final_report(

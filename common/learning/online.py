@@ -10,6 +10,13 @@ gyro-bias estimator (common/odometry/gyro_bias.py): every sample updates it (sta
 heading of the sample's label) and enters the window with wz minus the estimate, exactly as the
 inference service compensates its samples. ``learner.bias`` is that estimator. The loss is
 model.CorrectionLoss: with ``heading == "gyro"`` (the default) dθ is the gyro's and is not learned.
+
+Labels are checked before they teach (common/odometry/label_check.py: against the wheels' speed and
+the compensated gyro, over stretches of up to 5 s; LabelIntake): a labelled window waits until every
+stretch that contains it has been judged, and is learned only if none of them was refused (a frozen,
+scaled, jumping or impossible label; counted by reason in ``intake.check.counts``, the pairs in
+``intake.rejected``). The gyro-bias estimator takes a label's heading on the same rule as the fused
+odometry: judged consistent, or not judgeable yet while the previous label was taken.
 """
 
 from __future__ import annotations
@@ -18,6 +25,7 @@ import collections
 import hashlib
 import io
 import logging
+import math
 import os
 import tempfile
 from dataclasses import asdict, dataclass
@@ -32,6 +40,7 @@ from odomlearn.common.learning.prior import prior_of
 from odomlearn.common.learning.snapshot import to_snapshot
 from odomlearn.common.learning.windowing import LabelledStream
 from odomlearn.common.odometry.gyro_bias import GyroBiasConfig, GyroBiasEstimator, compensate
+from odomlearn.common.odometry.label_check import OK, UNKNOWN, LabelCheck, LabelCheckConfig
 from odomlearn.common.wire.messages import FusedSample, WeightSnapshot
 from odomlearn.common.wire.signing import new_lineage
 
@@ -59,19 +68,85 @@ class OnlineConfig:
     max_pending: int = 50_000  # pairs kept waiting when training lags; the oldest are dropped
 
 
+class LabelIntake:
+    """From samples to verified training pairs (module docstring): the label check, the windows, the
+    pairs held until their labels are judged. The per-stream state of a learner's input."""
+
+    def __init__(
+        self, model_cfg: ModelConfig, check: LabelCheckConfig | None, limits: tuple[float, float] | None
+    ) -> None:
+        v_max, w_max = limits if limits is not None else (None, None)
+        self.check = LabelCheck(check, v_max=v_max, w_max=w_max, dt=model_cfg.dt)
+        # A pair waits until every stretch containing it was judged: the longest horizon and one sample.
+        self.hold = int(math.ceil(max(self.check.cfg.horizons) / model_cfg.dt)) + 1
+        self.T = model_cfg.T
+        self.rejected = 0  # pairs a refused stretch contained
+        self._new_stream()
+
+    def new_stream(self) -> None:
+        """A new stream (a restarted robot): windows, held pairs and stretches start afresh; what the
+        check learned about the labels (their noise, the distance ratio) is kept."""
+        self._new_stream()
+        self.check.reset_stream()
+
+    def _new_stream(self) -> None:
+        self.windows = LabelledStream(self.T)
+        self.holding: collections.deque[tuple[int, tuple[np.ndarray, np.ndarray]]] = collections.deque()
+        self.last_seq: int | None = None
+        self.last_bad = self.last_ok = -1  # seqs of the last refused and the last judged-good label
+        self.taken = True  # the previous label was taken (the first of a stream has nothing against it)
+
+    def offer(self, sample: FusedSample, bias: GyroBiasEstimator | None) -> tuple[bool, list]:
+        """One in-order sample; updates bias (if any) with the label's heading when the label is
+        taken. Returns (whether it made a pair, the pairs released for learning)."""
+        raw = sample.u()
+        u = raw if bias is None else compensate(raw, bias.bias)  # the estimate before this sample
+        pose = sample.label_pose()
+        if self.last_seq is not None and sample.seq <= self.last_seq:  # a new stream: seqs start again
+            self._new_stream()
+        missing = 0 if self.last_seq is None else max(sample.seq - self.last_seq - 1, 0)
+        t = sample.stamp * 1e-9
+        verdict = self.check.step(sample.seq, t, 0.5 * (raw[0] + raw[1]), float(u[7]), pose, missing)
+        taken = pose is not None and (verdict == OK or (verdict == UNKNOWN and self.taken))
+        self.taken = taken
+        if verdict == OK:
+            self.last_ok = sample.seq
+        elif pose is not None and verdict != UNKNOWN:
+            self.last_bad = sample.seq
+        if bias is not None:
+            contiguous = self.last_seq is not None and missing == 0
+            bias.update(raw, pose[2] if taken and pose is not None else None, contiguous=contiguous)
+        self.last_seq = sample.seq
+        pair = self.windows.push(sample, None if bias is None else u)
+        if pair is not None:
+            self.holding.append((sample.seq, pair))
+        released = []
+        while self.holding and self.holding[0][0] <= sample.seq - self.hold:
+            s0, p = self.holding.popleft()
+            if self.last_bad >= s0 or self.last_ok < s0:
+                self.rejected += 1
+            else:
+                released.append(p)
+        return pair is not None, released
+
+
 class OnlineLearner:
     def __init__(
         self,
         model_cfg: ModelConfig | None = None,
         cfg: OnlineConfig | None = None,
         bias_cfg: GyroBiasConfig | None = None,
+        *,
+        check: LabelCheckConfig | None = None,
+        limits: tuple[float, float] | None = None,
     ) -> None:
+        """limits: the robot's (v_max [m/s], w_max [rad/s]): labels faster than that are refused."""
         self.model_cfg = model_cfg or ModelConfig()
         self.cfg = cfg or OnlineConfig()
+        self.intake = LabelIntake(self.model_cfg, check, limits)
         self.bias: GyroBiasEstimator | None = None
         if self.model_cfg.inputs == "bias_compensated":
             self.bias = GyroBiasEstimator(bias_cfg, self.model_cfg.dt)
-        self._last_seq: int | None = None
         self.model = build_model(self.model_cfg, seed=self.cfg.seed)
         # foreach: one multi-tensor update for all 24 parameters instead of a Python loop over them; the same
         # arithmetic per element (losses identical, benchmarks/latency.py train_step vs train_step_loop).
@@ -83,7 +158,6 @@ class OnlineLearner:
             foreach=True,
         )
         self.loss_fn = CorrectionLoss(self.model_cfg)
-        self.stream = LabelledStream(self.model_cfg.T)
         self.pending: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque()
         self.norm: Normalizer | None = None
         self.steps = 0
@@ -95,20 +169,16 @@ class OnlineLearner:
 
     # -- data in ---------------------------------------------------------------------------
     def add(self, sample: FusedSample) -> bool:
-        """Offers one validated, in-order sample; returns True if it produced a training pair."""
+        """Offers one validated, in-order sample; returns True if it produced a training pair (which
+        is learned once its labels are verified)."""
         self.samples_seen += 1
-        u = None
-        if self.bias is not None:
-            pose = sample.label_pose()
-            label = None if pose is None else pose[2]
-            contiguous = self._last_seq is not None and sample.seq == self._last_seq + 1
-            u = compensate(sample.u(), self.bias.bias)  # the estimate before this sample, as inference does
-            self.bias.update(sample.u(), label, contiguous=contiguous)
-        self._last_seq = sample.seq
-        pair = self.stream.push(sample, u)
-        if pair is None:
-            return False
-        self.pairs_seen += 1
+        made, released = self.intake.offer(sample, self.bias)
+        self.pairs_seen += made
+        for pair in released:
+            self._learnable(pair)
+        return made
+
+    def _learnable(self, pair: tuple[np.ndarray, np.ndarray]) -> None:
         self.pending.append(pair)
         if len(self.pending) > self.cfg.max_pending:
             self.pending.popleft()
@@ -118,7 +188,6 @@ class OnlineLearner:
             t = np.stack([p[1] for p in self.pending])
             self.norm = Normalizer.fit_correction(self.model_cfg, w, t)
             log.info("normalisation fitted on %d pairs", len(self.pending))
-        return True
 
     def ready(self) -> bool:
         return self.norm is not None and len(self.pending) >= self.cfg.batch_size
@@ -178,6 +247,7 @@ class OnlineLearner:
             "version": version,
             "lineage": self.lineage,
             "bias": None if self.bias is None else self.bias.state(),
+            "labels": self.intake.check.state(),
         }
         if with_pending and self.pending:
             state["pending_windows"] = torch.from_numpy(np.stack([p[0] for p in self.pending]))
@@ -255,6 +325,11 @@ class OnlineLearner:
         self.steps, self.samples_seen, self.pairs_seen = counters
         self.lineage = str(state.get("lineage") or new_lineage())
         self.pending.extend(pending)
+        if state.get("labels"):
+            try:
+                self.intake.check.restore(state["labels"])
+            except (KeyError, TypeError, ValueError) as exc:  # a fresh check re-learns the label noise
+                log.warning("checkpoint %s: label-check state not restored (%s)", path, exc)
         if self.bias is not None and state.get("bias"):
             try:
                 self.bias = GyroBiasEstimator.from_state(state["bias"])

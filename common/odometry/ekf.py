@@ -301,6 +301,10 @@ class PlanarEkf:
                 self.rejected[f.names[i]] = self.rejected.get(f.names[i], 0) + 1
             _update(self._s, self._P, z[:, ok], f.idx[ok], f.H[ok], f.R[np.ix_(ok, ok)])
 
+    def inject(self, P3) -> None:
+        """Adds a pose covariance (3×3: x, y, θ; e.g. the motion lost samples may hide)."""
+        self._P[0, :3, :3] += np.asarray(P3, dtype=float)
+
     @property
     def pose(self) -> np.ndarray:
         return self._s[0, :3].copy()

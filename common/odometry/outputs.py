@@ -6,7 +6,15 @@
     fused      VIO while healthy, the learned δx through outages (common/odometry/fused.py)
 
 All start at the first VIO pose seen (the origin if the first sample has none); a new stream (a
-restarted bridge: a new odom frame) starts them afresh. The covariance of the corrected and wheel
+restarted bridge: a new odom frame) starts them afresh.
+
+**Gaps** (lost samples; one rule for every source): up to ``FusedConfig.bridge_gap`` seconds are
+bridged at the sample's own velocity (each source's step covers the lost sample periods too: the
+learned and wheel δ scaled, the EKF predicting over them) and every covariance adds the motion the
+robot could have made meanwhile (its velocity limits). A longer gap is never integrated across:
+the open-loop sources restart from the sample's VIO pose if it has one that the label check does not
+refuse (``gap_restarts``), else hold their pose (``gap_holds``), their covariance grown the same
+way; the fused odometry holds and hands over to VIO when it is accepted again. The covariance of the corrected and wheel
 odometries is their online-fitted error model (common/odometry/error_model.py) propagated from the
 anchor; the fits use only VIO poses the fused odometry accepted (a VIO jump never enters them).
 The gyro-bias estimator (common/odometry/gyro_bias.py) is fed the same accepted VIO headings and is
@@ -42,6 +50,7 @@ from odomlearn.common.odometry.error_model import (
 )
 from odomlearn.common.odometry.fused import FusedConfig, FusedOdometry
 from odomlearn.common.odometry.gyro_bias import GyroBiasConfig, GyroBiasEstimator, compensate
+from odomlearn.common.odometry.label_check import OK, UNKNOWN, LabelCheckConfig
 from odomlearn.common.odometry.robot import RobotDescription
 from odomlearn.common.odometry.se2 import as_tuple, relative_scalar
 
@@ -61,7 +70,7 @@ class Estimate:
     source: str  # common/wire/keys.ODOM_SOURCES
     pose: Pose
     delta: Pose
-    covariance: np.ndarray  # 3×3 (x, y, θ)
+    covariance: np.ndarray | None  # 3×3 (x, y, θ); None when not asked for (a late sample, not published)
     fallback: bool = False
     driven_by: str | None = None  # fused only
     vio_age: float | None = None  # fused only
@@ -80,6 +89,7 @@ class Odometries:
         fused: FusedConfig | None = None,
         error_model: ErrorModelConfig | None = None,
         bias: GyroBiasConfig | None = None,
+        check: LabelCheckConfig | None = None,
     ) -> None:
         self.robot = robot
         self.dt = robot.sample_period
@@ -87,10 +97,13 @@ class Odometries:
         self.em_cfg = error_model or ErrorModelConfig(dt=self.dt)
         self.fused_cfg = fused or FusedConfig()
         self.bias_cfg = bias or GyroBiasConfig()
+        self.check_cfg = check or LabelCheckConfig()
         # Without limits in the description, the paper's indoor limits bound the motion lost samples hide.
         lim = robot.limits
         self.v_max, self.w_max = (lim.v_max, lim.w_max) if lim is not None else (0.4, 1.0)
         self.lost_samples = 0
+        self.integrated = 0  # samples whose motion every odometry holds (this process, since start)
+        self.gap_restarts = self.gap_holds = 0
         self.restored = False
         self._fresh()
 
@@ -106,13 +119,22 @@ class Odometries:
             "learned": ErrorModel(LEARNED_PRIOR, self.em_cfg),
             "wheel": ErrorModel(WHEEL_PRIOR, self.em_cfg),
         }
-        self.fused = FusedOdometry(
-            self.fused_cfg, self.models, v_max=self.v_max, w_max=self.w_max, dt=self.dt, rate_walk=self._rate_walk()
-        )
+        self.fused = self._fused_machine(self.models)
         self.bias = GyroBiasEstimator(self.bias_cfg, self.dt)
         self.corrected: Propagation | None = None
         self.wheel: Propagation | None = None
         self.ekf: PlanarEkf | None = None
+
+    def _fused_machine(self, models: dict[str, ErrorModel]) -> FusedOdometry:
+        return FusedOdometry(
+            self.fused_cfg,
+            models,
+            v_max=self.v_max,
+            w_max=self.w_max,
+            dt=self.dt,
+            rate_walk=self._rate_walk(),
+            check=self.check_cfg,
+        )
 
     # -- per sample ----------------------------------------------------------------------------
     def fallback_delta(self, u_comp) -> Pose:
@@ -133,19 +155,23 @@ class Odometries:
         label: Pose | None,
         d_model: Pose | None,
         d_wheel: Pose | None = None,
+        covariance: bool = True,
     ) -> Iterator[Estimate]:
         """One accepted (in-order) sample: u the 8 channels, label the VIO pose or None, d_model the
         learned δx or None when no model could predict it (the corrected odometry then takes the
         kinematic fallback, flagged: see fallback_delta), d_wheel the sample's wheel δ if the caller
-        has it already. Yields the
-        estimates in publishing order — the corrected one as soon as it is known, then the fused one,
-        then wheel and EKF — and must be run to its end."""
+        has it already, covariance False to skip the published covariances (a late sample: its motion
+        is integrated, nothing is published). Yields the estimates in publishing order — the
+        corrected one as soon as it is known, then the fused one, then wheel and EKF — and must be
+        run to its end."""
         if self.stream is not None and stream != self.stream:
             log.info("new stream %d (was %d): every odometry starts afresh", stream, self.stream)
             self._fresh()
         missing = 0 if self.seq is None else max(seq - self.seq - 1, 0)
         self.stream, self.seq, self.stamp = stream, seq, stamp
+        self.integrated += 1
         t = stamp * 1e-9
+        cov = (lambda f: f()) if covariance else (lambda f: None)  # noqa: E731
         if d_wheel is None:
             d_wheel = as_tuple(self.robot.wheel_deltas(float(u[0]), float(u[1])))
         fallback = d_model is None
@@ -154,28 +180,42 @@ class Odometries:
         zero = (0.0, 0.0, 0.0)
         first = self.corrected is None
         if first:  # anchor every odometry at the first VIO pose seen (the origin if none)
-            start = label or zero
-            self.corrected = Propagation(start, 2, self.dt)
-            self.wheel = Propagation(start, 1, self.dt)
-            self.ekf = PlanarEkf(self.ekf_noise, self.robot.track_eff, start=start, gyro_bias=self.gyro_bias)
+            self._anchor(label or zero)
         assert self.corrected is not None and self.wheel is not None and self.ekf is not None
+        k = self.fused.bridged(missing)  # sample periods this step covers (1: a gap too long, held)
         if missing:
             self.lost_samples += missing
             lost = self.fused.lost_motion(missing)
-            self.corrected.inject(lost)
-            self.wheel.inject(lost)
             for m in self.models.values():
                 m.reset_windows()
-        if not first:
-            self.corrected.step(d_corr, _WHEEL if fallback else _LEARNED)
-        yield Estimate("model", self.corrected.pose, zero if first else d_corr, self._cov_corrected(), fallback)
         self.fused.rate_var = self.bias.std**2  # what an outage beginning now freezes with the estimate
-        fe = self.fused.step(t, label, d_corr, "wheel" if fallback else "learned", missing)
+        # The label check (inside the fused odometry) compares VIO with the wheels' speed and the gyro.
+        sensor = (0.5 * (float(u[0]) + float(u[1])), float(u_comp[7]))
+        fe = self.fused.step(t, label, d_corr, "wheel" if fallback else "learned", missing, sensor=sensor)
+        restart = None
+        if missing and k == 1:  # a gap too long to bridge: restart from this VIO pose, or hold
+            if label is not None and fe.verdict in (OK, UNKNOWN):
+                restart, self.gap_restarts = label, self.gap_restarts + 1
+            else:
+                self.gap_holds += 1
+        if restart is not None:
+            self._anchor(restart)
+        elif missing:
+            self.corrected.inject(lost)
+            self.wheel.inject(lost)
+            self.ekf.inject(lost)
+        scaled = lambda d: d if k == 1 else (d[0] * k, d[1] * k, d[2] * k)  # noqa: E731
+        moved = not first and restart is None
+        if moved:
+            self.corrected.step(scaled(d_corr), _WHEEL if fallback else _LEARNED)
+        yield Estimate(
+            "model", self.corrected.pose, scaled(d_corr) if moved else zero, cov(self._cov_corrected), fallback
+        )
         yield Estimate(
             "fused",
             fe.pose,
             fe.delta,
-            publishable(fe.covariance),
+            cov(lambda: publishable(fe.covariance)),
             fallback=fe.driven_by == "wheel",
             driven_by=fe.driven_by,
             vio_age=fe.vio_age,
@@ -184,20 +224,26 @@ class Odometries:
         good = label if fe.driven_by == "vio" else None  # only what the fused odometry accepted
         self.bias.frozen = fe.outage
         self.bias.update(u, None if good is None else good[2], contiguous=missing == 0)
-        if first:
-            yield Estimate("wheel", self.wheel.pose, zero, self._cov_wheel())
-            yield Estimate("ekf", as_tuple(self.ekf.pose), zero, self.ekf.covariance)
+        if not moved:
+            yield Estimate("wheel", self.wheel.pose, zero, cov(self._cov_wheel))
+            yield Estimate("ekf", as_tuple(self.ekf.pose), zero, cov(lambda: self.ekf.covariance))
             return
         self.models["learned"].observe(t, self.corrected, good, kind=_LEARNED)
-        self.wheel.step(d_wheel)
+        self.wheel.step(scaled(d_wheel))
         self.models["wheel"].observe(t, self.wheel, good)
-        yield Estimate("wheel", self.wheel.pose, d_wheel, self._cov_wheel())
+        yield Estimate("wheel", self.wheel.pose, scaled(d_wheel), cov(self._cov_wheel))
         prev_ekf = as_tuple(self.ekf.pose)
-        ekf_pose, ekf_cov = self.ekf.step(u_comp, self.dt * (missing + 1))
+        ekf_pose, ekf_cov = self.ekf.step(u_comp, self.dt * k)
         pose = as_tuple(ekf_pose)
         # The EKF's own covariance, its heading variance capped at π² like every other (beyond that
         # the heading is unknown; its open-loop P grows without bound).
-        yield Estimate("ekf", pose, relative_scalar(prev_ekf, pose), publishable(ekf_cov))
+        yield Estimate("ekf", pose, relative_scalar(prev_ekf, pose), cov(lambda: publishable(ekf_cov)))
+
+    def _anchor(self, start: Pose) -> None:
+        """(Re)start the open-loop odometries at a pose: the first sample's, or after a long gap."""
+        self.corrected = Propagation(start, 2, self.dt)
+        self.wheel = Propagation(start, 1, self.dt)
+        self.ekf = PlanarEkf(self.ekf_noise, self.robot.track_eff, start=start, gyro_bias=self.gyro_bias)
 
     def _cov_corrected(self) -> np.ndarray:
         assert self.corrected is not None
@@ -216,6 +262,9 @@ class Odometries:
             "error_model": {k: m.status() for k, m in self.models.items()},
             "gyro_bias": self.bias.status(),
             "lost_samples": self.lost_samples,
+            "integrated": self.integrated,
+            "gap_restarts": self.gap_restarts,
+            "gap_holds": self.gap_holds,
             "restored": self.restored,
         }
 
@@ -242,13 +291,14 @@ class Odometries:
         }
         if models:
             st["models"] = {k: m.state() for k, m in self.models.items()}
+            st["labels"] = self.fused.check.state()
         return st
 
     def restore(self, raw: dict, recent: dict | None = None) -> None:
         """Continue from state(); recent: a newer state(models=False) of the same stream, applied over
         it (ignored if it is not newer). Raises ValueError (one line) if the state cannot be used."""
         st = _validated(raw)
-        saved_models = st.models
+        saved_models, saved_labels = st.models, st.labels
         if saved_models is None:
             raise ValueError("no error models in the state")
         if st.robot != self.robot.name:
@@ -261,10 +311,10 @@ class Odometries:
             models = {k: ErrorModel.from_state(v) for k, v in saved_models.items()}
             if set(models) != {"learned", "wheel"}:
                 raise ValueError("error models missing")
-            fused = FusedOdometry(
-                self.fused_cfg, models, v_max=self.v_max, w_max=self.w_max, dt=self.dt, rate_walk=self._rate_walk()
-            )
+            fused = self._fused_machine(models)
             fused.restore(st.fused)
+            if saved_labels is not None:
+                fused.check.restore(saved_labels)
             corrected, wheel = Propagation.from_state(st.corrected), Propagation.from_state(st.wheel)
             ekf = PlanarEkf(self.ekf_noise, self.robot.track_eff, gyro_bias=self.gyro_bias)
             ekf.restore(st.ekf_state, st.ekf_cov)
@@ -308,6 +358,7 @@ class SavedState(BaseModel):
     ekf_state: Annotated[list[Finite], Field(min_length=7, max_length=7)]
     ekf_cov: Annotated[list[Finite], Field(min_length=49, max_length=49)]
     models: dict[str, dict[str, Any]] | None = None  # absent in the small, frequent part
+    labels: dict[str, Any] | None = None  # the label check's learned scales (the full part only)
     fused: dict[str, Any]
     bias: dict[str, Any]
     lost_samples: Annotated[int, Field(ge=0)] = 0

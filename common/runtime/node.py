@@ -229,7 +229,11 @@ class Inbox(Generic[M]):
     it keeps is learned in order); "newest" sheds the oldest (inference: a fresh estimate matters
     more than an old one). Either way the shed messages are counted (``<name>:shed``), memory is
     bounded, and the loop reads them with get()/drain(), which apply ``guard`` (a SequenceGuard) in
-    the loop's thread with each message's arrival time. ``check`` (message → rejection reason or
+    the loop's thread with each message's arrival time. drain_marked() sheds nothing for age: it
+    hands over the messages older than ``max_age`` marked late (counted ``<name>:late``), for a
+    loop that must still account for each of them cheaply (inference integrates a late sample's
+    motion without the model and without publishing it: motion is never dropped). Messages that
+    pass the guard are counted ``<name>:admitted``. ``check`` (message → rejection reason or
     None) adds a service's own rule, applied in the callback like the robot check.
     """
 
@@ -297,26 +301,38 @@ class Inbox(Generic[M]):
         with self._cv:
             return bool(self._q) or self._cv.wait_for(lambda: bool(self._q), timeout)
 
-    def _pop(self, limit: int) -> list[M]:
-        """Up to limit messages in arrival order, order-checked; the ones older than max_age are shed
-        after the check: they advance the guard, so shedding a backlog never looks like a jump to it.
-        (Past maxsize the oldest are shed before the guard sees them: at such rates the guard adopts
-        the new line after its resync run.)"""
+    def _pop_marked(self, limit: int) -> list[tuple[M, bool]]:
+        """Up to limit messages in arrival order, order-checked, each with whether it waited more than
+        max_age (late). Late ones advance the guard like the others, so skipping a backlog never looks
+        like a jump to it. (Past maxsize the oldest are shed before the guard sees them: at such rates
+        the guard adopts the new line after its resync run.)"""
         with self._cv:
             items = [self._q.popleft() for _ in range(min(limit, len(self._q)))]
         g = self.guard
         now = time.monotonic()
-        out, stale = [], 0
+        out = []
         for at, m in items:
             if g is not None and not g.accept(m.stream, m.seq, m.stamp, at):  # type: ignore[attr-defined]
                 continue
-            if self.max_age is not None and now - at > self.max_age:
-                stale += 1
-                continue
-            out.append(m)
-        if stale:
-            self.counters.add(f"{self.name}:shed", stale)
+            out.append((m, self.max_age is not None and now - at > self.max_age))
+        if out:
+            self.counters.add(f"{self.name}:admitted", len(out))
         return out
+
+    def _pop(self, limit: int) -> list[M]:
+        """_pop_marked() with the late messages shed (counted)."""
+        items = self._pop_marked(limit)
+        out = [m for m, late in items if not late]
+        if len(out) < len(items):
+            self.counters.add(f"{self.name}:shed", len(items) - len(out))
+        return out
+
+    def drain_marked(self, limit: int = 10_000) -> list[tuple[M, bool]]:
+        """Like drain(), but late messages come too, marked (counted ``<name>:late``), never shed."""
+        items = self._pop_marked(limit)
+        if late := sum(1 for _, is_late in items if is_late):
+            self.counters.add(f"{self.name}:late", late)
+        return items
 
     def get(self, timeout: float) -> M | None:
         deadline = time.monotonic() + timeout

@@ -20,8 +20,12 @@ every sample (FILE.recent, a few KB) every --state-every seconds of sensor time.
 Only snapshots signed by a trusted trainer key load (common/wire/signing.py), and only ones that
 are newer in their trainer's lineage (SnapshotGate: no rollback, no lock-out by an inflated
 version). A predicted step the robot cannot physically make falls back to that prior (flagged,
-counted); a model that keeps doing it is unloaded and reported. Past what it can process it sheds
-the oldest samples (newest first: the output stays current), counted in its status. Every outgoing
+counted); a model that keeps doing it is unloaded and reported. Past what it can process it never
+drops a sample's motion: a sample that waited more than --max-lag seconds is *late*: it is
+integrated with the kinematic step (flagged, the covariance grows by that source's error model)
+without the model and without being published, so the output stays current and every pose
+still holds every sample's motion (status `odometry.integrated` == the samples admitted; only an
+inbox overflow, counted as shed, can lose samples, and those count as a gap). Every outgoing
 message is validated: one that fails its schema is counted and dropped.
 """
 
@@ -132,13 +136,15 @@ class Inference:
         self.health = ModelHealth()
         self.unloaded: dict | None = None  # the last model unloaded for impossible steps (status)
         self.latency = LatencyLog()
+        self.step_time = LatencyLog()  # the whole handle() of a published sample (what --speed must fit)
         self.odom = Odometries(robot, ekf_noise=self.ekf_noise, gyro_bias=gyro_bias, fused=fused)
         self.state_path, self.state_max_gap, self.state_every = state_path, state_max_gap, state_every
         self._fresh_start = True  # the next sample is the first this process handles
         self._outage = False
         self._restore()
-        # Newest first: a sample that waited more than max_lag seconds is shed (counted), so the
-        # output stays current when the input outruns the service; the buffer is bounded either way.
+        # A sample that waited more than max_lag seconds is late (counted): integrated cheaply, not
+        # published, so the output stays current when the input outruns the service; the buffer is
+        # bounded either way (past it the oldest are shed, counted, and seen as a gap).
         self.fused = Inbox(
             FusedSample,
             self.counters,
@@ -162,6 +168,7 @@ class Inference:
         self.token = session.liveliness().declare_token(keys.alive("inference"))
         self.status = StatusResponder(session, keys.status("inference"), self.counters, self._status_extra)
         self._log = Every(10.0, self._log_status)
+        self._warn_dr = Every(60.0, lambda: None)
         self._save = Every(state_full_every, self.save_state)
         self._saved_stamp, self._saved_wall = 0, 0.0
         self.fetch_latest(query_timeout)
@@ -176,8 +183,20 @@ class Inference:
             "model_unloaded": self.unloaded,
             "backend": self.backend,
             "model_latency": self.latency.percentiles(),
+            "step_time": self.step_time.percentiles(),
             "backlog": len(self.fused),
             "odometry": self.odom.status(),
+            "samples": self._samples(),
+        }
+
+    def _samples(self) -> dict[str, int]:
+        """Every admitted sample's motion is integrated; late ones without the model or a publication."""
+        c = self.counters.snapshot()
+        return {
+            "admitted": c.get("fused:admitted", 0),
+            "integrated": self.odom.integrated,
+            "late": c.get("fused:late", 0),
+            "shed": c.get("fused:shed", 0),
         }
 
     # -- snapshots -------------------------------------------------------------------------
@@ -300,7 +319,11 @@ class Inference:
                 self.save_state(full=False)
 
     # -- samples -----------------------------------------------------------------------------
-    def handle(self, s: FusedSample) -> None:
+    def handle(self, s: FusedSample, late: bool = False) -> None:
+        """Where a sample goes: the model's window (wz bias-compensated) → the learned δx (or the
+        kinematic fallback: no model, window filling, implausible step, or the sample is late) →
+        Odometries.step (corrected, fused with the label check, wheel, EKF) → one Odometry per source
+        (unless late: a late sample's motion is integrated, never published) → the state file."""
         if self._fresh_start:
             self._continue_or_not(s)
         # The model sees wz minus the shared gyro-bias estimate (before this sample), as in training.
@@ -309,6 +332,11 @@ class Inference:
         version = -1 if predictor is None else predictor.version
         d_model = None  # the kinematic fallback (flagged): no snapshot yet, the window still filling, or implausible
         d_wheel = as_tuple(self.robot.wheel_deltas(s.v_l, s.v_r))
+        if late:  # behind by more than max_lag: the motion counts, the model's time and the network do not
+            for _ in self.odom.step(s.stream, s.seq, s.stamp, s.u(), s.label_pose(), None, d_wheel, covariance=False):
+                pass
+            return
+        t_start = time.perf_counter()
         if predictor is not None and w is not None:
             t0 = time.perf_counter()
             d_pred = as_tuple(predictor.predict(w))
@@ -326,6 +354,7 @@ class Inference:
         for e in self.odom.step(s.stream, s.seq, s.stamp, s.u(), s.label_pose(), d_model, d_wheel):
             self.pubs[e.source].publish(**odometry_fields(self.keys.robot, s, e, version))
         self.counters.add("published")
+        self.step_time.add(time.perf_counter() - t_start)
         if self.odom.fused.in_outage != self._outage:  # an outage begins or ends: save now
             self._outage = self.odom.fused.in_outage
             self.save_state()
@@ -352,8 +381,8 @@ class Inference:
     def spin_once(self, timeout: float = 0.05) -> None:
         self._load_pending_snapshots()
         self.fused.wait(timeout)
-        for m in self.fused.drain(1000):  # in order and admitted (the inbox's guard)
-            self.handle(m)
+        for m, late in self.fused.drain_marked(1000):  # in order and admitted (the inbox's guard)
+            self.handle(m, late)
         self.status.poll()
         self._log()
         self._save()
@@ -361,23 +390,36 @@ class Inference:
     def _log_status(self) -> None:
         v = "none (kinematic fallback)" if self.predictor is None else f"v{self.predictor.version}"
         f = self.odom.fused.status()
+        why = ", ".join(f"{k} {n}" for k, n in sorted(f["rejected"].items()))
         log.info(
-            "snapshot %s, %s | fused: %s, %d VIO poses rejected, %d outages | %s",
+            "snapshot %s, %s | fused: %s, %d VIO poses rejected%s, %d outages, dead-reckoning disagrees with "
+            "%.0f %% of the followed VIO steps | samples %s | %s",
             v,
             self.latency.summary(),
             "outage" if f["outage"] else "following VIO",
             f["rejections"],
+            f" ({why})" if why else "",
             f["outages"],
+            100 * f["dr_disagreement"],
+            " ".join(f"{k}={n}" for k, n in self._samples().items()),
             self.counters,
         )
+        if f["dr_disagreement"] > 0.5 and self._warn_dr.due():
+            log.warning(
+                "the dead-reckoning (%s) disagrees with a VIO that passes every check on %.0f %% of steps: "
+                "following VIO (re-anchored at every step); the robot description or the IMU mount may be off "
+                "(odomlearn calibrate), or the model is still young",
+                "kinematic fallback" if self.predictor is None else "learned",
+                100 * f["dr_disagreement"],
+            )
 
     def close(self) -> None:
         # What was accepted is still processed (for up to shutdown_budget seconds); the rest counted.
         undeclare(*self.subs)
         t_end = time.monotonic() + self.shutdown_budget
         while len(self.fused) and time.monotonic() < t_end:
-            for m in self.fused.drain(100):
-                self.handle(m)
+            for m, late in self.fused.drain_marked(100):
+                self.handle(m, late)
         if left := len(self.fused):
             self.counters.add("fused:discarded_at_shutdown", left)
             log.warning("shutdown: %d accepted samples not processed", left)
@@ -392,6 +434,7 @@ def odometry_fields(robot: str, s: FusedSample, e: Estimate, version: int) -> di
     """The Odometry message fields of one source's estimate for sample s."""
     fused = e.source == "fused"
     c = e.correction
+    assert e.covariance is not None, "a published estimate has its covariance"
     return dict(
         robot=robot,
         stream=s.stream,
@@ -433,7 +476,10 @@ def build_parser() -> argparse.ArgumentParser:
         f"*.pub, repeatable (env {signing.ENV_TRUSTED_KEYS}, {os.pathsep!r}-separated)",
     )
     p.add_argument(
-        "--max-lag", type=float, default=0.5, help="seconds a sample may wait before it is shed (newest first)"
+        "--max-lag",
+        type=float,
+        default=0.5,
+        help="seconds a sample may wait for the model; a later one is integrated with the kinematic step, unpublished",
     )
     p.add_argument(
         "--state",
@@ -457,7 +503,12 @@ def build_parser() -> argparse.ArgumentParser:
     d = FusedConfig()
     g = p.add_argument_group("fused odometry (VIO while healthy, the learned odometry through outages)")
     g.add_argument("--stale-after", type=float, default=d.stale_after, help="s without a good VIO pose: an outage")
-    g.add_argument("--gate-sigma", type=float, default=d.gate_sigma, help="Mahalanobis gate of each VIO step")
+    g.add_argument(
+        "--gate-sigma",
+        type=float,
+        default=d.gate_sigma,
+        help="a VIO step this many σ from the dead-reckoned one counts as a disagreement (reported, not acted on)",
+    )
     g.add_argument(
         "--converge-time", type=float, default=d.converge_time, help="s over which a correction is spread (0: off)"
     )

@@ -1,7 +1,9 @@
 """The trainer service loop.
 
 Subscribes to fused samples (validated and order-checked before they reach the learner; a bounded
-FIFO that sheds, and counts, what arrives past it), trains on every full mini-batch in the service's
+FIFO that sheds, and counts, what arrives past it), checks their labels against the robot's own
+wheels and gyro before they teach (common/learning/online.LabelIntake: a frozen, scaled, jumping or
+impossible VIO teaches nothing, counted by reason in status `labels`), trains on every full mini-batch in the service's
 own thread (never in a Zenoh callback), publishes a signed WeightSnapshot every --publish-every
 steps, answers `get` on the weights key with the latest one, and checkpoints model + optimiser at
 every publish (before the snapshot leaves), so that a restarted trainer resumes exactly at its last
@@ -154,6 +156,9 @@ class Trainer:
             "pairs_seen": lr.pairs_seen,
             "pending": len(lr.pending),
             "pairs_shed": lr.dropped,  # labelled windows dropped (oldest first) because training lagged
+            "pairs_rejected": lr.intake.rejected,  # labelled windows whose labels the check refused
+            "pairs_held": len(lr.intake.holding),  # waiting for their labels' verdict
+            "labels": lr.intake.check.status(),
             "inbox": len(self.inbox),
             "loss": lr.last_loss,
             "version": self.version,
@@ -190,6 +195,8 @@ class Trainer:
         while self.learner.ready() and time.monotonic() < t_end:
             self.learner.step()
         left = len(self.learner.pending)
+        if unverified := len(self.learner.intake.holding):  # their labels were never fully judged
+            self.counters.add("pairs_unverified_at_shutdown", unverified)
         if self.checkpoint and self.learner.steps > 0:
             self._save(with_pending=True)
             log.info("shutdown: %d untrained pairs kept in the checkpoint", left)
@@ -246,9 +253,12 @@ def main(argv: list[str] | None = None) -> int:
     except signing.KeyFileError as exc:
         log.error("FATAL: %s", exc)
         return 2
+    robot = cli.robot_from(args)
+    lim = robot.limits
     learner = OnlineLearner(
-        ModelConfig.for_robot(cli.robot_from(args)),
+        ModelConfig.for_robot(robot),
         OnlineConfig(batch_size=args.batch_size, lr=args.lr, warmup=args.warmup, seed=args.seed),
+        limits=None if lim is None else (lim.v_max, lim.w_max),
     )
     return run_node(
         args,

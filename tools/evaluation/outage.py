@@ -173,9 +173,8 @@ def _online_snapshots(
     """Continue the training-stream learner on one session (the trainer's code path); the snapshot
     at each outage start (after the learner has taken sample t0) as a Predictor."""
     learner = copy.deepcopy(base)  # model, optimiser, normalisation, counters: the trainer's state
-    learner.stream = type(base.stream)(base.model_cfg.T)
+    learner.intake.new_stream()
     learner.pending.clear()
-    learner._last_seq = None
     if learner.bias is not None:
         learner.bias.reset()  # a new power-up: the bias estimator starts from its prior
     want = sorted(set(starts))
