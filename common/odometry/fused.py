@@ -23,19 +23,19 @@ the gyro-bias estimate is frozen, the metrics count outage time).
 
 **Following, dead-reckoning, converging.** On an accepted sample the fused pose moves with VIO's
 own relative motion; if it differs from VIO (after dead-reckoning) the difference c = fused⁻¹ ⊞ VIO
-is removed gradually (unless VIO's own line ran on through the gap: see below): a progress p goes from 0 to 1 over ``converge_time`` seconds and/or
-``converge_distance`` metres of VIO motion, each step applies the fraction Δp / (1 − p) of what is
-left, and no step corrects faster than ``max_correction_speed`` / ``max_correction_rate``. The first
-accepted sample after dead-reckoning applies nothing (its ``correction`` is the whole error at the
-end of the outage). On a sample without an accepted VIO pose the fused pose is the previous one ⊞
+is removed gradually (unless VIO's own line ran on through the gap: see below): a progress p goes
+from 0 to 1 over ``converge_time`` seconds and/or ``converge_distance`` metres of VIO motion, each
+step applies the fraction Δp / (1 − p) of what is left, and no step corrects faster than
+``max_correction_speed`` / ``max_correction_rate``. The first accepted sample after dead-reckoning
+applies nothing (its ``correction`` is the whole error at the end of the outage; it is still
+dead-reckoned and carries the dead-reckoning covariance: the estimate whose error at the end of an
+outage the metrics score). On a sample without an accepted VIO pose the fused pose is the previous one ⊞
 the dead-reckoning step: the odom frame never jumps, whatever VIO does, with one exception. When VIO
 comes back from a short dropout (or a refused stretch) and the label check judged its pose against
 a VIO pose at or before the last one followed, VIO's line is continuous across the gap: the whole
 difference is the dead-reckoning's error, so the fused pose *re-anchors* on VIO at once (counted,
 ``reanchors``), as a filter fusing an absolute pose would. After an outage too long for any of the
-check's stretches, or after a jump, VIO may have relocalised, and the hand-over is gradual. The first accepted pose after
-dead-reckoning is still dead-reckoned, and carries the dead-reckoning covariance: that is the
-estimate whose error at the end of an outage the metrics score.
+check's stretches, or after a jump, VIO may have relocalised, and the hand-over is gradual.
 
 **Covariance.** Following VIO: diag(vio_std²) plus the square of what is still to be corrected.
 Dead-reckoning: the covariance when it began, propagated with its lever arm, plus the error model

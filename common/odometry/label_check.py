@@ -14,8 +14,9 @@ Per sample with a valid label it judges:
   ``step_sigma`` robust standard deviations of such differences (the median of the last
   ``noise_memory`` steps: label jitter, whatever its size, sets the scale; a jump cannot), and by
   at least ``step_floor``; a step further off than ``jump_xy`` / ``jump_theta`` is a jump whatever
-  the jitter (and, until ``noise_min_n`` steps are known, only such a step). A jump cuts the label line: later windows start after it, so a relocalised VIO is
-  judged again within the shortest horizon.
+  the jitter (and, until ``noise_min_n`` steps are known, only such a step). A jump cuts the
+  label line: later windows start after it, so a relocalised VIO is judged again within the
+  shortest horizon.
 - **noisy**: that robust σ of a step exceeds ``max_noise_xy`` / ``max_noise_theta``: labels too
   noisy to teach or follow.
 - over each horizon H of ``horizons`` (the label ≥ H before, same contiguous stretch of samples):
