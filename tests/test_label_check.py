@@ -142,3 +142,27 @@ def test_state_round_trip_keeps_what_was_learned(drive):
     assert again.sigma() == lc.sigma() and again.ratio() == lc.ratio()
     with pytest.raises(ValueError):
         again.restore({"noise_xy": [float("nan")], "noise_th": [], "ratios": []})
+
+
+def test_label_faults_scale_freeze_jump_and_outage(drive):
+    from odomlearn.common.io.label_faults import LabelFaults, parse_fault
+
+    faults = LabelFaults([parse_fault(f) for f in ("10:5:scale=1.6", "20:5:freeze", "30:0:jump=0.3", "40:5")])
+    rows = [(i, (float(drive.t[i]), drive.u[i], tuple(drive.label[i]))) for i in range(int(50 / DT))]
+    out = [r[1][2] for r in faults.rows(rows)]
+    i10, i15, i20, i25, i30, i40 = (int(round(s / DT)) for s in (10, 15, 20, 25, 30, 40))
+    true_rel = se2.relative(drive.label[i10], drive.label[i15 - 1])
+    rel = se2.relative(np.array(out[i10]), np.array(out[i15 - 1]))
+    np.testing.assert_allclose(rel[:2], 1.6 * true_rel[:2], atol=1e-9)  # scaled motion …
+    np.testing.assert_allclose(  # … then normal motion again, offset
+        se2.relative(np.array(out[i15]), np.array(out[i20 - 1])),
+        se2.relative(drive.label[i15], drive.label[i20 - 1]),
+        atol=1e-9,
+    )
+    assert all(out[i] == out[i20] for i in range(i20, i25))  # frozen
+    before = se2.relative(np.array(out[i30 - 1]), np.array(out[i30]))
+    assert np.hypot(*before[:2]) > 0.29  # the jump
+    assert all(out[i] is None for i in range(i40, i40 + int(5 / DT)))  # the dark room
+    assert out[-1] is not None
+    with pytest.raises(ValueError, match="scale"):
+        parse_fault("1:2:scale")

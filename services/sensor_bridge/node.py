@@ -19,6 +19,7 @@ from collections.abc import Iterable, Iterator
 import zenoh
 
 from odomlearn.common.io.bags import BagError
+from odomlearn.common.io.label_faults import LabelFault, LabelFaults, parse_fault
 from odomlearn.common.io.sources import Row, bag_source, mcap_source, sim_rows
 from odomlearn.common.ros2.cli import add_ros2_input_args
 from odomlearn.common.runtime import cli, zconf
@@ -182,7 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--duration", type=float, default=None, help="seconds of data to publish, then exit (default: run forever)"
     )
     p.add_argument("--speed", type=float, default=1.0, help="playback speed factor (0: as fast as possible)")
-    g = p.add_argument_group("simulated long VIO outages (dark rooms; off by default)")
+    g = p.add_argument_group("VIO outages and faults put into the labels (sim, bag, mcap; off by default)")
     g.add_argument(
         "--vio-outage",
         action="append",
@@ -191,7 +192,18 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="START:DURATION",
         help="no VIO from START for DURATION seconds of data (repeatable)",
     )
-    g.add_argument("--vio-outage-rate", type=float, default=0.0, help="random dark rooms per hour (0: none)")
+    g.add_argument(
+        "--vio-fault",
+        action="append",
+        default=[],
+        type=fault_spec,
+        metavar="START:DURATION:KIND",
+        help="a lying VIO from START for DURATION s of data: scale=F (motion ×F), freeze (pose repeated), "
+        "jump=D (D m at START); repeatable",
+    )
+    g.add_argument(
+        "--vio-outage-rate", type=float, default=0.0, help="simulator: random dark rooms per hour (0: none)"
+    )
     g.add_argument(
         "--vio-outage-range",
         type=outage_spec,
@@ -226,11 +238,22 @@ def outage_spec(text: str) -> tuple[float, float]:
     return a, b
 
 
+def fault_spec(text: str) -> LabelFault:
+    try:
+        return parse_fault(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def label_faults(args: argparse.Namespace) -> LabelFaults | None:
+    """The scheduled outages and faults for the labels of any source (None: none)."""
+    faults = [LabelFault(a, d) for a, d in args.vio_outage] + list(args.vio_fault)
+    return LabelFaults(faults) if faults else None
+
+
 def outage_params(args: argparse.Namespace) -> dict:
-    """The simulator's long-outage parameters from the command line ({} when off: default output)."""
+    """The simulator's random long-outage parameters from the command line ({} when off: default output)."""
     out: dict = {}
-    if args.vio_outage:
-        out["vio_outages"] = tuple(args.vio_outage)
     if args.vio_outage_rate > 0:
         lo, hi = args.vio_outage_range
         if lo > hi:
@@ -248,8 +271,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = cli.parse_args(parser, argv)
     start_ns = None
-    if args.source != "sim" and (args.vio_outage or args.vio_outage_rate > 0):
-        parser.error("--vio-outage* simulate dark rooms: only with --source sim")
+    if args.source != "sim" and args.vio_outage_rate > 0:
+        parser.error("--vio-outage-rate draws random dark rooms in the simulator: only with --source sim")
     if args.source == "ros2":
         if args.path:
             parser.error("--source ros2 takes no PATH (the topic map names the topics)")
@@ -267,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         what = f"simulating profile {args.profile!r} seed {args.seed}"
         if outages:
-            what += f" with long VIO outages {outages}"
+            what += f" with random VIO outages {outages}"
     else:
         if not args.path:
             parser.error(f"--source {args.source} needs a PATH")
@@ -283,6 +306,11 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         start_ns = recorded.start_ns if args.stamps == "bag" else None
         items, what = recorded.rows(args.duration), f"replaying {recorded.description}"
+
+    faults = label_faults(args)
+    if faults is not None:
+        items = faults.rows(items)
+        what += " with label faults " + ", ".join(f"{f.kind} {f.start:g}+{f.duration:g} s" for f in faults.faults)
 
     def make(session: zenoh.Session) -> Bridge:
         bridge = Bridge(session, zconf.keys_from(args), items, args.speed, start_ns)
