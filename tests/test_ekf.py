@@ -115,6 +115,31 @@ def test_single_and_batched_paths_agree():
     np.testing.assert_allclose(single, batch, atol=1e-10)
 
 
+@pytest.mark.parametrize("interval", [False, True])
+def test_the_plain_float_filter_is_the_batched_one_covariance_included(interval):
+    """PlanarEkf steps in plain floats; the batched numpy core (tuning, evaluation) must agree."""
+    from odomlearn.common.odometry.ekf import _predict, _update
+
+    u, labels = _synthetic(400, seed=3)
+    noise = EkfNoise(rates_over_interval=interval)
+    ekf = PlanarEkf(noise, TRACK, start=labels[0], gyro_bias=0.01)
+    s = np.zeros((1, 7))
+    s[0, :3] = labels[0]
+    P = np.eye(7)[None] * 1e-9
+    f = ekf._fused
+    Q = np.diag(noise.q_diag() * DT)
+    for row in u:
+        pose, cov = ekf.step(row)
+        if not interval:
+            _predict(s, P, DT, Q)
+        _update(s, P, np.array([f.z_one(row)]), f.idx, f.H, f.R)
+        if interval:
+            _predict(s, P, DT, Q)
+        P[0] = 0.5 * (P[0] + P[0].T)
+        np.testing.assert_allclose(pose, s[0, :3], atol=1e-10)
+    np.testing.assert_allclose(ekf.full_covariance, P[0], rtol=1e-8, atol=1e-14)
+
+
 def test_noise_dict_roundtrip():
     n = EkfNoise(q_vyaw=0.5, r_accel_ax=None)
     assert EkfNoise.from_dict(n.to_dict()) == n

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from odomlearn.common.odometry import se2
-from odomlearn.common.odometry.kinematics import wheel_deltas
+from odomlearn.common.odometry.kinematics import wheel_deltas, wheel_step
 from odomlearn.common.sim.simulator import (
     PROFILES,
     SIMULATOR_VERSION,
@@ -48,6 +48,9 @@ def test_wheel_deltas_are_the_exact_arc():
     vl = np.array([0.2, 0.3, -0.1, 0.0])
     vr = np.array([0.35, 0.3, 0.1, 1e-9])
     assert np.allclose(wheel_deltas(vl, vr, dt, tr), [wheel_deltas(a, b, dt, tr) for a, b in zip(vl, vr)], atol=1e-15)
+    # The plain-float step of the services' per-sample path is the same arc, near θ = 0 too.
+    for a, b in zip([*vl, 0.3, 0.3], [*vr, 0.3 + 1e-12, 0.3 - 1e-7]):
+        assert np.allclose(wheel_step(a, b, dt, tr), wheel_deltas(a, b, dt, tr), rtol=1e-12, atol=1e-18)
 
 
 def test_wheel_odometry_convention():

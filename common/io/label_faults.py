@@ -54,7 +54,7 @@ class LabelFault:
 
 
 def parse_fault(text: str) -> LabelFault:
-    """"START:DURATION[:KIND[=VALUE]]" → LabelFault (ValueError with a one-line reason)."""
+    """ "START:DURATION[:KIND[=VALUE]]" → LabelFault (ValueError with a one-line reason)."""
     parts = text.split(":")
     if len(parts) not in (2, 3):
         raise ValueError(f"{text!r}: expected START:DURATION[:KIND[=VALUE]], e.g. 600:40:scale=1.6")
@@ -69,7 +69,8 @@ def parse_fault(text: str) -> LabelFault:
             try:
                 value = float(v)
             except ValueError:
-                raise ValueError(f"{text!r}: {kind} needs a value, e.g. {kind}={'1.6' if kind == 'scale' else '0.3'}") from None
+                example = "1.6" if kind == "scale" else "0.3"
+                raise ValueError(f"{text!r}: {kind} needs a value, e.g. {kind}={example}") from None
     return LabelFault(start, duration, kind, value)
 
 
@@ -134,4 +135,3 @@ class LabelFaults:
     def rows(self, items: Iterable[tuple[int, Row]]) -> Iterator[tuple[int, Row]]:
         for seq, (t, u, label) in items:
             yield seq, (t, u, self.label(t, label))
-

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import time
 from collections.abc import Callable
@@ -187,6 +188,7 @@ class _Fused:
         self.names = [name for _, r, name in spec if r is not None]
         self.H = _I[self.idx]
         self.R = np.diag(self.r)
+        self.idx_list, self.r_list = [int(j) for j in self.idx], [float(v) for v in self.r]
         self.track_eff = float(track_eff)
         self.gyro_bias = float(gyro_bias)
 
@@ -196,11 +198,11 @@ class _Fused:
         all_z = np.array([v, np.zeros_like(v), w, u[..., _C_WZ] - self.gyro_bias, u[..., _C_AX]])
         return np.moveaxis(all_z[self.used], 0, -1)
 
-    def z_one(self, u) -> np.ndarray:
-        """z() of one sample as (1, m), in plain floats: the per-step hot path of PlanarEkf."""
+    def z_one(self, u) -> list[float]:
+        """z() of one sample in plain floats: the per-step hot path of PlanarEkf."""
         v, w = wheel_twist(float(u[_C_VL]), float(u[_C_VR]), self.track_eff)
         all_z = (v, 0.0, w, float(u[_C_WZ]) - self.gyro_bias, float(u[_C_AX]))
-        return np.array([[v for v, used in zip(all_z, self.used_list) if used]])
+        return [v for v, used in zip(all_z, self.used_list) if used]
 
 
 def _update(s: np.ndarray, P: np.ndarray, z: np.ndarray, idx: np.ndarray, H: np.ndarray, R: np.ndarray) -> None:
@@ -234,6 +236,71 @@ def _initial(starts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 # --------------------------------------------------------------------------------------------
 
 
+# --------------------------------------------------------------------------------------------
+# One filter in plain floats: the same predict and update as the batched core (tests check they
+# agree), for the services' per-sample step, where numpy's per-call cost on 7×7 matrices is most of
+# the time. F = I + E with E non-zero in rows x, y, θ, vx only, so F P Fᵀ changes only those rows and
+# columns; the stacked update with diagonal R equals one scalar update per measurement.
+
+
+def _predict_one(s: list[float], P: list[list[float]], dt: float, q_dt: list[float]) -> None:
+    th, vx, vy, ax = s[_TH], s[_VX], s[_VY], s[_AX]
+    c, sn = math.cos(th), math.sin(th)
+    half_dt2 = 0.5 * dt * dt
+    fwd, lat = vx * dt + half_dt2 * ax, vy * dt
+    cf, sf, cl, sl = c * fwd, sn * fwd, c * lat, sn * lat
+    # The changed rows of F, as {column: value} beside the identity's 1.
+    rows = {
+        _X: ((_TH, -sf - cl), (_VX, c * dt), (_VY, -sn * dt), (_AX, half_dt2 * c)),
+        _Y: ((_TH, cf - sl), (_VX, sn * dt), (_VY, c * dt), (_AX, half_dt2 * sn)),
+        _TH: ((_W, dt),),
+        _VX: ((_AX, dt),),
+    }
+    s[_X] += cf - sl
+    s[_Y] += sf + cl
+    th = th + s[_W] * dt
+    if th > math.pi:
+        th -= 2.0 * math.pi
+    elif th <= -math.pi:
+        th += 2.0 * math.pi
+    s[_TH] = th
+    s[_VX] += ax * dt
+    # A = F P: rows of P plus the couplings.
+    A = [row[:] for row in P]
+    for i, terms in rows.items():
+        a = A[i]
+        for k, f in terms:
+            pk = P[k]
+            for j in range(_N):
+                a[j] += f * pk[j]
+    # P = A Fᵀ: columns of A plus the couplings, then + dt·Q on the diagonal.
+    for i in range(_N):
+        a = A[i]
+        row = a[:]
+        for j, terms in rows.items():
+            v = a[j]
+            for k, f in terms:
+                v += a[k] * f
+            row[j] = v
+        row[i] += q_dt[i]
+        P[i] = row
+
+
+def _update_one(s: list[float], P: list[list[float]], idx: int, z: float, r: float) -> None:
+    """One scalar measurement z of state idx with variance r. With K = P_j / S (P_j the idx-th column
+    of P, S = P_jj + r) the Joseph form (I − K e_jᵀ) P (I − K e_jᵀ)ᵀ + K r Kᵀ is P − P_j P_jᵀ / S,
+    written that way: symmetric by construction, and a third of the arithmetic."""
+    pj = [P[i][idx] for i in range(_N)]
+    S = pj[idx] + r
+    k = [v / S for v in pj]
+    nu = z - s[idx]
+    for i in range(_N):
+        s[i] += k[i] * nu
+        ki, row = k[i], P[i]
+        for j in range(_N):
+            row[j] -= ki * pj[j]
+
+
 class PlanarEkf:
     """One planar EKF; step() = predict by dt + fuse one 8-channel sample.
 
@@ -255,72 +322,85 @@ class PlanarEkf:
         self.gyro_bias = float(gyro_bias)
         self.gate = gate
         self.rejected: dict[str, int] = {}
-        self._dt_cache: tuple[float, np.ndarray] | None = None
+        self._dt_cache: tuple[float, list[float]] | None = None
         self._fused = _Fused(self.noise, self.track_eff, self.gyro_bias)
         self.reset(start)
 
     def reset(self, start=(0.0, 0.0, 0.0)) -> None:
         """Pose ← start, velocities ← 0, covariance ← 1e-9·I."""
-        self._s, self._P = _initial(np.asarray(start, dtype=float))
+        s, P = _initial(np.asarray(start, dtype=float))
+        self._load(s[0], P[0])
+
+    def _load(self, s: np.ndarray, P: np.ndarray) -> None:
+        self._s: list[float] = [float(v) for v in s]
+        self._P: list[list[float]] = [[float(v) for v in row] for row in P]
 
     def restore(self, state, covariance) -> None:
         """Continue from a saved full state (7,) and covariance (7, 7) (restart safety)."""
-        s = np.asarray(state, dtype=float).reshape(1, _N)
-        P = np.asarray(covariance, dtype=float).reshape(1, _N, _N)
+        s = np.asarray(state, dtype=float).reshape(_N)
+        P = np.asarray(covariance, dtype=float).reshape(_N, _N)
         if not (np.all(np.isfinite(s)) and np.all(np.isfinite(P))):
             raise ValueError("EKF state: non-finite values")
-        self._s, self._P = s.copy(), 0.5 * (P + P.transpose(0, 2, 1))
+        self._load(s, 0.5 * (P + P.T))
 
-    def _q_dt(self, dt: float) -> np.ndarray:
+    def _q_dt(self, dt: float) -> list[float]:
         if self._dt_cache is None or self._dt_cache[0] != dt:
-            self._dt_cache = (dt, np.diag(self.noise.q_diag() * dt))
+            self._dt_cache = (dt, [float(q) * dt for q in self.noise.q_diag()])
         return self._dt_cache[1]
 
     def step(self, u, dt: float = DT) -> tuple[np.ndarray, np.ndarray]:
         interval = self.noise.rates_over_interval
         if not interval:
-            _predict(self._s, self._P, dt, self._q_dt(dt))
+            _predict_one(self._s, self._P, dt, self._q_dt(dt))
         self._fuse(u)
         if interval:
-            _predict(self._s, self._P, dt, self._q_dt(dt))
+            _predict_one(self._s, self._P, dt, self._q_dt(dt))
         # Joseph form keeps P symmetric in exact arithmetic; remove rounding asymmetry each step.
-        self._P[0] = 0.5 * (self._P[0] + self._P[0].T)
+        P = self._P
+        for i in range(_N):
+            for j in range(i + 1, _N):
+                P[i][j] = P[j][i] = 0.5 * (P[i][j] + P[j][i])
         return self.pose, self.covariance
 
     def _fuse(self, u) -> None:
         f = self._fused
         z = f.z_one(u)
+        idx, r = f.idx_list, f.r_list
         if self.gate is None:
-            _update(self._s, self._P, z, f.idx, f.H, f.R)
-        else:
-            # Per-scalar Mahalanobis test against the predicted covariance; fuse the accepted ones.
-            nu = z[0] - self._s[0, f.idx]
-            S = self._P[0, f.idx, f.idx] + f.r
-            ok = nu * nu <= self.gate * self.gate * S
-            for i in np.nonzero(~ok)[0]:
-                self.rejected[f.names[i]] = self.rejected.get(f.names[i], 0) + 1
-            _update(self._s, self._P, z[:, ok], f.idx[ok], f.H[ok], f.R[np.ix_(ok, ok)])
+            ok = [True] * len(idx)
+        else:  # per-scalar Mahalanobis test against the predicted covariance; fuse the accepted ones
+            g2 = self.gate * self.gate
+            ok = [(z[m] - self._s[j]) ** 2 <= g2 * (self._P[j][j] + r[m]) for m, j in enumerate(idx)]
+            for m, good in enumerate(ok):
+                if not good:
+                    self.rejected[f.names[m]] = self.rejected.get(f.names[m], 0) + 1
+        for m, j in enumerate(idx):
+            if ok[m]:
+                _update_one(self._s, self._P, j, float(z[m]), r[m])
 
     def inject(self, P3) -> None:
         """Adds a pose covariance (3×3: x, y, θ; e.g. the motion lost samples may hide)."""
-        self._P[0, :3, :3] += np.asarray(P3, dtype=float)
+        P3 = np.asarray(P3, dtype=float)
+        for i in range(3):
+            for j in range(3):
+                self._P[i][j] += float(P3[i, j])
 
     @property
     def pose(self) -> np.ndarray:
-        return self._s[0, :3].copy()
+        return np.array(self._s[:3])
 
     @property
     def covariance(self) -> np.ndarray:
-        return self._P[0, :3, :3].copy()
+        return np.array([row[:3] for row in self._P[:3]])
 
     @property
     def state(self) -> np.ndarray:
         """Full state (x, y, θ, vx, vy, ω, ax)."""
-        return self._s[0].copy()
+        return np.array(self._s)
 
     @property
     def full_covariance(self) -> np.ndarray:
-        return self._P[0].copy()
+        return np.array(self._P)
 
 
 def run_ekf(

@@ -13,6 +13,8 @@ turns the model's kinematic prior (common/learning/prior.py) into a pose change.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -23,6 +25,27 @@ def arc_deltas(dist, dth) -> np.ndarray:
     dth = np.asarray(dth, dtype=float)
     # sin(θ)/θ = sinc(θ/π); (1 − cos θ)/θ = 2 sin²(θ/2)/θ = (θ/2)·sinc(θ/2π)²: exact and finite at θ = 0.
     return np.stack([dist * np.sinc(dth / np.pi), dist * 0.5 * dth * np.sinc(dth / (2.0 * np.pi)) ** 2, dth], axis=-1)
+
+
+def arc_step(dist: float, dth: float) -> tuple[float, float, float]:
+    """arc_deltas() of one step in plain floats: the per-sample path of the services, where numpy's
+    per-call cost on a 3-vector is most of the time (the same formula; tests check they agree)."""
+    if dth == 0.0:
+        return (dist, 0.0, 0.0)
+    h = math.sin(0.5 * dth)  # (1 − cos θ)/θ = 2 sin²(θ/2)/θ: no cancellation for small θ
+    return (dist * math.sin(dth) / dth, dist * 2.0 * h * h / dth, dth)
+
+
+def wheel_step(v_l: float, v_r: float, dt: float, track_eff: float) -> tuple[float, float, float]:
+    """wheel_deltas() of one sample in plain floats (see arc_step)."""
+    v, w = 0.5 * (v_l + v_r), (v_r - v_l) / track_eff
+    return arc_step(v * dt, w * dt)
+
+
+def gyro_wheel_step(v_l: float, v_r: float, wz: float, dt: float) -> tuple[float, float, float]:
+    """The gyro-wheel step of one sample: the wheels' translation along an arc turning by the gyro's
+    wz·dt (the model's kinematic prior, common/learning/prior.py, for one sample in plain floats)."""
+    return arc_step(0.5 * (v_l + v_r) * dt, wz * dt)
 
 
 def wheel_twist(v_l, v_r, track_eff: float):

@@ -66,6 +66,7 @@ Pose = tuple[float, float, float]
 class LabelCheckConfig:
     """How labels are judged (configuration, not fitted; the defaults are documented in docs/fused.md)."""
 
+    enabled: bool = True  # False: every valid label passes (what the project did before the check)
     horizons: tuple[float, ...] = (0.5, 2.0, 5.0)  # [s] stretches compared with the wheels and the gyro
     scale_tol: float = 0.25  # relative distance tolerance of a stretch
     yaw_tol: float = 0.25  # relative turn tolerance of a stretch
@@ -170,7 +171,10 @@ class LabelCheck:
             self.reset_stream()
         k = (missing + 1) * self.dt if self.buf else 0.0
         self.sensor = compose_scalar(self.sensor, (v * k, 0.0, wz * k))
-        verdict = UNKNOWN if label is None else self._judge(seq, t, label)
+        if label is None:
+            verdict = UNKNOWN
+        else:
+            verdict = self._judge(seq, t, label) if c.enabled else OK
         self.buf.append((seq, t, self.sensor, label))
         if label is not None:
             self.counts[verdict] += 1

@@ -38,7 +38,6 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from odomlearn.common.learning.prior import prior_deltas
 from odomlearn.common.odometry.ekf import EkfNoise, PlanarEkf
 from odomlearn.common.odometry.error_model import (
     LEARNED_PRIOR,
@@ -50,6 +49,7 @@ from odomlearn.common.odometry.error_model import (
 )
 from odomlearn.common.odometry.fused import FusedConfig, FusedOdometry
 from odomlearn.common.odometry.gyro_bias import GyroBiasConfig, GyroBiasEstimator, compensate
+from odomlearn.common.odometry.kinematics import gyro_wheel_step
 from odomlearn.common.odometry.label_check import OK, UNKNOWN, LabelCheckConfig
 from odomlearn.common.odometry.robot import RobotDescription
 from odomlearn.common.odometry.se2 import as_tuple, relative_scalar
@@ -143,8 +143,7 @@ class Odometries:
         sample, i.e. what an untrained model predicts (its last layer starts at zero). Not the raw
         wheel δ: the wheels' heading drifts (a skid-steer robot's effective track changes with the
         floor), and an open-loop odometry keeps every early heading error for good."""
-        u = np.asarray(u_comp, dtype=np.float64)[None, None, :]
-        return as_tuple(prior_deltas(u, "gyro_wheel", self.robot.track_eff, self.dt)[0])
+        return gyro_wheel_step(float(u_comp[0]), float(u_comp[1]), float(u_comp[7]), self.dt)
 
     def step(
         self,
@@ -173,7 +172,7 @@ class Odometries:
         t = stamp * 1e-9
         cov = (lambda f: f()) if covariance else (lambda f: None)  # noqa: E731
         if d_wheel is None:
-            d_wheel = as_tuple(self.robot.wheel_deltas(float(u[0]), float(u[1])))
+            d_wheel = self.robot.wheel_step(u[0], u[1])
         fallback = d_model is None
         u_comp = compensate(u, self.bias.bias)  # wz − the estimate before this sample: the EKF's input
         d_corr = self.fallback_delta(u_comp) if d_model is None else as_tuple(d_model)

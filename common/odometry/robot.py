@@ -18,7 +18,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from odomlearn import deploy
-from odomlearn.common.odometry.kinematics import wheel_deltas
+from odomlearn.common.odometry.kinematics import wheel_deltas, wheel_step
 from odomlearn.common.odometry.rotations import Rotation
 from odomlearn.common.wire.channels import DT
 
@@ -73,6 +73,10 @@ class RobotDescription(BaseModel):
     def wheel_deltas(self, v_l, v_r) -> np.ndarray:
         """Stock wheel-odometry increments (N, 3) over one sample period (common/odometry/kinematics)."""
         return wheel_deltas(v_l, v_r, self.sample_period, self.track_eff)
+
+    def wheel_step(self, v_l: float, v_r: float) -> tuple[float, float, float]:
+        """wheel_deltas() of one sample in plain floats (the services' per-sample path)."""
+        return wheel_step(float(v_l), float(v_r), self.sample_period, self.track_eff)
 
     def ekf_path(self) -> str | None:
         if self.ekf is None:

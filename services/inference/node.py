@@ -331,7 +331,7 @@ class Inference:
         predictor = self.predictor
         version = -1 if predictor is None else predictor.version
         d_model = None  # the kinematic fallback (flagged): no snapshot yet, the window still filling, or implausible
-        d_wheel = as_tuple(self.robot.wheel_deltas(s.v_l, s.v_r))
+        d_wheel = self.robot.wheel_step(s.v_l, s.v_r)
         if late:  # behind by more than max_lag: the motion counts, the model's time and the network do not
             for _ in self.odom.step(s.stream, s.seq, s.stamp, s.u(), s.label_pose(), None, d_wheel, covariance=False):
                 pass
@@ -378,11 +378,16 @@ class Inference:
         assert self.odom.seq is not None
         log.info("continuing the saved odometries (%d samples lost meanwhile)", max(s.seq - self.odom.seq - 1, 0))
 
-    def spin_once(self, timeout: float = 0.05) -> None:
+    def spin_once(self, timeout: float = 0.05, max_busy: float = 0.2) -> None:
         self._load_pending_snapshots()
         self.fused.wait(timeout)
-        for m, late in self.fused.drain_marked(1000):  # in order and admitted (the inbox's guard)
-            self.handle(m, late)
+        # A backlog is worked off in slices, so that status queries and snapshots are served meanwhile.
+        t_end = time.monotonic() + max_busy
+        while items := self.fused.drain_marked(50):  # in order and admitted (the inbox's guard)
+            for m, late in items:
+                self.handle(m, late)
+            if time.monotonic() >= t_end:
+                break
         self.status.poll()
         self._log()
         self._save()

@@ -201,9 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="a lying VIO from START for DURATION s of data: scale=F (motion ×F), freeze (pose repeated), "
         "jump=D (D m at START); repeatable",
     )
-    g.add_argument(
-        "--vio-outage-rate", type=float, default=0.0, help="simulator: random dark rooms per hour (0: none)"
-    )
+    g.add_argument("--vio-outage-rate", type=float, default=0.0, help="simulator: random dark rooms per hour (0: none)")
     g.add_argument(
         "--vio-outage-range",
         type=outage_spec,
