@@ -106,22 +106,22 @@ class LabelFaults:
                 self.active, self._anchor = f, None
         if label is None:
             return None
-        f = self.active
-        if f is not None and f.kind == "outage":
+        act = self.active
+        if act is not None and act.kind == "outage":
             self.applied["outage"] += 1
             return None
-        if f is None:
+        if act is None:
             out = compose_scalar(self.offset, label)
         else:
             if self._anchor is None:
                 self._anchor = (label, compose_scalar(self.offset, label))
             true0, faulty0 = self._anchor
-            if f.kind == "freeze":
+            if act.kind == "freeze":
                 out = faulty0
             else:
                 rel = relative_scalar(true0, label)
-                out = compose_scalar(faulty0, (rel[0] * f.value, rel[1] * f.value, rel[2]))
-            self.applied[f.kind] += 1
+                out = compose_scalar(faulty0, (rel[0] * act.value, rel[1] * act.value, rel[2]))
+            self.applied[act.kind] += 1
         self._last = (label, out)
         return out
 
