@@ -146,3 +146,26 @@ def test_outage_table_schema():
         {"median_xy": 0.3, "p90_xy": 0.46, "median_theta": 0.03, "p90_theta": 0.046}
     )
     assert res.to_dict()["counts"] == {"30": 3, "60": 3}
+
+
+def test_auto_heading_chooses_what_the_data_support():
+    """heading "auto": the network learns the dθ correction and each snapshot carries the heading the
+    learner's prequential blocks support: the correction under a 5 % gyro scale error, the gyro's own
+    dθ (the row zeroed, the prior's dθ on every backend) when the gyro is right."""
+    for scale, want in ((1.05, "learned"), (1.0, "gyro")):
+        u, labels = _drive(3000, seed=3, bias=0.0)
+        u[:, WZ] *= scale
+        cfg = ModelConfig(heading="auto")
+        learner = OnlineLearner(cfg, OnlineConfig(lr=1e-3, warmup=64))
+        for s in _samples(u, labels):
+            learner.add(s)
+            learner.train_available()
+        assert learner.heading is not None
+        st = learner.heading.status()
+        assert st["choice"] == want, st
+        snap = learner.snapshot("r", 1)
+        assert snap.arch["heading"] == want
+        p = Predictor.from_snapshot(snap, expected=cfg, backend="onnx")  # an "auto" consumer takes either
+        w = np.stack([p_[0] for p_ in list(learner.pending)[:4]] or [np.zeros((10, 8), np.float32)])
+        d = p.predict_batch(w)
+        assert np.allclose(d[:, 2], prior_of(cfg, w)[:, 2], atol=1e-12) == (want == "gyro")

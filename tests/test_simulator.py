@@ -283,14 +283,15 @@ def test_vio_dropouts_in_a_long_run():
 # Long VIO outages (dark rooms): an option that leaves the default output bit-identical
 # ----------------------------------------------------------------------------------------------
 
-#: sha256 (first 16 hex digits) of every array of a 2 × 60 s run, computed with the simulator
-#: before the outage option existed: the default output must never change.
+#: sha256 (first 16 hex digits) of every array of a 2 × 60 s run, computed with simulator version 1.1
+#: (1.0 plus the gyro's scale factor and cross-axis sensitivity): within a version the default output
+#: must never change (options such as the outages leave it alone).
 DEFAULT_DIGESTS = {
-    ("teleop", 0): "77d5947a33ed92c1",
-    ("teleop", 1): "5ab17b69d2437aa0",
-    ("round", 0): "08c2686e924e3292",
-    ("infinite", 1): "0d624294b614736a",
-    ("irregular", 0): "f99a3347f4a03596",
+    ("teleop", 0): "5d832fa0777ad709",
+    ("teleop", 1): "af656129c36aee2a",
+    ("round", 0): "daf243a7a2e250b6",
+    ("infinite", 1): "7982b7131313777d",
+    ("irregular", 0): "9d6333b5c73f5f69",
 }
 
 

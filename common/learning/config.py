@@ -9,14 +9,14 @@ architectures.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 
 from odomlearn.common.learning.prior import PRIORS
 from odomlearn.common.odometry.robot import RobotDescription, default_robot
 
 ARCHS = ("remnet2d", "ffnn")
 INPUTS = ("bias_compensated", "raw")
-HEADINGS = ("gyro", "learned")
+HEADINGS = ("gyro", "learned", "auto")
 
 
 @dataclass(frozen=True)
@@ -38,7 +38,9 @@ class ModelConfig:
     inputs: str = "bias_compensated"
     # Who owns the heading change: "gyro" = the (compensated) gyro's wz·dt of the gyro_wheel prior, the
     # network corrects dx, dy only (its dθ output row stays zero: the loss leaves it out, correction_mask);
-    # "learned" = the network corrects dθ too (the paper, and before issue 8). docs/model.md, "Gyro bias".
+    # "learned" = the network corrects dθ too (the paper); "auto" = the network learns the dθ correction
+    # and each snapshot says which heading the data supports (common/learning/online.py, HeadingChoice):
+    # "gyro" (its dθ row zeroed) or "learned". docs/model.md, "Gyro bias" and "Heading, per robot".
     heading: str = ""  # "" = the prior's default: "gyro" with the gyro_wheel prior, else "learned"
     # The robot's effective track [m] and sample period [s], for the prior: from the robot description
     # (ModelConfig.for_robot); the default is the default robot's. The snapshot carries them.
@@ -74,13 +76,23 @@ class ModelConfig:
             raise ValueError(f"unknown inputs {self.inputs!r}; known: {INPUTS}")
         if self.heading not in HEADINGS:
             raise ValueError(f"unknown heading {self.heading!r}; known: {HEADINGS}")
-        if self.heading == "gyro" and self.prior != "gyro_wheel":
-            raise ValueError(f"heading 'gyro' needs the gyro_wheel prior (prior {self.prior!r} has no gyro heading)")
+        if self.heading in ("gyro", "auto") and self.prior != "gyro_wheel":
+            raise ValueError(
+                f"heading {self.heading!r} needs the gyro_wheel prior (prior {self.prior!r} has no gyro heading)"
+            )
         sizes = {"T": self.T, "C": self.C, "F": self.F, "R": self.R, "K": self.K, "hidden": self.hidden}
         bad = [k for k, v in sizes.items() if not 1 <= v <= 4096] + [k for k in ("N", "layers") if getattr(self, k) < 0]
         if bad:
             raise ValueError(f"sizes out of range: {', '.join(f'{k}={getattr(self, k)}' for k in bad)}")
         return self
+
+
+def compatible(cfg: ModelConfig, expected: ModelConfig) -> bool:
+    """Whether a snapshot's architecture serves a consumer that expects `expected`: the same, or a
+    heading chosen by an "auto" learner (gyro or learned) where "auto" is expected."""
+    if cfg == expected:
+        return True
+    return expected.heading == "auto" and cfg.heading in HEADINGS and replace(cfg, heading="auto") == expected
 
 
 def correction_mask(cfg: ModelConfig) -> tuple[float, float, float]:

@@ -40,7 +40,8 @@ class Normalizer:
     @classmethod
     def fit_correction(cls, cfg, windows: np.ndarray, targets: np.ndarray) -> Normalizer:
         """The learners' rule: fit on the correction targets − prior (ModelConfig cfg); where the
-        gyro owns the heading (cfg.heading == "gyro") the dθ correction is 0, so its mean is too."""
+        gyro owns the heading (cfg.heading == "gyro") the dθ correction is 0, so its mean is too; an
+        "auto" learner learns it like "learned" (and zeroes it in a snapshot that chooses the gyro)."""
         from odomlearn.common.learning.prior import prior_of
 
         norm = cls.fit(windows, targets - prior_of(cfg, windows))

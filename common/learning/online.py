@@ -22,6 +22,8 @@ odometry: judged consistent, or not judgeable yet while the previous label was t
 from __future__ import annotations
 
 import collections
+import copy
+import dataclasses
 import hashlib
 import io
 import logging
@@ -66,6 +68,66 @@ class OnlineConfig:
     warmup: int = 256  # labelled pairs used to fit the normalisation before training starts
     seed: int = 0
     max_pending: int = 50_000  # pairs kept waiting when training lags; the oldest are dropped
+
+
+class HeadingChoice:
+    """Which heading the data support, for a learner with heading "auto": the compensated gyro's
+    (the prior's dθ) or the gyro's corrected by the network. Measured prequentially: every training
+    batch is predicted before the optimiser learns from it (the forward pass of the step itself), so
+    each pair is unseen when it is scored. Over blocks of ``block`` consecutive pairs (2 s at 25 Hz)
+    the accumulated heading error of each formulation, |Σ (dθ − dθ_label)|, is kept for the last
+    ``memory`` blocks: a systematic error (a gyro scale factor, a lag) accumulates over a block, the
+    labels' noise does not. The network's correction is chosen once at least ``min_blocks`` blocks
+    exist and its mean block error is below ``margin`` × the gyro's."""
+
+    def __init__(self, block: int = 50, memory: int = 150, min_blocks: int = 20, margin: float = 0.9) -> None:
+        self.block, self.min_blocks, self.margin = block, min_blocks, margin
+        self.errors: collections.deque[tuple[float, float]] = collections.deque(maxlen=memory)  # (gyro, learned)
+        self._sum_g = self._sum_l = 0.0
+        self._n = 0
+
+    def add(self, e_gyro: np.ndarray, e_learned: np.ndarray) -> None:
+        """Per-pair heading errors [rad] of the two formulations, in arrival order."""
+        for g, lr in zip(e_gyro.tolist(), e_learned.tolist()):
+            self._sum_g += g
+            self._sum_l += lr
+            self._n += 1
+            if self._n == self.block:
+                self.errors.append((abs(self._sum_g), abs(self._sum_l)))
+                self._sum_g = self._sum_l = 0.0
+                self._n = 0
+
+    def means(self) -> tuple[float, float] | None:
+        if not self.errors:
+            return None
+        e = np.asarray(self.errors)
+        return float(e[:, 0].mean()), float(e[:, 1].mean())
+
+    def choice(self) -> str:
+        m = self.means()
+        if m is None or len(self.errors) < self.min_blocks:
+            return "gyro"
+        return "learned" if m[1] < self.margin * m[0] else "gyro"
+
+    def status(self) -> dict[str, Any]:
+        m = self.means()
+        return {
+            "choice": self.choice(),
+            "blocks": len(self.errors),
+            "block_s": self.block,
+            "error_gyro": None if m is None else m[0],
+            "error_learned": None if m is None else m[1],
+        }
+
+    def state(self) -> dict[str, Any]:
+        return {"errors": [list(e) for e in self.errors]}
+
+    def restore(self, d: dict[str, Any]) -> None:
+        errors = [(float(a), float(b)) for a, b in d["errors"]]
+        if not all(np.isfinite(v) and v >= 0 for e in errors for v in e):
+            raise ValueError("heading choice: bad errors")
+        self.errors.clear()
+        self.errors.extend(errors)
 
 
 class LabelIntake:
@@ -158,6 +220,7 @@ class OnlineLearner:
             foreach=True,
         )
         self.loss_fn = CorrectionLoss(self.model_cfg)
+        self.heading = HeadingChoice() if self.model_cfg.heading == "auto" else None
         self.pending: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque()
         self.norm: Normalizer | None = None
         self.steps = 0
@@ -199,10 +262,15 @@ class OnlineLearner:
         batch = [self.pending.popleft() for _ in range(self.cfg.batch_size)]
         w = np.stack([b[0] for b in batch])
         x = torch.from_numpy(self.norm.inputs(w))
-        y = torch.from_numpy(self.norm.targets(np.stack([b[1] for b in batch]) - prior_of(self.model_cfg, w)))
+        correction = np.stack([b[1] for b in batch]) - prior_of(self.model_cfg, w)
+        y = torch.from_numpy(self.norm.targets(correction))
         self.model.train()
         self.opt.zero_grad(set_to_none=True)
-        loss = self.loss_fn(self.model(x), y)
+        out = self.model(x)
+        if self.heading is not None:  # scored before it is learned from: each pair is unseen here
+            d_th = out.detach()[:, 2].numpy() * self.norm.target_std[2] + self.norm.target_mean[2]
+            self.heading.add(-correction[:, 2], d_th - correction[:, 2])
+        loss = self.loss_fn(out, y)
         loss.backward()
         self.opt.step()
         self.steps += 1
@@ -217,12 +285,25 @@ class OnlineLearner:
         return n
 
     def snapshot(self, robot: str, version: int) -> WeightSnapshot:
+        """The published model. With heading "auto" it carries the heading the data support: "learned",
+        or "gyro" with the dθ correction zeroed (the prior's dθ exactly, on every backend)."""
         assert self.norm is not None, "no normalisation yet: nothing has been learned"
         self.model.eval()
+        model, cfg, norm = self.model, self.model_cfg, self.norm
+        if self.heading is not None:
+            cfg = dataclasses.replace(cfg, heading=self.heading.choice())
+            if cfg.heading == "gyro":
+                model = copy.deepcopy(self.model)
+                head: torch.nn.Linear = model.output  # type: ignore[assignment]
+                with torch.no_grad():
+                    head.weight[2].zero_()
+                    head.bias[2].zero_()
+                norm = Normalizer.from_message(norm.to_message())
+                norm.target_mean[2] = 0.0
         return to_snapshot(
-            self.model,
-            self.model_cfg,
-            self.norm,
+            model,
+            cfg,
+            norm,
             robot=robot,
             version=version,
             step=self.steps,
@@ -248,6 +329,7 @@ class OnlineLearner:
             "lineage": self.lineage,
             "bias": None if self.bias is None else self.bias.state(),
             "labels": self.intake.check.state(),
+            "heading": None if self.heading is None else self.heading.state(),
         }
         if with_pending and self.pending:
             state["pending_windows"] = torch.from_numpy(np.stack([p[0] for p in self.pending]))
@@ -325,6 +407,11 @@ class OnlineLearner:
         self.steps, self.samples_seen, self.pairs_seen = counters
         self.lineage = str(state.get("lineage") or new_lineage())
         self.pending.extend(pending)
+        if self.heading is not None and state.get("heading"):
+            try:
+                self.heading.restore(state["heading"])
+            except (KeyError, TypeError, ValueError) as exc:
+                log.warning("checkpoint %s: heading choice not restored (%s)", path, exc)
         if state.get("labels"):
             try:
                 self.intake.check.restore(state["labels"])

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from pydantic import BaseModel
 
-from odomlearn.common.learning.config import ModelConfig, tensor_shapes
+from odomlearn.common.learning.config import ModelConfig, compatible, tensor_shapes
 from odomlearn.common.learning.normalization import Normalizer
 from odomlearn.common.wire.messages import Tensor, WeightSnapshot
 from odomlearn.common.wire.signing import Signer
@@ -156,7 +156,7 @@ def verify(snap: WeightSnapshot, expected: ModelConfig | None = None) -> Verifie
         shapes = tensor_shapes(cfg)
     except (TypeError, ValueError) as exc:
         raise SnapshotError("bad_architecture", str(exc)) from None
-    if expected is not None and cfg != expected:
+    if expected is not None and not compatible(cfg, expected):
         raise SnapshotError("architecture_mismatch", f"got {cfg}, expected {expected}")
     if len(snap.norm.input_mean) != cfg.C:
         raise SnapshotError("bad_normalization", f"{len(snap.norm.input_mean)} input channels, model has {cfg.C}")

@@ -40,7 +40,7 @@ from odomlearn.common.wire.channels import DT, N_CHANNELS, RATE_HZ
 
 log = logging.getLogger(__name__)
 
-SIMULATOR_VERSION = "1.0"
+SIMULATOR_VERSION = "1.1"
 PROFILES = ("teleop", "round", "infinite", "irregular", "session")
 TWO_PI = 2.0 * math.pi
 
@@ -133,6 +133,13 @@ class JackalParams:
     gyro_bias_std: float = 0.002  # [rad/s] turn-on gyro bias per axis (after start-up calibration)
     acc_bias_walk: float = 3e-4  # [m/s³/√Hz] accelerometer bias random walk
     gyro_bias_walk: float = 2e-5  # [rad/s²/√Hz] gyro bias random walk
+    # Scale factor and cross-axis sensitivity: properties of the robot's IMU unit, the same in every run
+    # (measured rate = M · true rate). M is drawn once, with gyro_unit_seed, from a consumer MEMS gyro's
+    # datasheet limits (InvenSense MPU-9250, PS-MPU-9250A-01 rev 1.1, table 1: sensitivity scale factor
+    # tolerance ±3 % at 25 °C, cross-axis sensitivity ±2 %) taken as 3σ of a normal spread.
+    gyro_scale_std: float = 0.01  # [-] per axis: the diagonal of M is 1 + s
+    gyro_cross_axis_std: float = 0.0067  # [-] each off-diagonal of M
+    gyro_unit_seed: int = 0  # which unit (0: this simulated Jackal's)
     pitch_per_accel: float = 0.003  # [rad/(m/s²)] chassis pitches back on its tyres when accelerating
     roll_per_accel: float = 0.003  # [rad/(m/s²)] chassis rolls outward in turns
     tilt_tau: float = 0.05  # [s] time constant of that tyre-compliance tilt
@@ -159,6 +166,13 @@ class JackalParams:
 
     # --- simulation ---
     physics_rate_hz: float = 200.0  # [Hz] physics/IMU rate; an integer multiple of 25 Hz
+
+    def gyro_sensitivity(self) -> np.ndarray:
+        """The IMU unit's gyro sensitivity matrix M (3×3): scale factors on the diagonal, cross-axis off it."""
+        r = np.random.default_rng([self.gyro_unit_seed, 3])
+        M = np.eye(3) + r.normal(0.0, self.gyro_cross_axis_std, size=(3, 3))
+        M[np.diag_indices(3)] = 1.0 + r.normal(0.0, self.gyro_scale_std, size=3)
+        return M
 
     def __post_init__(self) -> None:
         ratio = self.physics_rate_hz / RATE_HZ
@@ -698,7 +712,17 @@ class JackalSimulator:
         self.p = p = params or JackalParams()
         # One generator per noise source, so chunking a run never changes its numbers.
         # "outage" comes last: spawned children depend only on their index, so it leaves the others unchanged.
-        names = ("profile", "imu_noise", "imu_bias", "vibration", "encoder", "vio", "dropout", "init", "outage")
+        names = (
+            "profile",
+            "imu_noise",
+            "imu_bias",
+            "vibration",
+            "encoder",
+            "vio",
+            "dropout",
+            "init",
+            "outage",
+        )
         seqs = np.random.SeedSequence([self.seed, PROFILES.index(profile)]).spawn(len(names))
         self.rng = {n: np.random.Generator(np.random.PCG64(s)) for n, s in zip(names, seqs)}
         init = self.rng["init"]
@@ -732,6 +756,7 @@ class JackalSimulator:
         self._vib_zi = np.zeros((3, 1))
         self._acc_bias = init.normal(0.0, p.acc_bias_std, size=3)
         self._gyro_bias = init.normal(0.0, p.gyro_bias_std, size=3)
+        self._gyro_sens = p.gyro_sensitivity()
         self._vio_scale = 1.0 + init.normal(0.0, p.vio_scale_std)
         self._vio_drift = np.zeros(3)  # (bx, by, ψ)
         self._prev_truth_xy = np.zeros(2)
@@ -905,7 +930,7 @@ class JackalSimulator:
         self._acc_bias, self._gyro_bias = acc_b[-1].copy(), gyro_b[-1].copy()
         noise = rn.standard_normal((m, 6)) / sq
         acc = acc + acc_b + noise[:, :3] * p.acc_noise_density
-        gyro = gyro + gyro_b + noise[:, 3:] * p.gyro_noise_density
+        gyro = gyro @ self._gyro_sens.T + gyro_b + noise[:, 3:] * p.gyro_noise_density
         return acc, gyro
 
     def _encoders(self, ph):

@@ -159,6 +159,7 @@ class Trainer:
             "pairs_rejected": lr.intake.rejected,  # labelled windows whose labels the check refused
             "pairs_held": len(lr.intake.holding),  # waiting for their labels' verdict
             "labels": lr.intake.check.status(),
+            "heading": lr.heading.status() if lr.heading is not None else {"choice": lr.model_cfg.heading},
             "inbox": len(self.inbox),
             "loss": lr.last_loss,
             "version": self.version,
