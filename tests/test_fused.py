@@ -111,6 +111,11 @@ def test_handover_healthy_outage_return_with_offset_converges_without_a_jump():
     err = out[ret].correction
     assert math.hypot(err[0], err[1]) > 0.2  # the offset is real …
     assert out[ret].pose == compose_scalar(out[ret - 1].pose, tuple(drive.learned_d[ret]))  # … and not applied at once
+    # That pose is still the dead-reckoned one, and so is its covariance (what the outage's NEES is
+    # computed from): it grew from the last dead-reckoned sample's, it is not VIO's noise + error².
+    assert np.all(np.diag(out[ret].covariance) >= np.diag(out[ret - 1].covariance))
+    e = np.array(err)
+    assert e @ np.linalg.solve(out[ret].covariance, e) != pytest.approx(3.0, abs=0.05)
     done = next(i for i in range(ret, len(out)) if out[i].correction == (0.0, 0.0, 0.0))
     j = jumps(out, vio, ret + 1, done + 50)
     assert j.max() <= cfg["max_correction_speed"] * DT + 1e-9  # never faster than the correction limit
