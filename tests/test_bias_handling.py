@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from odomlearn.common.learning.model import ModelConfig, build_model
-from odomlearn.common.learning.online import OnlineConfig, OnlineLearner
+from odomlearn.common.learning.online import HeadingChoice, OnlineConfig, OnlineLearner
 from odomlearn.common.learning.predictor import Predictor
 from odomlearn.common.learning.prior import prior_of
 from odomlearn.common.odometry import se2
@@ -157,6 +157,7 @@ def test_auto_heading_chooses_what_the_data_support():
         u[:, WZ] *= scale
         cfg = ModelConfig(heading="auto")
         learner = OnlineLearner(cfg, OnlineConfig(lr=1e-3, warmup=64))
+        learner.heading = HeadingChoice(block=50, memory=150, min_blocks=20)  # 2 s blocks: a 2-minute drive
         for s in _samples(u, labels):
             learner.add(s)
             learner.train_available()

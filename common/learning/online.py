@@ -74,13 +74,16 @@ class HeadingChoice:
     """Which heading the data support, for a learner with heading "auto": the compensated gyro's
     (the prior's dθ) or the gyro's corrected by the network. Measured prequentially: every training
     batch is predicted before the optimiser learns from it (the forward pass of the step itself), so
-    each pair is unseen when it is scored. Over blocks of ``block`` consecutive pairs (2 s at 25 Hz)
+    each pair is unseen when it is scored. Over blocks of ``block`` consecutive pairs (30 s at 25 Hz)
     the accumulated heading error of each formulation, |Σ (dθ − dθ_label)|, is kept for the last
-    ``memory`` blocks: a systematic error (a gyro scale factor, a lag) accumulates over a block, the
-    labels' noise does not. The network's correction is chosen once at least ``min_blocks`` blocks
-    exist and its mean block error is below ``margin`` × the gyro's."""
+    ``memory`` blocks (30 min): a systematic error (a gyro scale factor, a drift the network brings
+    with its correction) accumulates over a block, the labels' noise and a lag do not. Long blocks,
+    because what an odometry's heading must be good for is the minutes of an outage: on the simulator
+    a correction that won on 2 s blocks (2.9 vs 4.3 mrad) drifted to twice the gyro's m-ATE_θ on
+    3-minute tests. The network's correction is chosen once at least ``min_blocks`` blocks exist
+    and its mean block error is below ``margin`` × the gyro's."""
 
-    def __init__(self, block: int = 50, memory: int = 150, min_blocks: int = 20, margin: float = 0.9) -> None:
+    def __init__(self, block: int = 750, memory: int = 60, min_blocks: int = 10, margin: float = 0.9) -> None:
         self.block, self.min_blocks, self.margin = block, min_blocks, margin
         self.errors: collections.deque[tuple[float, float]] = collections.deque(maxlen=memory)  # (gyro, learned)
         self._sum_g = self._sum_l = 0.0
