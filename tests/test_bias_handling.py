@@ -85,7 +85,7 @@ def test_gyro_owns_the_heading_change():
             assert np.allclose(d[:, 2], prior_of(cfg, w)[:, 2], atol=1e-12) == (heading == "gyro")
     with pytest.raises(ValueError, match="gyro_wheel"):
         build_model(ModelConfig(prior="none", heading="gyro"))
-    assert ModelConfig(prior="none").heading == "learned" and ModelConfig().heading == "gyro"
+    assert ModelConfig(prior="none").heading == "learned" and ModelConfig().heading == "auto"
 
 
 def test_tune_ekf_with_a_given_bias_and_measurements_left_out():

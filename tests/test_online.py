@@ -91,4 +91,7 @@ def test_snapshot_predicts_like_the_learner():
     model, cfg, norm = from_snapshot(learner.snapshot("r", 1), ModelConfig())
     x = torch.randn(3, 10, 8)
     learner.model.eval()
-    assert torch.allclose(model(x), learner.model(x))
+    # The default heading is "auto": this short stream cannot support the network's dθ, so the
+    # snapshot carries the gyro's (its dθ row zeroed); dx and dy are the learner's.
+    assert cfg.heading == "gyro"
+    assert torch.allclose(model(x)[:, :2], learner.model(x)[:, :2]) and torch.all(model(x)[:, 2] == 0)

@@ -41,7 +41,7 @@ class ModelConfig:
     # "learned" = the network corrects dθ too (the paper); "auto" = the network learns the dθ correction
     # and each snapshot says which heading the data supports (common/learning/online.py, HeadingChoice):
     # "gyro" (its dθ row zeroed) or "learned". docs/model.md, "Gyro bias" and "Heading, per robot".
-    heading: str = ""  # "" = the prior's default: "gyro" with the gyro_wheel prior, else "learned"
+    heading: str = ""  # "" = the prior's default: "auto" with the gyro_wheel prior, else "learned"
     # The robot's effective track [m] and sample period [s], for the prior: from the robot description
     # (ModelConfig.for_robot); the default is the default robot's. The snapshot carries them.
     track_eff: float = field(default_factory=lambda: default_robot().track_eff)
@@ -49,7 +49,7 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         if not self.heading:
-            object.__setattr__(self, "heading", "gyro" if self.prior == "gyro_wheel" else "learned")
+            object.__setattr__(self, "heading", "auto" if self.prior == "gyro_wheel" else "learned")
 
     @classmethod
     def for_robot(cls, robot: RobotDescription, **kw) -> ModelConfig:

@@ -9,7 +9,8 @@ With ``ModelConfig.inputs == "bias_compensated"`` (the default) the learner owns
 gyro-bias estimator (common/odometry/gyro_bias.py): every sample updates it (standstill, and the VIO
 heading of the sample's label) and enters the window with wz minus the estimate, exactly as the
 inference service compensates its samples. ``learner.bias`` is that estimator. The loss is
-model.CorrectionLoss: with ``heading == "gyro"`` (the default) dθ is the gyro's and is not learned.
+model.CorrectionLoss: with ``heading == "gyro"`` dθ is the gyro's and is not learned; with "auto" (the default)
+it is learned and each snapshot says which of the two the data support (HeadingChoice).
 
 Labels are checked before they teach (common/odometry/label_check.py: against the wheels' speed and
 the compensated gyro, over stretches of up to 5 s; LabelIntake): a labelled window waits until every
