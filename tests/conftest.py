@@ -65,6 +65,16 @@ def signing_keys(tmp_path_factory):
             os.environ[k] = v
 
 
+@pytest.fixture(scope="session")
+def tls_dir(tmp_path_factory) -> Path:
+    """What a user makes for TLS: `odomlearn keygen --tls` (a CA, the router's and a client's
+    certificates, and the shipped TLS configs pointing at them)."""
+    d = tmp_path_factory.mktemp("tls")
+    cmd = [sys.executable, "-m", "odomlearn.tools.cli", "keygen", "--tls", "-o", str(d)]
+    subprocess.run(cmd, check=True, timeout=60, stdout=subprocess.DEVNULL)
+    return d
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -37,7 +37,8 @@ def test_router_port_prefers_7447_then_any_free_port(monkeypatch):
     assert launcher.router_port(5555) == 5555  # asked for: that one, taken or not
 
 
-def test_demo_prints_the_table(tmp_path):
+def test_demo_prints_the_table(tmp_path, tls_dir):
+    """The demo end to end, over mutual TLS with what `odomlearn keygen --tls` made (the docs' command)."""
     # Its own port and robot name: on a shared machine another run may hold 7447 or talk to it.
     port, robot = _free_port(), f"demo{os.getpid()}"
     run_dir = tmp_path / "run"
@@ -65,6 +66,10 @@ def test_demo_prints_the_table(tmp_path):
             "--publish-every 5 --warmup 64",
             "--vio-outages",
             "50:20",
+            "--router-config",
+            str(tls_dir / "zenoh-router-mtls.json5"),
+            "--config",
+            str(tls_dir / "zenoh-client-mtls.json5"),
         ],
         cwd=ROOT,
         capture_output=True,
@@ -72,7 +77,7 @@ def test_demo_prints_the_table(tmp_path):
         timeout=240,
     )
     assert r.returncode == 0, r.stdout + r.stderr
-    assert f"router on tcp/127.0.0.1:{port}" in r.stdout  # the exact connect line for a Zenoh client
+    assert f"router on tls/localhost:{port}" in r.stdout  # the exact connect line for a Zenoh client
     rows = {
         m.group(1): m.groups()[1:]
         for m in re.finditer(

@@ -65,3 +65,18 @@ def test_cut_rosbag_folder_is_recovered_for_rosbags(tmp_path):
         conns = [c for c in reader.connections if c.topic == TOPICS["ekf"]]
         msgs = [reader.deserialize(raw, c.msgtype) for c, _t, raw in reader.messages(connections=conns)]
     assert len(msgs) == 60
+
+
+def test_a_finished_recording_is_left_alone(tmp_path, capsys):
+    """--recover on a file that was closed properly changes nothing and leaves no .cut copy beside it."""
+    for out in (tmp_path / "run.mcap", tmp_path / "run_bag"):
+        w = cut_recording(out, 30)
+        w.close()
+        before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+        assert recorder.main(["--recover", str(out)]) == 0
+        assert "finished recording" in capsys.readouterr().out
+        assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before
+    assert not list(tmp_path.rglob("*.cut"))
+    with pytest.raises(SystemExit) as stop:
+        recorder.main(["--recover", str(tmp_path / "missing.mcap")])
+    assert stop.value.code == 2 and "no such file or folder" in capsys.readouterr().err

@@ -31,6 +31,7 @@ from odomlearn.common.wire import codec
 from odomlearn.common.wire.keys import Keys
 from odomlearn.common.wire.messages import FusedSample, WeightSnapshot
 from tests.conftest import signed, wait_for
+from tests.test_cli import one_line_error
 from tests.test_onnx import snapshot_of
 
 pytestmark = pytest.mark.integration
@@ -90,6 +91,14 @@ def test_robot_venv_runs_inference_without_torch(router, client, tmp_path):
     )
     subprocess.run([py, "-c", imports], check=True, timeout=60)
     setup_s = time.monotonic() - t0
+    # What needs the full install says so in one line, and which install has it.
+    for command, lacks in (("trainer", "needs torch"), ("up", "no torch and no supervisord")):
+        r = subprocess.run(
+            [py, "-m", "odomlearn.tools.cli", command], capture_output=True, text=True, timeout=60, cwd=tmp_path
+        )
+        line = one_line_error(r, command)
+        assert lacks in line and "pip install odomlearn" in line and "robot" in line, line
+    assert not (tmp_path / "var").exists()
 
     cfg = ModelConfig()
     robot = "robotvenv"

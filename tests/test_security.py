@@ -1,22 +1,22 @@
 """Network security: deploy/zenoh-router-secure.json5 (authentication, default-deny per role) and the
-TLS / mutual-TLS configs, with throw-away certificates made here.
+TLS / mutual-TLS configs, with the certificates and configs `odomlearn keygen --tls` makes.
 
 One secure router serves every role check: what each account may publish, serve and see, and that
 an account in the dictionary but in no role, or one with a wrong password, gets nothing."""
 
 from __future__ import annotations
 
-import datetime
+import contextlib
 import json
+import subprocess
+import sys
 import threading
 from pathlib import Path
 
 import pytest
 import zenoh
 from cryptography import x509
-from cryptography.hazmat.primitives import hashes, serialization
-from cryptography.hazmat.primitives.asymmetric import ec
-from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+from cryptography.x509.oid import ExtendedKeyUsageOID
 
 from odomlearn.common.runtime import zconf
 from tests.conftest import ROOT, _free_port, wait_for
@@ -25,6 +25,7 @@ pytestmark = pytest.mark.integration
 
 R = "odomlearn/jackal"
 ROLES = ("router", "sensor", "trainer", "inference", "metrics", "viewer", "stranger")
+REFUSED_UNTIL_CLOSE: list = []  # entities the router refused: never undeclared (test_default_deny_...)
 
 
 def client(endpoint: str, user: str | None, password: str | None, conf_file: str | None = None) -> zenoh.Session:
@@ -150,6 +151,13 @@ def test_default_deny_with_one_allow_per_role(secure_router):
         assert got - own == {f"{R}/alive/streams/1"}, who
     # A stranger sees nothing at all.
     assert not list(r for r in s["stranger"].get(f"{R}/status/*", timeout=1.0) if r.ok)
+    # Only what the router accepted is undeclared: the stranger's queryable and the stranger's and the
+    # viewer's tokens were refused at ingress, so the router never registered them, and undeclaring
+    # them makes it log "Unknown id" / "Unknown token id=2" at ERROR (zenoh's words for an undeclaration
+    # of something it does not hold; the red lines `make test` used to print). A dropped token
+    # undeclares itself, so they are kept until their sessions close, which ends them silently.
+    refused = [serving.pop(1), tokens.pop(2), tokens.pop(1)]
+    REFUSED_UNTIL_CLOSE.extend(refused)
     for e in (*subs, *serving, *tokens, *pubs.values()):
         e.undeclare()
 
@@ -157,78 +165,31 @@ def test_default_deny_with_one_allow_per_role(secure_router):
 # -- TLS -----------------------------------------------------------------------------------------
 
 
-def _key():
-    return ec.generate_private_key(ec.SECP256R1())
-
-
-def _write(path: Path, key, cert) -> None:
-    path.with_suffix(".key").write_bytes(
-        key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
-    )
-    path.with_suffix(".pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
-
-
-def make_pki(d: Path) -> dict[str, str]:
-    """A throw-away CA, a server certificate for localhost and a client certificate (X.509 v3)."""
-    now = datetime.datetime.now(datetime.UTC)
-    ca_key = _key()
-    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "odomlearn test CA")])
-    ca = (
-        x509.CertificateBuilder()
-        .subject_name(ca_name)
-        .issuer_name(ca_name)
-        .public_key(ca_key.public_key())
-        .serial_number(x509.random_serial_number())
-        .not_valid_before(now - datetime.timedelta(minutes=1))
-        .not_valid_after(now + datetime.timedelta(days=1))
-        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
-        .add_extension(x509.KeyUsage(True, False, False, False, False, True, True, False, False), critical=True)
-        .sign(ca_key, hashes.SHA256())
-    )
-    _write(d / "ca", ca_key, ca)
-
-    def leaf(name: str, usage) -> None:
-        key = _key()
-        cert = (
-            x509.CertificateBuilder()
-            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
-            .issuer_name(ca_name)
-            .public_key(key.public_key())
-            .serial_number(x509.random_serial_number())
-            .not_valid_before(now - datetime.timedelta(minutes=1))
-            .not_valid_after(now + datetime.timedelta(days=1))
-            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .add_extension(x509.ExtendedKeyUsage([usage]), critical=False)
-            .add_extension(x509.SubjectAlternativeName([x509.DNSName("localhost")]), critical=False)
-            .sign(ca_key, hashes.SHA256())
-        )
-        _write(d / name, key, cert)
-
-    leaf("server", ExtendedKeyUsageOID.SERVER_AUTH)
-    leaf("client", ExtendedKeyUsageOID.CLIENT_AUTH)
-    return {n: str(d / n) for n in ("ca", "server", "client")}
-
-
-def tls_router(pki: dict[str, str], mtls: bool) -> tuple[zenoh.Session, str]:
+@contextlib.contextmanager
+def tls_router(d: Path, mtls: bool, log: Path):
+    """A real router process on the generated config (`odomlearn router --config DIR/zenoh-router-*.json5`)."""
     endpoint = f"tls/localhost:{_free_port()}"
-    name = "zenoh-router-mtls.json5" if mtls else "zenoh-router-tls.json5"
-    conf = zenoh.Config.from_file(str(ROOT / "deploy" / name))
-    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(pki["ca"] + ".pem"))
-    conf.insert_json5("transport/link/tls/listen_certificate", json.dumps(pki["server"] + ".pem"))
-    conf.insert_json5("transport/link/tls/listen_private_key", json.dumps(pki["server"] + ".key"))
-    return zenoh.open(conf), endpoint
+    conf = d / ("zenoh-router-mtls.json5" if mtls else "zenoh-router-tls.json5")
+    with open(log, "w") as out:
+        p = subprocess.Popen(
+            [sys.executable, "-m", "odomlearn.tools.cli", "router", "--config", str(conf), "--listen", endpoint],
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
+    try:
+        wait_for(lambda: "listening on" in log.read_text() or p.poll() is not None, 60, what="the TLS router")
+        assert p.poll() is None, log.read_text()
+        yield endpoint
+    finally:
+        p.terminate()
+        p.wait(15)
 
 
-def tls_client(endpoint: str, mtls: bool, ca: str | None, cert: str | None = None) -> zenoh.Session:
-    name = "zenoh-client-mtls.json5" if mtls else "zenoh-client-tls.json5"
-    conf = zconf.config("client", connect=[endpoint], file=str(ROOT / "deploy" / name), wait_for_router=False)
+def tls_client(endpoint: str, conf_file: Path, **tls: str | None) -> zenoh.Session:
+    conf = zconf.config("client", connect=[endpoint], file=str(conf_file), wait_for_router=False)
     conf.insert_json5("connect/timeout_ms", "1000")
-    conf.insert_json5("connect/exit_on_failure", "true")
-    # Without a CA of its own, a client falls back to the public web roots, which never signed ours.
-    conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(ca + ".pem" if ca else None))
-    conf.insert_json5("transport/link/tls/connect_certificate", json.dumps(cert + ".pem" if cert else None))
-    conf.insert_json5("transport/link/tls/connect_private_key", json.dumps(cert + ".key" if cert else None))
+    for k, v in tls.items():  # what a misconfigured client lacks
+        conf.insert_json5(f"transport/link/tls/{k}", json.dumps(v))
     return zenoh.open(conf)
 
 
@@ -239,16 +200,39 @@ def roundtrip(a: zenoh.Session, b: zenoh.Session) -> None:
     sub.undeclare()
 
 
+def test_keygen_tls_makes_v3_certificates_for_the_router_and_a_client(tls_dir):
+    ca, server, client_ = (
+        x509.load_pem_x509_certificate((tls_dir / f"{n}.pem").read_bytes()) for n in ("ca", "server", "client")
+    )
+    assert ca.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
+    assert server.issuer == ca.subject and client_.issuer == ca.subject and server.version == x509.Version.v3
+    sans = server.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert sans.get_values_for_type(x509.DNSName) == ["localhost"]
+    assert [str(a) for a in sans.get_values_for_type(x509.IPAddress)] == ["127.0.0.1"]
+    eku = lambda c: list(c.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value)  # noqa: E731
+    assert eku(server) == [ExtendedKeyUsageOID.SERVER_AUTH] and eku(client_) == [ExtendedKeyUsageOID.CLIENT_AUTH]
+    assert all((tls_dir / f"{n}.key").stat().st_mode & 0o077 == 0 for n in ("ca", "server", "client"))
+    assert str(tls_dir) in (tls_dir / "zenoh-client-mtls.json5").read_text()
+    again = subprocess.run(
+        [sys.executable, "-m", "odomlearn.tools.cli", "keygen", "--tls", "-o", str(tls_dir)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert again.returncode == 2 and again.stderr.count("\n") == 1 and "--force" in again.stderr, again.stderr
+
+
 @pytest.mark.parametrize("mtls", [False, True], ids=["tls", "mutual-tls"])
-def test_tls_needs_the_ca_and_mutual_tls_a_client_certificate(tmp_path, mtls):
-    pki = make_pki(tmp_path)
-    router, endpoint = tls_router(pki, mtls)
-    with router:
+def test_tls_needs_the_ca_and_mutual_tls_a_client_certificate(tls_dir, tmp_path, mtls):
+    conf = tls_dir / ("zenoh-client-mtls.json5" if mtls else "zenoh-client-tls.json5")
+    with tls_router(tls_dir, mtls, tmp_path / "router.log") as endpoint:
+        # Without a CA of its own, a client falls back to the public web roots, which never signed ours.
         with pytest.raises(zenoh.ZError):
-            tls_client(endpoint, mtls, ca=None, cert=pki["client"] if mtls else None).close()
+            tls_client(endpoint, conf, root_ca_certificate=None).close()
         if mtls:
             with pytest.raises(zenoh.ZError):  # the CA but no client certificate
-                tls_client(endpoint, mtls, ca=pki["ca"]).close()
-        cert = pki["client"] if mtls else None
-        with tls_client(endpoint, mtls, pki["ca"], cert) as a, tls_client(endpoint, mtls, pki["ca"], cert) as b:
+                tls_client(endpoint, conf, connect_certificate=None, connect_private_key=None).close()
+            with pytest.raises(zenoh.ZError):  # the TLS-only client config: no certificate to show
+                tls_client(endpoint, tls_dir / "zenoh-client-tls.json5").close()
+        with tls_client(endpoint, conf) as a, tls_client(endpoint, conf) as b:
             roundtrip(a, b)

@@ -30,6 +30,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
 }
 ALIASES = {"sensor_bridge": "bridge", "sensor-bridge": "bridge"}
+#: The import names of requirements/full.txt, which the robot install (requirements/robot.txt) leaves out.
+FULL_ONLY = frozenset({"torch", "supervisor", "matplotlib", "tqdm"})
 
 
 def usage() -> str:
@@ -55,10 +57,30 @@ def main(argv: list[str] | None = None) -> int:
     if name not in COMMANDS:
         print(f"odomlearn: unknown command {argv[0]!r}\n\n{usage()}", file=sys.stderr)
         return 2
-    module = importlib.import_module(COMMANDS[name][0])
-    if name in ("up", "demo"):
-        return module.main(argv[1:], command=name)
-    return module.main(argv[1:])
+    prog = f"odomlearn {name}"
+    try:
+        module = importlib.import_module(COMMANDS[name][0])
+    except ModuleNotFoundError as exc:
+        if (exc.name or "").split(".")[0] not in FULL_ONLY:
+            raise
+        print(
+            f"{prog}: error: needs {exc.name}, which this install lacks: the robot install (requirements/robot.txt) "
+            "has no torch, supervisor, matplotlib or tqdm; run it where everything is installed: pip install "
+            "odomlearn (from a checkout: pip install ., or make test's .venv)",
+            file=sys.stderr,
+        )
+        return 2
+    try:
+        if name in ("up", "demo"):
+            return module.main(argv[1:], command=name)
+        return module.main(argv[1:])
+    except SystemExit as exc:
+        if not isinstance(exc.code, str):
+            raise
+        # A one-line error raised as SystemExit("...") says it as every command does, with exit status 2.
+        message = exc.code.removeprefix(f"{prog}: ").removeprefix("error: ")
+        print(f"{prog}: error: {message}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -1,10 +1,11 @@
-"""`odomlearn export IN.mcap -o DIR`: trajectories in TUM format for evo, one file per trajectory.
+"""`odomlearn export IN.mcap -o DIR`: trajectories in TUM format for evo, one file per trajectory
+(`--info`: what the file holds).
 
 Reads a recording of `odomlearn record` (or any MCAP with nav_msgs/msg/Odometry channels, or a
 fused file of `odomlearn import`) and writes, in DIR:
 
-    odom_corrected.tum  odom_wheel.tum  odom_ekf.tum   one per nav_msgs/Odometry topic
-    vio.tum                                            the valid VIO labels of the fused stream
+    odom_corrected.tum  odom_wheel.tum  odom_ekf.tum  odom_fused.tum   one per nav_msgs/Odometry topic
+    vio.tum                                                          the valid VIO labels of the fused stream
 
 TUM lines are ``timestamp x y z qx qy qz qw`` (timestamp in seconds, the header stamp), which
 `evo_ape tum vio.tum odom_corrected.tum` and `evo_traj tum *.tum` read. A file that ends early
@@ -102,15 +103,62 @@ def export(path: str | Path, out_dir: str | Path) -> dict[str, int]:
     return written
 
 
+def info(path: str | Path) -> str:
+    """What is in a finished MCAP file, as `ros2 bag info` / `mcap info` would list it: one row per
+    channel (topic, message encoding, schema, schema encoding, messages) and its chunks."""
+    path = Path(path)
+    if not path.is_file():
+        raise ExportError(f"{path}: no such file")
+    with open(path, "rb") as f:
+        try:
+            summary = make_reader(f).get_summary()
+        except Exception as exc:  # mcap raises several types for a file without its footer
+            raise ExportError(
+                f"{path}: no summary ({' '.join(str(exc).split())[:80] or type(exc).__name__}): a recording that "
+                "was cut short? odomlearn record --recover PATH"
+            ) from None
+    if summary is None or summary.statistics is None:
+        raise ExportError(f"{path}: no summary: a recording that was cut short? odomlearn record --recover PATH")
+    counts = summary.statistics.channel_message_counts
+    rows = [("topic", "enc", "schema", "schema enc", "messages")]
+    for cid, ch in sorted(summary.channels.items()):
+        schema = summary.schemas.get(ch.schema_id)
+        rows.append(
+            (
+                ch.topic,
+                ch.message_encoding,
+                schema.name if schema else "-",
+                schema.encoding if schema else "-",
+                str(counts.get(cid, 0)),
+            )
+        )
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = ["  ".join(v.ljust(w) for v, w in zip(r, widths)).rstrip() for r in rows]
+    kinds = sorted({c.compression or "uncompressed" for c in summary.chunk_indexes})
+    size = path.stat().st_size
+    lines.append(f"({len(summary.chunk_indexes)} {'/'.join(kinds)} chunks; {size / 1e6:.1f} MB)")
+    return "\n".join(lines)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = cli.tool_parser("odomlearn export", __doc__.splitlines()[0])
     p.add_argument("input", help="MCAP recording (odomlearn record) or fused file (odomlearn import)")
-    p.add_argument("-o", "--output", required=True, metavar="DIR", help="directory for the .tum files")
+    p.add_argument("-o", "--output", metavar="DIR", help="directory for the .tum files")
+    p.add_argument("--info", action="store_true", help="list the file's topics and message counts instead")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = cli.parse_args(build_parser(), argv)
+    parser = build_parser()
+    args = cli.parse_args(parser, argv)
+    if args.info:
+        try:
+            print(info(args.input))
+        except (ExportError, OSError) as exc:
+            cli.fail(str(exc))
+        return 0
+    if not args.output:
+        parser.error("-o/--output DIR is required (or --info)")
     try:
         written = export(args.input, args.output)
     except (ExportError, OSError) as exc:

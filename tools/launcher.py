@@ -21,6 +21,7 @@ import contextlib
 import logging
 import os
 import secrets
+import shlex
 import shutil
 import signal
 import socket
@@ -122,7 +123,7 @@ def run_credentials(run_dir: str, path: str | None) -> tuple[str, dict[str, str]
         creds = read_credentials(path)
         missing = [r for r in ROLES if r not in creds]
         if missing:
-            raise SystemExit(f"error: {path} has no password for {', '.join(missing)}")
+            cli.fail(f"{path} has no password for {', '.join(missing)}: one user:password line per role")
         return os.path.abspath(path), creds
     creds = {r: secrets.token_urlsafe(18) for r in ROLES}
     path = os.path.join(run_dir, "credentials")
@@ -199,14 +200,44 @@ class CrashWatch:
         log.error("FATAL %s %s; last error: %s (log %s)", name, what, reason, log_path)
 
 
+def supervisord_exe() -> str | None:
+    return shutil.which("supervisord", path=os.path.dirname(sys.executable)) or shutil.which("supervisord")
+
+
+FULL_INSTALL = (
+    "install everything where `up` runs: pip install odomlearn (from a checkout: pip install .; docs/deploy.md)"
+)
+
+
+def check_full_install(command: str) -> None:
+    """`up`/`demo` run the trainer (torch) under supervisord, neither of which the robot install has:
+    say so in one line before anything starts."""
+    import importlib.util
+
+    missing = [
+        name
+        for name, found in (
+            ("torch", importlib.util.find_spec("torch") is not None),
+            ("supervisord", supervisord_exe() is not None),
+        )
+        if not found
+    ]
+    if missing:
+        cli.fail(
+            f"{command} runs the trainer under supervisord, and this install has no {' and no '.join(missing)} "
+            "(the robot install, requirements/robot.txt: on the robot run the services one by one, e.g. "
+            f"odomlearn inference --connect tcp/<router>:7447 --trusted-keys trainer.pub); {FULL_INSTALL}"
+        )
+
+
 class Supervisor:
     """supervisord in the foreground as a child process, driven with supervisorctl."""
 
     def __init__(self, run_dir: str, env: dict[str, str]) -> None:
         self.run_dir, self.env = run_dir, env
-        exe = shutil.which("supervisord", path=os.path.dirname(sys.executable)) or shutil.which("supervisord")
+        exe = supervisord_exe()
         if exe is None:
-            raise SystemExit("supervisord not found: pip install odomlearn (not the robot set; make demo does this)")
+            cli.fail(f"supervisord not found next to {sys.executable} or on PATH: {FULL_INSTALL}")
         self.exe = exe
         self.proc = subprocess.Popen(
             [exe, "-c", CONF], env=env, cwd=run_dir, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT
@@ -280,7 +311,26 @@ def build_parser(command: str) -> argparse.ArgumentParser:
         help="simulated dark rooms: no VIO from START for DURATION seconds of data (demo: two, after the "
         "model has learned; '' for none)",
     )
-    p.add_argument("--bridge-args", default="", help="extra arguments for the bridge")
+    if command == "up":
+        p.add_argument(
+            "--exit-when-done",
+            action="store_true",
+            help="when the bridge's source has finished (a bag, a recording, --duration): print the last "
+            "metrics table and stop everything, instead of running until Ctrl-C",
+        )
+    p.add_argument(
+        "--record",
+        metavar="PATH",
+        default=None,
+        help="also run the recorder (odomlearn record -o PATH, started before the bridge, closed at the end)",
+    )
+    p.add_argument("--record-args", default="", help="extra arguments for the recorder (odomlearn record --help)")
+    p.add_argument(
+        "--bridge-args",
+        default="",
+        help='extra arguments for the bridge, e.g. "--source bag BAG --topic-map MAP" (relative paths in every '
+        "--*-args are relative to this directory: the services run in it)",
+    )
     p.add_argument("--trainer-args", default="", help="extra arguments for the trainer")
     p.add_argument("--inference-args", default="", help="extra arguments for the inference service")
     p.add_argument("--metrics-args", default="", help="extra arguments for the metrics service")
@@ -301,7 +351,7 @@ def router_protocol(router_config: str) -> str:
     try:
         listen = zenoh.Config.from_file(router_config).get_json("listen/endpoints")
     except Exception as exc:
-        raise SystemExit(f"error: router config {router_config}: {exc}") from None
+        cli.fail(f"router config {router_config}: {exc}")
     text = str(listen)
     return "tls" if "tls/" in text else "tcp"
 
@@ -313,8 +363,22 @@ def ros2_inference_args(args: argparse.Namespace) -> list[str]:
     return ["--ros2"] + (["--ros2-tf"] if args.ros2_tf else [])
 
 
+def new_run_dir(command: str) -> str:
+    """var/<command>-<time>, and var/<command>-latest pointing at it (as ROS's ~/.ros/log/latest): the
+    docs' `var/up-latest/credentials` names this run's file however many runs came before."""
+    run_dir = os.path.abspath(os.path.join("var", f"{command}-{time.strftime('%Y%m%d-%H%M%S')}"))
+    os.makedirs(run_dir, exist_ok=True)
+    latest = os.path.join(os.path.dirname(run_dir), f"{command}-latest")
+    with contextlib.suppress(OSError):
+        tmp = f"{latest}.{os.getpid()}"
+        os.symlink(os.path.basename(run_dir), tmp)
+        os.replace(tmp, latest)
+    return run_dir
+
+
 def main(argv: list[str] | None = None, command: str = "up") -> int:
     args = cli.parse_args(build_parser(command), argv)
+    check_full_install(command)
     robot = cli.robot_from(args)  # a wrong description stops here, in one line, not in four crash-looping services
     stop = install_stop_handlers()
     router_config = os.path.abspath(
@@ -324,9 +388,12 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
     proto = router_protocol(router_config)
     host = "localhost" if proto == "tls" else "127.0.0.1"  # a TLS certificate names a host, not an address
     endpoint = f"{proto}/{host}:{router_port(args.port)}"
-    run_dir = os.path.abspath(args.run_dir or os.path.join("var", f"{command}-{time.strftime('%Y%m%d-%H%M%S')}"))
+    if args.run_dir:
+        run_dir = os.path.abspath(args.run_dir)
+        os.makedirs(run_dir, exist_ok=True)
+    else:
+        run_dir = new_run_dir(command)
     args.run_dir_abs = run_dir
-    os.makedirs(run_dir, exist_ok=True)
     auth: dict[str, str] = {f"ODOMLEARN_{k}_{r.upper()}": "" for r in ROLES for k in ("USER", "PASSWORD")}
     auth["ODOMLEARN_DICTIONARY"] = ""
     if args.secure:
@@ -347,18 +414,25 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
         bridge_args += f" --duration {args.duration}"
     for spec in filter(None, (v.strip() for v in args.vio_outages.split(","))):
         bridge_args += f" --vio-outage {spec}"
+    record_args = ""
+    if args.record:
+        record_args = f"-o {shlex.quote(args.record)} {args.record_args}"
     env = dict(
         os.environ,
         ODOMLEARN_RUN_DIR=run_dir,
+        # The services run in the caller's directory, so relative paths in --*-args mean what they mean
+        # on the command line (python -P keeps that directory off their import path).
+        ODOMLEARN_WORK_DIR=os.getcwd(),
         ODOMLEARN_PYTHON=sys.executable,
         ODOMLEARN_ENDPOINT=endpoint,
         ODOMLEARN_ROBOT=args.robot,
-        # Absolute: the services run in the run directory. They read it as their --robot-description default.
         ODOMLEARN_ROBOT_DESCRIPTION=os.path.abspath(robot.path) if robot.path else args.robot_description,
         ODOMLEARN_BRIDGE_ARGS=f"{bridge_args} {args.bridge_args}",
         ODOMLEARN_TRAINER_ARGS=args.trainer_args,
         ODOMLEARN_INFERENCE_ARGS=" ".join(ros2_inference_args(args) + [args.inference_args]),
         ODOMLEARN_METRICS_ARGS=args.metrics_args,
+        ODOMLEARN_RECORD="true" if args.record else "false",
+        ODOMLEARN_RECORD_ARGS=record_args,
         ODOMLEARN_PREFIX=args.prefix,
         ODOMLEARN_ROUTER_CONFIG=router_config,
         ODOMLEARN_CLIENT_CONFIG=client_config,
@@ -394,31 +468,109 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
             log.warning("bad metrics report: %s", exc)
 
     code = 0
+    waiting = SERVICES + (("recorder",) if args.record else ())
     try:
         with zenoh.open(zconf.config("client", connect=[endpoint], file=args.config)) as session:
             sub = session.declare_subscriber(keys.metrics, on_report)
             # The demo's figure: VIO and every odometry, collected as they fly by.
             traj = demo_plot.Trajectories(session, keys) if command == "demo" else None
-            if not wait_alive(session, keys, SERVICES, 120.0, stop, watch):
+            if not wait_alive(session, keys, waiting, 120.0, stop, watch):
                 if not stop.is_set():
                     log.error("services did not come up; see logs in %s", run_dir)
                     return 1
                 return 0
-            log.info("trainer, inference and metrics are up: starting the bridge")
+            log.info("%s are up: starting the bridge", ", ".join(waiting[:-1]) + " and " + waiting[-1])
             sup.ctl("start", "bridge")
             if command == "up":
-                while not stop.wait(1.0):
-                    watch.poll()
-                    if sup.proc.poll() is not None:
-                        log.error("supervisord exited")
-                        return 1
+                code = run_up(session, keys, sup, reports, args, stop, watch)
             else:
                 code = run_demo(session, keys, sup, reports, args, stop, watch, traj)
             sub.undeclare()
     finally:
         sup.stop()
         log.info("all stopped; logs in %s", run_dir)
+        if args.record:
+            log.info("recording %s", os.path.abspath(args.record))
     return code
+
+
+def bridge_finished(session: zenoh.Session, keys: Keys, sup: Supervisor) -> str | None:
+    """supervisor's line for the bridge once it has ended, else None. Its liveliness token is a cheap
+    in-process check; supervisorctl (a whole Python process) is asked only once the token is gone, to
+    tell "finished" from "restarting"."""
+    if "sensor_bridge" in alive_services(session, keys):
+        return None
+    state = sup.ctl("status", "bridge")
+    return state if ("EXITED" in state or "FATAL" in state) else None
+
+
+def finished_line(run_dir: str) -> str:
+    """What the bridge said about its source at the end ("source finished: N samples, ...")."""
+    path = os.path.join(run_dir, "bridge.log")
+    try:
+        with open(path, errors="replace") as f:
+            lines = [ln.strip() for ln in f if "source finished" in ln]
+    except OSError:
+        lines = []
+    return lines[-1].split(": ", 1)[-1] if lines else "its source has ended"
+
+
+def run_up(
+    session, keys: Keys, sup: Supervisor, reports: list[MetricsReport], args, stop: threading.Event, watch: CrashWatch
+) -> int:
+    """Until SIGINT/SIGTERM; says when a finite source (a bag, a recording, --duration) has finished,
+    and with --exit-when-done prints the last metrics table and stops."""
+    finished = False
+    while not stop.wait(1.0):
+        watch.poll()
+        if sup.proc.poll() is not None:
+            log.error("supervisord exited")
+            return 1
+        if "bridge" in watch.fatal:  # a bridge that ended with an error: nothing more will flow
+            return 1
+        if finished or bridge_finished(session, keys, sup) is None:
+            continue
+        finished = True
+        what = finished_line(args.run_dir_abs)
+        if not args.exit_when_done:
+            print(
+                f"the bridge has finished ({what}); the other services keep running: Ctrl-C to stop them "
+                "(--exit-when-done stops by itself)",
+                flush=True,
+            )
+            continue
+        print(f"the bridge has finished ({what}): the last metrics table, then stopping", flush=True)
+        final = settled_report(session, keys, reports, stop)
+        if final is None:
+            log.error("no metrics report arrived")
+            return 1
+        print(format_table(final))
+        print(format_outages(final))
+        return 0
+    return 0
+
+
+def settled_report(
+    session, keys: Keys, reports: list[MetricsReport], stop: threading.Event, quiet: float = 3.0, timeout: float = 120.0
+) -> MetricsReport | None:
+    """The first metrics report made after what the metrics service has ingested of every stream stopped
+    moving for `quiet` seconds: the bridge has ended, and what was still queued has drained."""
+    deadline = time.monotonic() + timeout
+    last, since, after = None, time.monotonic(), None
+    while after is None and time.monotonic() < deadline and not stop.wait(0.5):
+        st = query_status(session, keys, "metrics")
+        if not st:
+            continue
+        if st["last_seq"] != last:
+            last, since = st["last_seq"], time.monotonic()
+        elif time.monotonic() - since >= quiet:
+            after = st["report_seq"]
+    if after is None:
+        log.warning("the metrics service was still ingesting after %.0f s: the table is the last report", timeout)
+    while after is not None and time.monotonic() < deadline and not stop.wait(0.2):
+        if reports and reports[-1].seq > after:
+            break
+    return reports[-1] if reports else None
 
 
 def run_demo(
@@ -437,13 +589,10 @@ def run_demo(
                 return 1
         n = reports[-1].sources["wheel"].n_total if reports else 0
         bar.update(max(0, n - bar.n))
-        # The bridge's liveliness token is a cheap in-process check; supervisorctl (a whole Python
-        # process) is asked only once the token is gone, to tell "finished" from "restarting".
-        if "sensor_bridge" not in alive_services(session, keys):
-            state = sup.ctl("status", "bridge")
-            if "EXITED" in state or "FATAL" in state:
-                log.info("bridge finished: %s", state)
-                break
+        state = bridge_finished(session, keys, sup)
+        if state is not None:
+            log.info("bridge finished: %s", state)
+            break
     bar.close()
     final = final_report(session, keys, reports, total - 1, stop)
     if final is None:

@@ -138,8 +138,8 @@ def build_parser():
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = cli.parse_args(build_parser(), argv)
-    with zenoh.open(zconf.config(args.mode, connect=args.connect, file=args.config, wait_for_router=False)) as s:
+    args = cli.parse_args(build_parser(), argv, zenoh_log="off")  # connect() says what a refusal means
+    with cli.connect(zconf.config(args.mode, connect=args.connect, file=args.config, wait_for_router=False)) as s:
         state = gather(s, args.prefix, args.robot, args.timeout)
         hz = rates(s, args.prefix, args.robot, args.window) if args.window > 0 else {}
     print(render(state, hz, args.window))

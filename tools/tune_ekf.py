@@ -2,7 +2,9 @@
 
 By default the training data is the simulator's random teleoperation (a seed distinct from every
 test and demo seed) with the robot description's calibration; the result is the EKF file the
-description names (deploy/robots/jackal.ekf.json for the Jackal).
+description names, unless that is a file shipped with the package (deploy/robots/jackal.ekf.json
+for the Jackal): then it is written beside, in the current directory, and the shipped one stays as
+it is (-o names that file to replace it on purpose).
 """
 
 from __future__ import annotations
@@ -10,8 +12,11 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import time
+from pathlib import Path
 
+from odomlearn import deploy
 from odomlearn.common.odometry.ekf import tune_ekf
 from odomlearn.common.odometry.gyro_bias import GyroBiasConfig, estimate_bias
 from odomlearn.common.odometry.robot import RobotDescription
@@ -24,12 +29,41 @@ TRAINING_SEED = 1000  # never used by a test sequence or the demo
 def build_parser() -> argparse.ArgumentParser:
     p = cli.tool_parser("odomlearn tune-ekf", __doc__.splitlines()[0])
     p.add_argument(
-        "-o", "--output", default=None, help="JSON file to write (default: the robot description's EKF file)"
+        "-o",
+        "--output",
+        default=None,
+        help="JSON file to write (default: the robot description's EKF file; for a shipped description, "
+        "a file of that name in the current directory)",
     )
     p.add_argument("--duration", type=float, default=1800.0, help="seconds of simulated teleoperation")
     p.add_argument("--seed", type=int, default=TRAINING_SEED, help="simulator seed of the training drive")
     cli.add_robot_description(p)
     return p
+
+
+def is_shipped(path: str) -> bool:
+    """A file installed with the package (deploy/): a default never writes over one."""
+    return Path(path).resolve().is_relative_to(Path(deploy.path()).resolve())
+
+
+def default_output(robot: RobotDescription) -> str:
+    """The EKF file the robot description names, or, when that is shipped with the package, the same
+    name in the current directory."""
+    named = robot.ekf_path()
+    if named is None:
+        cli.fail(f"robot description {robot.name} names no EKF file: give -o FILE")
+    if not is_shipped(named):
+        return named
+    beside = os.path.basename(named)
+    log.info(
+        "%s is shipped with odomlearn: writing %s here instead (-o %s replaces the shipped one); a robot "
+        "description of your own uses it with ekf: %s",
+        named,
+        beside,
+        named,
+        beside,
+    )
+    return beside
 
 
 def tune_to_dict(u, labels, valid, robot: RobotDescription, source: dict) -> dict:
@@ -50,9 +84,7 @@ def tune_to_dict(u, labels, valid, robot: RobotDescription, source: dict) -> dic
 def main(argv: list[str] | None = None) -> int:
     args = cli.parse_args(build_parser(), argv)
     robot = cli.robot_from(args)
-    output = args.output or robot.ekf_path()
-    if output is None:
-        raise SystemExit(f"error: robot description {robot.name} names no EKF file: give -o FILE")
+    output = args.output or default_output(robot)
     from odomlearn.common.sim.simulator import SIMULATOR_VERSION, JackalParams, simulate
 
     t0 = time.monotonic()

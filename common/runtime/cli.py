@@ -4,21 +4,48 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
 import logging
 import os
+import re
+import socket
+import sys
+from typing import NoReturn
+
+import zenoh
 
 from odomlearn.common.odometry.robot import DEFAULT_ROBOT_DESCRIPTION, RobotDescription, RobotError, load_robot
 from odomlearn.common.runtime import zconf
 
 log = logging.getLogger(__name__)
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
+_SAYS_DEFAULT = re.compile(r"\bdefault\b", re.IGNORECASE)
+#: The program name of the running command (set by parse_args), for fail()'s one line.
+_prog = os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "odomlearn"
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """`--help` with each default said once: "(default: X)" is added only where the help text does not
+    already say its default, and only for a default worth reading (not None, False, "" or [])."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        if _SAYS_DEFAULT.search(text) or action.default in (None, False, "", [], argparse.SUPPRESS):
+            return text
+        return super()._get_help_string(action)
+
+
+def fail(message: str) -> NoReturn:
+    """A user error: one line on stderr naming the cause and the fix (``<prog>: error: ...``, as
+    argparse says it), exit status 2, no traceback."""
+    print(f"{_prog}: error: {message}", file=sys.stderr, flush=True)
+    raise SystemExit(2)
 
 
 def tool_parser(prog: str, description: str) -> argparse.ArgumentParser:
     """A command's parser with --log-level (env ODOMLEARN_LOG); offline tools start from this."""
-    p = argparse.ArgumentParser(
-        prog=prog, description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter
-    )
+    p = argparse.ArgumentParser(prog=prog, description=description, formatter_class=HelpFormatter)
     p.add_argument(
         "--log-level",
         default=os.environ.get("ODOMLEARN_LOG", "INFO"),
@@ -35,23 +62,24 @@ def parser(prog: str, description: str, default_mode: str = "client") -> argpars
     return p
 
 
-def parse_args(p: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
-    """Parses argv and sets up logging at its --log-level: the first thing every main() does."""
+def parse_args(p: argparse.ArgumentParser, argv: list[str] | None, zenoh_log: str = "error") -> argparse.Namespace:
+    """Parses argv and sets up logging at its --log-level: the first thing every main() does.
+    zenoh_log: the level of zenoh's own Rust log (RUST_LOG overrides it); "off" for a command that
+    says in its own words what a failed connection means (connect())."""
+    global _prog
+    _prog = p.prog
     args = p.parse_args(argv)
-    setup_logging(args.log_level)
+    setup_logging(args.log_level, zenoh_log)
     return args
 
 
-def setup_logging(level: str = "INFO") -> None:
+def setup_logging(level: str = "INFO", zenoh_log: str = "error") -> None:
     logging.basicConfig(
         level=getattr(logging, level, logging.INFO), format="%(asctime)s %(levelname)-7s %(name)s: %(message)s"
     )
-    try:  # zenoh's own Rust log goes through RUST_LOG; keep it quiet unless asked.
-        import zenoh
-
-        zenoh.init_log_from_env_or("error")
-    except Exception:  # already initialised
-        pass
+    # zenoh's own Rust log goes through RUST_LOG; keep it quiet unless asked (raises once initialised).
+    with contextlib.suppress(Exception):
+        zenoh.init_log_from_env_or(zenoh_log)
 
 
 def add_robot_description(p: argparse.ArgumentParser) -> None:
@@ -69,7 +97,7 @@ def robot_from(args: argparse.Namespace) -> RobotDescription:
     try:
         robot = load_robot(args.robot_description)
     except RobotError as exc:
-        raise SystemExit(f"error: {exc}") from None
+        fail(str(exc))
     log.info(
         "robot description %s (%s): effective track %.4f m, wheel radius %.4f m",
         robot.name,
@@ -78,3 +106,53 @@ def robot_from(args: argparse.Namespace) -> RobotDescription:
         robot.wheel_radius,
     )
     return robot
+
+
+def _listening(endpoint: str, timeout: float = 1.0) -> bool | None:
+    """Whether something accepts TCP connections at a tcp/ or tls/ endpoint (None: cannot tell)."""
+    proto, _, addr = endpoint.partition("/")
+    host, _, port = addr.split("#", 1)[0].rpartition(":")
+    if proto not in ("tcp", "tls") or not port.isdigit():
+        return None
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
+            return True
+    except OSError:
+        return False
+
+
+def connect_error(conf: zenoh.Config) -> str:
+    """What a refused client session means, for fail(): nothing listens at the endpoint, or a router
+    does and refused this client (its credentials or its TLS certificates)."""
+    try:
+        endpoints = [str(e) for e in json.loads(conf.get_json("connect/endpoints")) or []]
+    except (zenoh.ZError, ValueError):
+        endpoints = []
+    where = ", ".join(endpoints) or "(no endpoint)"
+    listening = [e for e in endpoints if _listening(e)]
+    if not listening:
+        return f"no router at {where}: start one (odomlearn up), or give its address with --connect ENDPOINT"
+    user = os.environ.get("ODOMLEARN_ZENOH_USER")
+    creds = (
+        f"user {user!r}: is the password right?"
+        if user
+        else "a router of `odomlearn up --secure` needs ODOMLEARN_ZENOH_USER=viewer and ODOMLEARN_ZENOH_PASSWORD "
+        "from RUN_DIR/credentials"
+    )
+    if any(e.startswith("tls/") for e in listening):
+        why = (
+            "over TLS it needs --config with the CA that signed its certificate and, for mutual TLS, a client "
+            "certificate (odomlearn keygen --tls writes both and the configs)" + (f"; or {creds}" if user else "")
+        )
+    else:
+        why = creds
+    return f"the router at {', '.join(listening)} refused this client: {why}"
+
+
+def connect(conf: zenoh.Config) -> zenoh.Session:
+    """zenoh.open for a command that needs its router now (status, tools): a refused session is one line
+    naming the cause and the fix (fail(), exit 2), not zenoh's traceback."""
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError:
+        fail(connect_error(conf))

@@ -74,14 +74,21 @@ def open_session(conf: zenoh.Config, stop: threading.Event, what: str = "the rou
 MAX_FAILED_SPINS = 20  # consecutive spin_once() exceptions before the node gives up (FATAL, exit 1)
 
 
-def run_node(args, make_node: Callable[[zenoh.Session], Node], threads: int | None = None) -> int:
+def run_node(
+    args,
+    make_node: Callable[[zenoh.Session], Node],
+    threads: int | None = None,
+    user_errors: tuple[type[Exception], ...] = (),
+) -> int:
     """Runs one node: stop signals, the session (from the command's Zenoh flags) in a `with`,
     node.spin_once() until SIGINT/SIGTERM or until it returns False, node.close() in `finally`.
     Logging is already set up (common/runtime/cli.parse_args).
 
     An exception out of spin_once() is logged and counted and the loop goes on (one bad message or
     value must not take a service down); MAX_FAILED_SPINS in a row end the process with exit code 1
-    and one ``FATAL:`` line naming the error, which the launcher's crash-loop watch reports."""
+    and one ``FATAL:`` line naming the error, which the launcher's crash-loop watch reports.
+    user_errors: what make_node() may raise for a user's mistake (no ROS graph, a bad topic map): it
+    reaches the caller, which says it in one line (exit 2), instead of a FATAL traceback."""
     from odomlearn.common.runtime import zconf
 
     if threads is not None and "torch" in sys.modules:  # never import torch for this: robots run without it
@@ -94,6 +101,8 @@ def run_node(args, make_node: Callable[[zenoh.Session], Node], threads: int | No
     with session:
         try:
             node = make_node(session)
+        except user_errors:
+            raise
         except Exception as exc:
             log.exception("FATAL: cannot start: %s: %s", type(exc).__name__, exc)
             return 1

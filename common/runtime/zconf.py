@@ -69,7 +69,8 @@ def config(
     """A zenoh.Config: every session of odomlearn (services, tools, tests, benchmarks) is built here.
 
     With a config file, only mode, endpoints and credentials are put on top of it; without one,
-    clients default to tcp/127.0.0.1:7447 and routers listen there.
+    clients default to tcp/127.0.0.1:7447 and routers listen there. wait_for_router=False: a client
+    that tries its router once (and fails at once) instead of retrying forever.
     """
     conf = zenoh.Config.from_file(file) if file else zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
@@ -99,6 +100,11 @@ def config(
             # Retry forever: a service may start before its router (else it fails within ~10 ms).
             conf.insert_json5("connect/timeout_ms", "-1")
             conf.insert_json5("connect/exit_on_failure", "false")
+    if mode == "client" and not wait_for_router:
+        # A tool that asks once (status) fails at once when refused, whatever the file says (the shipped
+        # client configs retry forever, as a service should).
+        conf.insert_json5("connect/timeout_ms", "0")
+        conf.insert_json5("connect/exit_on_failure", "true")
     return conf
 
 

@@ -21,6 +21,7 @@ import logging
 import os
 import sys
 import time
+from pathlib import Path
 
 import zenoh
 
@@ -50,7 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="PATH",
         default=None,
         help="rewrite a recording cut short (SIGKILL, power loss) so standard readers open it, then exit; "
-        "a file is rewritten in place (the original kept as PATH.cut), a rosbag2 folder gets its metadata.yaml",
+        "a file is rewritten in place (the original kept as PATH.cut), a rosbag2 folder gets its "
+        "metadata.yaml; a finished recording is left alone",
     )
     p.add_argument(
         "-o",
@@ -155,20 +157,54 @@ class Recorder:
         self.token.undeclare()
 
 
+def finished_counts(path: str) -> dict[str, int] | None:
+    """Messages per topic of a recording that was closed properly (summary and footer readable; a
+    rosbag2 folder also has its metadata.yaml), else None: nothing to recover in the first case."""
+    from mcap.reader import make_reader
+
+    p = Path(path)
+    if p.is_dir():
+        files = sorted(p.glob("*.mcap"))
+        if not files or not (p / "metadata.yaml").exists():
+            return None
+        p = files[0]
+    try:
+        with open(p, "rb") as f:
+            summary = make_reader(f).get_summary()
+    except Exception:  # no footer, a torn record: mcap raises several types
+        return None
+    if summary is None or summary.statistics is None:
+        return None
+    counts = summary.statistics.channel_message_counts
+    return {summary.channels[c].topic: n for c, n in counts.items() if c in summary.channels}
+
+
+def recover_command(path: str) -> int:
+    """--recover: leaves a finished recording alone; rewrites a cut one, the original kept beside it."""
+    from odomlearn.common.io.recording import recover
+
+    if not os.path.exists(path):
+        cli.fail(f"{path}: no such file or folder")
+    done = finished_counts(path)
+    if done is not None:
+        kept = ", ".join(f"{t} {n}" for t, n in sorted(done.items())) or "no message"
+        print(f"{path} is a finished recording ({kept}): nothing to recover, left as it is")
+        return 0
+    try:
+        report = recover(path)
+    except (OSError, ValueError) as exc:
+        cli.fail(str(exc))
+    kept = ", ".join(f"{t} {n}" for t, n in sorted(report["messages"].items())) or "no message"
+    print(f"recovered {report['path']}: {kept}" + (f" (cut at: {report['torn']})" if report["torn"] else ""))
+    print(f"the file as it was is kept as {report['path']}.cut: delete it once the recovered one reads well")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = cli.parse_args(parser, argv)
     if args.recover:
-        from odomlearn.common.io.recording import recover
-
-        try:
-            report = recover(args.recover)
-        except (OSError, ValueError) as exc:
-            print(f"odomlearn record: error: {exc}", file=sys.stderr)
-            return 2
-        kept = ", ".join(f"{t} {n}" for t, n in sorted(report["messages"].items())) or "no message"
-        print(f"recovered {report['path']}: {kept}" + (f" (cut at: {report['torn']})" if report["torn"] else ""))
-        return 0
+        return recover_command(args.recover)
     if not args.output:
         parser.error("-o/--output is required (or --recover PATH)")
     keys = zconf.keys_from(args)

@@ -254,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.path:
             parser.error("--source ros2 takes no PATH (the topic map names the topics)")
         try:
-            return run_node(args, lambda session: make_ros2_bridge(session, args))
+            return run_node(args, lambda session: make_ros2_bridge(session, args), user_errors=(BagError,))
         except BagError as exc:
             print(f"odomlearn bridge: error: {exc}", file=sys.stderr)
             return 2

@@ -187,6 +187,9 @@ class Run:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = cli.parse_args(build_parser(), argv)
+    for path in [*([args.train] if args.train else []), *(args.test or [])]:
+        if not os.path.exists(path):
+            cli.fail(f"{path}: no such file or folder ({FUSED_FILES})")
     torch.set_num_threads(max(1, args.threads))
     t_wall = time.monotonic()
     load_start = os.getloadavg()[0]
@@ -195,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
         f.write("data/\ntraj/\n")
     lengths = tuple(float(v) for v in args.segment_lengths)
     if any(v <= 0 for v in lengths):
-        raise SystemExit("segment lengths must be positive")
+        cli.fail("--segment-lengths must be positive")
     run = Run(
         args=args,
         argv=argv,
@@ -211,7 +214,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     for stage in (load_data, fit_methods, evaluate, outage_protocol, make_figures, evo_crosscheck):
         t0 = time.monotonic()
-        stage(run)
+        if stage is load_data and (args.train or args.test):
+            load_given(run)
+        else:
+            stage(run)
         run.timings[stage.__name__] = time.monotonic() - t0
     run.timings["total"] = time.monotonic() - t_wall
     run.load = (load_start, os.getloadavg()[0])
@@ -227,6 +233,21 @@ def main(argv: list[str] | None = None) -> int:
 
 def _outage_table(run: Run) -> dict:
     return {} if run.outage is None else run.outage.table()
+
+
+FUSED_FILES = (
+    "--train and --test take fused MCAP files: odomlearn import BAG -o FILE, or a recording of odomlearn record"
+)
+
+
+def load_given(run: Run) -> None:
+    """load_data() on the user's --train/--test files: one that cannot be read is a user error (one line,
+    exit 2), whatever the MCAP reader raised."""
+    try:
+        load_data(run)
+    except Exception as exc:
+        what = " ".join(str(exc).split())[:200]
+        cli.fail(f"cannot read the given data ({type(exc).__name__}: {what}; {FUSED_FILES})")
 
 
 def load_data(run: Run) -> None:
