@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed-stamp
 TYPECHECK := build/typecheck
 MYPY_PACKAGES := -p odomlearn.common -p odomlearn.services -p odomlearn.tools
 
-.PHONY: demo test lint typecheck bench bench-outage clean robot-venv
+.PHONY: demo test lint typecheck bench bench-outage clean robot-venv docs-check
 
 $(STAMP): pyproject.toml setup.py requirements/robot.txt requirements/full.txt
 	$(PYTHON) -m venv $(VENV)
@@ -44,6 +44,11 @@ bench-outage: $(STAMP)
 	@mkdir -p var
 	nice -n 5 $(PY) benchmarks/outage_calibration.py --seeds 1 2 3 --json var/outage_calibration.json \
 		--plot var/outage_calibration.png
+
+# The docs' runnable command blocks, the slow ones too, each document in an empty folder; the outputs
+# marked for it are written back into the files (tools/docs_check.py; make test runs the fast ones).
+docs-check: $(STAMP)
+	nice -n 5 $(PY) tools/docs_check.py --all --write
 
 # What a robot installs: inference (ONNX Runtime), bridge, metrics, recorder; no torch (docs/deploy.md).
 robot-venv:

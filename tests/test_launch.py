@@ -1,4 +1,5 @@
-"""The supervisor launch: demo end to end, and crash restart with checkpoint resume under `up`."""
+"""The supervisor launch: demo end to end (over mutual TLS), a bag replay under `up` as the docs run it, and
+crash restart with checkpoint resume under `up`."""
 
 from __future__ import annotations
 
@@ -13,10 +14,15 @@ import time
 from pathlib import Path
 
 import pytest
+import yaml
 import zenoh
 
+from odomlearn.common.io.bags import import_bag, parse_topic_map
+from odomlearn.common.io.fused import read_fused
 from odomlearn.common.io.sources import sim_rows
+from odomlearn.common.odometry.robot import default_robot
 from odomlearn.common.runtime.client import query_status
+from odomlearn.common.sim.example_bag import make_example_bag
 from odomlearn.common.wire.keys import ODOM_NAMES, Keys
 from odomlearn.tools import launcher
 from tests.conftest import ROOT, Installed, _free_port, client_config, wait_for
@@ -117,6 +123,58 @@ def test_demo_prints_the_table(tmp_path, tls_dir):
     stopped = re.findall(r"stopped: (\w+) \(exit status (\d+)\)", log)
     assert started[0] == "router", log
     assert stopped[-1] == ("router", "0") and all(code == "0" for _, code in stopped), log
+
+
+def test_up_replays_a_bag_named_relative_to_the_caller_records_it_and_exits_when_done(tmp_path):
+    """The docs' bag replay as written: --bridge-args with paths relative to where `up` runs (the
+    services run there too), the recorder with the services (--record), and --exit-when-done: it says
+    the bridge has finished, prints the last table and stops everything."""
+    ex = make_example_bag(tmp_path / "example_bag", "mcap", 16.0, seed=4)
+    (tmp_path / "topic_map.yaml").write_text(yaml.safe_dump(ex.topic_map))
+    n = len(import_bag(ex.path, parse_topic_map(ex.topic_map), default_robot())[0])
+    port, robot = _free_port(), f"bag{os.getpid()}"
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "odomlearn.tools.cli",
+            "up",
+            "--port",
+            str(port),
+            "--robot",
+            robot,
+            "--speed",
+            "4",
+            "--no-ros2",
+            "--record",
+            "run.mcap",
+            "--exit-when-done",
+            "--trainer-args",
+            "--publish-every 5 --warmup 64",
+            "--bridge-args",
+            f"--source bag {os.path.relpath(ex.path, tmp_path)} --topic-map topic_map.yaml",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    run_dir = (tmp_path / "var" / "up-latest").resolve()
+    diagnostics = (
+        r.stdout
+        + r.stderr[-3000:]
+        + "".join(
+            f"\n--- {name}.log\n" + (run_dir / f"{name}.log").read_text()[-1500:]
+            for name in ("bridge", "recorder")
+            if (run_dir / f"{name}.log").exists()
+        )
+    )
+    assert r.returncode == 0, diagnostics
+    assert f"the bridge has finished (source finished: {n} samples" in r.stdout, diagnostics
+    assert re.search(r"^corrected\s+[\d.]+\s+[\d.]+\s+[\d.]+\s+[\d.]+\s+\d+\s+\d+$", r.stdout, re.M), diagnostics
+    assert run_dir.parent == tmp_path / "var" and (run_dir / "bridge.log").exists()  # var/up-latest: this run
+    recorded = [s.seq for s in read_fused(str(tmp_path / "run.mcap"))]  # closed by the stop: it has a summary
+    assert len(recorded) == n, diagnostics
 
 
 def test_up_restarts_a_killed_trainer_which_resumes(tmp_path, installed: Installed):

@@ -151,13 +151,14 @@ def commands(block: Block) -> list[Command]:
 
 def normalize(raw: str, workdir: Path) -> list[str]:
     """What a reader sees of a command's output: a progress bar's last state, no colour codes, no log
-    timestamps, the temporary folder as `.`, no trailing blanks."""
+    timestamps, the temporary folder as `.`, the checkout's paths relative to it, no trailing blanks."""
     lines = []
-    for line in _ANSI.sub("", raw).splitlines():
+    for line in _ANSI.sub("", raw).split("\n"):  # not splitlines(): it splits at \r too
         line = line.rsplit("\r", 1)[-1].rstrip()
         line = _STAMP.sub("", line)
         for d in {str(workdir.resolve()), str(workdir)}:
             line = line.replace(d + "/", "").replace(d, ".")
+        line = line.replace(str(ROOT) + "/", "")  # the checkout's files (deploy/robots/...) as a reader's
         lines.append(line)
     while lines and not lines[-1]:
         lines.pop()
@@ -181,10 +182,9 @@ def run_script(script: str, workdir: Path, timeout: float = TIMEOUT_S) -> tuple[
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
-            text=True,
             timeout=timeout,
-        )
-        code, out = p.returncode, p.stdout
+        )  # bytes: text mode would turn a progress bar's \r into new lines
+        code, out = p.returncode, p.stdout.decode(errors="replace")
     except subprocess.TimeoutExpired as exc:
         out = exc.stdout.decode(errors="replace") if isinstance(exc.stdout, bytes) else (exc.stdout or "")
         code, out = 124, out + f"\n(timed out after {timeout:.0f} s)"
