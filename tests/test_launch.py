@@ -125,10 +125,11 @@ def test_demo_prints_the_table(tmp_path, tls_dir):
     assert stopped[-1] == ("router", "0") and all(code == "0" for _, code in stopped), log
 
 
-def test_up_replays_a_bag_named_relative_to_the_caller_records_it_and_exits_when_done(tmp_path):
+def test_up_replays_a_bag_named_relative_to_the_caller_records_it_and_exits_when_done(tmp_path, tls_dir):
     """The docs' bag replay as written: --bridge-args with paths relative to where `up` runs (the
     services run there too), the recorder with the services (--record), and --exit-when-done: it says
-    the bridge has finished, prints the last table and stops everything."""
+    the bridge has finished, prints the last table and stops everything. Over TLS, with the configs
+    `odomlearn keygen --tls` wrote (the demo test runs mutual TLS)."""
     ex = make_example_bag(tmp_path / "example_bag", "mcap", 16.0, seed=4)
     (tmp_path / "topic_map.yaml").write_text(yaml.safe_dump(ex.topic_map))
     n = len(import_bag(ex.path, parse_topic_map(ex.topic_map), default_robot())[0])
@@ -149,6 +150,10 @@ def test_up_replays_a_bag_named_relative_to_the_caller_records_it_and_exits_when
             "--record",
             "run.mcap",
             "--exit-when-done",
+            "--router-config",
+            str(tls_dir / "zenoh-router-tls.json5"),
+            "--config",
+            str(tls_dir / "zenoh-client-tls.json5"),
             "--trainer-args",
             "--publish-every 5 --warmup 64",
             "--bridge-args",
@@ -170,6 +175,7 @@ def test_up_replays_a_bag_named_relative_to_the_caller_records_it_and_exits_when
         )
     )
     assert r.returncode == 0, diagnostics
+    assert f"router on tls/localhost:{port}" in r.stdout, diagnostics
     assert f"the bridge has finished (source finished: {n} samples" in r.stdout, diagnostics
     assert re.search(r"^corrected\s+[\d.]+\s+[\d.]+\s+[\d.]+\s+[\d.]+\s+\d+\s+\d+$", r.stdout, re.M), diagnostics
     assert run_dir.parent == tmp_path / "var" and (run_dir / "bridge.log").exists()  # var/up-latest: this run

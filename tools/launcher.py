@@ -3,7 +3,9 @@
 The launcher fills in deploy/supervisord.conf's variables, runs supervisord in the foreground,
 waits (over Zenoh liveliness) until trainer, inference and metrics are up, then starts the
 bridge. `demo` drives 30 simulated minutes accelerated, prints the final metrics table and stops
-everything; `up` runs until SIGINT/SIGTERM.
+everything; `up` runs until SIGINT/SIGTERM, says when a finite source has finished, and with
+--exit-when-done stops then, after the last table. The programs run in the caller's directory (relative
+paths in --bridge-args mean what they mean there); --record PATH adds the recorder.
 
 Per run directory it makes what a safe default needs: an Ed25519 key pair (keys/trainer.key signs
 the snapshots, keys/trainer.pub is the one key inference trusts) unless ODOMLEARN_SIGNING_KEY is
@@ -530,6 +532,9 @@ def run_up(
             return 1
         if finished or bridge_finished(session, keys, sup) is None:
             continue
+        watch.poll()  # how it ended: an error (exit 2: a bad path, a bad map) is FATAL, not "finished"
+        if "bridge" in watch.fatal:
+            return 1
         finished = True
         what = finished_line(args.run_dir_abs)
         if not args.exit_when_done:
@@ -591,6 +596,12 @@ def run_demo(
         bar.update(max(0, n - bar.n))
         state = bridge_finished(session, keys, sup)
         if state is not None:
+            if watch is not None:
+                watch.poll()
+                if "bridge" in watch.fatal:
+                    bar.close()
+                    log.error("demo aborted: bridge %s", watch.fatal["bridge"])
+                    return 1
             log.info("bridge finished: %s", state)
             break
     bar.close()
