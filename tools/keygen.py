@@ -17,6 +17,7 @@ from __future__ import annotations
 import datetime
 import ipaddress
 import os
+import sys
 from pathlib import Path
 
 from odomlearn import deploy
@@ -182,7 +183,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         key, pub = signing.write_keypair(args.output, args.name, overwrite=args.force)
     except (FileExistsError, OSError) as exc:
-        cli.fail(str(exc))
+        print(f"odomlearn keygen: error: {exc}", file=sys.stderr)
+        return 2
     kid = signing.Signer.from_file(key).key_id
     print(f"private key {key} (keep it on the trainer's machine, mode 0600)")
     print(f"public key  {pub} (give it to every inference service: --trusted-keys {pub})")
