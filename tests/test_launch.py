@@ -1,5 +1,5 @@
-"""The supervisor launch: demo end to end (over mutual TLS), a bag replay under `up` as the docs run it, and
-crash restart with checkpoint resume under `up`."""
+"""The supervisor launch: demo end to end, a bag replay under `up` as the docs run it (over mutual TLS),
+and crash restart with checkpoint resume under `up`."""
 
 from __future__ import annotations
 
@@ -43,8 +43,7 @@ def test_router_port_prefers_7447_then_any_free_port(monkeypatch):
     assert launcher.router_port(5555) == 5555  # asked for: that one, taken or not
 
 
-def test_demo_prints_the_table(tmp_path, tls_dir):
-    """The demo end to end, over mutual TLS with what `odomlearn keygen --tls` made (the docs' command)."""
+def test_demo_prints_the_table(tmp_path):
     # Its own port and robot name: on a shared machine another run may hold 7447 or talk to it.
     port, robot = _free_port(), f"demo{os.getpid()}"
     run_dir = tmp_path / "run"
@@ -72,10 +71,6 @@ def test_demo_prints_the_table(tmp_path, tls_dir):
             "--publish-every 5 --warmup 64",
             "--vio-outages",
             "50:20",
-            "--router-config",
-            str(tls_dir / "zenoh-router-mtls.json5"),
-            "--config",
-            str(tls_dir / "zenoh-client-mtls.json5"),
         ],
         cwd=ROOT,
         capture_output=True,
@@ -83,7 +78,7 @@ def test_demo_prints_the_table(tmp_path, tls_dir):
         timeout=240,
     )
     assert r.returncode == 0, r.stdout + r.stderr
-    assert f"router on tls/localhost:{port}" in r.stdout  # the exact connect line for a Zenoh client
+    assert f"router on tcp/127.0.0.1:{port}" in r.stdout  # the exact connect line for a Zenoh client
     rows = {
         m.group(1): m.groups()[1:]
         for m in re.finditer(
@@ -128,8 +123,8 @@ def test_demo_prints_the_table(tmp_path, tls_dir):
 def test_up_replays_a_bag_named_relative_to_the_caller_records_it_and_exits_when_done(tmp_path, tls_dir):
     """The docs' bag replay as written: --bridge-args with paths relative to where `up` runs (the
     services run there too), the recorder with the services (--record), and --exit-when-done: it says
-    the bridge has finished, prints the last table and stops everything. Over TLS, with the configs
-    `odomlearn keygen --tls` wrote (the demo test runs mutual TLS)."""
+    the bridge has finished, prints the last table and stops everything. Over mutual TLS, with the
+    certificates and configs `odomlearn keygen --tls` wrote (as docs/deploy.md runs it)."""
     ex = make_example_bag(tmp_path / "example_bag", "mcap", 16.0, seed=4)
     (tmp_path / "topic_map.yaml").write_text(yaml.safe_dump(ex.topic_map))
     n = len(import_bag(ex.path, parse_topic_map(ex.topic_map), default_robot())[0])
@@ -151,9 +146,9 @@ def test_up_replays_a_bag_named_relative_to_the_caller_records_it_and_exits_when
             "run.mcap",
             "--exit-when-done",
             "--router-config",
-            str(tls_dir / "zenoh-router-tls.json5"),
+            str(tls_dir / "zenoh-router-mtls.json5"),
             "--config",
-            str(tls_dir / "zenoh-client-tls.json5"),
+            str(tls_dir / "zenoh-client-mtls.json5"),
             "--trainer-args",
             "--publish-every 5 --warmup 64",
             "--bridge-args",
@@ -214,7 +209,7 @@ def test_up_restarts_a_killed_trainer_which_resumes(tmp_path, installed: Install
             "--speed",
             "10",
             "--duration",
-            "600",
+            "1800",  # a margin: the drive must outlast a restart that takes 30 s on a loaded machine
             "--trainer-args",
             "--publish-every 5 --warmup 64 --checkpoint-every 0.5",
             "--secure",

@@ -1,17 +1,17 @@
-"""`odomlearn record -o out.mcap`: the fused stream and the three odometries into one MCAP file.
+"""`odomlearn record -o out.mcap`: the fused stream and the four odometries into one MCAP file.
 
-Subscribes to <prefix>/<robot>/sensors/fused and odom/{corrected,wheel,ekf}; every payload is
+Subscribes to <prefix>/<robot>/sensors/fused and odom/{fused,corrected,wheel,ekf}; every payload is
 decoded and validated by common/codec (through Inbox) and checked for order (SequenceGuard), like
 in every service. The file is written by common/io/recording.RecordingWriter: the fused samples
 in the common/io/fused.py format, the odometries as ROS 2 nav_msgs/msg/Odometry (ros2msg + cdr) on
-/odomlearn/odom/{corrected,wheel,ekf}, so Foxglove and `ros2 bag info` open it.
+/odomlearn/odom/{fused,corrected,wheel,ekf}, so Foxglove and `ros2 bag info` open it.
 
 Log and publish times are the samples' sensor stamps (not the receive time): a recording of a bag
 replay (with `bridge --stamps bag`) lines up with the bag itself in Foxglove.
 
 SIGINT/SIGTERM: drain what has arrived, write the summary and footer, exit 0. A crash loses at most
-the chunk being filled (--chunk-size, 256 KiB ≈ 4 s at 25 Hz); `odomlearn export` and
-`mcap recover` read such a file up to its last complete chunk.
+the chunk being filled (--chunk-size, 256 KiB ≈ 4 s at 25 Hz); `odomlearn export` reads such a file
+up to its last complete chunk, and `--recover` rewrites it (a finished recording is left alone).
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ log = logging.getLogger("odomlearn.recorder")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = cli.parser("odomlearn record", "Record the fused stream and the corrected/wheel/EKF odometry to MCAP.")
+    p = cli.parser("odomlearn record", "Record the fused stream and the fused/corrected/wheel/EKF odometry to MCAP.")
     p.add_argument(
         "--recover",
         metavar="PATH",
