@@ -10,14 +10,24 @@ gyro-bias estimator (common/odometry/gyro_bias.py): every sample updates it (sta
 heading of the sample's label) and enters the window with wz minus the estimate, exactly as the
 inference service compensates its samples. ``learner.bias`` is that estimator. The loss is
 model.CorrectionLoss: with ``heading == "gyro"`` (the default) dθ is the gyro's and is not learned.
+
+Labels are checked before they teach (common/odometry/label_check.py: against the wheels' speed and
+the compensated gyro, over stretches of up to 5 s; LabelIntake): a labelled window waits until every
+stretch that contains it has been judged, and is learned only if none of them was refused (a frozen,
+scaled, jumping or impossible label; counted by reason in ``intake.check.counts``, the pairs in
+``intake.rejected``). The gyro-bias estimator takes a label's heading on the same rule as the fused
+odometry: judged consistent, or not judgeable yet while the previous label was taken.
 """
 
 from __future__ import annotations
 
 import collections
+import copy
+import dataclasses
 import hashlib
 import io
 import logging
+import math
 import os
 import tempfile
 from dataclasses import asdict, dataclass
@@ -32,6 +42,7 @@ from odomlearn.common.learning.prior import prior_of
 from odomlearn.common.learning.snapshot import to_snapshot
 from odomlearn.common.learning.windowing import LabelledStream
 from odomlearn.common.odometry.gyro_bias import GyroBiasConfig, GyroBiasEstimator, compensate
+from odomlearn.common.odometry.label_check import OK, UNKNOWN, LabelCheck, LabelCheckConfig
 from odomlearn.common.wire.messages import FusedSample, WeightSnapshot
 from odomlearn.common.wire.signing import new_lineage
 
@@ -59,19 +70,148 @@ class OnlineConfig:
     max_pending: int = 50_000  # pairs kept waiting when training lags; the oldest are dropped
 
 
+class HeadingChoice:
+    """Which heading the data support, for a learner with heading "auto": the compensated gyro's
+    (the prior's dθ) or the gyro's corrected by the network. Measured prequentially: every training
+    batch is predicted before the optimiser learns from it (the forward pass of the step itself), so
+    each pair is unseen when it is scored. Over blocks of ``block`` consecutive pairs (30 s at 25 Hz)
+    the accumulated heading error of each formulation, |Σ (dθ − dθ_label)|, is kept for the last
+    ``memory`` blocks (30 min): a systematic error (a gyro scale factor, a drift the network brings
+    with its correction) accumulates over a block, the labels' noise and a lag do not. Long blocks,
+    because what an odometry's heading must be good for is the minutes of an outage: on the simulator
+    a correction that won on 2 s blocks (2.9 vs 4.3 mrad) drifted to twice the gyro's m-ATE_θ on
+    3-minute tests. The network's correction is chosen once at least ``min_blocks`` blocks exist
+    and its mean block error is below ``margin`` × the gyro's."""
+
+    def __init__(self, block: int = 750, memory: int = 60, min_blocks: int = 10, margin: float = 0.9) -> None:
+        self.block, self.min_blocks, self.margin = block, min_blocks, margin
+        self.errors: collections.deque[tuple[float, float]] = collections.deque(maxlen=memory)  # (gyro, learned)
+        self._sum_g = self._sum_l = 0.0
+        self._n = 0
+
+    def add(self, e_gyro: np.ndarray, e_learned: np.ndarray) -> None:
+        """Per-pair heading errors [rad] of the two formulations, in arrival order."""
+        for g, lr in zip(e_gyro.tolist(), e_learned.tolist()):
+            self._sum_g += g
+            self._sum_l += lr
+            self._n += 1
+            if self._n == self.block:
+                self.errors.append((abs(self._sum_g), abs(self._sum_l)))
+                self._sum_g = self._sum_l = 0.0
+                self._n = 0
+
+    def means(self) -> tuple[float, float] | None:
+        if not self.errors:
+            return None
+        e = np.asarray(self.errors)
+        return float(e[:, 0].mean()), float(e[:, 1].mean())
+
+    def choice(self) -> str:
+        m = self.means()
+        if m is None or len(self.errors) < self.min_blocks:
+            return "gyro"
+        return "learned" if m[1] < self.margin * m[0] else "gyro"
+
+    def status(self) -> dict[str, Any]:
+        m = self.means()
+        return {
+            "choice": self.choice(),
+            "blocks": len(self.errors),
+            "block_s": self.block,
+            "error_gyro": None if m is None else m[0],
+            "error_learned": None if m is None else m[1],
+        }
+
+    def state(self) -> dict[str, Any]:
+        return {"errors": [list(e) for e in self.errors]}
+
+    def restore(self, d: dict[str, Any]) -> None:
+        errors = [(float(a), float(b)) for a, b in d["errors"]]
+        if not all(np.isfinite(v) and v >= 0 for e in errors for v in e):
+            raise ValueError("heading choice: bad errors")
+        self.errors.clear()
+        self.errors.extend(errors)
+
+
+class LabelIntake:
+    """From samples to verified training pairs (module docstring): the label check, the windows, the
+    pairs held until their labels are judged. The per-stream state of a learner's input."""
+
+    def __init__(
+        self, model_cfg: ModelConfig, check: LabelCheckConfig | None, limits: tuple[float, float] | None
+    ) -> None:
+        v_max, w_max = limits if limits is not None else (None, None)
+        self.check = LabelCheck(check, v_max=v_max, w_max=w_max, dt=model_cfg.dt)
+        # A pair waits until every stretch containing it was judged: the longest horizon and one sample.
+        self.hold = int(math.ceil(max(self.check.cfg.horizons) / model_cfg.dt)) + 1
+        self.T = model_cfg.T
+        self.rejected = 0  # pairs a refused stretch contained
+        self._new_stream()
+
+    def new_stream(self) -> None:
+        """A new stream (a restarted robot): windows, held pairs and stretches start afresh; what the
+        check learned about the labels (their noise, the distance ratio) is kept."""
+        self._new_stream()
+        self.check.reset_stream()
+
+    def _new_stream(self) -> None:
+        self.windows = LabelledStream(self.T)
+        self.holding: collections.deque[tuple[int, tuple[np.ndarray, np.ndarray]]] = collections.deque()
+        self.last_seq: int | None = None
+        self.last_bad = self.last_ok = -1  # seqs of the last refused and the last judged-good label
+        self.taken = True  # the previous label was taken (the first of a stream has nothing against it)
+
+    def offer(self, sample: FusedSample, bias: GyroBiasEstimator | None) -> tuple[bool, list]:
+        """One in-order sample; updates bias (if any) with the label's heading when the label is
+        taken. Returns (whether it made a pair, the pairs released for learning)."""
+        raw = sample.u()
+        u = raw if bias is None else compensate(raw, bias.bias)  # the estimate before this sample
+        pose = sample.label_pose()
+        if self.last_seq is not None and sample.seq <= self.last_seq:  # a new stream: seqs start again
+            self._new_stream()
+        missing = 0 if self.last_seq is None else max(sample.seq - self.last_seq - 1, 0)
+        t = sample.stamp * 1e-9
+        verdict = self.check.step(sample.seq, t, 0.5 * (raw[0] + raw[1]), float(u[7]), pose, missing)
+        taken = pose is not None and (verdict == OK or (verdict == UNKNOWN and self.taken))
+        self.taken = taken
+        if verdict == OK:
+            self.last_ok = sample.seq
+        elif pose is not None and verdict != UNKNOWN:
+            self.last_bad = sample.seq
+        if bias is not None:
+            contiguous = self.last_seq is not None and missing == 0
+            bias.update(raw, pose[2] if taken and pose is not None else None, contiguous=contiguous)
+        self.last_seq = sample.seq
+        pair = self.windows.push(sample, None if bias is None else u)
+        if pair is not None:
+            self.holding.append((sample.seq, pair))
+        released = []
+        while self.holding and self.holding[0][0] <= sample.seq - self.hold:
+            s0, p = self.holding.popleft()
+            if self.last_bad >= s0 or self.last_ok < s0:
+                self.rejected += 1
+            else:
+                released.append(p)
+        return pair is not None, released
+
+
 class OnlineLearner:
     def __init__(
         self,
         model_cfg: ModelConfig | None = None,
         cfg: OnlineConfig | None = None,
         bias_cfg: GyroBiasConfig | None = None,
+        *,
+        check: LabelCheckConfig | None = None,
+        limits: tuple[float, float] | None = None,
     ) -> None:
+        """limits: the robot's (v_max [m/s], w_max [rad/s]): labels faster than that are refused."""
         self.model_cfg = model_cfg or ModelConfig()
         self.cfg = cfg or OnlineConfig()
+        self.intake = LabelIntake(self.model_cfg, check, limits)
         self.bias: GyroBiasEstimator | None = None
         if self.model_cfg.inputs == "bias_compensated":
             self.bias = GyroBiasEstimator(bias_cfg, self.model_cfg.dt)
-        self._last_seq: int | None = None
         self.model = build_model(self.model_cfg, seed=self.cfg.seed)
         # foreach: one multi-tensor update for all 24 parameters instead of a Python loop over them; the same
         # arithmetic per element (losses identical, benchmarks/latency.py train_step vs train_step_loop).
@@ -83,7 +223,7 @@ class OnlineLearner:
             foreach=True,
         )
         self.loss_fn = CorrectionLoss(self.model_cfg)
-        self.stream = LabelledStream(self.model_cfg.T)
+        self.heading = HeadingChoice() if self.model_cfg.heading == "auto" else None
         self.pending: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque()
         self.norm: Normalizer | None = None
         self.steps = 0
@@ -95,20 +235,16 @@ class OnlineLearner:
 
     # -- data in ---------------------------------------------------------------------------
     def add(self, sample: FusedSample) -> bool:
-        """Offers one validated, in-order sample; returns True if it produced a training pair."""
+        """Offers one validated, in-order sample; returns True if it produced a training pair (which
+        is learned once its labels are verified)."""
         self.samples_seen += 1
-        u = None
-        if self.bias is not None:
-            pose = sample.label_pose()
-            label = None if pose is None else pose[2]
-            contiguous = self._last_seq is not None and sample.seq == self._last_seq + 1
-            u = compensate(sample.u(), self.bias.bias)  # the estimate before this sample, as inference does
-            self.bias.update(sample.u(), label, contiguous=contiguous)
-        self._last_seq = sample.seq
-        pair = self.stream.push(sample, u)
-        if pair is None:
-            return False
-        self.pairs_seen += 1
+        made, released = self.intake.offer(sample, self.bias)
+        self.pairs_seen += made
+        for pair in released:
+            self._learnable(pair)
+        return made
+
+    def _learnable(self, pair: tuple[np.ndarray, np.ndarray]) -> None:
         self.pending.append(pair)
         if len(self.pending) > self.cfg.max_pending:
             self.pending.popleft()
@@ -118,7 +254,6 @@ class OnlineLearner:
             t = np.stack([p[1] for p in self.pending])
             self.norm = Normalizer.fit_correction(self.model_cfg, w, t)
             log.info("normalisation fitted on %d pairs", len(self.pending))
-        return True
 
     def ready(self) -> bool:
         return self.norm is not None and len(self.pending) >= self.cfg.batch_size
@@ -130,10 +265,15 @@ class OnlineLearner:
         batch = [self.pending.popleft() for _ in range(self.cfg.batch_size)]
         w = np.stack([b[0] for b in batch])
         x = torch.from_numpy(self.norm.inputs(w))
-        y = torch.from_numpy(self.norm.targets(np.stack([b[1] for b in batch]) - prior_of(self.model_cfg, w)))
+        correction = np.stack([b[1] for b in batch]) - prior_of(self.model_cfg, w)
+        y = torch.from_numpy(self.norm.targets(correction))
         self.model.train()
         self.opt.zero_grad(set_to_none=True)
-        loss = self.loss_fn(self.model(x), y)
+        out = self.model(x)
+        if self.heading is not None:  # scored before it is learned from: each pair is unseen here
+            d_th = out.detach()[:, 2].numpy() * self.norm.target_std[2] + self.norm.target_mean[2]
+            self.heading.add(-correction[:, 2], d_th - correction[:, 2])
+        loss = self.loss_fn(out, y)
         loss.backward()
         self.opt.step()
         self.steps += 1
@@ -148,12 +288,25 @@ class OnlineLearner:
         return n
 
     def snapshot(self, robot: str, version: int) -> WeightSnapshot:
+        """The published model. With heading "auto" it carries the heading the data support: "learned",
+        or "gyro" with the dθ correction zeroed (the prior's dθ exactly, on every backend)."""
         assert self.norm is not None, "no normalisation yet: nothing has been learned"
         self.model.eval()
+        model, cfg, norm = self.model, self.model_cfg, self.norm
+        if self.heading is not None:
+            cfg = dataclasses.replace(cfg, heading=self.heading.choice())
+            if cfg.heading == "gyro":
+                model = copy.deepcopy(self.model)
+                head: torch.nn.Linear = model.output  # type: ignore[assignment]
+                with torch.no_grad():
+                    head.weight[2].zero_()
+                    head.bias[2].zero_()
+                norm = Normalizer.from_message(norm.to_message())
+                norm.target_mean[2] = 0.0
         return to_snapshot(
-            self.model,
-            self.model_cfg,
-            self.norm,
+            model,
+            cfg,
+            norm,
             robot=robot,
             version=version,
             step=self.steps,
@@ -178,6 +331,8 @@ class OnlineLearner:
             "version": version,
             "lineage": self.lineage,
             "bias": None if self.bias is None else self.bias.state(),
+            "labels": self.intake.check.state(),
+            "heading": None if self.heading is None else self.heading.state(),
         }
         if with_pending and self.pending:
             state["pending_windows"] = torch.from_numpy(np.stack([p[0] for p in self.pending]))
@@ -255,6 +410,16 @@ class OnlineLearner:
         self.steps, self.samples_seen, self.pairs_seen = counters
         self.lineage = str(state.get("lineage") or new_lineage())
         self.pending.extend(pending)
+        if self.heading is not None and state.get("heading"):
+            try:
+                self.heading.restore(state["heading"])
+            except (KeyError, TypeError, ValueError) as exc:
+                log.warning("checkpoint %s: heading choice not restored (%s)", path, exc)
+        if state.get("labels"):
+            try:
+                self.intake.check.restore(state["labels"])
+            except (KeyError, TypeError, ValueError) as exc:  # a fresh check re-learns the label noise
+                log.warning("checkpoint %s: label-check state not restored (%s)", path, exc)
         if self.bias is not None and state.get("bias"):
             try:
                 self.bias = GyroBiasEstimator.from_state(state["bias"])
