@@ -551,6 +551,9 @@ def run_up(
             return 1
         print(format_table(final))
         print(format_outages(final))
+        st = query_status(session, keys, "inference")
+        admitted = int((st or {}).get("samples", {}).get("admitted", 0))
+        print(keep_up_line(st, admitted, args.speed))
         return 0
     return 0
 
