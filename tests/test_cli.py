@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import io
 import json
-import os
 import re
 import subprocess
 import sys
@@ -53,12 +52,22 @@ def one_line_error(r: subprocess.CompletedProcess, command: str) -> str:
     return lines[0]
 
 
+def in_process(capsys, *argv: str) -> str:
+    """`odomlearn ARGV` in this process (its imports are paid already); asserts the one-line user error
+    and returns the line."""
+    with pytest.raises(SystemExit) as stop:
+        odomlearn_cli.main(list(argv))
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and err.count("\n") == 1 and err.startswith(f"odomlearn {argv[0]}: error: "), err
+    return err
+
+
 def test_status_without_a_router_says_so():
     line = one_line_error(run("status", "--connect", f"tcp/127.0.0.1:{_free_port()}"), "status")
     assert "no router at tcp/127.0.0.1:" in line and "--connect" in line and "odomlearn up" in line
 
 
-def test_status_refused_by_a_secure_router_names_the_credentials(tmp_path):
+def test_status_refused_by_a_secure_router_names_the_credentials(tmp_path, capsys, monkeypatch):
     creds = tmp_path / "credentials"
     creds.write_text("router:r-pw\nviewer:v-pw\n")
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
@@ -70,9 +79,9 @@ def test_status_refused_by_a_secure_router_names_the_credentials(tmp_path):
     with zenoh.open(conf):
         line = one_line_error(run("status", "--connect", endpoint), "status")
         assert "refused this client" in line and "ODOMLEARN_ZENOH_USER=viewer" in line
-        wrong = dict(os.environ, ODOMLEARN_ZENOH_USER="viewer", ODOMLEARN_ZENOH_PASSWORD="guess")
-        line = one_line_error(run("status", "--connect", endpoint, env=wrong), "status")
-        assert "user 'viewer': is the password right?" in line
+        monkeypatch.setenv("ODOMLEARN_ZENOH_USER", "viewer")
+        monkeypatch.setenv("ODOMLEARN_ZENOH_PASSWORD", "guess")
+        assert "user 'viewer': is the password right?" in in_process(capsys, "status", "--connect", endpoint)
 
 
 @pytest.mark.integration
@@ -80,16 +89,6 @@ def test_bridge_from_ros2_without_a_ros_graph(router):
     r = run("bridge", "--source", "ros2", "--connect", router, "--propose-window", "1")
     line = one_line_error(r, "bridge")
     assert "no IMU, JointState, Odometry or Pose publisher in the ROS graph" in line and "rmw_zenoh_cpp" in line
-
-
-def in_process(capsys, *argv: str) -> str:
-    """`odomlearn ARGV` in this process (its imports are paid already); asserts the one-line user error
-    and returns the line."""
-    with pytest.raises(SystemExit) as stop:
-        odomlearn_cli.main(list(argv))
-    err = capsys.readouterr().err
-    assert stop.value.code == 2 and err.count("\n") == 1 and err.startswith(f"odomlearn {argv[0]}: error: "), err
-    return err
 
 
 def test_eval_with_a_missing_or_unreadable_training_file(tmp_path, capsys, monkeypatch):
@@ -104,10 +103,10 @@ def test_eval_with_a_missing_or_unreadable_training_file(tmp_path, capsys, monke
     assert "cannot read the given data" in line
 
 
-def test_a_wrong_robot_description_before_anything_starts(tmp_path):
+def test_a_wrong_robot_description_before_anything_starts(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
     for command in ("up", "tune-ekf"):
-        r = run(command, "--robot-description", "no_such_robot", cwd=tmp_path)
-        assert "no_such_robot" in one_line_error(r, command)
+        assert "no_such_robot" in in_process(capsys, command, "--robot-description", "no_such_robot")
     assert not (tmp_path / "var").exists()  # up made no run directory
 
 
