@@ -48,7 +48,7 @@ bench-outage: $(STAMP)
 # The docs' runnable command blocks, the slow ones too, each document in an empty folder; the outputs
 # marked for it are written back into the files (tools/docs_check.py; make test runs the fast ones).
 docs-check: $(STAMP)
-	nice -n 5 $(PY) tools/docs_check.py --all --write
+	$(PY) tools/docs_check.py --all --write
 
 # What a robot installs: inference (ONNX Runtime), bridge, metrics, recorder; no torch (docs/deploy.md).
 robot-venv:
