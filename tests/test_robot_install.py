@@ -144,6 +144,10 @@ def test_robot_venv_runs_inference_without_torch(router, client, tmp_path):
                     "2",
                     "--seed",
                     "3",
+                    # No VIO: inference's gyro-bias estimate stays 0 (frozen in an outage), so the raw
+                    # windows below are exactly the compensated ones it fed its model.
+                    "--vio-outage",
+                    "0:60",
                 ],
                 cwd=tmp_path,
                 stdout=logs["bridge"],
