@@ -29,7 +29,7 @@ import zenoh
 
 from odomlearn.common.runtime import zconf
 from odomlearn.common.runtime.client import alive_services, query_status
-from odomlearn.common.wire import codec, signing
+from odomlearn.common.wire import codec, signing, streamkey
 from odomlearn.common.wire.keys import Keys
 from odomlearn.common.wire.messages import FusedSample, Message, Odometry, Pose2D, WeightSnapshot
 
@@ -63,6 +63,16 @@ def signing_keys(tmp_path_factory):
             os.environ.pop(k, None)
         else:
             os.environ[k] = v
+
+
+@pytest.fixture
+def stream_key(tmp_path, monkeypatch) -> streamkey.StreamKey:
+    """A run's stream key, as `odomlearn up` makes one: every service a test starts after this inherits
+    it (ODOMLEARN_STREAM_KEY), so samples and odometry carry and need a MAC. Without this fixture the
+    services run without one."""
+    path = streamkey.write_stream_key(tmp_path / "keys" / streamkey.KEY_FILE)
+    monkeypatch.setenv(streamkey.ENV_STREAM_KEY, str(path))
+    return streamkey.StreamKey.from_file(path)
 
 
 def _free_port() -> int:

@@ -9,7 +9,7 @@ import time
 import zenoh
 
 from odomlearn.common.runtime import zconf
-from odomlearn.common.runtime.node import Counters, Inbox, SequenceGuard, StreamLiveness
+from odomlearn.common.runtime.node import Counters, Inbox, SequenceGuard, StreamLiveness, new_stream_id
 from odomlearn.common.wire import codec
 from odomlearn.common.wire.keys import Keys
 from odomlearn.common.wire.messages import FusedSample
@@ -19,11 +19,16 @@ P = 40_000_000  # ns per sample
 
 
 class FakeLiveness:
+    """StreamLiveness with the set of stream ids whose token is alive set by the test."""
+
     def __init__(self, *alive: int) -> None:
-        self.streams = set(alive)
+        self.ids = set(alive)
 
     def alive(self, stream: int) -> bool:
-        return stream in self.streams
+        return stream in self.ids
+
+    def streams(self) -> set[int]:
+        return set(self.ids)
 
 
 def feed(guard: SequenceGuard, stream: int, seqs, t0: float = 0.0, dt: float = 0.04, stamp0: int = 0) -> list[bool]:
@@ -49,13 +54,72 @@ def test_new_stream_needs_the_old_one_gone():
     assert not g.accept(9, 0, 0, 0.0)  # no token: not even a first stream
     assert all(feed(g, 1, range(50)))
     # A stranger's new stream ids (with or without a token) while the real bridge is alive.
-    live.streams.add(2)
+    live.ids.add(2)
     assert not any(g.accept(s, 0, 0, 2.0) for s in (2, 3, 4))
     assert c.snapshot()["f:rejected:foreign_stream"] == 3 and g.stream == 1
     assert all(feed(g, 1, range(50, 60), t0=2.0))
     # The real bridge restarts: its old token is gone, the new one exists.
-    live.streams = {5}
+    live.ids = {5}
     assert g.accept(5, 0, 10**18, 3.0) and c.snapshot()["f:stream_restarts"] == 1
+
+
+def test_without_a_key_no_stream_is_adopted_while_another_has_a_token():
+    """No stream key: nothing on the wire tells the bridge's stream from an attacker's own one with its
+    own token. A restarted service (a fresh guard) adopts neither while both have a token, instead of
+    whichever it saw first; once the attacker's token is gone the bridge's stream is adopted. A bridge
+    restarting while a stranger's token is alive waits the same way (fail closed, counted, warned)."""
+    c = Counters()
+    live = FakeLiveness(1, 2)  # 1: the bridge's stream, 2: the attacker's, with its own token
+    g = SequenceGuard(c, "f:", liveness=live)
+    assert not any(g.accept(s, i, i * P, 0.04 * i) for i in range(5) for s in (2, 1))
+    assert c.snapshot()["f:rejected:ambiguous_stream"] == 10 and g.stream is None
+    live.ids = {1}
+    assert all(feed(g, 1, range(5, 50), t0=0.2)) and g.stream == 1
+    # A running guard keeps its stream: the attacker's token changes nothing for it.
+    live.ids = {1, 2}
+    assert not g.accept(2, 60, 60 * P, 2.0) and c.snapshot()["f:rejected:foreign_stream"] == 1
+    assert all(feed(g, 1, range(50, 60), t0=2.0))
+    # The bridge restarts (1 gone, 3 new) while the attacker's token is alive: neither is adopted...
+    live.ids = {2, 3}
+    assert not g.accept(3, 0, 0, 3.0) and not g.accept(2, 61, 61 * P, 3.0) and g.stream == 1
+    # ...until only the bridge's is left.
+    live.ids = {3}
+    assert g.accept(3, 1, P, 3.1) and c.snapshot()["f:stream_restarts"] == 1
+
+
+def test_with_a_key_only_order_is_judged():
+    """Authenticated messages (their MAC verified) were made by the run's own publisher: a forward jump
+    far beyond the wall-time allowance is a gap, accepted at once, and a replay of older samples of the
+    stream trailing behind it is out of order, however long it goes on."""
+    c = Counters()
+    g = SequenceGuard(c, "f:", liveness=FakeLiveness(10), authenticated=True)
+    assert all(feed(g, 10, range(100)))
+    assert g.accept(10, 10_000, 10_000 * P, 4.0) and c.snapshot()["f:missing"] == 10_000 - 99 - 1
+    assert not any(g.accept(10, 100 + i, (100 + i) * P, 4.0 + 0.04 * i) for i in range(50))
+    assert c.snapshot()["f:rejected:out_of_order"] == 50
+    assert not g.accept(10, 10_001, 10_001 * P + 10**9, 6.0)  # a stamp that does not fit its seq: still refused
+    assert c.snapshot()["f:rejected:jump"] == 1
+
+
+def test_with_a_key_the_newest_stream_wins():
+    """A restarted service that first sees an old stream of the run replayed (its token re-declared by
+    someone) moves to the live bridge's stream as soon as it sees it: stream ids grow with the bridge's
+    start time. The old stream never comes back while the newer one has a token."""
+    old = new_stream_id()
+    time.sleep(0.002)  # a later start, a higher id
+    new = new_stream_id()
+    assert new > old
+    c = Counters()
+    live = FakeLiveness(old, new)
+    g = SequenceGuard(c, "f:", liveness=live, authenticated=True)
+    assert g.accept(old, 0, 0, 0.0)  # the replay came first
+    assert g.accept(new, 500, 500 * P, 0.01) and g.stream == new
+    for i in range(1, 50):  # both go on: the replay is refused, the bridge's stream accepted
+        assert not g.accept(old, i, i * P, 0.04 * i) and g.accept(new, 500 + i, (500 + i) * P, 0.04 * i + 0.01)
+    assert c.snapshot()["f:rejected:foreign_stream"] == 49 and c.snapshot()["f:stream_restarts"] == 1
+    # A restarted bridge whose clock went back (an older id) still takes over once the current is gone.
+    live.ids = {old}
+    assert g.accept(old, 60, 60 * P, 2.5) and g.stream == old
 
 
 def test_new_stream_without_liveliness_needs_silence():

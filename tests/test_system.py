@@ -13,7 +13,8 @@ from tests.conftest import Collector, alive, start_core, status, wait_for
 pytestmark = pytest.mark.integration
 
 
-def test_end_to_end(services, client):
+def test_end_to_end(services, client, stream_key):
+    """With the run's stream key, as `odomlearn up` runs it: every sample and odometry carries its MAC."""
     keys = Keys(robot=services.robot)
     fused = Collector(client, keys.fused, FusedSample)
     weights = Collector(client, keys.weights, WeightSnapshot)
@@ -80,6 +81,10 @@ def test_end_to_end(services, client):
     assert all(o.covariance is not None for o in (*wheel.all()[-5:], *ekf.all()[-5:], *corrected.all()[-5:]))
     assert fused_odom.all() and {o.driven_by for o in fused_odom.all()} <= {"vio", "learned", "wheel"}
     assert rep.sources["fused"].mate_xy < rep.sources["wheel"].mate_xy
+    # Everything the services took in was authenticated: not one MAC was missing or wrong.
+    for name in ("trainer", "inference", "metrics"):
+        c = status(client, keys, name)["counters"]
+        assert not [k for k in c if k.endswith(("no_mac", "bad_mac"))] and c["fused:accepted"] > 0, (name, c)
 
     codes = services.stop_all()
     assert all(c == 0 for c in codes.values()), codes

@@ -7,7 +7,8 @@ everything; `up` runs until SIGINT/SIGTERM.
 
 Per run directory it makes what a safe default needs: an Ed25519 key pair (keys/trainer.key signs
 the snapshots, keys/trainer.pub is the one key inference trusts) unless ODOMLEARN_SIGNING_KEY is
-set, and with --secure a credential dictionary with a random password per role (router, sensor,
+set, a stream key (keys/stream.key: every sample and odometry carries its MAC) unless
+ODOMLEARN_STREAM_KEY is set, and with --secure a credential dictionary with a random password per role (router, sensor,
 trainer, inference, metrics, viewer) for deploy/zenoh-router-secure.json5's default-deny policy.
 While the programs run it watches them: one that ends FATAL in supervisor, or keeps crashing
 (CRASH_LIMIT exits in CRASH_WINDOW s), is stopped and reported in one FATAL line with its last error.
@@ -38,7 +39,7 @@ from odomlearn.common.odometry.tables import format_outages, format_table, verdi
 from odomlearn.common.runtime import cli, zconf
 from odomlearn.common.runtime.client import alive_services, query_status
 from odomlearn.common.runtime.lifecycle import install_stop_handlers
-from odomlearn.common.wire import codec, signing
+from odomlearn.common.wire import codec, signing, streamkey
 from odomlearn.common.wire.channels import RATE_HZ
 from odomlearn.common.wire.keys import Keys
 from odomlearn.common.wire.messages import MetricsReport
@@ -102,6 +103,24 @@ def run_keys(run_dir: str) -> dict[str, str]:
         signing.write_keypair(d, overwrite=True)
         log.info("new snapshot signing key %s (trusted by inference: %s)", key, pub)
     return {signing.ENV_SIGNING_KEY: key, signing.ENV_TRUSTED_KEYS: pub}
+
+
+def run_stream_key(run_dir: str) -> dict[str, str]:
+    """The stream key of a run: the caller's ODOMLEARN_STREAM_KEY if set, else RUN_DIR/keys/stream.key
+    (made once per run directory, mode 0600). Every program of the run gets it."""
+    if os.environ.get(streamkey.ENV_STREAM_KEY):
+        path = os.path.abspath(os.environ[streamkey.ENV_STREAM_KEY])
+        try:  # a bad file stops here, in one line, not in five crash-looping programs
+            streamkey.StreamKey.from_file(path)
+        except signing.KeyFileError as exc:
+            print(f"odomlearn: error: {exc} ({streamkey.ENV_STREAM_KEY})", file=sys.stderr)
+            raise SystemExit(2) from None
+        return {streamkey.ENV_STREAM_KEY: path}
+    path = os.path.join(run_dir, "keys", streamkey.KEY_FILE)
+    if not os.path.exists(path):
+        streamkey.write_stream_key(path)
+        log.info("new stream key %s (samples and odometry carry its MAC)", path)
+    return {streamkey.ENV_STREAM_KEY: path}
 
 
 def read_credentials(path: str) -> dict[str, str]:
@@ -364,6 +383,7 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
         ODOMLEARN_CLIENT_CONFIG=client_config,
         **auth,
         **run_keys(run_dir),
+        **run_stream_key(run_dir),
     )
     log.info("run directory %s", run_dir)
     print(

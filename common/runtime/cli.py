@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import sys
 
 from odomlearn.common.odometry.robot import DEFAULT_ROBOT_DESCRIPTION, RobotDescription, RobotError, load_robot
 from odomlearn.common.runtime import zconf
@@ -78,3 +79,37 @@ def robot_from(args: argparse.Namespace) -> RobotDescription:
         robot.wheel_radius,
     )
     return robot
+
+
+def add_stream_key(p: argparse.ArgumentParser) -> None:
+    from odomlearn.common.wire.streamkey import ENV_STREAM_KEY
+
+    p.add_argument(
+        "--stream-key",
+        metavar="FILE",
+        default=os.environ.get(ENV_STREAM_KEY),
+        help="the run's stream key (32 random bytes, hex, mode 0600): every sample and odometry is sent with "
+        "its MAC and accepted only with a valid one (`odomlearn up`/`demo` make one per run; "
+        f"`odomlearn keygen --stream -o DIR` for services started by hand; env {ENV_STREAM_KEY})",
+    )
+
+
+def stream_key_from(args: argparse.Namespace, prog: str):
+    """The --stream-key of a command (a StreamKey), None without one (logged: what that leaves open), or
+    exit 2 with one line if the file cannot be used."""
+    from odomlearn.common.wire.signing import KeyFileError
+    from odomlearn.common.wire.streamkey import StreamKey
+
+    if not args.stream_key:
+        log.warning(
+            "no stream key: samples and odometry are neither sent with nor checked for a MAC, so any client "
+            "of the router can feed this service (fine on a loopback router of your own; docs/reliability.md)"
+        )
+        return None
+    try:
+        key = StreamKey.from_file(args.stream_key)
+    except KeyFileError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    log.info("stream key %s: samples and odometry carry and need a MAC", args.stream_key)
+    return key

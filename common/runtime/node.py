@@ -10,6 +10,7 @@ import collections
 import contextlib
 import logging
 import math
+import secrets
 import threading
 import time
 from collections.abc import Callable
@@ -22,6 +23,7 @@ from odomlearn.common.wire import codec
 from odomlearn.common.wire.channels import RATE_HZ
 from odomlearn.common.wire.keys import QOS
 from odomlearn.common.wire.messages import Message
+from odomlearn.common.wire.streamkey import StreamKey
 
 log = logging.getLogger(__name__)
 M = TypeVar("M", bound=Message)
@@ -75,6 +77,14 @@ class StreamLiveness:
         self._asked: dict[int, float] = {}  # stream id → when it was last asked about
 
     def alive(self, stream: int) -> bool:
+        self._refresh(stream)
+        return stream in self._alive
+
+    def streams(self) -> set[int]:
+        """Every stream id with a live token, as of the last answer."""
+        return set(self._alive)
+
+    def _refresh(self, stream: int) -> None:
         now = time.monotonic()
         new_question = stream not in self._alive and now - self._asked.get(stream, -math.inf) >= self.refresh
         self._budget = min(self.burst, self._budget + (now - self._budget_at) * self.max_rate)
@@ -91,7 +101,12 @@ class StreamLiveness:
         if len(self._asked) > 1000:  # invented ids: forget them rather than grow
             self._asked.clear()
         self._asked[stream] = now
-        return stream in self._alive
+
+
+def new_stream_id() -> int:
+    """A bridge's stream id: its start time (ms since the epoch) × 2²⁰ plus 20 random bits, so that a
+    later bridge has a higher id. Authenticated guards let a newer stream take over (SequenceGuard)."""
+    return (time.time_ns() // 1_000_000) << 20 | secrets.randbits(20)
 
 
 OVERTAKE = 50  # samples a computed stream (odometry) may run ahead of the stream it comes from
@@ -117,10 +132,23 @@ class SequenceGuard:
     Times are arrival times (Inbox records them), so a backlog drained in one go is judged by when
     its messages arrived, not when the loop got to them.
 
+    Without authentication (``authenticated`` False: any client of the router may put on the key) a new
+    stream id is also refused while any *other* stream has a live token (``ambiguous_stream``): one of
+    them is not a bridge of this robot and nothing on the wire tells which, so a restarted service
+    adopts neither (and warns) until only one is left, rather than the first one it happens to see.
+
     ``ceiling`` (optional) bounds a stream computed from another one, e.g. odometry from samples:
     it returns the highest seq that can exist now (the newest sample seq seen, plus slack). With it, a
     forward jump is plausible whenever its stamp fits and its seq is not above the ceiling, however
     little wall time passed: the gap is samples the producer shed, not samples from the future.
+
+    ``authenticated``: every message the guard sees carries a verified MAC (the Inbox checks it:
+    common/wire/streamkey.py), so it was made by the run's bridge or inference, never invented. What is
+    left to judge is order, not plausibility: any forward step whose stamp fits its seq is accepted
+    (a gap is counted, nothing waits for a resync), so a replayed older line of the stream can never
+    hold the guard while the real one runs ahead. A new stream id is admitted when its token is alive
+    and it is newer than the current one (stream ids grow with the bridge's start time:
+    new_stream_id) or the current one is gone; a replayed old stream is older than the live one.
     """
 
     def __init__(
@@ -137,8 +165,11 @@ class SequenceGuard:
         resync_after: int = 25,
         resync_quiet: float = 0.5,
         ceiling: Callable[[], int] | None = None,
+        authenticated: bool = False,
     ) -> None:
         self.counters, self.prefix, self.liveness, self._bound = counters, prefix, liveness, ceiling
+        self.authenticated = authenticated
+        self._warn = Every(10.0, lambda: None)
         self.rate_hz, self.max_rate, self.factor, self.slack = rate_hz, rate_hz * max_speed, factor, slack
         self.period_ns = 1e9 / rate_hz
         self.takeover_after, self.resync_after, self.resync_quiet = takeover_after, resync_after, resync_quiet
@@ -161,19 +192,36 @@ class SequenceGuard:
         expected = dseq * self.period_ns
         return abs(dstamp - expected) <= 0.5 * self.period_ns + 0.02 * expected
 
-    def _admit(self, stream: int, at: float) -> bool:
-        old_silent = at - self.at >= self.takeover_after
-        if self.liveness is None:
-            return self.stream is None or old_silent
-        if not self.liveness.alive(stream):
-            return False
-        return self.stream is None or old_silent or not self.liveness.alive(self.stream)
+    def _admit(self, stream: int, at: float) -> str | None:
+        """None if a message of a stream other than the current one starts a new stream, else why not."""
+        refused = "foreign_stream" if self.stream is not None else "unverified_stream"
+        old_gone = self.stream is None or at - self.at >= self.takeover_after
+        live = self.liveness
+        if live is None:
+            return None if old_gone else refused
+        if not live.alive(stream):
+            return refused
+        if self.authenticated:
+            newer = self.stream is not None and stream > self.stream
+            return None if old_gone or newer or not live.alive(self.stream) else refused  # type: ignore[arg-type]
+        others = live.streams() - {stream, self.stream}
+        if others:
+            if self._warn.due():
+                log.warning(
+                    "%sstreams %s and %s all have a live token: adopting none until one is gone (without a "
+                    "stream key nothing tells which is the bridge's: docs/reliability.md)",
+                    self.prefix,
+                    stream,
+                    ", ".join(map(str, sorted(others))),
+                )
+            return "ambiguous_stream"
+        return None if old_gone or not live.alive(self.stream) else refused  # type: ignore[arg-type]
 
     def accept(self, stream: int, seq: int, stamp: int, at: float | None = None) -> bool:
         at = time.monotonic() if at is None else at
         if stream != self.stream:
-            if not self._admit(stream, at):
-                self._count("rejected:foreign_stream" if self.stream is not None else "rejected:unverified_stream")
+            if (why := self._admit(stream, at)) is not None:
+                self._count(f"rejected:{why}")
                 return False
             if self.stream is not None:
                 self._count("stream_restarts")
@@ -184,7 +232,9 @@ class SequenceGuard:
             self._count("rejected:out_of_order")
             return False
         rate = min(max(self.rate, self.rate_hz), self.max_rate)
-        if self._bound is not None:
+        if self.authenticated:  # made by the run's own publisher: a gap is samples lost, not a forgery
+            in_time = True
+        elif self._bound is not None:
             in_time = seq <= self._bound()
         else:
             in_time = dseq <= self.slack + self.factor * rate * max(0.0, at - self.at)
@@ -231,6 +281,10 @@ class Inbox(Generic[M]):
     bounded, and the loop reads them with get()/drain(), which apply ``guard`` (a SequenceGuard) in
     the loop's thread with each message's arrival time. ``check`` (message → rejection reason or
     None) adds a service's own rule, applied in the callback like the robot check.
+
+    ``auth`` (the run's StreamKey): a payload is decoded only if its attachment is its MAC; one without
+    is rejected as ``no_mac``, one with a wrong tag as ``bad_mac``, before decoding and before the guard,
+    so a message nobody of the run made can neither be used nor move the order check.
     """
 
     def __init__(
@@ -245,11 +299,13 @@ class Inbox(Generic[M]):
         max_age: float | None = None,
         guard: SequenceGuard | None = None,
         check: Callable[[M], str | None] | None = None,
+        auth: StreamKey | None = None,
     ) -> None:
         if policy not in ("fifo", "newest"):
             raise ValueError(f"unknown inbox policy {policy!r}")
         self.cls, self.counters, self.name, self.robot = cls, counters, name or cls.SCHEMA, robot
         self.maxsize, self.policy, self.max_age, self.guard, self.check = maxsize, policy, max_age, guard, check
+        self.auth = auth
         self._q: collections.deque[tuple[float, M]] = collections.deque()
         self._cv = threading.Condition()
 
@@ -260,7 +316,14 @@ class Inbox(Generic[M]):
             n = len(sample.payload)
             if n > self.cls.MAX_BYTES:  # before copying it out of Zenoh's buffer
                 raise codec.DecodeError("too_large", f"{n} bytes > {self.cls.MAX_BYTES} for {self.cls.SCHEMA}")
-            msg = codec.decode(sample.payload.to_bytes(), str(sample.encoding), self.cls)
+            payload = sample.payload.to_bytes()
+            if self.auth is not None:
+                tag = sample.attachment
+                if tag is None:
+                    raise codec.DecodeError("no_mac")
+                if not self.auth.verify(str(sample.key_expr), payload, tag.to_bytes()):
+                    raise codec.DecodeError("bad_mac")
+            msg = codec.decode(payload, str(sample.encoding), self.cls)
             robot = getattr(msg, "robot", self.robot)
             if self.robot is not None and robot != self.robot:
                 raise codec.DecodeError("wrong_robot", str(robot))
@@ -342,12 +405,19 @@ class Publisher:
 
     publish(**fields) builds and validates the message first: a value that fails the outgoing schema
     (a pose beyond the bounds, a NaN) is counted as ``<name>:dropped:invalid`` and not sent, never an
-    exception out of the service loop."""
+    exception out of the service loop. With ``auth`` (the run's StreamKey) every payload leaves with
+    its MAC as the attachment (common/wire/streamkey.py)."""
 
     def __init__(
-        self, session: zenoh.Session, key: str, cls: type[Message], counters: Counters | None = None, name: str = ""
+        self,
+        session: zenoh.Session,
+        key: str,
+        cls: type[Message],
+        counters: Counters | None = None,
+        name: str = "",
+        auth: StreamKey | None = None,
     ) -> None:
-        self.cls, self.counters, self.name = cls, counters, name or cls.SCHEMA
+        self.cls, self.counters, self.name, self.key, self.auth = cls, counters, name or cls.SCHEMA, key, auth
         self._pub = session.declare_publisher(
             key, encoding=zenoh.Encoding(codec.MIME).with_schema(cls.schema_id()), **QOS[cls.SCHEMA]
         )
@@ -355,7 +425,7 @@ class Publisher:
 
     def put(self, msg: Message) -> None:
         assert isinstance(msg, self.cls)
-        self._pub.put(codec.encode(msg))
+        self.put_encoded(codec.encode(msg))
 
     def publish(self, **fields) -> bool:
         try:
@@ -368,12 +438,15 @@ class Publisher:
                 where = ".".join(str(p) for p in first.get("loc", ()))
                 log.warning("not publishing an invalid %s (%s: %s)", self.cls.SCHEMA, where, first.get("msg"))
             return False
-        self._pub.put(codec.encode(msg))
+        self.put_encoded(codec.encode(msg))
         return True
 
     def put_encoded(self, payload: bytes) -> None:
         """A payload already made by codec.encode (the trainer keeps its snapshot's bytes for queries)."""
-        self._pub.put(payload)
+        if self.auth is None:
+            self._pub.put(payload)
+        else:
+            self._pub.put(payload, attachment=self.auth.tag(self.key, payload))
 
     def undeclare(self) -> None:
         self._pub.undeclare()
@@ -430,6 +503,35 @@ class StatusResponder:
             with q:
                 body = {"counters": self.counters.snapshot(), **(self.extra() if self.extra else {})}
                 q.reply(self.key, self._pack(body), encoding=zenoh.Encoding(codec.MIME).with_schema("Status/v1"))
+
+    def undeclare(self) -> None:
+        self.queryable.undeclare()
+
+
+class Served:
+    """A queryable that answers every `get` on its key with ``payload()`` (nothing while that is None),
+    from the service loop: the trainer serves its latest snapshot, inference the newest one it loaded
+    (what a restarted trainer asks for, to continue above it)."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        cls: type[Message],
+        payload: Callable[[], bytes | None],
+        counters: Counters,
+        name: str,
+    ) -> None:
+        self.key, self.payload, self.counters, self.name = key, payload, counters, name
+        self.encoding = zenoh.Encoding(codec.MIME).with_schema(cls.schema_id())
+        self.queryable = session.declare_queryable(key)
+
+    def poll(self) -> None:
+        while (q := self.queryable.try_recv()) is not None:
+            with q:  # dropping the query ends the caller's get at once
+                if (payload := self.payload()) is not None:
+                    q.reply(self.key, payload, encoding=self.encoding)
+                self.counters.add(self.name)
 
     def undeclare(self) -> None:
         self.queryable.undeclare()

@@ -48,6 +48,7 @@ from odomlearn.common.wire.messages import (
     OutageReport,
     SourceMetrics,
 )
+from odomlearn.common.wire.streamkey import StreamKey
 
 log = logging.getLogger("odomlearn.metrics")
 PENDING_LIMIT = 5000  # unmatched poses kept waiting for their partner (samples)
@@ -193,24 +194,36 @@ class Metrics:
         table_every: float = 10.0,
         rate: float = 1.0,
         outage_min: float = 5.0,
+        stream_key: StreamKey | None = None,
     ) -> None:
         self.keys, self.window_s, self.lengths = keys, window_s, tuple(lengths)
         self.outage_min = outage_min
         self.counters = Counters()
         # Every stream id is a bridge's FusedSample stream (odometry copies it): admitted by its token.
         live = StreamLiveness(session, keys)
-        self.fused_guard = SequenceGuard(self.counters, "fused:", liveness=live)
+        signed = stream_key is not None
+        self.fused_guard = SequenceGuard(self.counters, "fused:", liveness=live, authenticated=signed)
         # Counters per odometry as odom/<source>: one source is called "fused", like the sample stream.
         # Odometry exists only for samples that exist: its seq is bounded by the sample stream's, so
         # the gaps inference leaves when it sheds load are not jumps (runtime/node.SequenceGuard).
         self.odom_guards = {
-            s: SequenceGuard(self.counters, f"odom/{s}:", liveness=live, ceiling=self.fused_guard.ceiling)
+            s: SequenceGuard(
+                self.counters, f"odom/{s}:", liveness=live, ceiling=self.fused_guard.ceiling, authenticated=signed
+            )
             for s in ODOM_SOURCES
         }
-        self.fused = Inbox(FusedSample, self.counters, "fused", robot=keys.robot, guard=self.fused_guard)
+        self.fused = Inbox(
+            FusedSample, self.counters, "fused", robot=keys.robot, guard=self.fused_guard, auth=stream_key
+        )
         self.odom = {
             s: Inbox(
-                Odometry, self.counters, f"odom/{s}", robot=keys.robot, guard=self.odom_guards[s], check=source_is(s)
+                Odometry,
+                self.counters,
+                f"odom/{s}",
+                robot=keys.robot,
+                guard=self.odom_guards[s],
+                check=source_is(s),
+                auth=stream_key,
             )
             for s in ODOM_SOURCES
         }
@@ -352,6 +365,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--outage-min", type=float, default=5.0, help="outages at least this long (s) are listed with their end errors"
     )
+    cli.add_stream_key(p)
     return p
 
 
@@ -364,6 +378,7 @@ def parse_lengths(text: str) -> tuple[float, ...]:
 
 def main(argv: list[str] | None = None) -> int:
     args = cli.parse_args(build_parser(), argv)
+    stream_key = cli.stream_key_from(args, "odomlearn metrics")
     return run_node(
         args,
         lambda session: Metrics(
@@ -374,5 +389,6 @@ def main(argv: list[str] | None = None) -> int:
             table_every=args.table_every,
             rate=args.rate,
             outage_min=args.outage_min,
+            stream_key=stream_key,
         ),
     )

@@ -39,6 +39,7 @@ from odomlearn.common.runtime.node import (
 )
 from odomlearn.common.wire.keys import Keys
 from odomlearn.common.wire.messages import FusedSample, Odometry
+from odomlearn.common.wire.streamkey import StreamKey
 
 log = logging.getLogger("odomlearn.recorder")
 
@@ -74,12 +75,18 @@ def build_parser() -> argparse.ArgumentParser:
         "or not recorded",
     )
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (wall clock)")
+    cli.add_stream_key(p)
     return p
 
 
 class Recorder:
     def __init__(
-        self, session: zenoh.Session, keys: Keys, writer: RecordingWriter, duration: float | None = None
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        writer: RecordingWriter,
+        duration: float | None = None,
+        stream_key: StreamKey | None = None,
     ) -> None:
         self.keys, self.writer = keys, writer
         self.deadline = None if duration is None else time.monotonic() + duration
@@ -89,16 +96,21 @@ class Recorder:
         )
         self.counters = Counters()
         live = StreamLiveness(session, keys)
-        samples = SequenceGuard(self.counters, "fused:", liveness=live)  # "fused" is also an odometry
+        signed = stream_key is not None
+        samples = SequenceGuard(self.counters, "fused:", liveness=live, authenticated=signed)  # "fused": also an odom
         self.guards = {
             "samples": samples,
             # odometry is bounded by the samples it is computed from: gaps left by shedding are no jumps
             **{
-                src: SequenceGuard(self.counters, f"odom/{src}:", liveness=live, ceiling=samples.ceiling)
+                src: SequenceGuard(
+                    self.counters, f"odom/{src}:", liveness=live, ceiling=samples.ceiling, authenticated=signed
+                )
                 for src in TOPICS
             },
         }
-        self.fused = Inbox(FusedSample, self.counters, name="fused", robot=keys.robot, guard=self.guards["samples"])
+        self.fused = Inbox(
+            FusedSample, self.counters, name="fused", robot=keys.robot, guard=self.guards["samples"], auth=stream_key
+        )
         self.odom = {
             src: Inbox(
                 Odometry,
@@ -107,6 +119,7 @@ class Recorder:
                 robot=keys.robot,
                 guard=self.guards[src],
                 check=source_is(src),
+                auth=stream_key,
             )
             for src in TOPICS
         }
@@ -172,6 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.output:
         parser.error("-o/--output is required (or --recover PATH)")
     keys = zconf.keys_from(args)
+    stream_key = cli.stream_key_from(args, "odomlearn record")
     out_dir = os.path.dirname(os.path.abspath(args.output))
     if not os.path.isdir(out_dir):
         print(f"odomlearn record: error: directory {out_dir} does not exist", file=sys.stderr)
@@ -188,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"odomlearn record: error: {exc}", file=sys.stderr)
         return 2
     try:
-        return run_node(args, lambda session: Recorder(session, keys, writer, args.duration))
+        return run_node(args, lambda session: Recorder(session, keys, writer, args.duration, stream_key))
     finally:
         writer.close()
         log.info("closed %s: %s", args.output, writer.counts)

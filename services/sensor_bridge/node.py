@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import secrets
 import sys
 import time
 from collections.abc import Iterable, Iterator
@@ -23,10 +22,11 @@ from odomlearn.common.io.sources import Row, bag_source, mcap_source, sim_rows
 from odomlearn.common.ros2.cli import add_ros2_input_args
 from odomlearn.common.runtime import cli, zconf
 from odomlearn.common.runtime.lifecycle import run_node
-from odomlearn.common.runtime.node import Counters, Every, Publisher
+from odomlearn.common.runtime.node import Counters, Every, Publisher, new_stream_id
 from odomlearn.common.sim.simulator import PROFILES
 from odomlearn.common.wire.keys import Keys
 from odomlearn.common.wire.messages import FusedSample
+from odomlearn.common.wire.streamkey import StreamKey
 
 log = logging.getLogger("odomlearn.bridge")
 
@@ -43,10 +43,11 @@ class Bridge:
         items: Iterable[tuple[int, Row]],
         speed: float,
         start_ns: int | None = None,
+        stream_key: StreamKey | None = None,
     ) -> None:
         self.keys, self.speed = keys, speed
-        self.stream = secrets.randbits(62)
-        self.pub = Publisher(session, keys.fused, FusedSample)
+        self.stream = new_stream_id()
+        self.pub = Publisher(session, keys.fused, FusedSample, auth=stream_key)
         self.token = session.liveliness().declare_token(keys.alive("sensor_bridge"))
         # The stream's own token: subscribers admit this stream id only while it exists and the
         # previous stream's token is gone (runtime/node.SequenceGuard), so nobody else can take over.
@@ -98,8 +99,8 @@ class LiveBridge(Bridge):
     """Publishes a live source's samples as soon as they are fused: the sensors set the pace. A
     source whose clock was reset starts a new stream (seq restarts)."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, source) -> None:
-        super().__init__(session, keys, [], speed=0.0, start_ns=0)
+    def __init__(self, session: zenoh.Session, keys: Keys, source, stream_key: StreamKey | None = None) -> None:
+        super().__init__(session, keys, [], speed=0.0, start_ns=0, stream_key=stream_key)
         self.session, self.source = session, source
         self._status = Every(10.0, lambda: log.info("published %d samples | %s", self.published, source.status_line()))
 
@@ -108,7 +109,7 @@ class LiveBridge(Bridge):
             if self.source.restarted:  # a new stream id, and its token in place of the old one's
                 self.source.restarted = False
                 self.stream_token.undeclare()
-                self.stream = secrets.randbits(62)
+                self.stream = new_stream_id()
                 self.stream_token = self.session.liveliness().declare_token(self.keys.stream_alive(self.stream))
             self._publish(seq, stamp_ns, u, label)
         self._status()
@@ -120,7 +121,7 @@ class LiveBridge(Bridge):
         super().close()
 
 
-def make_ros2_bridge(session: zenoh.Session, args) -> LiveBridge:
+def make_ros2_bridge(session: zenoh.Session, args, stream_key: StreamKey | None = None) -> LiveBridge:
     """--source ros2: the topic map (given, or proposed from the ROS graph and a few seconds of its
     data), the subscriptions, the bridge."""
     from odomlearn.common.io.bags import use_proposal
@@ -142,7 +143,7 @@ def make_ros2_bridge(session: zenoh.Session, args) -> LiveBridge:
     if layout.kind == "ros2dds":  # no type in the keys: the bridge's tokens say it, or the bytes do
         known = {t: sorted(ts)[0] for t, ts in topics(graph(session, layout)).items()}
     source = Ros2Source(session, tm, robot, layout, check=not args.no_check, known_types=known)
-    bridge = LiveBridge(session, zconf.keys_from(args), source)
+    bridge = LiveBridge(session, zconf.keys_from(args), source, stream_key)
     log.info("bridge up: %s → %s", source.description, bridge.keys.fused)
     return bridge
 
@@ -203,6 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--vio-outage-after", type=float, default=300.0, help="no random dark room in the first seconds of data"
     )
     cli.add_robot_description(p)
+    cli.add_stream_key(p)
     g = p.add_argument_group("ROS 2 input (--source ros2)")
     add_ros2_input_args(g)
     g.add_argument(
@@ -253,8 +255,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.source == "ros2":
         if args.path:
             parser.error("--source ros2 takes no PATH (the topic map names the topics)")
+        stream_key = cli.stream_key_from(args, "odomlearn bridge")
         try:
-            return run_node(args, lambda session: make_ros2_bridge(session, args))
+            return run_node(args, lambda session: make_ros2_bridge(session, args, stream_key))
         except BagError as exc:
             print(f"odomlearn bridge: error: {exc}", file=sys.stderr)
             return 2
@@ -284,8 +287,10 @@ def main(argv: list[str] | None = None) -> int:
         start_ns = recorded.start_ns if args.stamps == "bag" else None
         items, what = recorded.rows(args.duration), f"replaying {recorded.description}"
 
+    stream_key = cli.stream_key_from(args, "odomlearn bridge")
+
     def make(session: zenoh.Session) -> Bridge:
-        bridge = Bridge(session, zconf.keys_from(args), items, args.speed, start_ns)
+        bridge = Bridge(session, zconf.keys_from(args), items, args.speed, start_ns, stream_key)
         log.info("%s at %gx on %s", what, args.speed, bridge.keys.fused)
         return bridge
 
