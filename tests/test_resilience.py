@@ -14,9 +14,9 @@ from odomlearn.common.odometry.plausibility import ModelHealth, StepBound
 from odomlearn.common.odometry.robot import default_robot
 from odomlearn.common.runtime import zconf
 from odomlearn.common.runtime.node import Counters, Publisher
-from odomlearn.common.wire import signing
+from odomlearn.common.wire import codec, signing
 from odomlearn.common.wire.keys import Keys
-from odomlearn.common.wire.messages import FusedSample, Odometry
+from odomlearn.common.wire.messages import FusedSample, Odometry, WeightSnapshot
 from odomlearn.services.inference.node import Inference
 from odomlearn.services.trainer.node import Trainer
 from tests.test_online import kinematic_stream
@@ -87,14 +87,17 @@ def test_trainer_moves_a_bad_checkpoint_aside_and_uses_the_previous(trained, tmp
         checkpoint=path,
     )
     try:
-        assert t.version == 4 and t.learner.steps == lr.steps and t.learner.lineage == lr.lineage
+        # .prev holds v4; the lost checkpoint may have published v5: the resumed state goes out as v6.
+        assert t.version == 6 and t.learner.steps == lr.steps and t.learner.lineage == lr.lineage
         aside = [f for f in os.listdir(tmp_path) if ".bad-" in f]
-        assert len(aside) == 1 and not os.path.exists(path)
+        assert len(aside) == 1
+        # ...and was checkpointed under it before it left (the new file, not the damaged one).
+        assert OnlineLearner(ModelConfig(), OnlineConfig(warmup=64)).load_checkpoint(path) == 6
         lines = [r.getMessage() for r in caplog.records if "unusable" in r.getMessage()]
         assert len(lines) == 1 and "corrupt" in lines[0] and "moved to" in lines[0]
         assert t.counters.snapshot()["checkpoint:rejected:corrupt"] == 1
-        # The state answered to queries is the last published version, signed.
-        assert t.latest is not None
+        # The state answered to queries is that new version, signed.
+        assert t.latest is not None and codec.decode(t.latest, None, WeightSnapshot).version == 6
     finally:
         t.close()
 

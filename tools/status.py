@@ -16,24 +16,30 @@ import msgpack
 import zenoh
 
 from odomlearn.common.runtime import cli, zconf
+from odomlearn.common.runtime.client import replies
 
 
 def gather(session: zenoh.Session, prefix: str, robot: str, timeout: float = 2.0) -> dict:
-    """{robot: {service: {"alive": bool, "status": dict | None}}} for one robot or a wildcard."""
+    """{robot: {service: {"alive": bool, "status": dict | None}}} for one robot or a wildcard. The status
+    query ends as soon as every service with a liveliness token has answered (a flood of queryables that
+    never answer costs nothing then), else after timeout."""
     out: dict[str, dict[str, dict]] = collections.defaultdict(dict)
     for r in session.liveliness().get(f"{prefix}/{robot}/alive/*", timeout=timeout):
         if r.ok is not None:
             parts = str(r.ok.key_expr).split("/")
             out[parts[-3]][parts[-1]] = {"alive": True, "status": None}
-    for r in session.get(f"{prefix}/{robot}/status/*", timeout=timeout):
-        if r.ok is None:
-            continue
-        parts = str(r.ok.key_expr).split("/")
+    waiting = {(rb, name) for rb, services in out.items() for name in services}
+    expected = bool(waiting)
+    for sample in replies(session, f"{prefix}/{robot}/status/*", timeout):
+        parts = str(sample.key_expr).split("/")
         try:
-            body = msgpack.unpackb(r.ok.payload.to_bytes(), raw=False, strict_map_key=False)
+            body = msgpack.unpackb(sample.payload.to_bytes(), raw=False, strict_map_key=False)
         except Exception:  # a status answer is informative only: a bad one is shown as such
             body = {"counters": {"status:unreadable": 1}}
         out[parts[-3]].setdefault(parts[-1], {"alive": False})["status"] = body
+        waiting.discard((parts[-3], parts[-1]))
+        if expected and not waiting:
+            break
     return out
 
 

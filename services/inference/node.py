@@ -1,8 +1,10 @@
 """The inference service loop.
 
-On start it asks the trainer for the latest snapshot (`get` on the weights key), then follows new
-ones. Each snapshot is verified, turned into a predictor on the chosen backend (`--backend onnx`, the
-default: an in-memory ONNX Runtime session, no torch in this process; or `torch`) and checked against
+On start it asks the trainer for the latest snapshot (`get` on the weights key: the first reply that
+loads ends the wait, so queryables that never answer do not delay it), then follows new ones, and
+serves the newest one it loaded on the same key (a restarted trainer continues above it). Each
+snapshot is verified, turned into a predictor on the chosen backend (`--backend onnx`, the default:
+an in-memory ONNX Runtime session, no torch in this process; or `torch`) and checked against
 the trainer's torch output on the snapshot's probe before it is used (common/learning/predictor.py).
 Samples arriving meanwhile wait in the inbox, so the window fills while the first model is built.
 For every fused sample it publishes four odometries with their covariances
@@ -49,6 +51,7 @@ from odomlearn.common.odometry.robot import RobotDescription
 from odomlearn.common.odometry.se2 import as_tuple
 from odomlearn.common.ros2.cli import Ros2Options, add_ros2_output_args
 from odomlearn.common.runtime import cli, statefile, zconf
+from odomlearn.common.runtime.client import replies
 from odomlearn.common.runtime.lifecycle import run_node
 from odomlearn.common.runtime.node import (
     Counters,
@@ -56,13 +59,15 @@ from odomlearn.common.runtime.node import (
     Inbox,
     Publisher,
     SequenceGuard,
+    Served,
     StatusResponder,
     StreamLiveness,
     undeclare,
 )
-from odomlearn.common.wire import signing
+from odomlearn.common.wire import codec, signing
 from odomlearn.common.wire.keys import ODOM_SOURCES, Keys
 from odomlearn.common.wire.messages import FusedSample, Odometry, WeightSnapshot
+from odomlearn.common.wire.streamkey import StreamKey
 
 log = logging.getLogger("odomlearn.inference")
 RECENT = ".recent"  # suffix of the small, frequent part of the saved state
@@ -117,17 +122,20 @@ class Inference:
         state_max_gap: float = 60.0,
         state_every: float = 0.2,
         state_full_every: float = 5.0,
+        stream_key: StreamKey | None = None,
     ) -> None:
         self.session, self.keys, self.robot, self.trusted = session, keys, robot, trusted
         self.backend, self.threads, self.shutdown_budget = backend, threads, shutdown_budget
         self.expected = ModelConfig.for_robot(robot)  # a snapshot for another robot's prior is refused
         self.ekf_noise, self.gyro_bias = ekf_noise or EkfNoise(), gyro_bias
         self.counters = Counters()
-        self.guard = SequenceGuard(self.counters, "fused:", liveness=StreamLiveness(session, keys))
+        live = StreamLiveness(session, keys)
+        self.guard = SequenceGuard(self.counters, "fused:", liveness=live, authenticated=stream_key is not None)
         self.window = StreamWindow(self.expected.T, self.expected.C)
         self.predictor: Predictor | None = None
         self.gate = signing.SnapshotGate()
         self.loaded: signing.Identity | None = None
+        self.loaded_payload: bytes | None = None  # the newest snapshot loaded, encoded, for weight queries
         self.bound = StepBound.for_robot(robot)
         self.health = ModelHealth()
         self.unloaded: dict | None = None  # the last model unloaded for impossible steps (status)
@@ -148,13 +156,17 @@ class Inference:
             policy="newest",
             max_age=max_lag,
             guard=self.guard,
+            auth=stream_key,
         )
         self.snapshots = Inbox(WeightSnapshot, self.counters, "weights", maxsize=8, robot=keys.robot, policy="newest")
         self.subs = [
             session.declare_subscriber(keys.fused, self.fused),
             session.declare_subscriber(keys.weights, self.snapshots),
         ]
-        self.pubs = {s: Publisher(session, keys.odom(s), Odometry, self.counters, f"odom/{s}") for s in ODOM_SOURCES}
+        self.pubs = {
+            s: Publisher(session, keys.odom(s), Odometry, self.counters, f"odom/{s}", auth=stream_key)
+            for s in ODOM_SOURCES
+        }
         # Every odometry source also as a ROS 2 topic (rmw_zenoh), from the same messages.
         self.ros2 = None if ros2 is None else ros2.outputs(session, keys.robot, self.counters)
         if self.ros2 is not None:
@@ -165,6 +177,10 @@ class Inference:
         self._save = Every(state_full_every, self.save_state)
         self._saved_stamp, self._saved_wall = 0, 0.0
         self.fetch_latest(query_timeout)
+        # Declared after the fetch: this process's own get must not wait for its own queryable.
+        self.served = Served(
+            session, keys.weights, WeightSnapshot, lambda: self.loaded_payload, self.counters, "weights:served"
+        )
 
     def _status_extra(self) -> dict:
         cur = self.loaded
@@ -182,16 +198,18 @@ class Inference:
 
     # -- snapshots -------------------------------------------------------------------------
     def fetch_latest(self, timeout: float) -> None:
-        """A late joiner asks the trainer for the latest snapshot instead of waiting for the next."""
-        for reply in self.session.get(self.keys.weights, timeout=timeout):
-            if reply.ok is None:
-                continue
-            s = reply.ok
-            self.snapshots(s)  # same validation path as a published snapshot
+        """A late joiner asks the trainer for the latest snapshot instead of waiting for the next. Each
+        reply goes the way a published snapshot goes (validation, signature, gate, probe); the first
+        that loads ends the query."""
+        for sample in replies(self.session, self.keys.weights, timeout):
+            self.snapshots(sample)
             self.counters.add("weights:from_query")
-        self._load_pending_snapshots()
+            if self._load_pending_snapshots():
+                break
 
-    def _load_pending_snapshots(self) -> None:
+    def _load_pending_snapshots(self) -> bool:
+        """Verifies and judges the queued snapshots, loads the ones that pass; True if one was loaded."""
+        loaded = False
         for snap in self.snapshots.drain():
             try:  # authenticity first: a forgery is counted as such even when it also looks stale
                 self.trusted.verify(snap)
@@ -212,6 +230,7 @@ class Inference:
                 log.warning("snapshot rejected: %s", exc)
                 continue
             self.predictor, self.loaded = predictor, signing.Identity.of(snap)
+            self.loaded_payload, loaded = codec.encode(snap), True
             self.gate.loaded(snap)
             self.health.reset()
             self.counters.add("weights:loaded")
@@ -222,6 +241,7 @@ class Inference:
                 snap.samples_seen,
                 self.backend,
             )
+        return loaded
 
     def _unload(self) -> None:
         """The loaded model keeps predicting steps the robot cannot make: back to the wheels until the
@@ -355,6 +375,7 @@ class Inference:
         for m in self.fused.drain(1000):  # in order and admitted (the inbox's guard)
             self.handle(m)
         self.status.poll()
+        self.served.poll()
         self._log()
         self._save()
 
@@ -383,7 +404,7 @@ class Inference:
             log.warning("shutdown: %d accepted samples not processed", left)
         self.save_state()
         self._log_status()
-        undeclare(self.token, self.status)
+        undeclare(self.token, self.status, self.served)
         if self.ros2 is not None:
             self.ros2.close()
 
@@ -469,6 +490,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.add_argument("--max-correction-speed", type=float, default=d.max_correction_speed, help="m/s, fastest correction")
     g.add_argument("--max-correction-rate", type=float, default=d.max_correction_rate, help="rad/s, fastest correction")
+    cli.add_stream_key(p)
     cli.add_robot_description(p)
     add_ros2_output_args(p)
     return p
@@ -510,6 +532,7 @@ def main(argv: list[str] | None = None) -> int:
             signing.ENV_TRUSTED_KEYS,
         )
         return 2
+    stream_key = cli.stream_key_from(args, "odomlearn inference")
     robot = cli.robot_from(args)
     noise, gyro_bias = load_ekf_config(args.ekf_config or robot.ekf_path())
     fused = fused_config(args)
@@ -531,5 +554,6 @@ def main(argv: list[str] | None = None) -> int:
             state_path=args.state,
             state_max_gap=args.state_max_gap,
             state_every=args.state_every,
+            stream_key=stream_key,
         ),
     )

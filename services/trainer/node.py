@@ -4,9 +4,16 @@ Subscribes to fused samples (validated and order-checked before they reach the l
 FIFO that sheds, and counts, what arrives past it), trains on every full mini-batch in the service's
 own thread (never in a Zenoh callback), publishes a signed WeightSnapshot every --publish-every
 steps, answers `get` on the weights key with the latest one, and checkpoints model + optimiser at
-every publish (before the snapshot leaves), so that a restarted trainer resumes exactly at its last
-published version: no rollback, no version used twice. A checkpoint that cannot be loaded is moved
-aside with one log line; the previous one (``.prev``) is tried next, then a fresh start.
+every publish (before the snapshot leaves), so that a restarted trainer resumes its training run
+without rollback. A checkpoint that cannot be loaded is moved aside with one log line; the previous
+one (``.prev``) is tried next, then a fresh start (a new lineage).
+
+A version number is never published twice with different weights. A resumed trainer continues
+strictly above every version of its lineage that can be out: the checkpoint's (its weights may have
+trained on after that publish, so the version is never re-issued), one more if only ``.prev`` was
+usable (the lost checkpoint was written at most one publish later), and the highest that the
+network holds (inference serves the snapshot it runs; only ones signed by this trainer's key count).
+It publishes its resumed state at once under the next version, so a late joiner never waits.
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ from odomlearn.common.learning.model import ModelConfig
 from odomlearn.common.learning.online import CheckpointError, OnlineConfig, OnlineLearner
 from odomlearn.common.learning.snapshot import signed
 from odomlearn.common.runtime import cli, zconf
+from odomlearn.common.runtime.client import replies
 from odomlearn.common.runtime.lifecycle import run_node
 from odomlearn.common.runtime.node import (
     Counters,
@@ -29,12 +37,14 @@ from odomlearn.common.runtime.node import (
     Inbox,
     Publisher,
     SequenceGuard,
+    Served,
     StatusResponder,
     StreamLiveness,
 )
 from odomlearn.common.wire import codec, signing
 from odomlearn.common.wire.keys import Keys
 from odomlearn.common.wire.messages import FusedSample, WeightSnapshot
+from odomlearn.common.wire.streamkey import StreamKey
 
 log = logging.getLogger("odomlearn.trainer")
 
@@ -52,30 +62,39 @@ class Trainer:
         checkpoint_every: float = 30.0,
         max_inbox: int = 20_000,
         shutdown_budget: float = 5.0,
+        stream_key: StreamKey | None = None,
+        resume_query_timeout: float = 1.0,
     ) -> None:
         self.session, self.keys, self.learner, self.signer = session, keys, learner, signer
         self.publish_every, self.checkpoint, self.checkpoint_every = publish_every, checkpoint, checkpoint_every
-        self.shutdown_budget = shutdown_budget
+        self.shutdown_budget, self.resume_query_timeout = shutdown_budget, resume_query_timeout
         self.counters = Counters()
-        self.guard = SequenceGuard(self.counters, "fused:", liveness=StreamLiveness(session, keys))
-        self.version = 0
+        live = StreamLiveness(session, keys)
+        self.guard = SequenceGuard(self.counters, "fused:", liveness=live, authenticated=stream_key is not None)
+        self.version = 0  # the highest version of this lineage that can be out
         self.latest: bytes | None = None  # the newest snapshot, encoded once for publishing and queries
-        if checkpoint:
-            self.version = self._resume(checkpoint)
+        resumed = self._resume(checkpoint) if checkpoint else False
         log.info("signing snapshots as trainer %s, lineage %s", signer.key_id, learner.lineage)
-        self.inbox = Inbox(FusedSample, self.counters, "fused", maxsize=max_inbox, robot=keys.robot, guard=self.guard)
+        self.inbox = Inbox(
+            FusedSample, self.counters, "fused", maxsize=max_inbox, robot=keys.robot, guard=self.guard, auth=stream_key
+        )
         self.sub = session.declare_subscriber(keys.fused, self.inbox)
         self.pub = Publisher(session, keys.weights, WeightSnapshot)
-        self.queryable = session.declare_queryable(keys.weights)
+        self.served = Served(
+            session, keys.weights, WeightSnapshot, lambda: self.latest, self.counters, "queries_answered"
+        )
         self.token = session.liveliness().declare_token(keys.alive("trainer"))
         self.status = StatusResponder(session, keys.status("trainer"), self.counters, self._status_extra)
         self.last_published_step = learner.steps
         self._log = Every(10.0, self._log_status)
         self._ckpt = Every(checkpoint_every, self._save)
+        if resumed:  # the resumed state, at once, under a version that was never out
+            self.publish()
 
-    def _resume(self, path: str) -> int:
-        """The version to continue from: the checkpoint's, else the previous checkpoint's, else 0. A file
-        that cannot be loaded is moved aside (never deleted) with one line saying why."""
+    def _resume(self, path: str) -> bool:
+        """Loads the checkpoint, else the previous one, and sets the version to continue above (see the
+        module's docstring); True if a trained state was resumed. A file that cannot be loaded is moved
+        aside (never deleted) with one line saying why."""
         lr = self.learner
         for candidate in (path, path + ".prev"):
             if not os.path.exists(candidate):
@@ -96,12 +115,43 @@ class Trainer:
                 version,
                 lr.lineage,
             )
-            if lr.norm is not None and version > 0:
-                self.version = version
-                self._make_snapshot()  # answers queries at once with the state of the last published version
-            return version
+            # Every published version was checkpointed before it left: the checkpoint holds the highest,
+            # .prev at most one below it (the file that replaced it was written at the next save).
+            floor = version if candidate == path else version + 1
+            out = self._highest_out(lr.lineage, floor)
+            self.version = max(floor, out)
+            if self.version > version:
+                log.warning(
+                    "snapshot v%d of lineage %s may be out (%s): continuing above it, at v%d",
+                    self.version,
+                    lr.lineage,
+                    "inference runs it" if out > floor else f"{path} was lost, {candidate} is one publish behind",
+                    self.version + 1,
+                )
+                self.counters.add("resume:versions_skipped", self.version - version)
+            return lr.norm is not None and lr.steps > 0
         log.info("no usable checkpoint at %s: training from scratch (lineage %s)", path, lr.lineage)
-        return 0
+        return False
+
+    def _highest_out(self, lineage: str, floor: int) -> int:
+        """The highest version of this trainer's lineage that another process holds (inference serves the
+        snapshot it runs), by a `get` on the weights key; only snapshots signed by this trainer's own
+        key count, so a stranger can neither raise nor hide it. Stops at the first one at or above floor
+        (one inference per robot), else after resume_query_timeout."""
+        mine = signing.TrustStore([self.signer.private.public_key()])
+        best = 0
+        for sample in replies(self.session, self.keys.weights, self.resume_query_timeout):
+            try:
+                snap = codec.decode(sample.payload.to_bytes(), str(sample.encoding), WeightSnapshot)
+                mine.verify(snap)
+            except (codec.DecodeError, signing.SignatureError) as exc:
+                self.counters.add(f"resume:rejected:{exc.reason}")
+                continue
+            if snap.lineage == lineage:
+                best = max(best, snap.version)
+                if best >= floor:
+                    break
+        return best
 
     def _make_snapshot(self) -> bytes:
         snap = signed(self.learner.snapshot(self.keys.robot, self.version), self.signer)
@@ -117,17 +167,6 @@ class Trainer:
         self.last_published_step = self.learner.steps
         self.counters.add("snapshots_published")
 
-    def answer_queries(self) -> None:
-        while (q := self.queryable.try_recv()) is not None:
-            with q:  # dropping the query ends the caller's get at once
-                if self.latest is not None:
-                    q.reply(
-                        self.keys.weights,
-                        self.latest,
-                        encoding=zenoh.Encoding(codec.MIME).with_schema(WeightSnapshot.schema_id()),
-                    )
-                self.counters.add("queries_answered")
-
     def spin_once(self, timeout: float = 0.05, max_busy: float = 0.5) -> None:
         self.inbox.wait(timeout)
         for m in self.inbox.drain():
@@ -139,9 +178,9 @@ class Trainer:
             self.learner.step()
             if self.learner.steps - self.last_published_step >= self.publish_every:
                 self.publish()
-            self.answer_queries()
+            self.served.poll()
             self.status.poll()
-        self.answer_queries()
+        self.served.poll()
         self.status.poll()
         self._log()
         self._ckpt()
@@ -197,7 +236,7 @@ class Trainer:
             self.counters.add("pairs_discarded_at_shutdown", left)
             log.warning("shutdown: %d untrained pairs discarded (no checkpoint)", left)
         self._log_status()
-        for entity in (self.sub, self.queryable, self.token, self.status):
+        for entity in (self.sub, self.served, self.token, self.status):
             entity.undeclare()
         self.pub.undeclare()
 
@@ -222,6 +261,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="Ed25519 private key (PEM) that signs every snapshot: `odomlearn keygen` makes one "
         f"(env {signing.ENV_SIGNING_KEY}; `odomlearn up`/`demo` make one per run directory)",
     )
+    cli.add_stream_key(p)
     p.add_argument("--max-inbox", type=int, default=20_000, help="samples queued at most; later ones are shed")
     p.add_argument("--lr", type=float, default=OnlineConfig.lr, help="Adam learning rate")
     p.add_argument("--batch-size", type=int, default=OnlineConfig.batch_size)
@@ -246,6 +286,7 @@ def main(argv: list[str] | None = None) -> int:
     except signing.KeyFileError as exc:
         log.error("FATAL: %s", exc)
         return 2
+    stream_key = cli.stream_key_from(args, "odomlearn trainer")
     learner = OnlineLearner(
         ModelConfig.for_robot(cli.robot_from(args)),
         OnlineConfig(batch_size=args.batch_size, lr=args.lr, warmup=args.warmup, seed=args.seed),
@@ -261,6 +302,7 @@ def main(argv: list[str] | None = None) -> int:
             checkpoint=args.checkpoint,
             checkpoint_every=args.checkpoint_every,
             max_inbox=args.max_inbox,
+            stream_key=stream_key,
         ),
         threads=args.threads,
     )
