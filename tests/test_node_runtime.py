@@ -281,3 +281,29 @@ def test_inbox_counts_unexpected_errors_instead_of_raising():
     inbox(_Broken())  # type: ignore[arg-type]
     assert inbox.counters.snapshot() == {"fused:rejected:error": 1}
     assert inbox.drain() == []
+
+
+# ---------------------------------------------------------------------------------------------
+# Queries (common/runtime/client.py): a queryable that never answers costs nothing
+# ---------------------------------------------------------------------------------------------
+
+
+def test_queries_take_the_first_answer_past_silent_and_complete_queryables(peer):
+    """100 queryables that keep every query and never answer, declared complete (with Zenoh's default
+    target they would take the query alone, with its default consolidation hold every reply until
+    they finish): the real service's answer still comes, and the query is cancelled once it has."""
+    from odomlearn.common.runtime.client import query_status, replies
+    from odomlearn.common.wire.keys import Keys
+
+    keys = Keys(robot="q")
+    held: list = []
+    silent = [peer.declare_queryable(keys.status("*"), held.append, complete=True) for _ in range(100)]
+    real = peer.declare_queryable(
+        keys.status("trainer"), lambda q: q.reply(keys.status("trainer"), msgpack.packb({"counters": {"a": 1}}))
+    )
+    assert query_status(peer, keys, "trainer", timeout=30.0) == {"counters": {"a": 1}}
+    wait_for(lambda: len(held) == 100, 10, what="every silent one asked too (none answered)")
+    first = next(replies(peer, keys.status("trainer"), timeout=30.0))
+    assert msgpack.unpackb(first.payload.to_bytes()) == {"counters": {"a": 1}}
+    for q in (*silent, real):
+        q.undeclare()

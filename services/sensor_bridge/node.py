@@ -22,7 +22,7 @@ from odomlearn.common.io.sources import Row, bag_source, mcap_source, sim_rows
 from odomlearn.common.ros2.cli import add_ros2_input_args
 from odomlearn.common.runtime import cli, zconf
 from odomlearn.common.runtime.lifecycle import run_node
-from odomlearn.common.runtime.node import Counters, Every, Publisher, new_stream_id
+from odomlearn.common.runtime.node import Counters, Every, Publisher, StatusResponder, new_stream_id
 from odomlearn.common.sim.simulator import PROFILES
 from odomlearn.common.wire.keys import Keys
 from odomlearn.common.wire.messages import FusedSample
@@ -54,6 +54,10 @@ class Bridge:
         self.stream_token = session.liveliness().declare_token(keys.stream_alive(self.stream))
         self.counters = Counters()
         self.published = 0
+        # Its counters like every service's, so that `odomlearn status` hears from everyone alive.
+        self.status = StatusResponder(
+            session, keys.status("sensor_bridge"), self.counters, lambda: {"stream": self.stream}
+        )
         self.items: Iterator[tuple[int, Row]] = iter(items)
         self.start_ns = time.time_ns() if start_ns is None else start_ns
         self.t0 = time.monotonic()
@@ -66,6 +70,7 @@ class Bridge:
     def spin_once(self, max_wait: float = 0.05) -> bool:
         """Publishes every sample that is due, then waits (at most max_wait) for the next one.
         Returns False once the source is exhausted."""
+        self.status.poll()
         while self.next is not None:
             seq, (t, u, label) = self.next
             if self.speed > 0:
@@ -92,6 +97,7 @@ class Bridge:
         # samples published back-to-back, then close, all arrive at a subscriber behind the router).
         self.stream_token.undeclare()
         self.token.undeclare()
+        self.status.undeclare()
         self.pub.undeclare()
 
 
@@ -105,6 +111,7 @@ class LiveBridge(Bridge):
         self._status = Every(10.0, lambda: log.info("published %d samples | %s", self.published, source.status_line()))
 
     def spin_once(self, max_wait: float = 0.05) -> bool:
+        self.status.poll()
         for seq, stamp_ns, u, label in self.source.poll(max_wait):
             if self.source.restarted:  # a new stream id, and its token in place of the old one's
                 self.source.restarted = False
