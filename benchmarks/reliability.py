@@ -718,7 +718,10 @@ def qflood(args) -> None:
                 60,
                 "a model output from the restarted inference",
             )[0]
-            print(f"inference kill -9 under the flood: first model output {first - t_kill:.2f} s after the kill")
+            print(
+                f"inference kill -9 with {args.n} silent queryables: "
+                f"first model output {first - t_kill:.2f} s after the kill"
+            )
             for q in qs:
                 q.undeclare()
     finally:

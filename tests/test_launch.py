@@ -7,6 +7,7 @@ import os
 import re
 import signal
 import socket
+import stat
 import subprocess
 import sys
 import time
@@ -112,6 +113,12 @@ def test_demo_prints_the_table(tmp_path):
     stopped = re.findall(r"stopped: (\w+) \(exit status (\d+)\)", log)
     assert started[0] == "router", log
     assert stopped[-1] == ("router", "0") and all(code == "0" for _, code in stopped), log
+    # Every program ran with the run's stream key (made by the launcher, mode 0600); no MAC failed.
+    key = run_dir / "keys" / "stream.key"
+    assert stat.S_IMODE(key.stat().st_mode) == 0o600
+    for name in ("bridge", "trainer", "inference", "metrics"):
+        text = (run_dir / f"{name}.log").read_text()
+        assert f"stream key {key}" in text and "_mac=" not in text, (name, text[-2000:])
 
 
 def test_up_restarts_a_killed_trainer_which_resumes(tmp_path, installed: Installed):
