@@ -19,6 +19,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from odomlearn.common.runtime import zconf
+from odomlearn.common.runtime.client import replies
 from tests.conftest import ROOT, _free_port, wait_for
 
 pytestmark = pytest.mark.integration
@@ -143,6 +144,20 @@ def test_default_deny_with_one_allow_per_role(secure_router):
     answers = [r.ok.payload.to_bytes() for r in s["inference"].get(weights, timeout=2.0) if r.ok is not None]
     assert answers == [b"trainer's"]
     assert [r.ok.payload.to_bytes() for r in s["viewer"].get(f"{R}/status/*", timeout=2.0) if r.ok] == [b"ok"]
+    # Inference serves the snapshot it runs to a resumed trainer's query, the bridge its status; the
+    # stranger's queryable is still never asked.
+    serving += [
+        s["inference"].declare_queryable(weights, lambda q: q.reply(weights, b"inference's")),
+        s["sensor"].declare_queryable(
+            f"{R}/status/sensor_bridge", lambda q: q.reply(f"{R}/status/sensor_bridge", b"s")
+        ),
+    ]
+
+    def asked(who: str, key: str) -> list[bytes]:  # every reply (a plain get keeps one per key: the latest)
+        return sorted(sample.payload.to_bytes() for sample in replies(s[who], key, timeout=2.0))
+
+    wait_for(lambda: asked("trainer", weights) == [b"inference's", b"trainer's"], 10, what="inference's snapshot")
+    wait_for(lambda: asked("viewer", f"{R}/status/*") == [b"ok", b"s"], 10, what="the bridge's status")
     # Stream tokens: only the sensor's counts, whoever asks.
     for who in ("trainer", "inference", "metrics", "viewer"):
         got = {str(r.ok.key_expr) for r in s[who].liveliness().get(f"{R}/alive/streams/*", timeout=2.0) if r.ok}
