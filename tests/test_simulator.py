@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from odomlearn.common.odometry import se2
-from odomlearn.common.odometry.kinematics import wheel_deltas
+from odomlearn.common.odometry.kinematics import wheel_deltas, wheel_step
 from odomlearn.common.sim.simulator import (
     PROFILES,
     SIMULATOR_VERSION,
@@ -48,6 +48,9 @@ def test_wheel_deltas_are_the_exact_arc():
     vl = np.array([0.2, 0.3, -0.1, 0.0])
     vr = np.array([0.35, 0.3, 0.1, 1e-9])
     assert np.allclose(wheel_deltas(vl, vr, dt, tr), [wheel_deltas(a, b, dt, tr) for a, b in zip(vl, vr)], atol=1e-15)
+    # The plain-float step of the services' per-sample path is the same arc, near θ = 0 too.
+    for a, b in zip([*vl, 0.3, 0.3], [*vr, 0.3 + 1e-12, 0.3 - 1e-7]):
+        assert np.allclose(wheel_step(a, b, dt, tr), wheel_deltas(a, b, dt, tr), rtol=1e-12, atol=1e-18)
 
 
 def test_wheel_odometry_convention():
@@ -280,14 +283,15 @@ def test_vio_dropouts_in_a_long_run():
 # Long VIO outages (dark rooms): an option that leaves the default output bit-identical
 # ----------------------------------------------------------------------------------------------
 
-#: sha256 (first 16 hex digits) of every array of a 2 × 60 s run, computed with the simulator
-#: before the outage option existed: the default output must never change.
+#: sha256 (first 16 hex digits) of every array of a 2 × 60 s run, computed with simulator version 1.1
+#: (1.0 plus the gyro's scale factor and cross-axis sensitivity): within a version the default output
+#: must never change (options such as the outages leave it alone).
 DEFAULT_DIGESTS = {
-    ("teleop", 0): "77d5947a33ed92c1",
-    ("teleop", 1): "5ab17b69d2437aa0",
-    ("round", 0): "08c2686e924e3292",
-    ("infinite", 1): "0d624294b614736a",
-    ("irregular", 0): "f99a3347f4a03596",
+    ("teleop", 0): "5d832fa0777ad709",
+    ("teleop", 1): "af656129c36aee2a",
+    ("round", 0): "daf243a7a2e250b6",
+    ("infinite", 1): "7982b7131313777d",
+    ("irregular", 0): "9d6333b5c73f5f69",
 }
 
 
