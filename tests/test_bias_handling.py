@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from odomlearn.common.learning.model import ModelConfig, build_model
-from odomlearn.common.learning.online import OnlineConfig, OnlineLearner
+from odomlearn.common.learning.online import HeadingChoice, OnlineConfig, OnlineLearner
 from odomlearn.common.learning.predictor import Predictor
 from odomlearn.common.learning.prior import prior_of
 from odomlearn.common.odometry import se2
@@ -85,7 +85,7 @@ def test_gyro_owns_the_heading_change():
             assert np.allclose(d[:, 2], prior_of(cfg, w)[:, 2], atol=1e-12) == (heading == "gyro")
     with pytest.raises(ValueError, match="gyro_wheel"):
         build_model(ModelConfig(prior="none", heading="gyro"))
-    assert ModelConfig(prior="none").heading == "learned" and ModelConfig().heading == "gyro"
+    assert ModelConfig(prior="none").heading == "learned" and ModelConfig().heading == "auto"
 
 
 def test_tune_ekf_with_a_given_bias_and_measurements_left_out():
@@ -157,6 +157,7 @@ def test_auto_heading_chooses_what_the_data_support():
         u[:, WZ] *= scale
         cfg = ModelConfig(heading="auto")
         learner = OnlineLearner(cfg, OnlineConfig(lr=1e-3, warmup=64))
+        learner.heading = HeadingChoice(block=50, memory=150, min_blocks=20)  # 2 s blocks: a 2-minute drive
         for s in _samples(u, labels):
             learner.add(s)
             learner.train_available()
