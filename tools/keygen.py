@@ -10,6 +10,10 @@ With --tls: a CA (ca.pem, ca.key), the router's certificate (server.pem, X.509 v
 shipped zenoh-{router,client}-{tls,mtls}.json5 that point at them, so that
 `odomlearn up --router-config DIR/zenoh-router-mtls.json5 --config DIR/zenoh-client-mtls.json5` runs
 as it is. The shipped configs read /etc/odomlearn/tls/: `keygen --tls -o /etc/odomlearn/tls` fills it.
+
+`odomlearn keygen --stream -o DIR`: DIR/stream.key instead, the secret (mode 0600) that every sample
+and odometry is authenticated with; the bridge, trainer, inference, metrics and recorder of one run
+all take the same file (--stream-key, env ODOMLEARN_STREAM_KEY; common/wire/streamkey.py).
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ from pathlib import Path
 
 from odomlearn import deploy
 from odomlearn.common.runtime import cli
-from odomlearn.common.wire import signing
+from odomlearn.common.wire import signing, streamkey
 
 #: Where the shipped TLS configs expect the files.
 SHIPPED_TLS_DIR = "/etc/odomlearn/tls/"
@@ -35,6 +39,11 @@ def build_parser():
     p.add_argument("-o", "--output", default=".", metavar="DIR", help="directory to write into (default: here)")
     p.add_argument("--name", default="trainer", help="file name stem of the signing pair")
     p.add_argument("--force", action="store_true", help="replace existing files")
+    p.add_argument(
+        "--stream",
+        action="store_true",
+        help=f"make DIR/{streamkey.KEY_FILE} instead: the secret every sample and odometry is authenticated with",
+    )
     g = p.add_argument_group("TLS (--tls)")
     g.add_argument(
         "--tls",
@@ -161,8 +170,22 @@ def write_tls(directory: str | Path, hosts=DEFAULT_HOSTS, days: int = 365, overw
     return out
 
 
+def stream_key(args) -> int:
+    """--stream: one random stream key, for every program of one run."""
+    try:
+        path = streamkey.write_stream_key(os.path.join(args.output, streamkey.KEY_FILE), overwrite=args.force)
+    except (FileExistsError, OSError) as exc:
+        print(f"odomlearn keygen: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"stream key {path} (mode 0600): give the same file to the bridge, trainer, inference, metrics and")
+    print(f"recorder of this run: --stream-key {path} (or {streamkey.ENV_STREAM_KEY}={path})")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = cli.parse_args(build_parser(), argv)
+    if args.stream:
+        return stream_key(args)
     if args.tls:
         hosts = tuple(args.host or DEFAULT_HOSTS)
         if args.days < 1:

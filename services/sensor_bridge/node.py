@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import secrets
 import sys
 import time
 from collections.abc import Iterable, Iterator
@@ -24,10 +23,11 @@ from odomlearn.common.io.sources import Row, bag_source, mcap_source, sim_rows
 from odomlearn.common.ros2.cli import add_ros2_input_args
 from odomlearn.common.runtime import cli, zconf
 from odomlearn.common.runtime.lifecycle import run_node
-from odomlearn.common.runtime.node import Counters, Every, Publisher
+from odomlearn.common.runtime.node import Counters, Every, Publisher, StatusResponder, new_stream_id
 from odomlearn.common.sim.simulator import PROFILES
 from odomlearn.common.wire.keys import Keys
 from odomlearn.common.wire.messages import FusedSample
+from odomlearn.common.wire.streamkey import StreamKey
 
 log = logging.getLogger("odomlearn.bridge")
 
@@ -44,16 +44,21 @@ class Bridge:
         items: Iterable[tuple[int, Row]],
         speed: float,
         start_ns: int | None = None,
+        stream_key: StreamKey | None = None,
     ) -> None:
         self.keys, self.speed = keys, speed
-        self.stream = secrets.randbits(62)
-        self.pub = Publisher(session, keys.fused, FusedSample)
+        self.stream = new_stream_id()
+        self.pub = Publisher(session, keys.fused, FusedSample, auth=stream_key)
         self.token = session.liveliness().declare_token(keys.alive("sensor_bridge"))
         # The stream's own token: subscribers admit this stream id only while it exists and the
         # previous stream's token is gone (runtime/node.SequenceGuard), so nobody else can take over.
         self.stream_token = session.liveliness().declare_token(keys.stream_alive(self.stream))
         self.counters = Counters()
         self.published = 0
+        # Its counters like every service's, so that `odomlearn status` hears from everyone alive.
+        self.status = StatusResponder(
+            session, keys.status("sensor_bridge"), self.counters, lambda: {"stream": self.stream}
+        )
         self.items: Iterator[tuple[int, Row]] = iter(items)
         self.start_ns = time.time_ns() if start_ns is None else start_ns
         self.t0 = time.monotonic()
@@ -66,6 +71,7 @@ class Bridge:
     def spin_once(self, max_wait: float = 0.05) -> bool:
         """Publishes every sample that is due, then waits (at most max_wait) for the next one.
         Returns False once the source is exhausted."""
+        self.status.poll()
         while self.next is not None:
             seq, (t, u, label) = self.next
             if self.speed > 0:
@@ -92,6 +98,7 @@ class Bridge:
         # samples published back-to-back, then close, all arrive at a subscriber behind the router).
         self.stream_token.undeclare()
         self.token.undeclare()
+        self.status.undeclare()
         self.pub.undeclare()
 
 
@@ -99,17 +106,18 @@ class LiveBridge(Bridge):
     """Publishes a live source's samples as soon as they are fused: the sensors set the pace. A
     source whose clock was reset starts a new stream (seq restarts)."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, source) -> None:
-        super().__init__(session, keys, [], speed=0.0, start_ns=0)
+    def __init__(self, session: zenoh.Session, keys: Keys, source, stream_key: StreamKey | None = None) -> None:
+        super().__init__(session, keys, [], speed=0.0, start_ns=0, stream_key=stream_key)
         self.session, self.source = session, source
         self._status = Every(10.0, lambda: log.info("published %d samples | %s", self.published, source.status_line()))
 
     def spin_once(self, max_wait: float = 0.05) -> bool:
+        self.status.poll()
         for seq, stamp_ns, u, label in self.source.poll(max_wait):
             if self.source.restarted:  # a new stream id, and its token in place of the old one's
                 self.source.restarted = False
                 self.stream_token.undeclare()
-                self.stream = secrets.randbits(62)
+                self.stream = new_stream_id()
                 self.stream_token = self.session.liveliness().declare_token(self.keys.stream_alive(self.stream))
             self._publish(seq, stamp_ns, u, label)
         self._status()
@@ -121,7 +129,7 @@ class LiveBridge(Bridge):
         super().close()
 
 
-def make_ros2_bridge(session: zenoh.Session, args) -> LiveBridge:
+def make_ros2_bridge(session: zenoh.Session, args, stream_key: StreamKey | None = None) -> LiveBridge:
     """--source ros2: the topic map (given, or proposed from the ROS graph and a few seconds of its
     data), the subscriptions, the bridge."""
     from odomlearn.common.io.bags import use_proposal
@@ -143,7 +151,7 @@ def make_ros2_bridge(session: zenoh.Session, args) -> LiveBridge:
     if layout.kind == "ros2dds":  # no type in the keys: the bridge's tokens say it, or the bytes do
         known = {t: sorted(ts)[0] for t, ts in topics(graph(session, layout)).items()}
     source = Ros2Source(session, tm, robot, layout, check=not args.no_check, known_types=known)
-    bridge = LiveBridge(session, zconf.keys_from(args), source)
+    bridge = LiveBridge(session, zconf.keys_from(args), source, stream_key)
     log.info("bridge up: %s → %s", source.description, bridge.keys.fused)
     return bridge
 
@@ -213,6 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--vio-outage-after", type=float, default=300.0, help="no random dark room in the first seconds of data"
     )
     cli.add_robot_description(p)
+    cli.add_stream_key(p)
     g = p.add_argument_group("ROS 2 input (--source ros2)")
     add_ros2_input_args(g)
     g.add_argument(
@@ -274,8 +283,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.source == "ros2":
         if args.path:
             parser.error("--source ros2 takes no PATH (the topic map names the topics)")
+        stream_key = cli.stream_key_from(args, "odomlearn bridge")
         try:
-            return run_node(args, lambda session: make_ros2_bridge(session, args), user_errors=(BagError,))
+            return run_node(args, lambda session: make_ros2_bridge(session, args, stream_key), user_errors=(BagError,))
         except BagError as exc:
             print(f"odomlearn bridge: error: {exc}", file=sys.stderr)
             return 2
@@ -309,9 +319,10 @@ def main(argv: list[str] | None = None) -> int:
     if faults is not None:
         items = faults.rows(items)
         what += " with label faults " + ", ".join(f"{f.kind} {f.start:g}+{f.duration:g} s" for f in faults.faults)
+    stream_key = cli.stream_key_from(args, "odomlearn bridge")
 
     def make(session: zenoh.Session) -> Bridge:
-        bridge = Bridge(session, zconf.keys_from(args), items, args.speed, start_ns)
+        bridge = Bridge(session, zconf.keys_from(args), items, args.speed, start_ns, stream_key)
         log.info("%s at %gx on %s", what, args.speed, bridge.keys.fused)
         return bridge
 
