@@ -27,7 +27,7 @@ W = Quirks(
     accel_sign=-1.0,
     imu_time_offset_s=0.05,
     label_time_offset_s=-0.08,
-    joint_velocity_scale=0.95,
+    encoder_scale=0.95,
     chi=1.3,
 )
 L = Quirks(label_scale=1.34)  # the issue's real bag: labels move 1.34× the wheel distance
@@ -47,9 +47,9 @@ def truth(ex) -> tuple[float, float]:
     """(true speed / bag wheel speed, true effective track [m, true ground speed units]) of the drive,
     from the simulator's true twist: least squares over the whole drive, as calibrate measures them."""
     tr, q = ex.trace, ex.quirks
-    v = 0.5 * (tr.u[:, 0] + tr.u[:, 1]) * q.joint_velocity_scale
+    v = 0.5 * (tr.u[:, 0] + tr.u[:, 1]) * q.encoder_scale
     k = float(np.dot(tr.twist[:, 0], v) / np.dot(v, v))
-    w, dv = tr.twist[:, 2], (tr.u[:, 1] - tr.u[:, 0]) * q.joint_velocity_scale
+    w, dv = tr.twist[:, 2], (tr.u[:, 1] - tr.u[:, 0]) * q.encoder_scale
     sel = np.abs(w) > 0.1
     return k, float(np.dot(dv[sel], w[sel]) / np.dot(w[sel], w[sel])) * k
 
@@ -104,12 +104,14 @@ def test_label_scale_reported_loudly_with_its_estimate(bag_l, caplog):
     loud = [r.getMessage() for r in caplog.records if "CHECK" in r.getMessage() and "labels move" in r.getMessage()]
     assert len(loud) == 1, loud
     m = re.search(
-        r"puts the wheels at ([\d.]+)× and the labels at [\d.]+× true distance; fix: labels.scale: ([\d.]+)", loud[0]
+        r"puts true speed at ([\d.]+) \(95 % ([\d.]+)–([\d.]+), \d+ accelerations\)× the wheels', so the wheels are "
+        r"right and the labels [\d.]+× \(95 % [\d.]+–[\d.]+\) true distance; fix: labels.scale: ([\d.]+)",
+        loud[0],
     )
     assert m, loud[0]
     k_true, _ = truth(bag_l)
-    assert float(m.group(2)) == pytest.approx(L.label_scale, rel=0.03)
-    assert float(m.group(1)) == pytest.approx(k_true, abs=0.03)
+    assert float(m.group(4)) == pytest.approx(L.label_scale, rel=0.03)
+    assert float(m.group(2)) <= k_true <= float(m.group(3))  # the accelerometer's interval holds the truth
 
 
 def test_proposal_takes_the_yaw_axis_from_the_gyro(bag_w):

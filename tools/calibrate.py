@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import shutil
 import sys
 from pathlib import Path
 
@@ -35,6 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", metavar="FILE", help="write the calibrated robot description (YAML)")
     p.add_argument("--topic-map-out", metavar="FILE", help="write the calibrated topic map (YAML)")
     p.add_argument("--name", help="name of the calibrated robot (default: <description>_calibrated)")
+    p.add_argument(
+        "--force", action="store_true", help="write even values the plausibility checks refuse (they are still printed)"
+    )
     cli.add_robot_description(p)
     g = p.add_argument_group("live ROS 2 (SOURCE ros2)")
     g.add_argument("--duration", type=float, default=120.0, help="seconds of data to capture")
@@ -92,7 +96,8 @@ def _is_fused_mcap(path: str) -> bool:
 
 def calibrate_bag(bag, topic_map: str | None, robot: RobotDescription, name: str | None) -> calibration.Calibration:
     """Import with the map (or the proposal), analyse, correct the map, repeat until it holds still;
-    then the robot description from the final analysis, and a verifying import with both."""
+    then the robot description from the final analysis, and a verifying import with both. A
+    recording's URDF (/robot_description, /tf_static) gives the wheel radius and track first."""
     if topic_map:
         tm = load_topic_map(topic_map)
     else:
@@ -102,9 +107,16 @@ def calibrate_bag(bag, topic_map: str | None, robot: RobotDescription, name: str
         tm = prop.topic_map()
         log.info("no --topic-map: starting from the proposed map")
     first: tuple[calibration.consistency.Analysis, TopicMap] | None = None
+    given, geometry = robot, []
     for i in range(MAX_PASSES):
-        fused = _import(bag, tm, robot)
-        a = calibration.analyze_fused(fused, robot, tm)
+        fused, stats = _import(bag, tm, robot)
+        if i == 0:
+            robot, geometry = calibration.with_urdf_geometry(robot, stats.robot_model)
+            for line in geometry:
+                log.info("robot geometry: %s", line)
+            if geometry:
+                fused, stats = _import(bag, tm, robot)
+        a = calibration.analyze_fused(fused, robot, tm, stats)
         first = first or (a, tm)
         hard = [f for f in a.refusals if not calibration.fixable(f)]
         if hard:
@@ -118,10 +130,12 @@ def calibrate_bag(bag, topic_map: str | None, robot: RobotDescription, name: str
         raise BagError(f"{a.refusals[0].message} (still inconsistent after {MAX_PASSES} passes)")
     new_robot = calibration.corrected_robot(robot, a, name, tm)
     final_tm = calibration.corrected_map(tm, robot, a)
-    after = calibration.analyze_fused(_import(bag, final_tm, new_robot), new_robot, final_tm)
+    fused, stats = _import(bag, final_tm, new_robot)
+    after = calibration.analyze_fused(fused, new_robot, final_tm, stats)
     assert first is not None  # MAX_PASSES ≥ 1
     cal = calibration.Calibration(new_robot, final_tm, first[0], after, source=bag.describe())
-    cal.rows = calibration.rows(robot, new_robot, first[1], final_tm, a)
+    cal.rows = calibration.rows(given, new_robot, first[1], final_tm, a)
+    cal.notes = geometry
     return cal
 
 
@@ -130,14 +144,14 @@ def _import(bag, tm: TopicMap, robot: RobotDescription):
     from odomlearn.common.io.bags import read_streams
     from odomlearn.common.io.fusion import FusionError, fuse
 
-    streams, _ = read_streams(bag, tm, robot)
+    streams, stats = read_streams(bag, tm, robot)
     try:
         fused = fuse(streams, tm.fusion_config())
     except FusionError as exc:
         raise BagError(f"{bag.path}: {exc}") from None
     if len(fused) < 250:
         raise BagError(f"{bag.path}: only {len(fused)} fused samples: drive for a few minutes to calibrate")
-    return fused
+    return fused, stats
 
 
 def _converged(tm: TopicMap, new: TopicMap, robot: RobotDescription) -> bool:
@@ -147,6 +161,14 @@ def _converged(tm: TopicMap, new: TopicMap, robot: RobotDescription) -> bool:
     R1 = (new.imu.rotation or robot.imu_mount).matrix()
     angle = float(np.degrees(np.arccos(np.clip((np.trace(R0.T @ R1) - 1) / 2, -1, 1))))
     off = abs(tm.imu.time_offset_s - new.imu.time_offset_s)
+    if (tm.imu.gyro_scale, tm.wheels.field, tm.wheels.joints) != (
+        new.imu.gyro_scale,
+        new.wheels.field,
+        new.wheels.joints,
+    ):
+        return False
+    if tm.labels is not None and new.labels is not None and tm.labels.rotation != new.labels.rotation:
+        return False
     if tm.labels is not None and new.labels is not None:
         off = max(off, abs(tm.labels.time_offset_s - new.labels.time_offset_s))
         if abs(new.labels.scale / tm.labels.scale - 1) > 0.01:
@@ -173,13 +195,29 @@ def calibrate_fused_file(path: str, robot: RobotDescription, name: str | None) -
 def report(cal: calibration.Calibration, args) -> None:
     source = cal.source or args.source
     print(f"calibrated from {source}:")
+    for line in cal.notes:
+        print(f"  robot geometry: {line}")
     print(cal.table())
     findings = cal.after.findings if cal.after is not None else cal.before.findings
     print("checks with the calibration applied:" if cal.after is not None else "checks:")
     for f in findings:
         print(f"  {f.level}: {f.message}")
+    problems = calibration.implausible(cal.robot, cal.topic_map)
+    for level, line in problems:
+        print(f"  {'refuse' if level == 'refuse' else 'warn'}: plausibility: {line}")
+    refused = [line for level, line in problems if level == "refuse"]
+    if refused and not getattr(args, "force", False):
+        raise BagError(f"refusing to write an implausible calibration: {refused[0]} (--force writes it anyway)")
+    ekf, copy_to = calibration.ekf_reference(cal.robot, args.output)
+    if copy_to is not None:
+        src = cal.robot.ekf_path()
+        assert src is not None
+        shutil.copyfile(src, copy_to)
+        print(f"wrote {copy_to} (the EKF noise of {Path(src).name}, beside the robot description)")
+    elif cal.robot.ekf is not None and ekf is None:
+        log.warning("the EKF noise file %s does not exist: the calibrated description has none", cal.robot.ekf_path())
     _emit(
-        calibration.robot_yaml(cal.robot, source),
+        calibration.robot_yaml(cal.robot, source, ekf),
         args.output,
         f"robot description {cal.robot.name}",
         "--robot-description",

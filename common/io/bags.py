@@ -42,6 +42,7 @@ from odomlearn.common.io.topic_map import (  # noqa: F401 (the names bag users i
     parse_topic_map,
     streams_from_rows,
 )
+from odomlearn.common.io.urdf import read_robot_model
 from odomlearn.common.odometry.robot import RobotDescription
 
 log = logging.getLogger(__name__)
@@ -317,8 +318,13 @@ def check_joints(tm: TopicMap, stats: ExtractStats, got_wheels: bool, wheel_type
             f"wheels: joint(s) {', '.join(missing)} never appear on {tm.wheels.topic}; "
             f"its joints are: {', '.join(sorted(stats.seen_joints)) or 'none'}"
         )
-    if stats.no_velocity and not got_wheels:
-        raise BagError(f"wheels: the JointState messages on {tm.wheels.topic} carry no velocities")
+    if not got_wheels and tm.wheels.field == "velocity" and stats.no_velocity:
+        has_positions = stats.no_position < stats.no_velocity
+        fix = "; fix: wheels.field: position (its positions are differentiated)" if has_positions else ""
+        raise BagError(f"wheels: the JointState messages on {tm.wheels.topic} carry no velocities{fix}")
+    if not got_wheels and tm.wheels.field == "position" and stats.no_position:
+        fix = "; fix: wheels.field: velocity" if stats.no_velocity < stats.no_position else ""
+        raise BagError(f"wheels: the JointState messages on {tm.wheels.topic} carry no positions{fix}")
 
 
 def read_streams(bag: Bag, tm: TopicMap, robot: RobotDescription) -> tuple[Streams, ExtractStats]:
@@ -326,8 +332,13 @@ def read_streams(bag: Bag, tm: TopicMap, robot: RobotDescription) -> tuple[Strea
     (MessageDecoder: the same conversion as for live ROS 2 topics)."""
     check_topics(bag, tm)
     dec = MessageDecoder(
-        tm, robot, bag.topics[tm.wheels.topic].msgtype, bag.topics[tm.labels.topic].msgtype if tm.labels else None
+        tm,
+        robot,
+        bag.topics[tm.wheels.topic].msgtype,
+        bag.topics[tm.labels.topic].msgtype if tm.labels else None,
+        keep_label_poses=True,
     )
+    dec.stats.robot_model = read_robot_model(bag)
     rows: dict[str, tuple[list[int], list[np.ndarray]]] = {k: ([], []) for k in ("imu", "wheels", "labels")}
     roles = tm.topics()
     for topic, recv, msg in bag.messages(list(dict.fromkeys(roles.values()))):
@@ -373,14 +384,20 @@ def use_proposal(prop: Proposal, out, prog: str) -> TopicMap:
 
 
 def check_fused(
-    fused, tm: TopicMap | None, robot: RobotDescription, where: str, logger: logging.Logger = log
+    fused,
+    tm: TopicMap | None,
+    robot: RobotDescription,
+    where: str,
+    logger: logging.Logger = log,
+    stats: ExtractStats | None = None,
 ) -> consistency.Analysis:
     """The physical consistency checks on a fused stream (bags, fused files, live ROS 2): warnings
     logged loudly, a refusal raised as BagError (one line, exit 2). fused: anything with seq, u,
-    label, valid (Fused, FusedArrays)."""
+    label, valid (Fused, FusedArrays); stats: a bag's extraction (what it says beyond the fused
+    stream: the JointState's other field, the 3D label poses, the URDF)."""
     from odomlearn.common.io.calibration import analyze_fused
 
-    a = analyze_fused(fused, robot, tm)
+    a = analyze_fused(fused, robot, tm, stats)
     try:
         consistency.enforce(a, where, logger)
     except consistency.ConsistencyError as exc:
@@ -401,7 +418,7 @@ def import_bag(
     except FusionError as exc:
         raise BagError(f"{path}: {exc}") from None
     if check and len(fused):
-        check_fused(fused, topic_map, robot, str(path))
+        check_fused(fused, topic_map, robot, str(path), stats=stats)
     return fused, stats, desc
 
 
@@ -427,5 +444,5 @@ def fuse_bag(
     if len(fused) == 0:
         raise BagError(f"{path}: no sample could be fused (see the gaps above)")
     if check:
-        check_fused(fused, tm, robot, str(path), logger)
+        check_fused(fused, tm, robot, str(path), logger, stats)
     return fused, tm, desc

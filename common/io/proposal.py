@@ -3,15 +3,20 @@
 Works on anything with `topics` ({name: TopicInfo(msgtype, count)}), `messages(topics)` and
 `describe()`: a bag (common/io/bags.py) or a capture of live ROS 2 topics found in the ROS graph
 (common/ros2/source.py). Topic names and types pick the candidates; the data decides the rest:
-the wheel joints' signs from the label's forward speed, the IMU mount from the same estimate
-`odomlearn calibrate` uses (common/io/consistency.py: up from gravity signed by the gyro's rotation
-sense against the wheels, forward from the acceleration), snapped to the nearest axis-aligned
-mount when it is within 10° of one.
+which JointState field carries the wheel speeds (the velocity, unless it is not the rate of the
+positions: common/io/joints.py), the wheel joints' signs from the label's forward speed (when the
+labels move along their own heading; else the URDF's joint axes, else mostly-forward driving), the
+wheel radius and IMU mount from the recording's URDF (/robot_description, /tf_static) when it has
+one, the IMU mount from the same estimate `odomlearn calibrate` uses (common/io/consistency.py: up
+from gravity signed by the gyro's rotation sense against the wheels, forward from the
+acceleration), snapped to the nearest axis-aligned mount when it is within 10° of one. Last, the
+consistency checks run on the window with the proposed map, and the fixes of what they refuse
+(a gyro in deg/s, a rotated label frame, labels in mm, inverted joints) are written into it, each
+with a note that says so.
 """
 
 from __future__ import annotations
 
-import itertools
 import logging
 import math
 import re
@@ -21,21 +26,26 @@ from typing import Any
 import numpy as np
 import yaml
 
-from odomlearn.common.io import consistency
+from odomlearn.common.io import consistency, fixes
 from odomlearn.common.io.fusion import FusionError, Streams, fuse
+from odomlearn.common.io.joints import AGREE, FieldComparison, JointDerivative
+from odomlearn.common.io.signals import axis_aligned, corr, unit
 from odomlearn.common.io.topic_map import (
     IMU_TYPE,
     JOINT_STATE_TYPE,
     ODOMETRY_TYPE,
     POSE_TYPES,
     BagError,
+    ExtractStats,
     MessageDecoder,
     TopicMap,
+    evidence,
     header_stamp,
     parse_topic_map,
     planar_pose,
     streams_from_rows,
 )
+from odomlearn.common.io.urdf import RobotModel, read_robot_model
 from odomlearn.common.odometry.robot import RobotDescription
 from odomlearn.common.odometry.rotations import matrix_rpy
 
@@ -105,6 +115,8 @@ class Proposal:
         for m in self.missing:
             out.append(f"# MISSING: {m}")
         out.append("# Check every value marked 'check', save this file and pass it with --topic-map.")
+        for note in self.notes.get("robot", []):
+            out.append(f"# {note}")
         for section in ("imu", "wheels", "labels", "fusion", "stamps"):
             for note in self.notes.get(section, []):
                 out.append(f"# {note}")
@@ -216,16 +228,86 @@ def propose(bag, robot: RobotDescription, window_s: float = 60.0) -> Proposal:
         notes={},
         missing=[],
     )
+    model = read_robot_model(bag) if hasattr(bag, "path") else None
+    if model is not None:
+        prop.notes["robot"] = _robot_notes(model, robot)
     win = _read_window(bag, [t for t in (c.imus[:1] + [c.wheel_topic, c.label_topic]) if t], window_s)
     label_fwd = _propose_labels(prop, c, win, topics)
-    _propose_wheels(prop, c, win, robot, label_fwd, window_s)
-    _propose_imu(prop, c, win, robot, topics)
+    _propose_wheels(prop, c, win, robot, label_fwd, window_s, model)
+    _propose_imu(prop, c, win, robot, topics, model)
     _propose_fusion(prop, c, win)
     prop.data["stamps"] = "header"
     prop.notes["stamps"] = [
         "stamps: header (sensor time) or receive (bag time, when drivers leave header stamps empty)"
     ]
+    if prop.complete and not prop.blocking:
+        _diagnose(prop, win, robot, topics, model, window_s)
     return prop
+
+
+def _robot_notes(model: RobotModel, robot: RobotDescription) -> list[str]:
+    notes = [f"robot: {model.line()}"]
+    for what, urdf, desc in (
+        ("wheel radius", model.wheel_radius, robot.wheel_radius * robot.wheel_radius_multiplier),
+        ("track", model.track, robot.track),
+    ):
+        if urdf and abs(urdf / desc - 1) > 0.05:
+            notes.append(
+                f"check: its {what} {urdf:.4g} m is not the robot description {robot.name}'s {desc:.4g} m: "
+                "is --robot-description this robot's? (odomlearn calibrate takes the URDF's)"
+            )
+    return notes
+
+
+# Refusals whose fix the proposal writes into the map (the rest need a person or the robot description).
+PROPOSAL_FIXES = (
+    "imu.gyro_units",
+    "imu.gyro_scale",
+    "imu.gravity",
+    "labels.frame",
+    "labels.yaw",
+    "labels.units",
+    "wheels.field",
+    "wheels.sides",
+    "wheels.signs",
+)
+
+
+def _diagnose(prop: Proposal, win: dict, robot: RobotDescription, topics: dict, model, window_s: float) -> None:
+    """The import's consistency checks on the window with the proposed map; the fixes of what they
+    refuse are applied (twice: a label frame fixed first can then vouch for the joint signs)."""
+    for _ in range(2):
+        try:
+            tm = prop.topic_map()
+            streams, stats = _window_streams(tm, robot, win, topics)
+            stats.robot_model = model
+            fused = fuse(streams, tm.fusion_config())
+        except (BagError, FusionError, KeyError, ValueError):
+            return
+        if len(fused) < 250:
+            return
+        rotation = (tm.imu.rotation if tm.imu.rotation is not None else robot.imu_mount).matrix()
+        a = consistency.analyze(
+            fused.seq,
+            fused.u,
+            fused.label,
+            fused.valid,
+            robot,
+            rotation,
+            tm.labels is not None,
+            tm,
+            evidence(stats, fused.stamp_ns, tm),
+        )
+        todo = [f for f in a.refusals if f.what in PROPOSAL_FIXES and f.fix]
+        todo = [f for f in todo if all(k.split(".")[0] in fixes.MAP_SECTIONS for k in f.fix)]
+        if not todo:
+            return
+        for f in todo:
+            prop.data, _ = fixes.apply(prop.data, None, f.fix)
+            section = next(iter(f.fix)).split(".")[0]
+            prop.notes.setdefault(section, []).append(
+                f"fixed by the consistency checks on the first {window_s:.0f} s: {f.message}"
+            )
 
 
 def _propose_labels(prop: Proposal, c: _Candidates, win: dict, topics: dict):
@@ -254,74 +336,138 @@ def _propose_labels(prop: Proposal, c: _Candidates, win: dict, topics: dict):
     st = st[order]
     dt = np.diff(st) * 1e-9
     ok = dt > 1e-4
-    fwd = np.diff(P[:, 0]) * np.cos(P[:-1, 2]) + np.diff(P[:, 1]) * np.sin(P[:-1, 2])
-    return (st[:-1] + st[1:])[ok] // 2, fwd[ok] / dt[ok]
+    dx, dy = np.diff(P[:, 0]), np.diff(P[:, 1])
+    fwd = dx * np.cos(P[:-1, 2]) + dy * np.sin(P[:-1, 2])
+    lat = -dx * np.sin(P[:-1, 2]) + dy * np.cos(P[:-1, 2])
+    mid = (st[:-1] + st[1:])[ok] // 2
+    # Planar labels of a REP-103 frame step along their own heading and turn with the gyro (about
+    # gravity, whatever the mount); a rotated label frame does neither: its forward speed is no sign.
+    along = float(np.abs(fwd[ok]).sum() / max(np.hypot(fwd[ok], lat[ok]).sum(), 1e-9))
+    turn = abs(_yaw_corr(win.get(c.imus[0], []) if c.imus else [], mid, np.diff(np.unwrap(P[:, 2]))[ok] / dt[ok]))
+    if along < 0.8 or turn < 0.5:
+        n.append(
+            f"check: the labels' planar motion is not the robot's (steps {along:.2f} along their heading, yaw rate "
+            f"r = {turn:.2f} with the gyro's): not used for the joint signs (a rotated label frame?)"
+        )
+        return None
+    return mid, fwd[ok] / dt[ok]
 
 
-def _propose_wheels(prop: Proposal, c: _Candidates, win: dict, robot: RobotDescription, label_fwd, window_s: float):
+def _yaw_corr(imu_msgs: list, t: np.ndarray, yaw_rate: np.ndarray) -> float:
+    """Correlation of a yaw rate with the gyro's rate about gravity (the mount is not known yet)."""
+    if len(imu_msgs) < 20 or len(t) < 20:
+        return 0.0
+    st = np.array([s for s, _, _ in imu_msgs], dtype=np.int64)
+    acc = np.array(
+        [(m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z) for _, _, m in imu_msgs]
+    )
+    gyro = np.array([(m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z) for _, _, m in imu_msgs])
+    order = np.argsort(st, kind="stable")
+    w = gyro[order] @ unit(acc.mean(axis=0))
+    return corr(np.interp(t, st[order], w), yaw_rate)
+
+
+def _propose_wheels(
+    prop: Proposal, c: _Candidates, win: dict, robot: RobotDescription, label_fwd, window_s: float, model
+):
     if c.wheel_topic is None:
         prop.missing.append(
             "wheels: no sensor_msgs/JointState, and no nav_msgs/Odometry whose name says wheel odometry"
         )
     elif c.wheel_kind == "joint_state":
-        _propose_joints(prop, c.wheel_topic, win.get(c.wheel_topic, []), robot, label_fwd, window_s)
+        _propose_joints(prop, c.wheel_topic, win.get(c.wheel_topic, []), robot, label_fwd, window_s, model)
     else:
-        prop.notes["wheels"] = [
+        notes = [
             f"wheels: {c.wheel_topic} (wheel odometry twist; v_l,r = v ∓ ω·track/2)",
             "track: the effective track of the controller that published it "
             f"(robot description {robot.name}: {robot.track_eff:g} m): check",
         ]
+        if model is not None and model.track:
+            notes.append(f"(the URDF's geometric track is {model.track:.4g} m; a skid-steer controller multiplies it)")
+        prop.notes["wheels"] = notes
         prop.data["wheels"] = {"topic": c.wheel_topic, "type": "odometry", "track": round(robot.track_eff, 6)}
 
 
-def _joint_sign(arr: np.ndarray, label_fwd) -> tuple[int, str]:
+def _joint_sign(arr: np.ndarray, label_fwd, urdf_sign: int) -> tuple[int, str]:
     if label_fwd is not None and len(arr) > 10:
-        r = consistency._corr(np.interp(label_fwd[0], arr[:, 0], arr[:, 1]), label_fwd[1])
+        r = corr(np.interp(label_fwd[0], arr[:, 0], arr[:, 1]), label_fwd[1])
         if abs(r) > 0.3:
             return (1 if r > 0 else -1), f"from the label forward speed, r={r:+.2f}"
-    elif len(arr) > 10 and abs(arr[:, 1].sum()) > 0:
+    if urdf_sign:
+        return urdf_sign, "from the URDF joint axis"
+    if len(arr) > 10 and abs(arr[:, 1].sum()) > 0:
         return (1 if arr[:, 1].sum() > 0 else -1), "assuming mostly forward driving (check)"
     return 1, "assumed"
 
 
-def _propose_joints(prop: Proposal, topic: str, msgs: list, robot: RobotDescription, label_fwd, window_s: float):
-    vel: dict[str, list[tuple[int, float]]] = {}
-    for stamp, _, m in msgs:
-        if len(m.velocity) == len(m.name):
-            for name, v in zip(m.name, m.velocity):
-                vel.setdefault(name, []).append((stamp, float(v)))
-    names = [n for n in vel if "wheel" in n.lower()] or list(vel)
-    n = [f"wheels: {topic} (JointState, {len(names)} wheel joints)"]
+def _joint_rates(msgs: list, names: list[str]) -> tuple[dict, dict, FieldComparison | None]:
+    """Per joint, (stamp, rate) from the velocity field and from the differentiated positions, and
+    the comparison of the two (common/io/joints.py)."""
+    deriv = JointDerivative(len(names), 0.5)
+    vel: dict[str, list] = {n: [] for n in names}
+    pos: dict[str, list] = {n: [] for n in names}
+    for stamp, _, m in sorted(msgs, key=lambda r: r[0]):
+        where = {name: i for i, name in enumerate(m.name)}
+        idx = np.array([where.get(n, -1) for n in names])
+        have_v, have_p = len(m.velocity) == len(m.name) > 0, len(m.position) == len(m.name) > 0
+        v = np.where(idx >= 0, np.asarray(m.velocity, dtype=np.float64)[np.maximum(idx, 0)], np.nan) if have_v else None
+        if v is not None:
+            for n, x in zip(names, v):
+                if np.isfinite(x):
+                    vel[n].append((stamp, float(x)))
+        if have_p:
+            p = np.where(idx >= 0, np.asarray(m.position, dtype=np.float64)[np.maximum(idx, 0)], np.nan)
+            d = deriv.add(stamp, p, v)
+            if d is not None:
+                for n, x in zip(names, d[1]):
+                    if np.isfinite(x):
+                        pos[n].append((d[0], float(x)))
+    return vel, pos, deriv.comparison()
+
+
+def _propose_joints(prop: Proposal, topic: str, msgs: list, robot: RobotDescription, label_fwd, window_s: float, model):
+    seen = list(dict.fromkeys(n for _, _, m in msgs for n in m.name))
+    names = [n for n in seen if "wheel" in n.lower()] or seen
+    urdf = {w.name: w for w in model.wheels} if model is not None else {}
+    if urdf and set(urdf) & set(names):
+        names = [n for n in names if n in urdf]
+    vel, pos, comp = _joint_rates(msgs, names)
+    has_v, has_p = any(vel.values()), any(pos.values())
+    field = "velocity"
+    if not has_v and has_p:
+        field, how = "position", "the messages carry no velocities: the positions differentiated on their stamps"
+    elif comp is None:
+        how = "the velocity field (no positions, or too little motion, to compare it with)"
+    elif comp.other_unit or abs(comp.ratio - 1) > AGREE:
+        field, how = "position", f"its velocity reads {comp.line()}: the positions differentiated on their stamps"
+    else:
+        how = f"the velocity field ({comp.line()})"
+    series = pos if field == "position" else vel
+    n = [f"wheels: {topic} (JointState, {len(names)} wheel joints)", f"field: {field}: {how}"]
     joints = []
     for name in names:
-        side = _side(name)
-        sign, how = _joint_sign(np.array(vel[name]), label_fwd)
+        w = urdf.get(name)
+        side = _side(name) or (w.side if w is not None else None)
+        sign, sign_how = _joint_sign(np.array(series[name]).reshape(-1, 2), label_fwd, w.sign if w else 0)
+        if w is not None and w.sign and w.sign != sign:
+            sign_how += f"; the URDF's axis says {w.sign:+d}"
         if side is None:
             prop.missing.append(f"wheels: cannot tell the side of joint {name} (set side: left or right)")
             side = "left"
         joints.append({"name": name, "side": side, "sign": sign})
-        n.append(f"  {name}: side {side}, sign {sign:+d} ({how})")
-    if not names:
-        prop.missing.append(f"wheels: {topic} carries no joint velocities in the first {window_s:.0f} s")
+        n.append(f"  {name}: side {side}, sign {sign:+d} ({sign_how})")
+    if not names or not (has_v or has_p):
+        prop.missing.append(f"wheels: {topic} carries no joint velocities or positions in the first {window_s:.0f} s")
     elif {j["side"] for j in joints} != {"left", "right"}:
         prop.missing.append("wheels: need at least one left and one right wheel joint")
     radius = robot.wheel_radius * robot.wheel_radius_multiplier
-    n.append(f"radius: the nominal wheel radius (robot description {robot.name}: {radius:g} m): check")
+    if model is not None and model.wheel_radius:
+        radius = model.wheel_radius
+        n.append(f"radius: the wheel radius of {model.source}: {radius:g} m")
+    else:
+        n.append(f"radius: the nominal wheel radius (robot description {robot.name}: {radius:g} m): check")
     prop.notes["wheels"] = n
-    prop.data["wheels"] = {"topic": topic, "type": "joint_state", "radius": radius, "joints": joints}
-
-
-def axis_aligned(C: np.ndarray) -> tuple[np.ndarray, float]:
-    """The axis-aligned rotation nearest to C, and the angle between them [deg]."""
-    best, best_tr = np.eye(3), -np.inf
-    for perm in itertools.permutations(range(3)):
-        for signs in itertools.product((1.0, -1.0), repeat=3):
-            A = np.zeros((3, 3))
-            for row, (col, s) in enumerate(zip(perm, signs)):
-                A[row, col] = s
-            if np.linalg.det(A) > 0 and np.trace(A.T @ C) > best_tr:
-                best, best_tr = A, np.trace(A.T @ C)
-    return best, math.degrees(math.acos(max(-1.0, min(1.0, (best_tr - 1) / 2))))
+    prop.data["wheels"] = {"topic": topic, "type": "joint_state", "field": field, "radius": radius, "joints": joints}
 
 
 def _rpy_deg(R: np.ndarray, digits: int = 0) -> list[float]:
@@ -329,19 +475,23 @@ def _rpy_deg(R: np.ndarray, digits: int = 0) -> list[float]:
     return [180.0 if d == -180.0 else d for d in out]
 
 
-def _window_streams(tm: TopicMap, robot: RobotDescription, win: dict, topics: dict) -> Streams:
-    """The window's messages through the same conversion as an import (for the mount estimate)."""
+def _window_streams(tm: TopicMap, robot: RobotDescription, win: dict, topics: dict) -> tuple[Streams, ExtractStats]:
+    """The window's messages through the same conversion as an import."""
     dec = MessageDecoder(
-        tm, robot, topics[tm.wheels.topic].msgtype, topics[tm.labels.topic].msgtype if tm.labels else None
+        tm,
+        robot,
+        topics[tm.wheels.topic].msgtype,
+        topics[tm.labels.topic].msgtype if tm.labels else None,
+        keep_label_poses=True,
     )
     rows: dict[str, tuple[list[int], list]] = {k: ([], []) for k in ("imu", "wheels", "labels")}
     for role, topic in tm.topics().items():
-        for _, recv, msg in win.get(topic, []):
+        for _, recv, msg in sorted(win.get(topic, []), key=lambda r: r[0]):
             r = dec.decode(role, msg, recv)
             if r is not None:
                 rows[role][0].append(r[0])
                 rows[role][1].append(r[1])
-    return streams_from_rows(rows, tm.labels is not None)
+    return streams_from_rows(rows, tm.labels is not None), dec.stats
 
 
 def _estimate_window_mount(prop: Proposal, it: str, win: dict, robot: RobotDescription, topics: dict):
@@ -350,7 +500,7 @@ def _estimate_window_mount(prop: Proposal, it: str, win: dict, robot: RobotDescr
     data["imu"] = {"topic": it, "rotation": {"rpy_deg": [0, 0, 0]}}
     try:
         tm = parse_topic_map(data, "provisional map")
-        streams = _window_streams(tm, robot, win, topics)
+        streams, _ = _window_streams(tm, robot, win, topics)
         fused = fuse(streams, tm.fusion_config())
     except (BagError, FusionError, KeyError, ValueError):
         return None
@@ -361,7 +511,7 @@ def _estimate_window_mount(prop: Proposal, it: str, win: dict, robot: RobotDescr
     )
 
 
-def _propose_imu(prop: Proposal, c: _Candidates, win: dict, robot: RobotDescription, topics: dict):
+def _propose_imu(prop: Proposal, c: _Candidates, win: dict, robot: RobotDescription, topics: dict, model=None):
     if not c.imus:
         prop.missing.append("imu: no sensor_msgs/Imu topic")
         return
@@ -380,7 +530,13 @@ def _propose_imu(prop: Proposal, c: _Candidates, win: dict, robot: RobotDescript
         f"({mean[0]:+.2f}, {mean[1]:+.2f}, {mean[2]:+.2f}) m/s²"
     )
     mount = _estimate_window_mount(prop, it, win, robot, topics)
+    frame = str(getattr(getattr(msgs[0][2], "header", None), "frame_id", "") or "")
+    urdf = model.mount(frame) if model is not None else None
     if mount is None:
+        if urdf is not None:
+            prop.data["imu"]["rotation"] = {"rpy_deg": _rpy_deg(urdf[0], 2)}
+            prop.notes["imu"] = notes + [f"rotation: {urdf[1]} in {model.source} (not enough motion to check it)"]
+            return
         rot, more = _gravity_only_rotation(mean)
         prop.data["imu"]["rotation"] = rot
         prop.notes["imu"] = notes + more
@@ -393,6 +549,16 @@ def _propose_imu(prop: Proposal, c: _Candidates, win: dict, robot: RobotDescript
         f"acceleration against the wheels' (r={mount.r_forward:+.2f})"
         + (f"; {angle:.0f}° from an axis-aligned mount: check" if angle > SNAP_DEG else "")
     )
+    if urdf is not None:
+        off = math.degrees(math.acos(max(-1.0, min(1.0, (float(np.trace(urdf[0].T @ mount.correction)) - 1) / 2))))
+        if off <= SNAP_DEG:
+            prop.data["imu"]["rotation"] = {"rpy_deg": _rpy_deg(urdf[0], 2)}
+            notes.append(f"rotation: {urdf[1]} in {model.source}; the data agrees within {off:.1f}°")
+        else:
+            notes.append(
+                f"check: {urdf[1]} in {model.source} is rpy {_rpy_deg(urdf[0], 1)} deg, {off:.0f}° from what the "
+                "data says (the data's is used: the driver's frame is not the URDF's?)"
+            )
     if mount.accel_sign < 0:
         prop.data["imu"]["accel_scale"] = -1.0
         notes.append(

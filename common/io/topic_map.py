@@ -20,11 +20,14 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from odomlearn.common.io.evidence import Evidence, label_motion
 from odomlearn.common.io.fusion import FusionConfig, Streams
+from odomlearn.common.io.joints import BASELINE_S, FieldComparison, JointDerivative
+from odomlearn.common.io.urdf import RobotModel
 from odomlearn.common.odometry import se2
 from odomlearn.common.odometry.kinematics import wheel_speeds
 from odomlearn.common.odometry.robot import RobotDescription
-from odomlearn.common.odometry.rotations import Rotation, quaternion_yaw
+from odomlearn.common.odometry.rotations import Rotation, quaternion_matrix, quaternion_yaw
 
 IMU_TYPE = "sensor_msgs/msg/Imu"
 JOINT_STATE_TYPE = "sensor_msgs/msg/JointState"
@@ -50,14 +53,16 @@ class ImuMap(_Model):
     # Multiplies linear_acceleration before the rotation: 9.80665 for an IMU that reports g, −1 for a
     # driver that reports acceleration (−9.81 on "up" at rest) instead of specific force (REP-145).
     accel_scale: float = Field(1.0, ge=-20, le=20)
+    # Multiplies angular_velocity before the rotation: 0.0174533 (π/180) for a gyro that reports deg/s.
+    gyro_scale: float = Field(1.0, ge=-100, le=100)
     # Added to the header stamps [s]: the IMU's delay against the wheels (odomlearn calibrate).
     time_offset_s: float = Field(0.0, ge=-10, le=10)
 
-    @field_validator("accel_scale")
+    @field_validator("accel_scale", "gyro_scale")
     @classmethod
     def _nonzero(cls, v: float) -> float:
         if abs(v) < 1e-3:
-            raise ValueError("accel_scale must not be zero")
+            raise ValueError("must not be zero")
         return v
 
 
@@ -70,6 +75,9 @@ class Joint(_Model):
 class WheelMap(_Model):
     topic: str
     type: Literal["joint_state", "odometry"] | None = None  # default: from the topic's message type
+    # joint_state: the wheel speeds from the JointState velocity field, or from its position field
+    # differentiated on the messages' own stamps (drivers whose velocity is not rad/s, or is empty).
+    field: Literal["velocity", "position"] = "velocity"
     # m, joint_state: ground speed = ω · radius (default: the robot description's nominal radius)
     radius: float | None = Field(None, gt=0, le=5)
     joints: list[Joint] = []  # joint_state: which joint is which wheel (2 or 4, averaged per side)
@@ -86,6 +94,8 @@ class WheelMap(_Model):
             names = [j.name for j in self.joints]
             if len(set(names)) != len(names):
                 raise ValueError("joints: a joint is listed twice")
+        if self.type == "odometry" and (self.field != "velocity" or self.radius is not None or self.joints):
+            raise ValueError("field, radius and joints are for type joint_state (an odometry twist has neither)")
         return self
 
 
@@ -98,6 +108,17 @@ class LabelMap(_Model):
     scale: float = Field(1.0, gt=1e-4, le=1e4)
     # Added to the header stamps [s]: the labels' delay against the wheels (odomlearn calibrate).
     time_offset_s: float = Field(0.0, ge=-10, le=10)
+    # Orientation of the label sensor's frame in base_link (v_base = R v_sensor) when its poses are not
+    # REP-103 (a camera optical frame: {rpy_deg: [-90, 0, -90]}; a y-up mocap: {rpy_deg: [90, 0, 0]}).
+    # Given, the labels are the sensor's 3D motion since its first pose, turned into base_link's (its
+    # world frame then does not matter); the extrinsic's yaw must then be 0 (it is part of the rotation).
+    rotation: Rotation | None = None
+
+    @model_validator(mode="after")
+    def _yaw_once(self) -> LabelMap:
+        if self.rotation is not None and self.extrinsic[2] != 0:
+            raise ValueError("extrinsic: with rotation, give the sensor's yaw in rotation (extrinsic yaw 0)")
+        return self
 
 
 class FusionMap(_Model):
@@ -180,44 +201,104 @@ def planar_pose(msg, msgtype: str) -> tuple[float, float, float]:
     return float(pose.position.x), float(pose.position.y), quaternion_yaw(q.x, q.y, q.z, q.w)
 
 
+def pose_3d(msg, msgtype: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """(position (3,), rotation matrix) of an Odometry, PoseStamped or PoseWithCovarianceStamped;
+    None for a zero quaternion."""
+    pose = msg.pose.pose if msgtype in (ODOMETRY_TYPE, POSE_TYPES[1]) else msg.pose
+    q, p = pose.orientation, pose.position
+    try:
+        R = quaternion_matrix(float(q.x), float(q.y), float(q.z), float(q.w))
+    except ValueError:
+        return None
+    return np.array([float(p.x), float(p.y), float(p.z)]), R
+
+
+MAX_RAW_LABELS = 200_000  # label poses kept for the label-frame check (over an hour at 30 Hz)
+
+
 @dataclass
 class ExtractStats:
     messages: dict[str, int] = field(default_factory=lambda: {"imu": 0, "wheels": 0, "labels": 0})
     receive_stamps: dict[str, int] = field(default_factory=lambda: {"imu": 0, "wheels": 0, "labels": 0})
     incomplete: int = 0  # JointState messages missing every joint of one side
     no_velocity: int = 0  # JointState messages without velocities
+    no_position: int = 0  # JointState messages without positions
     seen_joints: set[str] = field(default_factory=set)
+    wheel_field: str | None = None  # JointState: the field the wheel speeds were taken from
+    fields: FieldComparison | None = None  # JointState: the velocity field against d(position)/dt
+    position_out_of_order: int = 0  # JointState messages whose stamp did not follow the previous one
+    # (stamp [ns], [x, y, z, rotation matrix row by row]) of each label (MessageDecoder keep_label_poses)
+    label_poses: list[tuple[int, np.ndarray]] = field(default_factory=list)
+    wheel_type: str | None = None  # joint_state | odometry: what the wheel topic is
+    robot_model: RobotModel | None = None  # the recording's URDF and /tf_static (common/io/urdf.py)
 
     def lines(self) -> list[str]:
         out = [f"read {', '.join(f'{n} {k}' for k, n in self.messages.items())} messages"]
+        if self.robot_model is not None:
+            out.append(self.robot_model.line())
         for k, n in self.receive_stamps.items():
             if n:
                 out.append(f"{k}: {n} messages without a header stamp used their receive time")
         if self.incomplete:
             out.append(f"wheels: {self.incomplete} JointState messages lacked one side's joints (dropped)")
-        if self.no_velocity:
+        if self.wheel_field is not None:
+            out.append(self.field_line())
+        if self.no_velocity and self.wheel_field == "velocity":
             out.append(f"wheels: {self.no_velocity} JointState messages without velocities dropped")
+        if self.no_position and self.wheel_field == "position":
+            out.append(f"wheels: {self.no_position} JointState messages without positions dropped")
+        if self.position_out_of_order and self.wheel_field == "position":
+            n = self.position_out_of_order
+            out.append(f"wheels: {n} JointState messages duplicated or older than the previous one dropped")
         return out
+
+    def field_line(self) -> str:
+        """Which JointState field the wheel speeds are from, and what the other one says."""
+        if self.wheel_field == "position":
+            head = (
+                "wheels: speeds from the JointState position field (differentiated over ≥ "
+                f"{BASELINE_S * 1e3:.0f} ms on the message stamps)"
+            )
+            if self.fields is not None:
+                return f"{head}; its velocity field reads {self.fields.line()}"
+            return head + ("; it has no velocity field" if self.no_velocity else "")
+        head = "wheels: speeds from the JointState velocity field"
+        if self.fields is not None:
+            return f"{head} ({self.fields.line()})"
+        return head + ("; no positions to compare it with" if self.no_position else "")
 
 
 class MessageDecoder:
     """One message of a role → (stamp [ns], row) in base_link, or None when it carries no usable row.
 
-    imu: (ax, ay, az, wx, wy, wz) = R · (accel_scale · a, ω); wheels: (v_l, v_r) [m/s] from the
-    joints (velocity × radius × sign, averaged per side) or an odometry twist (v ∓ ω·track/2);
-    labels: the base pose (x, y, yaw) = (sensor pose / scale) ⊞ extrinsic⁻¹. Stamps are header
-    stamps plus the map's time offsets. Radius, track and mount default to the robot description's.
+    imu: (ax, ay, az, wx, wy, wz) = R · (accel_scale · a, gyro_scale · ω); wheels: (v_l, v_r) [m/s]
+    from the joints (rate × radius × sign, averaged per side; the rate from the velocity field or the
+    differentiated positions, common/io/joints.py) or an odometry twist (v ∓ ω·track/2); labels: the
+    base pose (x, y, yaw) = (sensor pose / scale) ⊞ extrinsic⁻¹, or with labels.rotation the sensor's
+    3D motion since its first pose in base_link's frame. Stamps are header stamps plus the map's time
+    offsets. Radius, track and mount default to the robot description's. keep_label_poses: every
+    label's 3D pose is kept in stats.label_poses (for the label-frame check of a recording).
     """
 
-    def __init__(self, tm: TopicMap, robot: RobotDescription, wheel_type: str, label_type: str | None) -> None:
+    def __init__(
+        self,
+        tm: TopicMap,
+        robot: RobotDescription,
+        wheel_type: str,
+        label_type: str | None,
+        keep_label_poses: bool = False,
+    ) -> None:
         self.tm, self.wheel_type, self.label_type = tm, wheel_type, label_type
         rot = tm.imu.rotation if tm.imu.rotation is not None else robot.imu_mount
         self.R = rot.matrix()
-        self.accel_scale = tm.imu.accel_scale
+        self.accel_scale, self.gyro_scale = tm.imu.accel_scale, tm.imu.gyro_scale
         self.use_header = tm.stamps == "header"
         self.radius = tm.wheels.radius or robot.wheel_radius * robot.wheel_radius_multiplier
         self.track = tm.wheels.track or robot.track_eff
-        self.joints = {j.name: (0 if j.side == "left" else 1, j.sign * self.radius) for j in tm.wheels.joints}
+        self.joint_names = [j.name for j in tm.wheels.joints]
+        self.joint_side = np.array([0 if j.side == "left" else 1 for j in tm.wheels.joints])
+        self.joint_k = np.array([j.sign * self.radius for j in tm.wheels.joints], dtype=np.float64)
+        self.deriv = JointDerivative(len(self.joint_names), tm.fusion.wheel_gap_s)
         self.offset = {
             "imu": int(round(tm.imu.time_offset_s * 1e9)),
             "wheels": 0,
@@ -225,11 +306,20 @@ class MessageDecoder:
         }
         self.ext = None
         self.label_scale = 1.0
+        self.label_R: np.ndarray | None = None  # labels.rotation: the sensor frame in base_link
+        self.label_t = np.zeros(3)
+        self._label0: tuple[np.ndarray, np.ndarray] | None = None
         if tm.labels is not None:
             ex, ey, eyaw = tm.labels.extrinsic
             self.ext = se2.inverse(np.array([ex, ey, math.radians(eyaw)]))
             self.label_scale = tm.labels.scale
+            if tm.labels.rotation is not None:
+                self.label_R, self.label_t = tm.labels.rotation.matrix(), np.array([ex, ey, 0.0])
+        self.keep_label_poses = keep_label_poses
         self.stats = ExtractStats()
+        self.stats.wheel_type = "joint_state" if wheel_type == JOINT_STATE_TYPE else "odometry"
+        if wheel_type == JOINT_STATE_TYPE:
+            self.stats.wheel_field = tm.wheels.field
 
     def _stamp(self, role: str, msg, recv: int) -> int:
         t, hdr = header_stamp(msg, recv, self.use_header)
@@ -241,37 +331,93 @@ class MessageDecoder:
         t = self._stamp("imu", msg, recv)
         a, w = msg.linear_acceleration, msg.angular_velocity
         acc = self.R @ (self.accel_scale * np.array([a.x, a.y, a.z], dtype=np.float64))
-        return t, np.concatenate([acc, self.R @ np.array([w.x, w.y, w.z], dtype=np.float64)])
+        gyro = self.R @ (self.gyro_scale * np.array([w.x, w.y, w.z], dtype=np.float64))
+        return t, np.concatenate([acc, gyro])
 
     def wheels(self, msg, recv: int) -> tuple[int, np.ndarray] | None:
         t = self._stamp("wheels", msg, recv)
         if self.wheel_type == ODOMETRY_TYPE:
             v, om = float(msg.twist.twist.linear.x), float(msg.twist.twist.angular.z)
             return t, np.array(wheel_speeds(v, om, self.track))
-        vel, names = msg.velocity, list(msg.name)
+        names = list(msg.name)
         self.stats.seen_joints.update(names)
-        if len(vel) != len(names):
-            self.stats.no_velocity += 1
-            return None
-        sums, ns = [0.0, 0.0], [0, 0]
-        for name, v in zip(names, vel):
-            if name in self.joints:
-                side, k = self.joints[name]
-                sums[side] += float(v) * k
-                ns[side] += 1
-        if ns[0] == 0 or ns[1] == 0:
-            self.stats.incomplete += 1
-            return None
-        return t, np.array([sums[0] / ns[0], sums[1] / ns[1]])
+        have_v, have_p = len(msg.velocity) == len(names) > 0, len(msg.position) == len(names) > 0
+        self.stats.no_velocity += not have_v
+        self.stats.no_position += not have_p
+        where = {name: i for i, name in enumerate(names)}
+        idx = np.array([where.get(n, -1) for n in self.joint_names])
+        found = idx >= 0
 
-    def label(self, msg, recv: int) -> tuple[int, np.ndarray]:
+        def pick(values) -> np.ndarray:
+            out = np.full(len(idx), np.nan)
+            out[found] = np.asarray(values, dtype=np.float64)[idx[found]]
+            return out
+
+        vel = pick(msg.velocity) if have_v else None
+        rate = None
+        if have_p:  # positions are differentiated whichever field is used: the comparison needs them
+            d = self.deriv.add(t, pick(msg.position), vel)
+            self.stats.fields = self.deriv.comparison()
+            self.stats.position_out_of_order = self.deriv.out_of_order
+            if d is not None:
+                t_rate, rate = d
+        if self.tm.wheels.field == "position":
+            if rate is None:
+                return None
+            t, w = t_rate, rate
+        else:
+            if vel is None:
+                return None
+            w = vel
+        speeds = w * self.joint_k
+        out = np.zeros(2)
+        for side in (0, 1):
+            s = speeds[(self.joint_side == side) & np.isfinite(speeds)]
+            if len(s) == 0:
+                self.stats.incomplete += 1
+                return None
+            out[side] = s.mean()
+        return t, out
+
+    def label(self, msg, recv: int) -> tuple[int, np.ndarray] | None:
         t = self._stamp("labels", msg, recv)
-        x, y, yaw = planar_pose(msg, self.label_type or ODOMETRY_TYPE)
+        msgtype = self.label_type or ODOMETRY_TYPE
+        if self.keep_label_poses or self.label_R is not None:
+            pose = pose_3d(msg, msgtype)
+            if pose is None:
+                return None
+            p, R = pose
+            if self.keep_label_poses and len(self.stats.label_poses) < MAX_RAW_LABELS:
+                self.stats.label_poses.append((t, np.concatenate([p, R.ravel()])))
+            if self.label_R is not None:
+                return t, self._sensor_motion(p / self.label_scale, R)
+        x, y, yaw = planar_pose(msg, msgtype)
         pose = np.array([x / self.label_scale, y / self.label_scale, yaw])
         return t, se2.compose(pose, self.ext)  # sensor pose ⊞ (sensor → base)
 
+    def _sensor_motion(self, p: np.ndarray, R: np.ndarray) -> np.ndarray:
+        """The base pose since the first label, (x, y, yaw): T_BC · (T_0⁻¹ T_t) · T_CB, with T_BC the
+        sensor frame in base_link (labels.rotation, the extrinsic's x, y)."""
+        if self._label0 is None:
+            self._label0 = (p, R)
+        p0, R0 = self._label0
+        R_rel, p_rel = R0.T @ R, R0.T @ (p - p0)
+        A = self.label_R
+        assert A is not None
+        R_b = A @ R_rel @ A.T
+        p_b = A @ p_rel + self.label_t - R_b @ self.label_t
+        return np.array([p_b[0], p_b[1], math.atan2(R_b[1, 0], R_b[0, 0])])
+
     def decode(self, role: str, msg, recv: int) -> tuple[int, np.ndarray] | None:
         return {"imu": self.imu, "wheels": self.wheels, "labels": self.label}[role](msg, recv)
+
+
+def evidence(stats: ExtractStats, stamps_ns: np.ndarray, tm: TopicMap) -> Evidence:
+    """What a decoded recording says beyond its fused stream (stamps_ns: the fused samples')."""
+    motion = None
+    if stats.label_poses:
+        motion = label_motion(stats.label_poses, stamps_ns, tm.fusion.label_gap_s)
+    return Evidence(stats.wheel_type, stats.wheel_field, stats.fields, motion, stats.robot_model)
 
 
 def streams_from_rows(rows: dict[str, tuple[list[int], list[Any]]], has_labels: bool) -> Streams:

@@ -9,8 +9,11 @@ import with the simulator's own 25 Hz stream.
 
 Quirks inject the errors `odomlearn calibrate` and the consistency checks must find, each with a
 known true value: another IMU mount or rate, an accelerometer that reports acceleration instead of
-specific force, stamp offsets, a label scale, a wheel-speed scale, slower wheels, and the floor's
-skid-steer track factor χ (the effective track is χ × the geometric track).
+specific force, a gyro in deg/s, a noisier accelerometer, stamp offsets, a label scale, a label
+sensor frame that is not REP-103 (a camera optical frame), a JointState velocity field in the wrong
+unit (positions right), a robot that publishes only its controller's odometry, slower wheels, the
+floor's skid-steer track factor χ (the effective track is χ × the geometric track), and the URDF
+(/robot_description) and static transforms (/tf_static) a robot_state_publisher records.
 """
 
 from __future__ import annotations
@@ -37,6 +40,9 @@ LABEL_TOPICS = {
     "mcap": ("/vio/pose", "geometry_msgs/msg/PoseWithCovarianceStamped"),
 }
 IMU_TOPIC, JOINT_TOPIC, ODOM_TOPIC = "/imu/data", "/joint_states", "/jackal_velocity_controller/odom"
+URDF_TOPIC, TF_STATIC_TOPIC = "/robot_description", "/tf_static"
+OPTICAL_RPY_DEG = (-90.0, 0.0, -90.0)  # a camera optical frame (z forward, x right, y down) in base_link
+WHEEL_XY = (0.131, 0.187795)  # Jackal URDF: wheel joint origins at x = ±0.131 m (y: the URDF's ±track/2)
 
 
 @dataclass(frozen=True)
@@ -51,7 +57,16 @@ class Quirks:
     imu_time_offset_s: float = 0.0  # IMU header stamps = true time + this
     label_time_offset_s: float = 0.0  # label header stamps = true time + this
     label_scale: float = 1.0  # label positions × this (a VIO map at the wrong scale)
-    joint_velocity_scale: float = 1.0  # JointState velocities × this (wrong encoder scale)
+    encoder_scale: float = 1.0  # JointState positions and velocities × this (encoders that read 5 % slow: 0.95)
+    joint_velocity_scale: float = 1.0  # JointState velocities × this: a velocity field not in rad/s (positions right)
+    gyro_scale: float = 1.0  # angular_velocity × this (180/π: a gyro that reports deg/s)
+    accel_noise: float = 0.0  # extra white noise σ [m/s²] on every accelerometer axis (a cheap, shaking IMU)
+    # The label sensor frame's orientation in base_link (rpy [deg]) when its poses are not REP-103: the
+    # labels are then the sensor frame's 3D pose in the sensor frame at the start (OPTICAL_RPY_DEG: a
+    # camera optical frame, z forward, x right, y down). None: planar poses in a gravity-aligned frame.
+    label_rpy_deg: tuple[float, float, float] | None = None
+    wheels: str = "joint_state"  # joint_state: JointState and wheel odometry; odometry: wheel odometry only
+    urdf: bool = False  # record /robot_description (the URDF, std_msgs/String) and /tf_static (the IMU joint)
     chi: float | None = None  # one floor everywhere with this skid-steer track factor (None: the room's floors)
     stamp_jitter: bool = True  # header-stamp jitter (IMU σ 0.2 ms, wheels and labels σ 1 ms)
     mishaps: bool = True  # one IMU message out of order, one duplicated JointState, one extra 2 s label gap
@@ -85,11 +100,22 @@ class _Msgs:
     def vec(self, v):
         return self.T["geometry_msgs/msg/Vector3"](x=float(v[0]), y=float(v[1]), z=float(v[2]))
 
-    def pose(self, x, y, z, yaw):
+    def pose(self, x, y, z, yaw, quat=None):
         T = self.T
-        q = T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
+        qx, qy, qz, qw = quat if quat is not None else (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
+        q = T["geometry_msgs/msg/Quaternion"](x=float(qx), y=float(qy), z=float(qz), w=float(qw))
         return T["geometry_msgs/msg/Pose"](
             position=T["geometry_msgs/msg/Point"](x=float(x), y=float(y), z=float(z)), orientation=q
+        )
+
+    def transform(self, stamp_ns: int, parent: str, child: str, xyz, quat):
+        T = self.T
+        tf = T["geometry_msgs/msg/Transform"](
+            translation=self.vec(xyz),
+            rotation=T["geometry_msgs/msg/Quaternion"](x=quat[0], y=quat[1], z=quat[2], w=quat[3]),
+        )
+        return T["geometry_msgs/msg/TransformStamped"](
+            header=self.header(stamp_ns, parent), child_frame_id=child, transform=tf
         )
 
     def imu(self, stamp_ns: int, seq: int, gyro, acc):
@@ -128,9 +154,9 @@ class _Msgs:
             twist=tw,
         )
 
-    def label(self, label_type: str, stamp_ns: int, seq: int, x: float, y: float, yaw: float):
+    def label(self, label_type: str, stamp_ns: int, seq: int, x: float, y: float, yaw: float, z=0.3, quat=None):
         T = self.T
-        p = self.pose(x, y, 0.3, yaw)
+        p = self.pose(x, y, z, yaw, quat)
         if label_type == "nav_msgs/msg/Odometry":
             return self.odometry(stamp_ns, seq, "t265_odom_frame", "t265_pose_frame", p)
         h = self.header(stamp_ns, "t265_odom_frame", seq)
@@ -159,10 +185,13 @@ def _jitter(rng, n: int, sigma: float, q: Quirks) -> np.ndarray:
     return np.round(rng.normal(0, sigma, n) * 1e9).astype(np.int64)
 
 
-def _imu_messages(m: _Msgs, raw, rng, q: Quirks) -> list:
+def _imu_messages(m: _Msgs, raw, rng, q: Quirks, seed: int) -> list:
     """IMU on its mount (v_imu = Rᵀ v_base), one message of every q.imu_every physics steps."""
     R = rpy_matrix(*(math.radians(v) for v in q.imu_rpy_deg))
-    acc_i, gyro_i = q.accel_sign * raw.imu_acc @ R, raw.imu_gyro @ R  # row-vector form of Rᵀ v
+    acc = raw.imu_acc
+    if q.accel_noise:  # its own generator: the other streams stay those of the plain example bag
+        acc = acc + np.random.default_rng(seed + 2000).normal(0.0, q.accel_noise, acc.shape)
+    acc_i, gyro_i = q.accel_sign * acc @ R, q.gyro_scale * raw.imu_gyro @ R  # row-vector form of Rᵀ v
     k_all = np.arange(q.imu_every - 1, len(raw), q.imu_every)
     t_true = _to_ns(raw.t[k_all] + q.imu_time_offset_s)
     stamp = t_true + _jitter(rng, len(k_all), 0.2e-3, q)
@@ -190,12 +219,13 @@ def _wheel_messages(m: _Msgs, raw, rng, params, q: Quirks) -> list:
     for j, k in enumerate(wk.tolist()):
         vl, vr = raw.wheel_speed[k]
         al, ar = raw.wheel_angle[k]
-        vel = np.array([vl, vl, vr, vr]) / r_nom * signs * q.joint_velocity_scale
-        pos = np.array([al, al, ar, ar]) * signs
-        js = m.joint_state(int(stamp[j]), j, pos, vel)
-        out.append((int(recv[j]), JOINT_TOPIC, js))
-        if q.mishaps and j == len(wk) // 2:
-            out.append((int(recv[j]) + 1, JOINT_TOPIC, js))  # a duplicate (driver re-sent it)
+        vel = np.array([vl, vl, vr, vr]) / r_nom * signs * q.encoder_scale * q.joint_velocity_scale
+        pos = np.array([al, al, ar, ar]) * signs * q.encoder_scale
+        if q.wheels == "joint_state":
+            js = m.joint_state(int(stamp[j]), j, pos, vel)
+            out.append((int(recv[j]), JOINT_TOPIC, js))
+            if q.mishaps and j == len(wk) // 2:
+                out.append((int(recv[j]) + 1, JOINT_TOPIC, js))  # a duplicate (driver re-sent it)
         v, om = 0.5 * (vl + vr), (vr - vl) / track
         odom_pose = se2.compose(odom_pose, np.array([v * dt, 0.0, om * dt]))
         pose = m.pose(odom_pose[0], odom_pose[1], 0, odom_pose[2])
@@ -214,16 +244,113 @@ def _label_messages(m: _Msgs, raw, trace, rng, q: Quirks, label_type: str, label
     err[:, 2] = se2.wrap(err[:, 2])
     base = truth + np.stack([np.interp(t_lab, trace.t, err[:, i]) for i in range(3)], axis=1)
     ext = np.array([EXAMPLE_LABEL_EXTRINSIC[0], EXAMPLE_LABEL_EXTRINSIC[1], math.radians(EXAMPLE_LABEL_EXTRINSIC[2])])
-    world = se2.compose(np.array(EXAMPLE_WORLD), se2.compose(base, ext))
-    world[:, :2] *= q.label_scale
     idx = np.minimum(np.ceil(t_lab / DT - 1e-9).astype(int), len(trace.t) - 1)
     keep = trace.label_valid[idx]
     if q.mishaps:
         keep &= ~((t_lab >= gap0) & (t_lab < gap0 + 2.0))
     stamp = _to_ns(t_lab + q.label_time_offset_s) + _jitter(rng, len(t_lab), 1e-3, q)
     recv = stamp + rng.integers(20_000_000, 40_000_000, len(t_lab))
+    if q.label_rpy_deg is not None:
+        p, quat = _sensor_frame_poses(base, ext, q.label_rpy_deg)
+        p *= q.label_scale
+        return [
+            (
+                int(recv[j]),
+                label_topic,
+                m.label(label_type, int(stamp[j]), int(j), p[j, 0], p[j, 1], 0.0, p[j, 2], quat[j]),
+            )
+            for j in np.flatnonzero(keep)
+        ]
+    world = se2.compose(np.array(EXAMPLE_WORLD), se2.compose(base, ext))
+    world[:, :2] *= q.label_scale
     return [
         (int(recv[j]), label_topic, m.label(label_type, int(stamp[j]), int(j), *world[j])) for j in np.flatnonzero(keep)
+    ]
+
+
+def _sensor_frame_poses(base: np.ndarray, ext: np.ndarray, rpy_deg) -> tuple[np.ndarray, np.ndarray]:
+    """The label sensor's 3D pose (position (P, 3), quaternion (P, 4) x y z w) in its own frame at the
+    start, for a sensor at the planar extrinsic ext, 0.3 m up, whose frame is rotated by rpy_deg in
+    base_link: T_0⁻¹ · T_t with T_t = base_t · (extrinsic, R_BC), what a VIO that starts its map at
+    its first camera pose reports."""
+    R_bc = rpy_matrix(*(math.radians(v) for v in rpy_deg))
+    t_bc = np.array([ext[0], ext[1], 0.3])
+    R_bc = rpy_matrix(0.0, 0.0, float(ext[2])) @ R_bc
+
+    def world(b) -> tuple[np.ndarray, np.ndarray]:
+        Rz = rpy_matrix(0.0, 0.0, float(b[2]))
+        return Rz @ R_bc, np.array([b[0], b[1], 0.0]) + Rz @ t_bc
+
+    R0, p0 = world(base[0])
+    pos, quat = np.zeros((len(base), 3)), np.zeros((len(base), 4))
+    for i, b in enumerate(base):
+        R, p = world(b)
+        pos[i] = R0.T @ (p - p0)
+        quat[i] = _quaternion(R0.T @ R)
+    return pos, quat
+
+
+def _quaternion(R: np.ndarray) -> np.ndarray:
+    """(x, y, z, w) of a rotation matrix (Shepperd's method: the largest of w, x, y, z first)."""
+    tr = float(np.trace(R))
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        return np.array([(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s])
+    i = int(np.argmax(np.diag(R)))
+    j, k = (i + 1) % 3, (i + 2) % 3
+    s = 2.0 * math.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k])
+    q = np.zeros(4)
+    q[i], q[j], q[k], q[3] = 0.25 * s, (R[j, i] + R[i, j]) / s, (R[k, i] + R[i, k]) / s, (R[k, j] - R[j, k]) / s
+    return q
+
+
+def urdf_text(params, q: Quirks = Quirks()) -> str:
+    """The URDF a Jackal's robot_state_publisher would publish for this robot: base_link, the four
+    wheel joints (continuous, at ±WHEEL_XY[0] m, ±track/2, the axis of the right ones along −y as
+    their JointState counts backwards) with cylinder wheels of the nominal radius, and the IMU joint
+    with its mount."""
+    r, half = params.wheel_radius_nominal, 0.5 * params.track_geometric
+    rpy = " ".join(f"{math.radians(v):.9g}" for v in q.imu_rpy_deg)
+    wheel = (
+        '  <link name="{n}_link"><visual><origin xyz="0 0 0" rpy="1.5708 0 0"/><geometry>'
+        '<cylinder radius="{r}" length="0.04"/></geometry></visual><collision><origin xyz="0 0 0" rpy="1.5708 0 0"/>'
+        '<geometry><cylinder radius="{r}" length="0.04"/></geometry></collision></link>\n'
+        '  <joint name="{n}_joint" type="continuous"><parent link="chassis_link"/><child link="{n}_link"/>'
+        '<origin xyz="{x} {y} 0.0345" rpy="0 0 0"/><axis xyz="0 {a} 0"/></joint>\n'
+    )
+    sign = dict(zip(JOINTS, JOINT_SIGNS))  # the axis of a joint that counts backwards points along −y
+    wheels = "".join(
+        wheel.format(
+            n=f"{fr}_{side}_wheel",
+            r=r,
+            x=WHEEL_XY[0] * (1 if fr == "front" else -1),
+            y=half * sy,
+            a=int(sign[f"{fr}_{side}_wheel_joint"]),
+        )
+        for fr in ("front", "rear")
+        for side, sy in (("left", 1), ("right", -1))
+    )
+    return (
+        '<?xml version="1.0"?>\n<robot name="jackal">\n  <link name="base_link"/>\n'
+        '  <link name="chassis_link"><visual><geometry><box size="0.42 0.31 0.184"/></geometry></visual></link>\n'
+        '  <joint name="chassis_joint" type="fixed"><parent link="base_link"/><child link="chassis_link"/>'
+        '<origin xyz="0 0 0" rpy="0 0 0"/></joint>\n'
+        + wheels
+        + '  <link name="imu_link"/>\n  <joint name="imu_joint" type="fixed"><parent link="base_link"/>'
+        f'<child link="imu_link"/><origin xyz="0.0 0.0 0.05" rpy="{rpy}"/></joint>\n</robot>\n'
+    )
+
+
+def _urdf_messages(m: _Msgs, params, q: Quirks, t0_ns: int) -> list:
+    """/robot_description (latched, once) and /tf_static with the fixed joints, at the start."""
+    R = rpy_matrix(*(math.radians(v) for v in q.imu_rpy_deg))
+    tfs = [
+        m.transform(t0_ns, "base_link", "chassis_link", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)),
+        m.transform(t0_ns, "base_link", "imu_link", (0.0, 0.0, 0.05), tuple(float(v) for v in _quaternion(R))),
+    ]
+    return [
+        (t0_ns, URDF_TOPIC, m.T["std_msgs/msg/String"](data=urdf_text(params, q))),
+        (t0_ns, TF_STATIC_TOPIC, m.T["tf2_msgs/msg/TFMessage"](transforms=tfs)),
     ]
 
 
@@ -233,26 +360,33 @@ def true_topic_map(fmt: str, params, q: Quirks = Quirks()) -> dict:
     imu: dict = {"topic": IMU_TOPIC, "rotation": {"rpy_deg": list(q.imu_rpy_deg)}}
     if q.accel_sign < 0:
         imu["accel_scale"] = -1.0
+    if q.gyro_scale != 1.0:
+        imu["gyro_scale"] = 1.0 / q.gyro_scale
     if q.imu_time_offset_s:
         imu["time_offset_s"] = -q.imu_time_offset_s
     labels: dict = {"topic": label_topic, "extrinsic": list(EXAMPLE_LABEL_EXTRINSIC)}
+    if q.label_rpy_deg is not None:
+        labels["rotation"] = {"rpy_deg": list(q.label_rpy_deg)}
     if q.label_scale != 1.0:
         labels["scale"] = q.label_scale
     if q.label_time_offset_s:
         labels["time_offset_s"] = -q.label_time_offset_s
     wheel_gap = max(0.2, round(3 * q.wheel_every / 200.0, 2))
     imu_gap = max(0.1, round(3 * q.imu_every / 200.0, 2))
+    wheels: dict = {
+        "topic": JOINT_TOPIC,
+        "type": "joint_state",
+        "field": "velocity" if q.joint_velocity_scale == 1.0 else "position",
+        "radius": params.wheel_radius_nominal,
+        "joints": [
+            {"name": n, "side": "left" if "left" in n else "right", "sign": int(s)} for n, s in zip(JOINTS, JOINT_SIGNS)
+        ],
+    }
+    if q.wheels == "odometry":
+        wheels = {"topic": ODOM_TOPIC, "type": "odometry", "track": round(params.track_nominal, 6)}
     return {
         "imu": imu,
-        "wheels": {
-            "topic": JOINT_TOPIC,
-            "type": "joint_state",
-            "radius": params.wheel_radius_nominal,
-            "joints": [
-                {"name": n, "side": "left" if "left" in n else "right", "sign": int(s)}
-                for n, s in zip(JOINTS, JOINT_SIGNS)
-            ],
-        },
+        "wheels": wheels,
         "labels": labels,
         "fusion": {"label_gap_s": 0.2, "wheel_gap_s": wheel_gap, "imu_gap_s": imu_gap},
         "stamps": "header",
@@ -294,16 +428,16 @@ def make_example_bag(
     m = _Msgs(ts, fmt == "bag")
     label_topic, label_type = LABEL_TOPICS[fmt]
     gap0 = 0.4 * duration_s if label_gap_at is None else label_gap_at
-    out = _imu_messages(m, trace.raw, rng, quirks)
+    out = _imu_messages(m, trace.raw, rng, quirks, seed)
     out += _wheel_messages(m, trace.raw, rng, params, quirks)
     out += _label_messages(m, trace.raw, trace, rng, quirks, label_type, label_topic, gap0)
     out.sort(key=lambda r: r[0])  # a recorder writes in receive order
-    types = {
-        IMU_TOPIC: "sensor_msgs/msg/Imu",
-        JOINT_TOPIC: "sensor_msgs/msg/JointState",
-        ODOM_TOPIC: "nav_msgs/msg/Odometry",
-        label_topic: label_type,
-    }
+    types = {IMU_TOPIC: "sensor_msgs/msg/Imu", ODOM_TOPIC: "nav_msgs/msg/Odometry", label_topic: label_type}
+    if quirks.wheels == "joint_state":
+        types[JOINT_TOPIC] = "sensor_msgs/msg/JointState"
+    if quirks.urdf:
+        out = _urdf_messages(m, params, quirks, out[0][0] - 1) + out
+        types.update({URDF_TOPIC: "std_msgs/msg/String", TF_STATIC_TOPIC: "tf2_msgs/msg/TFMessage"})
     _write(path, fmt, ts, types, out)
     return ExampleBag(
         path=path,

@@ -1,0 +1,106 @@
+"""Wheel joints of a sensor_msgs/JointState: speeds from the velocity field or from the positions.
+
+A JointState carries each wheel's angle (position) and, usually, its rate (velocity). Drivers do not
+always fill the velocity in rad/s: a TurtleBot3's `velocity` reads about 0.007× the derivative of
+its `position` on the real robot (a motor-unit rate), other drivers leave it empty or zero. The
+positions are the encoder counts themselves, so they are the reference: every message's positions
+are differentiated on the stream's own header stamps and compared with its velocities, and the
+wheel speeds come from the field the topic map names (``wheels.field``).
+
+A position difference spans at least BASELINE_S (about one 40 ms grid period, as encoders count
+ticks over their sample interval): over a single 20 ms message period, 1 ms of stamp jitter is a 5 %
+error on the speed. It is the mean speed about the middle of its span, and is stamped half a grid
+period later: a fused sample at t describes the interval (t − 40 ms, t] (common/io/fusion.py), as the
+IMU's interval mean and a velocity field counted over the last 40 ms do.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from odomlearn.common.io.fusion import GRID_NS
+
+BASELINE_S = 0.035  # shortest span a position difference is taken over [s]
+MOVING = 0.1  # rad/s: joint rates below this are left out of the comparison (rest, creep)
+MIN_COMPARED = 50  # joint samples the comparison needs
+AGREE, PLAUSIBLE = 0.03, 0.10  # |velocity / d(position)/dt − 1| below: same unit; above PLAUSIBLE: another unit
+R_AGREE = 0.9  # correlation of the two fields needed to call them the same signal
+
+
+@dataclass
+class FieldComparison:
+    """The velocity field against the derivative of the position field, over the moving samples."""
+
+    ratio: float  # velocity / (d position / dt): 1 when the velocity is in rad/s; 0 when it is empty or zero
+    r: float  # their correlation (through zero)
+    n: int  # joint samples compared
+
+    @property
+    def agrees(self) -> bool:
+        return abs(self.ratio - 1) <= AGREE and self.r >= R_AGREE
+
+    @property
+    def other_unit(self) -> bool:
+        """The velocity is not the positions' rate in rad/s: another unit, another signal, or empty."""
+        return abs(self.ratio - 1) > PLAUSIBLE or self.r < R_AGREE
+
+    def line(self) -> str:
+        return f"{self.ratio:.3g}× the derivative of position (r = {self.r:+.2f} over {self.n} joint samples)"
+
+
+class JointDerivative:
+    """The positions of the mapped joints differentiated over ≥ BASELINE_S on the message stamps,
+    and the running comparison of the velocity field with them."""
+
+    def __init__(self, n_joints: int, max_gap_s: float) -> None:
+        self.n, self.max_gap_ns = n_joints, max(int(max_gap_s * 1e9), int(2 * BASELINE_S * 1e9))
+        self.hist: deque[tuple[int, np.ndarray, np.ndarray | None]] = deque(maxlen=512)
+        self.out_of_order = 0
+        self._vp = self._pp = self._vv = 0.0
+        self._count = 0
+        self.with_velocity = 0  # messages compared that carried velocities
+
+    def add(self, t_ns: int, pos: np.ndarray, vel: np.ndarray | None) -> tuple[int, np.ndarray] | None:
+        """(stamp, joint rates (n,) [rad/s], NaN where a joint is missing) for this message, or None
+        (the first messages, a gap, or a stamp not after the previous one); the stamp is the middle of
+        the span plus half a grid period."""
+        if self.hist and t_ns <= self.hist[-1][0]:
+            self.out_of_order += 1  # a duplicate or a late message: its span would be ≤ 0
+            return None
+        base = None
+        for t_j, p_j, v_j in reversed(self.hist):
+            if t_ns - t_j >= BASELINE_S * 1e9:
+                base = (t_j, p_j, v_j)
+                break
+        if base is not None:
+            while self.hist[0][0] < base[0]:
+                self.hist.popleft()  # later messages span from base or a newer one, never from these
+        self.hist.append((t_ns, pos, vel))
+        if base is None or t_ns - base[0] > self.max_gap_ns:
+            return None  # a gap: no rate across it
+        t_j, p_j, v_j = base
+        rate = (pos - p_j) / ((t_ns - t_j) * 1e-9)
+        if vel is not None and v_j is not None:
+            self._compare(rate, 0.5 * (vel + v_j))  # the velocity's mean over the same span
+        return (t_ns + t_j) // 2 + GRID_NS // 2, rate
+
+    def _compare(self, rate: np.ndarray, vel: np.ndarray) -> None:
+        ok = np.isfinite(rate) & np.isfinite(vel) & (np.abs(rate) > MOVING)
+        if ok.any():
+            self.with_velocity += 1
+            self._vp += float(np.dot(vel[ok], rate[ok]))
+            self._pp += float(np.dot(rate[ok], rate[ok]))
+            self._vv += float(np.dot(vel[ok], vel[ok]))
+            self._count += int(ok.sum())
+
+    def comparison(self) -> FieldComparison | None:
+        if self._count < MIN_COMPARED or self._pp <= 0:
+            return None
+        # Both fields carry noise (position differences most): the ratio of their norms, signed by their
+        # product, is not pulled toward 0 as a least-squares slope on a noisy regressor would be.
+        ratio = float(np.sign(self._vp) * np.sqrt(self._vv / self._pp))
+        r = float(self._vp / np.sqrt(self._vv * self._pp)) if self._vv > 0 else 0.0
+        return FieldComparison(ratio, r, self._count)
