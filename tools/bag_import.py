@@ -22,7 +22,7 @@ from odomlearn.common.io.bags import BagError
 from odomlearn.common.io.fused import FusedWriter
 from odomlearn.common.odometry.robot import RobotDescription
 from odomlearn.common.runtime import cli
-from odomlearn.common.sim.example_bag import LABEL_TOPICS, make_example_bag
+from odomlearn.common.sim.example_bag import DEFECTS, LABEL_TOPICS, make_example_bag, with_defects
 from odomlearn.common.wire.channels import DT
 
 log = logging.getLogger("odomlearn.import")
@@ -58,6 +58,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.add_argument("--example-duration", type=float, default=300.0, help="seconds of driving")
     g.add_argument("--example-seed", type=int, default=0, help="simulator seed")
+    g.add_argument(
+        "--example-defect",
+        action="append",
+        choices=tuple(DEFECTS),
+        metavar="NAME",
+        help="give the example bag a defect a real recording has (repeatable): "
+        + "; ".join(f"{k}: {v[1]}" for k, v in DEFECTS.items()),
+    )
     return p
 
 
@@ -77,9 +85,11 @@ def _run(args, robot: RobotDescription) -> int:
             dest = dest.with_suffix(".bag")
         if dest.exists():
             raise BagError(f"{dest} exists already, not overwriting")
-        ex = make_example_bag(dest, args.example_format, args.example_duration, args.example_seed)
+        quirks = with_defects(args.example_defect or [])
+        ex = make_example_bag(dest, args.example_format, args.example_duration, args.example_seed, quirks=quirks)
+        defects = f", with {', '.join(args.example_defect)}" if args.example_defect else ""
         print(
-            f"wrote {dest}: {args.example_duration:g} s of simulated Jackal driving ({args.example_format}); "
+            f"wrote {dest}: {args.example_duration:g} s of simulated Jackal driving ({args.example_format}{defects}); "
             f"the true topic map (compare with --propose):"
         )
         print(yaml.safe_dump(ex.topic_map, sort_keys=False, default_flow_style=None).rstrip())

@@ -107,7 +107,7 @@ def calibrate_bag(bag, topic_map: str | None, robot: RobotDescription, name: str
         tm = prop.topic_map()
         log.info("no --topic-map: starting from the proposed map")
     first: tuple[calibration.consistency.Analysis, TopicMap] | None = None
-    given, geometry = robot, []
+    given, geometry = robot, list[str]()
     for i in range(MAX_PASSES):
         fused, stats = _import(bag, tm, robot)
         if i == 0:

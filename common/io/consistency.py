@@ -213,22 +213,37 @@ def analyze(
         return a
     labels = bool(has_labels and sig.valid.any())
     mount = estimate_mount(sig, robot, use_labels=False)
-    r_gw = _yaw_correlations(sig, robot, False)[0]
+    # An IMU lag (150 ms on one real robot) blurs every IMU-against-wheels estimate: it is measured
+    # first and undone for them (the offset finding still reports it as measured).
+    sig_m = sig
+    imu_lag = _imu_lag(corrected(sig, mount), robot)
+    if imu_lag is not None and abs(imu_lag) > OFFSET_WARN:
+        sig_m = sig.with_imu(signals.shifted(sig.acc, imu_lag), signals.shifted(sig.gyro, imu_lag))
+        mount = estimate_mount(sig_m, robot, use_labels=False)
+    r_gw = _yaw_correlations(sig_m, robot, False)[0]
     # The label frame is measured against the robot's yaw rate: only when the gyro and the wheels
     # agree on it (else the yaw vote below, with the labels as they are, says which one is inverted).
     if labels and (r_gw is None or r_gw > -R_CLEAR):
-        labels = label_frame.check(a, corrected(sig, mount), _yaw_rate(sig, mount, robot), ev, tm)
+        labels = label_frame.check(a, corrected(sig_m, mount), _yaw_rate(sig_m, mount, robot), ev, tm)
     if labels:
-        mount = estimate_mount(sig, robot)
-    _check_yaw(a, sig, robot, labels, tm)
+        mount = estimate_mount(sig_m, robot)
+    _check_yaw(a, sig_m, robot, labels, tm)
     a.mount = mount
     _check_mount(a, mount, rotation, tm)
-    sig_c = corrected(sig, mount if mount is not None and not a.refusals else None)
-    offsets = _measure_offsets(a, sig_c, robot, labels)
-    scales.check(a, sig_c, robot, tm, ev, labels)
+    use = mount if mount is not None and not a.refusals else None
+    offsets = _measure_offsets(a, corrected(sig, use), robot, labels)
+    scales.check(a, corrected(sig_m, use), robot, tm, ev, labels)
     for role, lag_s in offsets:
         _offset_finding(a, role, lag_s, tm)
     return a
+
+
+def _imu_lag(sig: Signals, robot: RobotDescription) -> float | None:
+    _, w_wheel = wheel_twist(sig.v_l, sig.v_r, robot.track_eff)
+    if (np.abs(w_wheel) > 0.1).sum() * DT < MIN_TURN_S:
+        return None
+    lag_s, r = lag(sig.gyro[:, 2], w_wheel)
+    return lag_s if r > R_CLEAR else None
 
 
 def _yaw_rate(sig: Signals, mount: MountEstimate | None, robot: RobotDescription) -> np.ndarray:

@@ -16,6 +16,7 @@ IMU's interval mean and a velocity field counted over the last 40 ms do.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -57,23 +58,23 @@ class JointDerivative:
 
     def __init__(self, n_joints: int, max_gap_s: float) -> None:
         self.n, self.max_gap_ns = n_joints, max(int(max_gap_s * 1e9), int(2 * BASELINE_S * 1e9))
-        self.hist: deque[tuple[int, np.ndarray, np.ndarray | None]] = deque(maxlen=512)
+        self.hist: deque[tuple[int, list[float], list[float] | None]] = deque(maxlen=512)
         self.out_of_order = 0
         self._vp = self._pp = self._vv = 0.0
         self._count = 0
         self.with_velocity = 0  # messages compared that carried velocities
 
-    def add(self, t_ns: int, pos: np.ndarray, vel: np.ndarray | None) -> tuple[int, np.ndarray] | None:
-        """(stamp, joint rates (n,) [rad/s], NaN where a joint is missing) for this message, or None
-        (the first messages, a gap, or a stamp not after the previous one); the stamp is the middle of
-        the span plus half a grid period."""
+    def add(self, t_ns: int, pos: list[float], vel: list[float] | None) -> tuple[int, list[float]] | None:
+        """(stamp, joint rates [rad/s], NaN where a joint is missing) for this message, or None (the
+        first messages, a gap, or a stamp not after the previous one); the stamp is the middle of the
+        span plus half a grid period. Plain floats: this runs once per message."""
         if self.hist and t_ns <= self.hist[-1][0]:
             self.out_of_order += 1  # a duplicate or a late message: its span would be ≤ 0
             return None
         base = None
-        for t_j, p_j, v_j in reversed(self.hist):
-            if t_ns - t_j >= BASELINE_S * 1e9:
-                base = (t_j, p_j, v_j)
+        for entry in reversed(self.hist):
+            if t_ns - entry[0] >= BASELINE_S * 1e9:
+                base = entry
                 break
         if base is not None:
             while self.hist[0][0] < base[0]:
@@ -82,19 +83,22 @@ class JointDerivative:
         if base is None or t_ns - base[0] > self.max_gap_ns:
             return None  # a gap: no rate across it
         t_j, p_j, v_j = base
-        rate = (pos - p_j) / ((t_ns - t_j) * 1e-9)
+        dt = (t_ns - t_j) * 1e-9
+        rate = [(p - q) / dt for p, q in zip(pos, p_j)]
         if vel is not None and v_j is not None:
-            self._compare(rate, 0.5 * (vel + v_j))  # the velocity's mean over the same span
+            self._compare(rate, [0.5 * (a + b) for a, b in zip(vel, v_j)])  # the velocity's mean over the span
         return (t_ns + t_j) // 2 + GRID_NS // 2, rate
 
-    def _compare(self, rate: np.ndarray, vel: np.ndarray) -> None:
-        ok = np.isfinite(rate) & np.isfinite(vel) & (np.abs(rate) > MOVING)
-        if ok.any():
-            self.with_velocity += 1
-            self._vp += float(np.dot(vel[ok], rate[ok]))
-            self._pp += float(np.dot(rate[ok], rate[ok]))
-            self._vv += float(np.dot(vel[ok], vel[ok]))
-            self._count += int(ok.sum())
+    def _compare(self, rate: list[float], vel: list[float]) -> None:
+        used = False
+        for r, v in zip(rate, vel):
+            if abs(r) > MOVING and math.isfinite(r) and math.isfinite(v):
+                self._vp += v * r
+                self._pp += r * r
+                self._vv += v * v
+                self._count += 1
+                used = True
+        self.with_velocity += used
 
     def comparison(self) -> FieldComparison | None:
         if self._count < MIN_COMPARED or self._pp <= 0:

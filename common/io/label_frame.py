@@ -2,7 +2,8 @@
 
 Whatever convention a label sensor uses, in its own frame its velocity points along the robot's
 forward axis when the robot drives, and its angular velocity along the robot's up axis when it
-turns. So the sensor-frame velocity against the wheels' forward speed gives the forward axis, the
+turns. So the sensor-frame velocity against the wheels' forward speed gives the forward axis (the
+yaw rate as a second regressor takes the lever arm of a sensor ahead of base_link out), the
 sensor-frame angular velocity against the gyro's yaw rate gives the up axis, and together the
 orientation of the label sensor in base_link (R_BC, v_base = R_BC · v_sensor): a camera optical
 frame (z forward, x right, y down) comes out as rpy (−90°, 0, −90°), a y-up mocap body as (90°, 0,
@@ -55,17 +56,29 @@ def estimate(sig: Signals, lm: LabelMotion, yaw_rate: np.ndarray) -> tuple[np.nd
     """(R_BC, r of the up axis with the yaw rate, r of the forward axis with the wheel speed, angle
     [deg] between the label world's z and the sensor's up axis), or None without enough motion."""
     v = 0.5 * (sig.v_l + sig.v_r)
-    turning = lm.ok & (np.abs(yaw_rate) > 0.1)
-    moving = lm.ok & (np.abs(v) > 0.05)
+    w_abs, v_abs = np.linalg.norm(lm.w, axis=1), np.linalg.norm(lm.v, axis=1)
+    # A VIO glitch (a relocalisation, a jump) is one huge step: no sensor on the robot turns much
+    # faster than the robot does, or moves much faster than its wheels (in the labels' own unit).
+    ok = lm.ok & (w_abs < 2 * np.abs(yaw_rate) + 1.0)
+    moving0 = ok & (np.abs(v) > 0.05)
+    if moving0.sum() > 10:
+        unit_ratio = float(np.median(v_abs[moving0]) / np.median(np.abs(v[moving0])))
+        ok &= v_abs < unit_ratio * (2 * np.abs(v) + 0.2)
+    turning = ok & (np.abs(yaw_rate) > 0.1)
+    moving = ok & (np.abs(v) > 0.05)
     if turning.sum() * DT < MIN_TURN_S or moving.sum() * DT < MIN_MOVE_S:
         return None
     z = unit((lm.w[turning] * yaw_rate[turning, None]).sum(axis=0))
-    x = (lm.v[moving] * v[moving, None]).sum(axis=0)
-    x = unit(x - np.dot(x, z) * z)
+    # The sensor's velocity = forward speed · x + yaw rate · (z × lever arm): both regressors at once,
+    # so that a camera ahead of base_link (and a skid-steer's sideways slip in turns, also ∝ the yaw
+    # rate) does not turn the forward axis toward the side the robot mostly turned to.
+    sel = moving | turning
+    coef, *_ = np.linalg.lstsq(np.stack([v[sel], yaw_rate[sel]], axis=1), lm.v[sel], rcond=None)
+    x = unit(coef[0] - np.dot(coef[0], z) * z)
     R_cb = np.stack([x, np.cross(z, x), z], axis=1)  # columns: base_link's axes in sensor coordinates
     r_up = corr(lm.w[turning] @ z, yaw_rate[turning])
     r_fwd = corr(lm.v[moving] @ x, v[moving])
-    cos = np.clip(lm.world_z[lm.ok] @ z, -1.0, 1.0)
+    cos = np.clip(lm.world_z[ok] @ z, -1.0, 1.0)
     tilt = float(np.degrees(np.arccos(np.median(cos))))
     return R_cb.T, r_up, r_fwd, tilt
 

@@ -408,20 +408,17 @@ def _joint_rates(msgs: list, names: list[str]) -> tuple[dict, dict, FieldCompari
     pos: dict[str, list] = {n: [] for n in names}
     for stamp, _, m in sorted(msgs, key=lambda r: r[0]):
         where = {name: i for i, name in enumerate(m.name)}
-        idx = np.array([where.get(n, -1) for n in names])
+        idx = [where.get(n, -1) for n in names]
         have_v, have_p = len(m.velocity) == len(m.name) > 0, len(m.position) == len(m.name) > 0
-        v = np.where(idx >= 0, np.asarray(m.velocity, dtype=np.float64)[np.maximum(idx, 0)], np.nan) if have_v else None
-        if v is not None:
-            for n, x in zip(names, v):
-                if np.isfinite(x):
-                    vel[n].append((stamp, float(x)))
+        v = [float(m.velocity[i]) if i >= 0 else math.nan for i in idx] if have_v else None
+        for n, x in zip(names, v or []):
+            if math.isfinite(x):
+                vel[n].append((stamp, x))
         if have_p:
-            p = np.where(idx >= 0, np.asarray(m.position, dtype=np.float64)[np.maximum(idx, 0)], np.nan)
-            d = deriv.add(stamp, p, v)
-            if d is not None:
-                for n, x in zip(names, d[1]):
-                    if np.isfinite(x):
-                        pos[n].append((d[0], float(x)))
+            d = deriv.add(stamp, [float(m.position[i]) if i >= 0 else math.nan for i in idx], v)
+            for n, x in zip(names, d[1] if d is not None else []):
+                if math.isfinite(x):
+                    pos[n].append((d[0], x))
     return vel, pos, deriv.comparison()
 
 

@@ -36,7 +36,6 @@ from odomlearn.common.io.signals import (
     label_rates,
     near,
     rest,
-    shifted,
     smooth,
 )
 from odomlearn.common.odometry.robot import RobotDescription
@@ -83,13 +82,11 @@ class AccelScale:
         return f"{self.k:.3f} (95 % {self.lo:.2f}–{self.hi:.2f}, {self.n} accelerations)"
 
 
-def accel_wheel_scale(
-    sig: Signals, imu_lag_s: float = 0.0, pitch: bool = True, seconds: float = 0.5
-) -> AccelScale | None:
+def accel_wheel_scale(sig: Signals, pitch: bool = True, seconds: float = 0.5) -> AccelScale | None:
     """True speed / wheel speed from the accelerometer alone (metric, unlike labels and encoders):
     the forward specific force integrated over 0.5 s windows against the wheels' change of speed.
-    The IMU's measured lag against the wheels is undone first (a 150 ms lag alone pulls the ratio
-    to 0.6). pitch: the chassis pitches on its tyres when it accelerates, which tilts gravity into
+    The IMU's lag against the wheels must be undone first (the caller does: a 150 ms lag alone
+    pulls the ratio to 0.6). pitch: the chassis pitches on its tyres when it accelerates, which tilts gravity into
     the forward axis (f_x = a − g·sin θ): θ is the gyro's pitch rate integrated and high-passed
     over 2 s (the robot is level on average); off when the gyro's scale is in doubt. The interval
     is a block jackknife over 10 stretches of the drive (bias drift and vibration are not white)."""
@@ -97,11 +94,9 @@ def accel_wheel_scale(
     v = 0.5 * (sig.v_l + sig.v_r)
     at_rest = rest(sig)
     few = at_rest.sum() < 25
-    acc = shifted(sig.acc[:, 0], imu_lag_s) if imu_lag_s else sig.acc[:, 0]
-    a = acc - (0.0 if few else float(np.median(sig.acc[at_rest, 0])))
+    a = sig.acc[:, 0] - (0.0 if few else float(np.median(sig.acc[at_rest, 0])))
     if pitch:
-        gy = shifted(sig.gyro[:, 1], imu_lag_s) if imu_lag_s else sig.gyro[:, 1]
-        wy = gy - (0.0 if few else float(np.median(sig.gyro[at_rest, 1])))
+        wy = sig.gyro[:, 1] - (0.0 if few else float(np.median(sig.gyro[at_rest, 1])))
         theta = np.cumsum(wy) * DT
         n_hp = int(round(2.0 / DT))
         a = a + G * (theta - np.convolve(theta, np.ones(n_hp) / n_hp, "same"))
@@ -200,9 +195,9 @@ def _speed_scale(acc: AccelScale | None, labels: tuple[float, float] | None) -> 
 
 
 def check(a: Analysis, sig: Signals, robot: RobotDescription, tm: TopicMap | None, ev: Evidence, labels: bool) -> None:
-    """Gyro unit, wheel geometry and label unit (each with the fix the data supports)."""
-    lag = a.estimates.get("imu_lag_s", 0.0)
-    acc = accel_wheel_scale(sig, lag)
+    """Gyro unit, wheel geometry and label unit (each with the fix the data supports). sig: the IMU
+    in base_link with its measured lag undone."""
+    acc = accel_wheel_scale(sig)
     if acc is not None:
         a.estimates["accel_wheel_scale"] = acc.k
     scale, ratios = stretch_scale(sig) if labels else (None, np.zeros(0))
@@ -211,7 +206,7 @@ def check(a: Analysis, sig: Signals, robot: RobotDescription, tm: TopicMap | Non
         q1, q3 = np.percentile(ratios, [25, 75])
         med = float(np.median(ratios))
         lab = (scale, (q3 - q1) / abs(med) if med else math.inf)
-    if not _check_rates(a, sig, robot, tm, ev, labels, acc, lab, lag):
+    if not _check_rates(a, sig, robot, tm, ev, labels, acc, lab):
         return
     if labels:
         _check_label_scale(a, scale, ratios, acc, tm)
@@ -226,7 +221,6 @@ def _check_rates(
     labels: bool,
     acc: AccelScale | None,
     lab: tuple[float, float] | None,
-    lag: float,
 ) -> bool:
     """Gyro unit and wheel geometry; False when the wheel speeds are refused (the label scale is
     then not checked against them)."""
@@ -244,11 +238,11 @@ def _check_rates(
         a.estimates["gyro_label_ratio"] = gl[0]
         g, against = gl[0], f"the labels' (r = {gl[1]:+.2f})"
     else:
-        acc0 = accel_wheel_scale(sig, lag, pitch=False)  # no pitch term: the gyro is the suspect
+        acc0 = accel_wheel_scale(sig, pitch=False)  # no pitch term: the gyro is the suspect
         s_w = 1.0 / acc0.k if acc0 is not None and acc0.determined else 1.0
         g = s_w / rho
         against = f"the wheels' through the effective track ({track:.4f} m against {robot.track_eff:.4f} m" + (
-            f"; the accelerometer puts true speed at {acc0.text()}× the wheels')" if s_w != 1.0 else ")"
+            f"; the accelerometer puts true speed at {acc0.text()}× the wheels')" if acc0 and s_w != 1.0 else ")"
         )
     for target, unit, factor in ((DEG, "deg/s, not rad/s (REP-103)", 1 / DEG), (1 / DEG, "rad/s ÷ 57.3", DEG)):
         if near(g, target):
@@ -364,11 +358,11 @@ def _check_track(
             fix = _track_fix(robot, track, model)
             a.add("refuse", "track", text, fix, "in the robot description: --robot-description FILE")
         return False
-    radius = " or its wheel radius" if kind != "odometry" else ""
+    or_radius = " or its wheel radius" if kind != "odometry" else ""
     a.add(
         "refuse",
         "track",
-        f"wheels: {text}: not this robot's geometry: a wrong track{radius}, and neither labels nor the accelerometer "
+        f"wheels: {text}: not this robot's geometry: a wrong track{or_radius}; neither labels nor the accelerometer "
         f"({acc.text() if acc else 'too few accelerations'}) tell which; fix: --robot-description for this robot"
         + (f" (its URDF: {model.line()})" if model is not None else ""),
     )

@@ -296,8 +296,10 @@ class MessageDecoder:
         self.radius = tm.wheels.radius or robot.wheel_radius * robot.wheel_radius_multiplier
         self.track = tm.wheels.track or robot.track_eff
         self.joint_names = [j.name for j in tm.wheels.joints]
-        self.joint_side = np.array([0 if j.side == "left" else 1 for j in tm.wheels.joints])
-        self.joint_k = np.array([j.sign * self.radius for j in tm.wheels.joints], dtype=np.float64)
+        self.joint_side = [0 if j.side == "left" else 1 for j in tm.wheels.joints]
+        self.joint_k = [j.sign * self.radius for j in tm.wheels.joints]
+        self._names: list[str] | None = None
+        self._idx: list[int] = []
         self.deriv = JointDerivative(len(self.joint_names), tm.fusion.wheel_gap_s)
         self.offset = {
             "imu": int(round(tm.imu.time_offset_s * 1e9)),
@@ -339,24 +341,20 @@ class MessageDecoder:
         if self.wheel_type == ODOMETRY_TYPE:
             v, om = float(msg.twist.twist.linear.x), float(msg.twist.twist.angular.z)
             return t, np.array(wheel_speeds(v, om, self.track))
-        names = list(msg.name)
-        self.stats.seen_joints.update(names)
-        have_v, have_p = len(msg.velocity) == len(names) > 0, len(msg.position) == len(names) > 0
+        names = msg.name
+        if names != self._names:  # the layout of a driver's messages rarely changes: map it once
+            self._names = list(names)
+            where = {name: i for i, name in enumerate(names)}
+            self._idx = [where.get(n, -1) for n in self.joint_names]
+            self.stats.seen_joints.update(names)
+        n = len(names)
+        have_v, have_p = len(msg.velocity) == n > 0, len(msg.position) == n > 0
         self.stats.no_velocity += not have_v
         self.stats.no_position += not have_p
-        where = {name: i for i, name in enumerate(names)}
-        idx = np.array([where.get(n, -1) for n in self.joint_names])
-        found = idx >= 0
-
-        def pick(values) -> np.ndarray:
-            out = np.full(len(idx), np.nan)
-            out[found] = np.asarray(values, dtype=np.float64)[idx[found]]
-            return out
-
-        vel = pick(msg.velocity) if have_v else None
+        vel = _pick(msg.velocity, self._idx) if have_v else None
         rate = None
         if have_p:  # positions are differentiated whichever field is used: the comparison needs them
-            d = self.deriv.add(t, pick(msg.position), vel)
+            d = self.deriv.add(t, _pick(msg.position, self._idx), vel)
             self.stats.fields = self.deriv.comparison()
             self.stats.position_out_of_order = self.deriv.out_of_order
             if d is not None:
@@ -369,24 +367,24 @@ class MessageDecoder:
             if vel is None:
                 return None
             w = vel
-        speeds = w * self.joint_k
-        out = np.zeros(2)
-        for side in (0, 1):
-            s = speeds[(self.joint_side == side) & np.isfinite(speeds)]
-            if len(s) == 0:
-                self.stats.incomplete += 1
-                return None
-            out[side] = s.mean()
-        return t, out
+        sums, counts = [0.0, 0.0], [0, 0]
+        for x, side, k in zip(w, self.joint_side, self.joint_k):
+            if x == x:  # not NaN (a joint this message lacks)
+                sums[side] += x * k
+                counts[side] += 1
+        if not counts[0] or not counts[1]:
+            self.stats.incomplete += 1
+            return None
+        return t, np.array([sums[0] / counts[0], sums[1] / counts[1]])
 
     def label(self, msg, recv: int) -> tuple[int, np.ndarray] | None:
         t = self._stamp("labels", msg, recv)
         msgtype = self.label_type or ODOMETRY_TYPE
         if self.keep_label_poses or self.label_R is not None:
-            pose = pose_3d(msg, msgtype)
-            if pose is None:
+            pose3 = pose_3d(msg, msgtype)
+            if pose3 is None:
                 return None
-            p, R = pose
+            p, R = pose3
             if self.keep_label_poses and len(self.stats.label_poses) < MAX_RAW_LABELS:
                 self.stats.label_poses.append((t, np.concatenate([p, R.ravel()])))
             if self.label_R is not None:
@@ -410,6 +408,11 @@ class MessageDecoder:
 
     def decode(self, role: str, msg, recv: int) -> tuple[int, np.ndarray] | None:
         return {"imu": self.imu, "wheels": self.wheels, "labels": self.label}[role](msg, recv)
+
+
+def _pick(values, idx: list[int]) -> list[float]:
+    """values[i] for each index, NaN for -1 (a mapped joint the message does not have)."""
+    return [float(values[i]) if i >= 0 else math.nan for i in idx]
 
 
 def evidence(stats: ExtractStats, stamps_ns: np.ndarray, tm: TopicMap) -> Evidence:

@@ -178,10 +178,10 @@ def parse_urdf(text: str) -> RobotModel:
     edges: dict[str, tuple[str, Transform]] = {}
     joints = []
     for j in root.findall("joint"):
-        parent, child = j.find("parent"), j.find("child")
-        if parent is None or child is None:
+        parent_el, child_el = j.find("parent"), j.find("child")
+        if parent_el is None or child_el is None:
             continue
-        p, c = parent.get("link", ""), child.get("link", "")
+        p, c = parent_el.get("link", ""), child_el.get("link", "")
         T = _origin(j)
         edges[c] = (p, T)
         axis_el = j.find("axis")  # URDF default: the joint axis is x
@@ -231,16 +231,16 @@ def read_robot_model(bag) -> RobotModel | None:
     tf_topics = [t for t, i in bag.topics.items() if i.msgtype == TF_TYPE and t.endswith("tf_static")]
     if not urdf_topics and not tf_topics:
         return None
-    text, transforms = None, []
+    text: str | None = None
+    transforms: list[tuple[str, str, np.ndarray, np.ndarray]] = []
     for topic, _, msg in bag.messages(urdf_topics + tf_topics):
         if topic in urdf_topics:
             text = text or str(msg.data)
         else:
             for tf in msg.transforms:
                 tr, rot = tf.transform.translation, tf.transform.rotation
-                transforms.append(
-                    (tf.header.frame_id, tf.child_frame_id, np.array([tr.x, tr.y, tr.z]), (rot.x, rot.y, rot.z, rot.w))
-                )
+                xyz, q = np.array([tr.x, tr.y, tr.z]), np.array([rot.x, rot.y, rot.z, rot.w])
+                transforms.append((str(tf.header.frame_id), str(tf.child_frame_id), xyz, q))
     model = None
     if text:
         try:

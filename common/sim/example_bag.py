@@ -72,6 +72,41 @@ class Quirks:
     mishaps: bool = True  # one IMU message out of order, one duplicated JointState, one extra 2 s label gap
 
 
+DEG = 180.0 / math.pi
+# Named defects (`odomlearn import --make-example-bag DIR --example-defect NAME`): each is one thing a
+# real recording gets wrong, with what the consistency checks must say about it (docs/bags.md).
+DEFECTS: dict[str, tuple[Quirks, str]] = {
+    "gyro-deg": (Quirks(gyro_scale=DEG), "the gyro reports deg/s"),
+    "joint-velocity": (
+        Quirks(joint_velocity_scale=0.007),
+        "the JointState velocity field reads 0.007× the rate of its positions (as a TurtleBot3's does)",
+    ),
+    "optical-labels": (
+        Quirks(label_rpy_deg=OPTICAL_RPY_DEG),
+        "the labels are a camera optical frame's 3D poses (z forward, x right, y down) in its first pose's frame",
+    ),
+    "noisy-accel": (
+        Quirks(accel_noise=2.0),
+        "an accelerometer with 2 m/s² of extra noise (metric labels: no label scale may be proposed)",
+    ),
+    "imu-lag": (Quirks(imu_time_offset_s=0.15), "the IMU's header stamps are 150 ms late"),
+    "odometry-gyro-deg": (
+        Quirks(wheels="odometry", gyro_scale=DEG),
+        "wheels only as the controller's nav_msgs/Odometry, and a gyro in deg/s",
+    ),
+    "urdf": (Quirks(urdf=True), "the robot's URDF on /robot_description and its IMU joint on /tf_static"),
+}
+
+
+def with_defects(names: list[str], q: Quirks = Quirks()) -> Quirks:
+    """q with the quirks of each named defect (the fields that differ from the plain example)."""
+    plain = Quirks()
+    for name in names:
+        d = DEFECTS[name][0]
+        q = replace(q, **{f: getattr(d, f) for f in d.__dataclass_fields__ if getattr(d, f) != getattr(plain, f)})
+    return q
+
+
 @dataclass
 class ExampleBag:
     path: Path
@@ -241,8 +276,9 @@ def _label_messages(m: _Msgs, raw, trace, rng, q: Quirks, label_type: str, label
     t_lab = np.arange(0.0, raw.t[-1], 1.0 / 30.0)
     truth = _interp_pose(raw.t, raw.pose, t_lab)
     err = trace.label - trace.truth
-    err[:, 2] = se2.wrap(err[:, 2])
+    err[:, 2] = np.unwrap(se2.wrap(err[:, 2]))  # continuous, so that interpolation does not cross a ±π wrap
     base = truth + np.stack([np.interp(t_lab, trace.t, err[:, i]) for i in range(3)], axis=1)
+    base[:, 2] = se2.wrap(base[:, 2])
     ext = np.array([EXAMPLE_LABEL_EXTRINSIC[0], EXAMPLE_LABEL_EXTRINSIC[1], math.radians(EXAMPLE_LABEL_EXTRINSIC[2])])
     idx = np.minimum(np.ceil(t_lab / DT - 1e-9).astype(int), len(trace.t) - 1)
     keep = trace.label_valid[idx]
