@@ -44,7 +44,6 @@ import numpy as np
 
 from odomlearn.common.io import label_frame, scales, signals
 from odomlearn.common.io.evidence import Evidence
-from odomlearn.common.io.joints import AGREE
 from odomlearn.common.io.signals import (  # noqa: F401 (the names checks and callers use from here)
     MIN_MOVE_S,
     MIN_TURN_S,
@@ -61,6 +60,7 @@ from odomlearn.common.io.signals import (  # noqa: F401 (the names checks and ca
     smooth,
     unit,
 )
+from odomlearn.common.io.wheel_fields import AGREE
 from odomlearn.common.odometry.kinematics import wheel_twist
 from odomlearn.common.odometry.robot import RobotDescription
 from odomlearn.common.wire.channels import DT
@@ -257,29 +257,43 @@ def _yaw_rate(sig: Signals, mount: MountEstimate | None, robot: RobotDescription
 
 
 def _check_wheel_field(a: Analysis, ev: Evidence) -> bool:
-    """The JointState's velocity field against its positions; False when the wheel speeds are from
-    a velocity field that is not the positions' rate (every wheel-based check would be wrong)."""
+    """The wheel message's rate field against its positions (JointState velocity against position,
+    odometry twist against pose); False when the wheel speeds are from a rate field that is not the
+    positions' rate (every wheel-based check would be wrong)."""
     c = ev.fields
     if ev.wheel_field is None or c is None:
         return True
     a.estimates["velocity_position_ratio"] = c.ratio
+    odom = ev.wheel_type == "odometry"
+    rate, pos = ("twist", "pose") if odom else ("velocity", "position")
+    kind = "odometry" if odom else "JointState"
     if ev.wheel_field == "position":
-        a.add("info", "wheels.field", f"wheels: speeds from the JointState position; its velocity reads {c.line()}")
+        a.add("info", "wheels.field", f"wheels: speeds from the {kind} {pos}; its {rate} reads {c.line()}")
         return True
-    text = f"wheels: the JointState velocity field reads {c.line()}"
+    text = f"wheels: the {kind} {rate} reads {c.line()}"
+    w = ev.twist_world
+    if odom and c.other_unit and w is not None and w.same_signal:
+        why = (
+            f"its twist is in the odometry's parent frame ({w.line()}), not in the child frame (base_link) as "
+            "REP-105 has it"
+        )
+    elif odom:
+        why = "the twist is not its pose's rate (smoothed, delayed, or in another frame)"
+    else:
+        why = "the velocity is not the joints' rate in rad/s (the positions are the encoder counts)"
     if c.other_unit:
         a.add(
             "refuse",
             "wheels.field",
-            f"{text}: the velocity is not the joints' rate in rad/s (the positions are the encoder counts)",
+            f"{text}: {why}",
             {"wheels.field": "position"},
-            "the speeds are then the positions differentiated on the message stamps",
+            f"the speeds are then the {pos}s differentiated on the message stamps",
         )
         return False
     if abs(c.ratio - 1) > AGREE:
-        a.add("warn", "wheels.field", f"{text}: the velocity field is filtered or scaled", {"wheels.field": "position"})
+        a.add("warn", "wheels.field", f"{text}: the {rate} is filtered or scaled", {"wheels.field": "position"})
     else:
-        a.add("info", "wheels.field", f"wheels: speeds from the JointState velocity ({c.line()})")
+        a.add("info", "wheels.field", f"wheels: speeds from the {kind} {rate} ({c.line()})")
     return True
 
 

@@ -3,7 +3,7 @@
 The fused stream keeps the planar label pose and the wheel speeds of the topic map's choice. Some
 causes can only be told apart with what was dropped on the way:
 
-- the JointState's other field (common/io/joints.py): a velocity field that is not the rate of the
+- the JointState's other field (common/io/wheel_fields.py): a velocity field that is not the rate of the
   positions names the field, not the wheel geometry, as the cause of wrong wheel speeds;
 - the label sensor's 3D motion: in its own frame, its velocity points along the robot's forward
   axis and its angular velocity along the robot's up axis, whatever frame convention the sensor
@@ -20,8 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from odomlearn.common.io.joints import FieldComparison
 from odomlearn.common.io.urdf import RobotModel
+from odomlearn.common.io.wheel_fields import FieldComparison
 
 
 @dataclass
@@ -37,10 +37,11 @@ class LabelMotion:
 @dataclass
 class Evidence:
     wheel_type: str | None = None  # joint_state | odometry (None: not known, a fused file)
-    wheel_field: str | None = None  # joint_state: the field the speeds were taken from
-    fields: FieldComparison | None = None  # joint_state: the velocity field against d(position)/dt
+    wheel_field: str | None = None  # velocity | position: the field the wheel speeds were taken from
+    fields: FieldComparison | None = None  # the velocity field (twist) against d(position)/dt (the pose's rate)
     label_motion: LabelMotion | None = None
     robot_model: RobotModel | None = None
+    twist_world: FieldComparison | None = None  # odometry: the twist against the pose's parent-frame velocity
 
 
 def _rotvec(R: np.ndarray) -> np.ndarray:

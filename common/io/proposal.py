@@ -4,7 +4,7 @@ Works on anything with `topics` ({name: TopicInfo(msgtype, count)}), `messages(t
 `describe()`: a bag (common/io/bags.py) or a capture of live ROS 2 topics found in the ROS graph
 (common/ros2/source.py). Topic names and types pick the candidates; the data decides the rest:
 which JointState field carries the wheel speeds (the velocity, unless it is not the rate of the
-positions: common/io/joints.py), the wheel joints' signs from the label's forward speed (when the
+positions: common/io/wheel_fields.py), the wheel joints' signs from the label's forward speed (when the
 labels move along their own heading; else the URDF's joint axes, else mostly-forward driving), the
 wheel radius and IMU mount from the recording's URDF (/robot_description, /tf_static) when it has
 one, the IMU mount from the same estimate `odomlearn calibrate` uses (common/io/consistency.py: up
@@ -28,7 +28,6 @@ import yaml
 
 from odomlearn.common.io import consistency, fixes
 from odomlearn.common.io.fusion import FusionError, Streams, fuse
-from odomlearn.common.io.joints import AGREE, FieldComparison, JointDerivative
 from odomlearn.common.io.signals import axis_aligned, corr, unit
 from odomlearn.common.io.topic_map import (
     IMU_TYPE,
@@ -46,6 +45,7 @@ from odomlearn.common.io.topic_map import (
     streams_from_rows,
 )
 from odomlearn.common.io.urdf import RobotModel, read_robot_model
+from odomlearn.common.io.wheel_fields import AGREE, FieldComparison, JointDerivative
 from odomlearn.common.odometry.robot import RobotDescription
 from odomlearn.common.odometry.rotations import matrix_rpy
 
@@ -75,7 +75,19 @@ _LABEL_WORDS = (
     "svo",
     "mavros",
 )
-_NOT_LABEL_WORDS = ("filtered", "ekf", "ukf", "wheel", "velocity_controller", "diff_drive", "cmd", "odomlearn")
+_FUSED_WORDS = ("filtered", "ekf", "ukf", "combined", "fused")  # a filter's output, not the wheels'
+_NOT_LABEL_WORDS = (
+    "filtered",
+    "ekf",
+    "ukf",
+    "combined",
+    "fused",
+    "wheel",
+    "velocity_controller",
+    "diff_drive",
+    "cmd",
+    "odomlearn",
+)
 _WHEEL_WORDS = ("wheel", "velocity_controller", "diff_drive", "drive", "base", "encoder", "odom")
 SNAP_DEG = 10.0  # a mount estimate this close to an axis-aligned one is taken as that one
 
@@ -172,6 +184,11 @@ def _side(name: str) -> str | None:
     return None
 
 
+def _wheel_order(t: str) -> tuple:
+    """A controller's wheel odometry, then a bare .../odom (REP-105 wheel odometry), then the rest."""
+    return (not _has(t, ("wheel", "velocity_controller")), not t.rstrip("/").endswith("/odom"), t)
+
+
 @dataclass
 class _Candidates:
     imus: list[str]
@@ -197,13 +214,10 @@ def _candidates(topics: dict) -> _Candidates:
     if joint_topics:
         wheel_topic, wheel_kind = joint_topics[0], "joint_state"
     else:
-        cands = [
-            t
-            for t in odoms
-            if _has(t, _WHEEL_WORDS) and not _has(t, _LABEL_WORDS) and not _has(t, ("filtered", "ekf", "ukf"))
-        ]
+        cands = [t for t in odoms if _has(t, _WHEEL_WORDS) and not _has(t, _LABEL_WORDS) and not _has(t, _FUSED_WORDS)]
         if cands:
-            wheel_topic = sorted(cands, key=lambda t: (not _has(t, ("wheel", "velocity_controller")), t))[0]
+            # A controller's or a bare .../odom (REP-105 wheel odometry) before other names.
+            wheel_topic = sorted(cands, key=_wheel_order)[0]
             wheel_kind = "odometry"
     # A bare .../odom without a VIO/mocap word is, by REP-105 convention, wheel odometry.
     label_cands = [
@@ -241,7 +255,7 @@ def propose(bag, robot: RobotDescription, window_s: float = 60.0) -> Proposal:
         "stamps: header (sensor time) or receive (bag time, when drivers leave header stamps empty)"
     ]
     if prop.complete and not prop.blocking:
-        _diagnose(prop, win, robot, topics, model, window_s)
+        _diagnose(prop, win, robot, topics, model, window_s, lambda: _propose_imu(prop, c, win, robot, topics, model))
     return prop
 
 
@@ -273,10 +287,13 @@ PROPOSAL_FIXES = (
 )
 
 
-def _diagnose(prop: Proposal, win: dict, robot: RobotDescription, topics: dict, model, window_s: float) -> None:
+def _diagnose(
+    prop: Proposal, win: dict, robot: RobotDescription, topics: dict, model, window_s: float, remount
+) -> None:
     """The import's consistency checks on the window with the proposed map; the fixes of what they
-    refuse are applied (twice: a label frame fixed first can then vouch for the joint signs)."""
-    for _ in range(2):
+    refuse are applied (up to three rounds: a label frame fixed first can then vouch for the joint
+    signs; wheel speeds fixed make the IMU mount, estimated against them, worth estimating again)."""
+    for _ in range(3):
         try:
             tm = prop.topic_map()
             streams, stats = _window_streams(tm, robot, win, topics)
@@ -308,6 +325,10 @@ def _diagnose(prop: Proposal, win: dict, robot: RobotDescription, topics: dict, 
             prop.notes.setdefault(section, []).append(
                 f"fixed by the consistency checks on the first {window_s:.0f} s: {f.message}"
             )
+        if any(k.startswith("wheels.") for f in todo for k in f.fix):
+            kept = {k: v for k, v in prop.data["imu"].items() if k in ("gyro_scale",)}
+            remount()  # the mount was estimated against the wheel speeds just fixed
+            prop.data["imu"].update(kept)
 
 
 def _propose_labels(prop: Proposal, c: _Candidates, win: dict, topics: dict):
@@ -402,7 +423,7 @@ def _joint_sign(arr: np.ndarray, label_fwd, urdf_sign: int) -> tuple[int, str]:
 
 def _joint_rates(msgs: list, names: list[str]) -> tuple[dict, dict, FieldComparison | None]:
     """Per joint, (stamp, rate) from the velocity field and from the differentiated positions, and
-    the comparison of the two (common/io/joints.py)."""
+    the comparison of the two (common/io/wheel_fields.py)."""
     deriv = JointDerivative(len(names), 0.5)
     vel: dict[str, list] = {n: [] for n in names}
     pos: dict[str, list] = {n: [] for n in names}

@@ -115,12 +115,22 @@ def label_steps(sig: Signals) -> tuple[np.ndarray, np.ndarray]:
 
 
 def lag(a: np.ndarray, b: np.ndarray, max_lag_s: float = 0.5, upsample: int = 16) -> tuple[float, float]:
-    """Lag [s] by which a follows b (a(t) ≈ b(t − lag)) and the correlation of their changes at it:
-    the peak of the cross-correlation, band-limited-interpolated to DT/upsample (zero-padded cross
-    spectrum), so that offsets of a fraction of a sample are not pulled toward whole samples."""
-    # Differenced first (pre-whitening): yaw rates are mostly plateaus, whose broad correlation peak
-    # the edges of the record can shift; their changes correlate sharply.
-    a, b = np.diff(a), np.diff(b)
+    """Lag [s] by which a follows b (a(t) ≈ b(t − lag)) and the correlation at it: the peak of the
+    cross-correlation, band-limited-interpolated to DT/upsample (zero-padded cross spectrum), so that
+    offsets of a fraction of a sample are not pulled toward whole samples.
+
+    The signals are differenced first (pre-whitening): yaw rates are mostly plateaus, whose broad
+    correlation peak the edges of the record can shift; their changes correlate sharply. A smoothed
+    10 Hz wheel odometry (a controller's rolling-window twist) has changes too blurred for that: then
+    the signals themselves, whose broad peak still finds its lag when they correlate clearly (0.8)."""
+    d_lag, d_r = _xcorr_peak(np.diff(a), np.diff(b), max_lag_s, upsample)
+    if d_r > R_CLEAR:
+        return d_lag, d_r
+    r_lag, r_r = _xcorr_peak(a, b, max_lag_s, upsample)
+    return (r_lag, r_r) if r_r > 0.8 else (d_lag, d_r)
+
+
+def _xcorr_peak(a: np.ndarray, b: np.ndarray, max_lag_s: float, upsample: int) -> tuple[float, float]:
     a, b = a - a.mean(), b - b.mean()
     n = len(a)
     max_lag = int(round(max_lag_s / DT))

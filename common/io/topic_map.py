@@ -22,8 +22,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from odomlearn.common.io.evidence import Evidence, label_motion
 from odomlearn.common.io.fusion import FusionConfig, Streams
-from odomlearn.common.io.joints import BASELINE_S, FieldComparison, JointDerivative
 from odomlearn.common.io.urdf import RobotModel
+from odomlearn.common.io.wheel_fields import BASELINE_S, FieldComparison, JointDerivative, OdometryDerivative
 from odomlearn.common.odometry import se2
 from odomlearn.common.odometry.kinematics import wheel_speeds
 from odomlearn.common.odometry.robot import RobotDescription
@@ -75,8 +75,9 @@ class Joint(_Model):
 class WheelMap(_Model):
     topic: str
     type: Literal["joint_state", "odometry"] | None = None  # default: from the topic's message type
-    # joint_state: the wheel speeds from the JointState velocity field, or from its position field
-    # differentiated on the messages' own stamps (drivers whose velocity is not rad/s, or is empty).
+    # The wheel speeds from the rate field (JointState velocity, Odometry twist), or from the positions
+    # differentiated on the messages' own stamps (JointState position, Odometry pose): for drivers whose
+    # velocity is not rad/s or is empty, and odometry whose twist is in the wrong frame or lags its pose.
     field: Literal["velocity", "position"] = "velocity"
     # m, joint_state: ground speed = ω · radius (default: the robot description's nominal radius)
     radius: float | None = Field(None, gt=0, le=5)
@@ -94,8 +95,8 @@ class WheelMap(_Model):
             names = [j.name for j in self.joints]
             if len(set(names)) != len(names):
                 raise ValueError("joints: a joint is listed twice")
-        if self.type == "odometry" and (self.field != "velocity" or self.radius is not None or self.joints):
-            raise ValueError("field, radius and joints are for type joint_state (an odometry twist has neither)")
+        if self.type == "odometry" and (self.radius is not None or self.joints):
+            raise ValueError("radius and joints are for type joint_state (an odometry twist has neither)")
         return self
 
 
@@ -225,7 +226,8 @@ class ExtractStats:
     no_position: int = 0  # JointState messages without positions
     seen_joints: set[str] = field(default_factory=set)
     wheel_field: str | None = None  # JointState: the field the wheel speeds were taken from
-    fields: FieldComparison | None = None  # JointState: the velocity field against d(position)/dt
+    fields: FieldComparison | None = None  # the velocity field (twist) against d(position)/dt (the pose's rate)
+    twist_world: FieldComparison | None = None  # Odometry: the twist's linear x, y against the pose's world velocity
     position_out_of_order: int = 0  # JointState messages whose stamp did not follow the previous one
     # (stamp [ns], [x, y, z, rotation matrix row by row]) of each label (MessageDecoder keep_label_poses)
     label_poses: list[tuple[int, np.ndarray]] = field(default_factory=list)
@@ -253,19 +255,22 @@ class ExtractStats:
         return out
 
     def field_line(self) -> str:
-        """Which JointState field the wheel speeds are from, and what the other one says."""
+        """Which field the wheel speeds are from, and what the other one says."""
+        odom = self.wheel_type == "odometry"
+        rate, pos = ("twist", "pose") if odom else ("velocity field", "position field")
+        kind = "Odometry" if odom else "JointState"
         if self.wheel_field == "position":
             head = (
-                "wheels: speeds from the JointState position field (differentiated over ≥ "
+                f"wheels: speeds from the {kind} {pos} (differentiated over ≥ "
                 f"{BASELINE_S * 1e3:.0f} ms on the message stamps)"
             )
             if self.fields is not None:
-                return f"{head}; its velocity field reads {self.fields.line()}"
-            return head + ("; it has no velocity field" if self.no_velocity else "")
-        head = "wheels: speeds from the JointState velocity field"
+                return f"{head}; its {rate} reads {self.fields.line()}"
+            return head + (f"; it has no {rate}" if self.no_velocity else "")
+        head = f"wheels: speeds from the {kind} {rate}"
         if self.fields is not None:
             return f"{head} ({self.fields.line()})"
-        return head + ("; no positions to compare it with" if self.no_position else "")
+        return head + (f"; no {pos} to compare it with" if self.no_position else "")
 
 
 class MessageDecoder:
@@ -273,7 +278,7 @@ class MessageDecoder:
 
     imu: (ax, ay, az, wx, wy, wz) = R · (accel_scale · a, gyro_scale · ω); wheels: (v_l, v_r) [m/s]
     from the joints (rate × radius × sign, averaged per side; the rate from the velocity field or the
-    differentiated positions, common/io/joints.py) or an odometry twist (v ∓ ω·track/2); labels: the
+    differentiated positions, common/io/wheel_fields.py) or an odometry twist (v ∓ ω·track/2); labels: the
     base pose (x, y, yaw) = (sensor pose / scale) ⊞ extrinsic⁻¹, or with labels.rotation the sensor's
     3D motion since its first pose in base_link's frame. Stamps are header stamps plus the map's time
     offsets. Radius, track and mount default to the robot description's. keep_label_poses: every
@@ -301,6 +306,7 @@ class MessageDecoder:
         self._names: list[str] | None = None
         self._idx: list[int] = []
         self.deriv = JointDerivative(len(self.joint_names), tm.fusion.wheel_gap_s)
+        self.odom_deriv = OdometryDerivative(tm.fusion.wheel_gap_s)
         self.offset = {
             "imu": int(round(tm.imu.time_offset_s * 1e9)),
             "wheels": 0,
@@ -320,8 +326,7 @@ class MessageDecoder:
         self.keep_label_poses = keep_label_poses
         self.stats = ExtractStats()
         self.stats.wheel_type = "joint_state" if wheel_type == JOINT_STATE_TYPE else "odometry"
-        if wheel_type == JOINT_STATE_TYPE:
-            self.stats.wheel_field = tm.wheels.field
+        self.stats.wheel_field = tm.wheels.field
 
     def _stamp(self, role: str, msg, recv: int) -> int:
         t, hdr = header_stamp(msg, recv, self.use_header)
@@ -339,7 +344,16 @@ class MessageDecoder:
     def wheels(self, msg, recv: int) -> tuple[int, np.ndarray] | None:
         t = self._stamp("wheels", msg, recv)
         if self.wheel_type == ODOMETRY_TYPE:
-            v, om = float(msg.twist.twist.linear.x), float(msg.twist.twist.angular.z)
+            tw = msg.twist.twist
+            v, om = float(tw.linear.x), float(tw.angular.z)
+            d = self.odom_deriv.add(t, list(planar_pose(msg, ODOMETRY_TYPE)), [v, om, float(tw.linear.y)])
+            self.stats.fields = self.odom_deriv.comparison()
+            self.stats.twist_world = self.odom_deriv.world.comparison()
+            self.stats.position_out_of_order = self.odom_deriv.out_of_order
+            if self.tm.wheels.field == "position":
+                if d is None:
+                    return None
+                t, (v, om) = d
             return t, np.array(wheel_speeds(v, om, self.track))
         names = msg.name
         if names != self._names:  # the layout of a driver's messages rarely changes: map it once
@@ -420,7 +434,7 @@ def evidence(stats: ExtractStats, stamps_ns: np.ndarray, tm: TopicMap) -> Eviden
     motion = None
     if stats.label_poses:
         motion = label_motion(stats.label_poses, stamps_ns, tm.fusion.label_gap_s)
-    return Evidence(stats.wheel_type, stats.wheel_field, stats.fields, motion, stats.robot_model)
+    return Evidence(stats.wheel_type, stats.wheel_field, stats.fields, motion, stats.robot_model, stats.twist_world)
 
 
 def streams_from_rows(rows: dict[str, tuple[list[int], list[Any]]], has_labels: bool) -> Streams:
