@@ -16,11 +16,15 @@ imu:
   # (without rotation: the robot description's imu_mount)
   # accel_scale: 1.0              # × linear_acceleration: 9.80665 for an IMU in g, -1 for a driver that
   #                               # reports acceleration (-9.81 on up at rest) instead of specific force
+  # gyro_scale: 1.0               # × angular_velocity: 0.0174533 for a gyro that reports deg/s
   # time_offset_s: 0.0            # added to the IMU's header stamps (odomlearn calibrate measures it)
 
 wheels:
   topic: /joint_states            # sensor_msgs/msg/JointState, or nav_msgs/msg/Odometry (type: odometry)
   type: joint_state
+  field: velocity                 # velocity, or position: the positions differentiated on the message stamps
+                                  # (a velocity field that is not rad/s, or empty; an odometry twist in the
+                                  # wrong frame: then its pose increments)
   radius: 0.098                   # m, nominal wheel radius: ground speed = joint velocity × radius
   # Two or four wheels; velocities are averaged per side. sign -1 for a joint that turns backwards
   # when the robot drives forward (a mirrored motor).
@@ -38,6 +42,9 @@ labels:                           # optional: inference runs without, training a
   extrinsic: [0.15, 0.0, 0.0]     # pose of the label sensor in base_link: x [m], y [m], yaw [deg]
   # scale: 1.0                    # the label's length unit against metres (positions are divided by it)
   # time_offset_s: 0.0            # added to the label header stamps
+  # rotation: {rpy_deg: [-90, 0, -90]}  # the label sensor's frame in base_link when its poses are not
+  #                               # REP-103 (here a camera optical frame): its 3D motion is then turned
+  #                               # into base_link's (extrinsic yaw must be 0 with it)
 
 fusion:
   label_gap_s: 0.2                # labels further apart than this are invalid in between (never bridged)

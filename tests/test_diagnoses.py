@@ -16,6 +16,7 @@ from a wheel scale, no label scale is proposed by import or calibrate; a check t
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -35,6 +36,7 @@ CASES = {
     "optical-labels": ({"labels.rotation": None}, "jackal", "labels.frame", "refuse", {"labels.rotation"}),
     "imu-lag": ({"imu.time_offset_s": None}, "jackal", "imu.time_offset", "warn", {"imu.time_offset_s"}),
     "odometry-gyro-deg": ({"imu.gyro_scale": None}, "jackal", "imu.gyro_units", "refuse", {"imu.gyro_scale"}),
+    "odometry-parent-twist": ({"wheels.field": None}, "jackal", "wheels.field", "refuse", {"wheels.field"}),
     "urdf": (
         {"wheels.radius": None},
         "turtlebot3_burger",
@@ -57,7 +59,7 @@ def defect_bags(tmp_path_factory):
 def _robot_data(name: str) -> dict:
     from odomlearn import deploy
 
-    data = yaml.safe_load(open(deploy.path("robots", f"{name}.yaml")).read())
+    data = yaml.safe_load(Path(deploy.path("robots", f"{name}.yaml")).read_text())
     data.pop("ekf", None)  # relative to deploy/robots/: not needed to import
     return data
 
@@ -117,17 +119,27 @@ def test_every_printed_fix_applied_makes_the_import_pass(defect, defect_bags, tm
     code, printed, _, _ = run_import(capsys, tmp_path, ex.path, tm, rd, "before")
     fixes_printed = [f for f in (fixes.parse(line) for line in printed) if f]
     assert (code == 2) == (level == "refuse"), printed
+    named = [line for line in printed if MARKERS[defect] in line]  # the diagnosis names this defect's cause
+    assert named and ("error:" in named[-1] if level == "refuse" else "CHECK" in named[0]), printed
     if level == "refuse":
         assert len([line for line in printed if "error:" in line]) == 1  # one line, with its fix
+        assert f"{what}" and "fix: " in named[-1]
     assert fixes_printed, printed
     assert keys <= set().union(*fixes_printed), (keys, fixes_printed)
     assert "wheels.radius" not in "\n".join(printed) or ex.topic_map["wheels"].get("type") != "odometry"
     for fix in fixes_printed:
         tm, rd = fixes.apply(tm, rd, fix)
-    code2, printed2, log2, _ = run_import(capsys, tmp_path, ex.path, tm, rd, "after")
-    assert code2 == 0, printed2
-    assert not [line for line in printed2 if fixes.parse(line)], printed2  # nothing left to fix
-    _assert_gone(what, log2)
+    code2, printed2, _, _ = run_import(capsys, tmp_path, ex.path, tm, rd, "after")
+    assert code2 == 0, printed2  # passes the same checks
+    _assert_gone(defect, printed2)  # and this finding is gone
+    # What the wheel speeds fixed could not show before (the checks that need them had not run) may
+    # print a fix of its own: applied as well, nothing is left.
+    more = [f for f in (fixes.parse(line) for line in printed2) if f]
+    if more:
+        for fix in more:
+            tm, rd = fixes.apply(tm, rd, fix)
+        code2, printed2, _, _ = run_import(capsys, tmp_path, ex.path, tm, rd, "again")
+        assert code2 == 0 and not [line for line in printed2 if fixes.parse(line)], printed2
     # The proposal takes the fix itself: the bag imports as it is (the URDF case: with its radius and track).
     code3, printed3, _, out = run_import(capsys, tmp_path, ex.path, None, rd if defect == "urdf" else None, "prop")
     assert code3 == 0, printed3
@@ -137,16 +149,20 @@ def test_every_printed_fix_applied_makes_the_import_pass(defect, defect_bags, tm
         assert name in proposed[section], (key, out)
 
 
-def _assert_gone(what: str, log_text: str) -> None:
-    """The re-import's log has the finding only as an info line (or not at all)."""
-    markers = {
-        "imu.gyro_units": "deg/s",
-        "wheels.field": "velocity is not",
-        "labels.frame": "is not the topic map's",
-        "imu.time_offset": "stamps lag the wheels by 1",  # 100–199 ms
-        "robot.urdf": "is not this robot's",
-    }
-    assert markers[what] not in log_text, log_text
+# What each defect's finding says, in the words no passing import may print again (as a CHECK or an error).
+MARKERS = {
+    "gyro-deg": "deg/s",
+    "joint-velocity": "velocity is not",
+    "optical-labels": "is not the topic map's",
+    "imu-lag": "stamps lag the wheels",
+    "odometry-gyro-deg": "deg/s",
+    "odometry-parent-twist": "parent frame",
+    "urdf": "is not this robot's",
+}
+
+
+def _assert_gone(defect: str, printed: list[str]) -> None:
+    assert not [line for line in printed if MARKERS[defect] in line], printed
 
 
 def test_time_offset_applied_measures_zero(defect_bags, tmp_path, capsys):
@@ -214,3 +230,60 @@ def test_a_check_that_cannot_decide_refuses_nothing():
     label[:, 0] = np.arange(n) * 0.3 * 0.04
     a = consistency.analyze(np.arange(n), u, label, np.ones(n, bool), default_robot())
     assert not a.refusals, a.lines()
+
+
+def test_urdf_gives_wheel_radius_track_signs_and_imu_mount():
+    """The example bag's URDF (the Jackal's layout): radius from the wheel links' cylinders, track from
+    the joints' y, each joint's sign from its axis, the IMU mount from the imu joint; entities refused."""
+    import math
+
+    from odomlearn.common.io.urdf import UrdfError, parse_urdf
+    from odomlearn.common.odometry.rotations import rpy_matrix
+    from odomlearn.common.sim.example_bag import Quirks, example_params, urdf_text
+
+    q = Quirks(imu_rpy_deg=(10.0, -5.0, 30.0))
+    m = parse_urdf(urdf_text(example_params(q), q))
+    assert m.base == "base_link" and m.wheel_radius == pytest.approx(0.098)
+    assert m.track == pytest.approx(0.37559, abs=1e-6)
+    assert {(w.name, w.side, w.sign) for w in m.wheels} == {
+        ("front_left_wheel_joint", "left", 1),
+        ("rear_left_wheel_joint", "left", 1),
+        ("front_right_wheel_joint", "right", -1),
+        ("rear_right_wheel_joint", "right", -1),
+    }
+    R, frame = m.mount("imu_link")
+    assert frame == "imu_link"
+    np.testing.assert_allclose(R, rpy_matrix(*(math.radians(a) for a in q.imu_rpy_deg)), atol=1e-9)
+    bomb = '<?xml version="1.0"?><!DOCTYPE r [<!ENTITY a "aaaa">]><robot name="x">&a;</robot>'
+    with pytest.raises(UrdfError, match="DOCTYPE"):
+        parse_urdf(bomb)
+    with pytest.raises(UrdfError, match="not valid XML"):
+        parse_urdf("<robot><link name='a'></robot>")
+
+
+def test_fixes_round_trip_through_the_printed_line():
+    fix = {
+        "imu.rotation": {"rpy_deg": [180.0, -0.5, 95.9]},
+        "imu.accel_scale": -1.0,
+        "wheels.joints": [{"name": "a", "side": "left", "sign": 1}, {"name": "b", "side": "right", "sign": -1}],
+        "robot.track": 0.37559,
+    }
+    line = f"x: something is off; fix: {fixes.render(fix)} (why) (physically inconsistent: refused)"
+    assert fixes.parse(line) == fix
+    assert fixes.parse("labels: ...; fix: check labels.topic, labels.extrinsic and labels.rotation") is None
+    tm, rd = fixes.apply({"imu": {"topic": "/i"}}, {"name": "r", "track": 1.0}, fix)
+    assert tm["imu"] == {"topic": "/i", "rotation": {"rpy_deg": [180.0, -0.5, 95.9]}, "accel_scale": -1.0}
+    assert rd == {"name": "r", "track": 0.37559}
+
+
+def test_calibrate_flags_implausible_values():
+    """What calibrate would write is checked: a skid-steer multiplier of 5 (an effective track five
+    times the wheel distance) is refused with its reason, 2.8 is warned about, 1.5 passes."""
+    from odomlearn.common.io import calibration
+
+    jackal = default_robot()
+    for mult, level in ((5.0, "refuse"), (2.8, "warn"), (1.5, None)):
+        found = calibration.implausible(jackal.model_copy(update={"wheel_separation_multiplier": mult}), None)
+        assert [lv for lv, _ in found] == ([level] if level else []), found
+        if level:
+            assert "wheel_separation_multiplier" in found[0][1] and "skid-steer" in found[0][1]

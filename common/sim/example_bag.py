@@ -66,6 +66,7 @@ class Quirks:
     # camera optical frame, z forward, x right, y down). None: planar poses in a gravity-aligned frame.
     label_rpy_deg: tuple[float, float, float] | None = None
     wheels: str = "joint_state"  # joint_state: JointState and wheel odometry; odometry: wheel odometry only
+    odom_twist_in_parent: bool = False  # the wheel odometry's twist.linear in odom (the world), not base_link
     urdf: bool = False  # record /robot_description (the URDF, std_msgs/String) and /tf_static (the IMU joint)
     chi: float | None = None  # one floor everywhere with this skid-steer track factor (None: the room's floors)
     stamp_jitter: bool = True  # header-stamp jitter (IMU σ 0.2 ms, wheels and labels σ 1 ms)
@@ -93,6 +94,10 @@ DEFECTS: dict[str, tuple[Quirks, str]] = {
     "odometry-gyro-deg": (
         Quirks(wheels="odometry", gyro_scale=DEG),
         "wheels only as the controller's nav_msgs/Odometry, and a gyro in deg/s",
+    ),
+    "odometry-parent-twist": (
+        Quirks(wheels="odometry", odom_twist_in_parent=True),
+        "wheels only as nav_msgs/Odometry whose twist is in odom (the world frame), not base_link",
     ),
     "urdf": (Quirks(urdf=True), "the robot's URDF on /robot_description and its IMU joint on /tf_static"),
 }
@@ -176,10 +181,10 @@ class _Msgs:
             effort=np.zeros(0),
         )
 
-    def odometry(self, stamp_ns: int, seq: int, frame: str, child: str, pose, twist=(0.0, 0.0)):
+    def odometry(self, stamp_ns: int, seq: int, frame: str, child: str, pose, twist=(0.0, 0.0), vy: float = 0.0):
         T = self.T
         tw = T["geometry_msgs/msg/TwistWithCovariance"](
-            twist=T["geometry_msgs/msg/Twist"](linear=self.vec((twist[0], 0, 0)), angular=self.vec((0, 0, twist[1]))),
+            twist=T["geometry_msgs/msg/Twist"](linear=self.vec((twist[0], vy, 0)), angular=self.vec((0, 0, twist[1]))),
             covariance=self.cov,
         )
         return T["nav_msgs/msg/Odometry"](
@@ -264,9 +269,11 @@ def _wheel_messages(m: _Msgs, raw, rng, params, q: Quirks) -> list:
         v, om = 0.5 * (vl + vr), (vr - vl) / track
         odom_pose = se2.compose(odom_pose, np.array([v * dt, 0.0, om * dt]))
         pose = m.pose(odom_pose[0], odom_pose[1], 0, odom_pose[2])
-        out.append(
-            (int(recv[j]) + 100_000, ODOM_TOPIC, m.odometry(int(stamp[j]), j, "odom", "base_link", pose, (v, om)))
-        )
+        vx, vy = v, 0.0
+        if q.odom_twist_in_parent:  # the twist's linear part in odom, not base_link (REP-105 says child)
+            vx, vy = v * math.cos(odom_pose[2]), v * math.sin(odom_pose[2])
+        odom = m.odometry(int(stamp[j]), j, "odom", "base_link", pose, (vx, om), vy)
+        out.append((int(recv[j]) + 100_000, ODOM_TOPIC, odom))
     return out
 
 
@@ -420,6 +427,8 @@ def true_topic_map(fmt: str, params, q: Quirks = Quirks()) -> dict:
     }
     if q.wheels == "odometry":
         wheels = {"topic": ODOM_TOPIC, "type": "odometry", "track": round(params.track_nominal, 6)}
+        if q.odom_twist_in_parent:
+            wheels["field"] = "position"
     return {
         "imu": imu,
         "wheels": wheels,
