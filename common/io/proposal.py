@@ -437,9 +437,10 @@ def _joint_rates(msgs: list, names: list[str]) -> tuple[dict, dict, FieldCompari
                 vel[n].append((stamp, x))
         if have_p:
             d = deriv.add(stamp, [float(m.position[i]) if i >= 0 else math.nan for i in idx], v)
-            for n, x in zip(names, d[1] if d is not None else []):
-                if math.isfinite(x):
-                    pos[n].append((d[0], x))
+            if d is not None:
+                for n, x in zip(names, d[1]):
+                    if math.isfinite(x):
+                        pos[n].append((d[0], x))
     return vel, pos, deriv.comparison()
 
 
