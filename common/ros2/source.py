@@ -319,7 +319,8 @@ class Ros2Source:
         fused = Fused(
             np.zeros(len(seq), np.int64), np.array(seq), np.array(u), np.array(lab), np.array(valid), FusionSummary()
         )
-        a = check_fused(fused, self.tm, self.robot, "ros2", log)
+        stats = self.decoder.stats if self.decoder is not None else None  # the JointState/odometry field check
+        a = check_fused(fused, self.tm, self.robot, "ros2", log, stats)
         complete = "r_gyro_wheels" in a.estimates and (self.tm.labels is None or "r_gyro_labels" in a.estimates)
         if complete and not self.checked:
             log.info("consistency checks passed on %.0f s of live data", len(seq) * 0.04)
