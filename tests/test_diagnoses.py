@@ -129,9 +129,14 @@ def test_every_printed_fix_applied_makes_the_import_pass(defect, defect_bags, tm
     assert "wheels.radius" not in "\n".join(printed) or ex.topic_map["wheels"].get("type") != "odometry"
     for fix in fixes_printed:
         tm, rd = fixes.apply(tm, rd, fix)
-    code2, printed2, _, _ = run_import(capsys, tmp_path, ex.path, tm, rd, "after")
+    code2, printed2, log2, _ = run_import(capsys, tmp_path, ex.path, tm, rd, "after")
     assert code2 == 0, printed2  # passes the same checks
     _assert_gone(defect, printed2)  # and this finding is gone
+    if defect == "imu-lag":  # the 150 ms measured, written, and measured again: less than 20 ms
+        (lag_fix,) = [f for f in fixes_printed if "imu.time_offset_s" in f]
+        assert lag_fix["imu.time_offset_s"] == pytest.approx(-0.15, abs=0.015)
+        line = next(x for x in log2.splitlines() if "the IMU's stamps" in x)
+        assert int(line.split(" by ")[1].split(" ms")[0]) < 20, line
     # What the wheel speeds fixed could not show before (the checks that need them had not run) may
     # print a fix of its own: applied as well, nothing is left.
     more = [f for f in (fixes.parse(line) for line in printed2) if f]
@@ -163,19 +168,6 @@ MARKERS = {
 
 def _assert_gone(defect: str, printed: list[str]) -> None:
     assert not [line for line in printed if MARKERS[defect] in line], printed
-
-
-def test_time_offset_applied_measures_zero(defect_bags, tmp_path, capsys):
-    """IMU stamps 150 ms late: the printed offset, applied, leaves less than 20 ms (measured again)."""
-    ex = defect_bags["imu-lag"]
-    tm = _user_map(ex.topic_map, {"imu.time_offset_s": None})
-    _, printed, _, _ = run_import(capsys, tmp_path, ex.path, tm, None, "lag")
-    (fix,) = [f for f in (fixes.parse(line) for line in printed) if f]
-    assert fix["imu.time_offset_s"] == pytest.approx(-0.15, abs=0.015)
-    tm, _ = fixes.apply(tm, None, fix)
-    _, printed, log_text, _ = run_import(capsys, tmp_path, ex.path, tm, None, "lag2")
-    line = next(x for x in log_text.splitlines() if "the IMU's stamps" in x)
-    assert int(line.split(" by ")[1].split(" ms")[0]) < 20, line
 
 
 def test_calibrate_applies_the_measured_offsets(defect_bags, tmp_path, capsys):

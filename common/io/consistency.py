@@ -55,6 +55,7 @@ from odomlearn.common.io.signals import (  # noqa: F401 (the names checks and ca
     corr,
     label_rates,
     lag,
+    lag_spread,
     rest,
     rpy_deg,
     smooth,
@@ -233,8 +234,8 @@ def analyze(
     use = mount if mount is not None and not a.refusals else None
     offsets = _measure_offsets(a, corrected(sig, use), robot, labels)
     scales.check(a, corrected(sig_m, use), robot, tm, ev, labels)
-    for role, lag_s in offsets:
-        _offset_finding(a, role, lag_s, tm)
+    for role, lag_s, se in offsets:
+        _offset_finding(a, role, lag_s, se, tm)
     return a
 
 
@@ -458,39 +459,48 @@ def _check_mount(a: Analysis, mount: MountEstimate | None, rotation: np.ndarray 
             a.add("warn", what, f"imu: {text} (a tilted or turned mount)", fix, note)
 
 
-def _measure_offsets(a: Analysis, sig: Signals, robot: RobotDescription, has_labels: bool) -> list[tuple[str, float]]:
-    """The IMU's and the labels' lags behind the wheels [s] (cross-correlation of yaw-rate changes),
-    where the correlation is clear."""
+def _measure_offsets(
+    a: Analysis, sig: Signals, robot: RobotDescription, has_labels: bool
+) -> list[tuple[str, float, float]]:
+    """(role, lag [s], its standard error [s]) of the IMU and the labels behind the wheels
+    (cross-correlation of yaw-rate changes), where the correlation is clear."""
     _, w_wheel = wheel_twist(sig.v_l, sig.v_r, robot.track_eff)
-    out: list[tuple[str, float]] = []
+    out: list[tuple[str, float, float]] = []
     if (np.abs(w_wheel) > 0.1).sum() * DT < MIN_TURN_S:
         return out
     lag_s, r = lag(sig.gyro[:, 2], w_wheel)
     if r > R_CLEAR:
         a.estimates["imu_lag_s"] = lag_s
-        out.append(("imu", lag_s))
+        out.append(("imu", lag_s, lag_spread(sig.gyro[:, 2], w_wheel)))
     if has_labels:
         ok_l, _, w_label = label_rates(sig)
         if ok_l.mean() > 0.8:
-            w_l = np.where(ok_l, w_label, 0.0)
-            lag_l, r_l = lag(smooth(w_l, 3), smooth(w_wheel, 3))
+            # Held over dropouts (no edges of its own) and masked there: only measured changes count.
+            held = w_label[np.maximum.accumulate(np.where(ok_l, np.arange(len(ok_l)), 0))]
+            x, y = smooth(held, 3), smooth(w_wheel, 3)
+            lag_l, r_l = lag(x, y, mask=ok_l)
             if r_l > R_CLEAR:
                 a.estimates["label_lag_s"] = lag_l
-                out.append(("labels", lag_l))
+                out.append(("labels", lag_l, lag_spread(x, y, ok_l)))
     return out
 
 
-def _offset_finding(a: Analysis, role: str, lag_s: float, tm: TopicMap | None) -> None:
+def _offset_finding(a: Analysis, role: str, lag_s: float, se: float, tm: TopicMap | None) -> None:
+    """An offset over 20 ms is reported with the value to write, when it is measured to better than
+    half its size; one the drive cannot pin down (a few turns, a noisy VIO) is said to be so."""
     who = "the IMU's stamps" if role == "imu" else "the label stamps"
     text = (
         f"{who} {'lag' if lag_s > 0 else 'lead'} the wheels by {abs(lag_s) * 1e3:.0f} ms "
-        "(cross-correlation of yaw rates)"
+        f"(± {se * 1e3:.0f} ms, cross-correlation of yaw rates)"
     )
     current = 0.0
     if tm is not None:
         current = tm.imu.time_offset_s if role == "imu" else (tm.labels.time_offset_s if tm.labels else 0.0)
-    if abs(lag_s) > OFFSET_WARN:
+    a.estimates[f"{'imu' if role == 'imu' else 'label'}_lag_se_s"] = se
+    if abs(lag_s) > OFFSET_WARN and abs(lag_s) > 2 * se:
         a.add("warn", f"{role}.time_offset", f"{role}: {text}", {f"{role}.time_offset_s": round(current - lag_s, 3)})
+    elif abs(lag_s) > OFFSET_WARN:
+        a.add("info", f"{role}.time_offset", f"{text}: not measured well enough on this drive to correct")
     else:
         a.add("info", f"{role}.time_offset", text)
 

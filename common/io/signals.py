@@ -114,24 +114,52 @@ def label_steps(sig: Signals) -> tuple[np.ndarray, np.ndarray]:
     return ok, d
 
 
-def lag(a: np.ndarray, b: np.ndarray, max_lag_s: float = 0.5, upsample: int = 16) -> tuple[float, float]:
+def lag(
+    a: np.ndarray, b: np.ndarray, max_lag_s: float = 0.5, upsample: int = 16, mask: np.ndarray | None = None
+) -> tuple[float, float]:
     """Lag [s] by which a follows b (a(t) ≈ b(t − lag)) and the correlation at it: the peak of the
     cross-correlation, band-limited-interpolated to DT/upsample (zero-padded cross spectrum), so that
     offsets of a fraction of a sample are not pulled toward whole samples.
 
     The signals are differenced first (pre-whitening): yaw rates are mostly plateaus, whose broad
-    correlation peak the edges of the record can shift; their changes correlate sharply. A smoothed
-    10 Hz wheel odometry (a controller's rolling-window twist) has changes too blurred for that: then
-    the signals themselves, whose broad peak still finds its lag when they correlate clearly (0.8)."""
-    d_lag, d_r = _xcorr_peak(np.diff(a), np.diff(b), max_lag_s, upsample)
+    correlation peak the edges of the record can shift; their changes correlate sharply. When the
+    changes are mostly noise (a controller's 10 Hz rolling-window twist interpolated to 25 Hz, a noisy
+    VIO yaw), they are taken over 0.2 s instead (both signals smoothed first): still a change, so the
+    peak stays sharp, without the sample-to-sample noise. mask: where a is measured (labels: not in a
+    dropout); the changes of both are left out within 3 samples of a gap, so that its edges, which
+    only one signal has, do not pull the peak."""
+    keep = None
+    if mask is not None:
+        m = np.asarray(mask, dtype=bool)
+        keep = np.convolve(m.astype(float), np.ones(7), "same") > 6.5  # ±3 samples of measured data
+        keep = keep[1:] & keep[:-1]
+
+    def changes(x: np.ndarray, n: int) -> np.ndarray:
+        d = np.diff(smooth(x, n) if n > 1 else x)
+        return np.where(keep, d, 0.0) if keep is not None else d
+
+    d_lag, d_r = _xcorr_peak(changes(a, 1), changes(b, 1), max_lag_s, upsample)
     if d_r > R_CLEAR:
         return d_lag, d_r
-    r_lag, r_r = _xcorr_peak(a, b, max_lag_s, upsample)
-    return (r_lag, r_r) if r_r > 0.8 else (d_lag, d_r)
+    return _xcorr_peak(changes(a, 5), changes(b, 5), max_lag_s, upsample)
+
+
+def lag_spread(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None, blocks: int = 8) -> float:
+    """The standard error [s] of lag(a, b): a jackknife that leaves out each of `blocks` stretches
+    of the record in turn (a lag resting on a few turns moves when one of them is left out)."""
+    n = len(a)
+    base = np.ones(n, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+    est = []
+    for idx in np.array_split(np.arange(n), blocks):
+        m = base.copy()
+        m[idx] = False
+        est.append(lag(a, b, mask=m)[0])
+    e = np.array(est)
+    return float(np.sqrt((blocks - 1) / blocks * np.sum((e - e.mean()) ** 2)))
 
 
 def _xcorr_peak(a: np.ndarray, b: np.ndarray, max_lag_s: float, upsample: int) -> tuple[float, float]:
-    a, b = a - a.mean(), b - b.mean()
+    a, b = a - a.mean(), b - b.mean()  # changes have mean ≈ 0: the masked zeros stay ≈ 0
     n = len(a)
     max_lag = int(round(max_lag_s / DT))
     if n < 4 * max_lag or np.std(a) < 1e-9 or np.std(b) < 1e-9:
