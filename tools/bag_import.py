@@ -2,6 +2,7 @@
 
     odomlearn import BAG --propose > topic_map.yaml     # proposed mapping, what is missing
     odomlearn import BAG --topic-map topic_map.yaml -o fused.mcap
+    odomlearn import BAG --topic-map topic_map.yaml -o test.mcap --start 90   # a time window only
     odomlearn import --make-example-bag example_bag     # a simulated Jackal bag with real quirks
 
 Without --topic-map the proposal is printed (YAML on stdout) and used when it is complete.
@@ -15,6 +16,7 @@ import logging
 import sys
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 from odomlearn.common.io import bags
@@ -38,6 +40,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--topic-map", metavar="FILE", help="YAML or TOML topic map (default: the proposal)")
     p.add_argument("--propose", action="store_true", help="print the proposed topic map (YAML) and exit")
     p.add_argument("--robot", default="jackal", help="robot name in the samples")
+    p.add_argument(
+        "--start",
+        type=float,
+        default=None,
+        metavar="S",
+        help="write only the samples from S seconds after the first fused sample (the time of the log's gap lines)",
+    )
+    p.add_argument(
+        "--end", type=float, default=None, metavar="S", help="write only the samples before S seconds (same clock)"
+    )
     p.add_argument(
         "--no-check",
         action="store_true",
@@ -88,6 +100,9 @@ def _run(args, robot: RobotDescription) -> int:
         raise BagError("give a bag PATH (or --make-example-bag PATH)")
     if not args.propose and not args.output:
         raise BagError("give -o OUTPUT.mcap (or --propose to only print the proposed topic map)")
+    start, end = args.start, args.end
+    if (start is not None and not start >= 0) or (end is not None and not end > (start or 0.0)):
+        raise BagError(f"--start {start} / --end {end}: need 0 ≤ start < end (seconds after the first fused sample)")
     if args.propose:
         with bags.open_bag(args.path) as bag:
             prop = bags.propose(bag, robot)
@@ -104,12 +119,28 @@ def _run(args, robot: RobotDescription) -> int:
         "topic_map": yaml.safe_dump(tm.model_dump(mode="json"), sort_keys=False),
         **fused.summary.as_dict(),
     }
+    # The whole bag was fused (and checked: the consistency checks see all of it); a window keeps
+    # the samples whose grid time is in [start, end) and their original seq numbers, so two windows
+    # of one bag are a time split that never shares a sample.
+    t = fused.seq * DT
+    keep = np.ones(len(fused), dtype=bool)
+    if start is not None:
+        keep &= t >= start - 1e-9
+    if end is not None:
+        keep &= t < end - 1e-9
+    if not keep.any():
+        raise BagError(f"no fused sample in the window [{start or 0:g}, {end if end is not None else 'end'}) s")
+    if start is not None or end is not None:
+        meta["window_s"] = f"{start or 0.0:g},{'' if end is None else f'{end:g}'}"
     with FusedWriter(args.output, metadata=meta) as w:
-        for s in fused.samples(args.robot):
-            w.write(s)
+        for s, k in zip(fused.samples(args.robot), keep):
+            if k:
+                w.write(s)
+    span = (f" from {start or 0:g} s" if start is not None else "") + (f" to {end:g} s" if end is not None else "")
     print(
-        f"wrote {args.output}: {len(fused)} samples ({fused.summary.n_grid * DT:.1f} s on the 25 Hz grid), "
-        f"{int(fused.valid.sum())} with a valid label"
+        f"wrote {args.output}: {int(keep.sum())} samples ({fused.summary.n_grid * DT:.1f} s on the 25 Hz grid"
+        + (f", the window{span}" if span else "")
+        + f"), {int(fused.valid[keep].sum())} with a valid label"
     )
     return 0
 

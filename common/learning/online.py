@@ -27,7 +27,6 @@ import dataclasses
 import hashlib
 import io
 import logging
-import math
 import os
 import tempfile
 from dataclasses import asdict, dataclass
@@ -42,7 +41,7 @@ from odomlearn.common.learning.prior import prior_of
 from odomlearn.common.learning.snapshot import to_snapshot
 from odomlearn.common.learning.windowing import LabelledStream
 from odomlearn.common.odometry.gyro_bias import GyroBiasConfig, GyroBiasEstimator, compensate
-from odomlearn.common.odometry.label_check import OK, UNKNOWN, LabelCheck, LabelCheckConfig
+from odomlearn.common.odometry.label_check import LabelCheckConfig, LabelGate
 from odomlearn.common.wire.messages import FusedSample, WeightSnapshot
 from odomlearn.common.wire.signing import new_lineage
 
@@ -134,64 +133,51 @@ class HeadingChoice:
 
 
 class LabelIntake:
-    """From samples to verified training pairs (module docstring): the label check, the windows, the
-    pairs held until their labels are judged. The per-stream state of a learner's input."""
+    """From samples to verified training pairs (module docstring): the windows, and the label check
+    with its rule of which labels are taken and which pairs taught (label_check.LabelGate, the one
+    implementation of that rule). The per-stream state of a learner's input."""
 
     def __init__(
         self, model_cfg: ModelConfig, check: LabelCheckConfig | None, limits: tuple[float, float] | None
     ) -> None:
         v_max, w_max = limits if limits is not None else (None, None)
-        self.check = LabelCheck(check, v_max=v_max, w_max=w_max, dt=model_cfg.dt)
-        # A pair waits until every stretch containing it was judged: the longest horizon and one sample.
-        self.hold = int(math.ceil(max(self.check.cfg.horizons) / model_cfg.dt)) + 1
+        self.gate: LabelGate[tuple[np.ndarray, np.ndarray]] = LabelGate(
+            check, v_max=v_max, w_max=w_max, dt=model_cfg.dt
+        )
+        self.check = self.gate.check
+        self.hold = self.gate.hold_samples
         self.T = model_cfg.T
         self.rejected = 0  # pairs a refused stretch contained
-        self._new_stream()
+        self.windows = LabelledStream(self.T)
+
+    @property
+    def holding(self) -> collections.deque[tuple[int, tuple[np.ndarray, np.ndarray]]]:
+        """(seq, pair) of the pairs waiting for their labels' verdict."""
+        return self.gate.holding
 
     def new_stream(self) -> None:
         """A new stream (a restarted robot): windows, held pairs and stretches start afresh; what the
         check learned about the labels (their noise, the distance ratio) is kept."""
-        self._new_stream()
-        self.check.reset_stream()
-
-    def _new_stream(self) -> None:
         self.windows = LabelledStream(self.T)
-        self.holding: collections.deque[tuple[int, tuple[np.ndarray, np.ndarray]]] = collections.deque()
-        self.last_seq: int | None = None
-        self.last_bad = self.last_ok = -1  # seqs of the last refused and the last judged-good label
-        self.taken = True  # the previous label was taken (the first of a stream has nothing against it)
+        self.gate.new_stream()
 
     def offer(self, sample: FusedSample, bias: GyroBiasEstimator | None) -> tuple[bool, list]:
         """One in-order sample; updates bias (if any) with the label's heading when the label is
         taken. Returns (whether it made a pair, the pairs released for learning)."""
         raw = sample.u()
-        u = raw if bias is None else compensate(raw, bias.bias)  # the estimate before this sample
-        pose = sample.label_pose()
-        if self.last_seq is not None and sample.seq <= self.last_seq:  # a new stream: seqs start again
-            self._new_stream()
-        missing = 0 if self.last_seq is None else max(sample.seq - self.last_seq - 1, 0)
-        t = sample.stamp * 1e-9
-        verdict = self.check.step(sample.seq, t, 0.5 * (raw[0] + raw[1]), float(u[7]), pose, missing)
-        taken = pose is not None and (verdict == OK or (verdict == UNKNOWN and self.taken))
-        self.taken = taken
-        if verdict == OK:
-            self.last_ok = sample.seq
-        elif pose is not None and verdict != UNKNOWN:
-            self.last_bad = sample.seq
-        if bias is not None:
-            contiguous = self.last_seq is not None and missing == 0
-            bias.update(raw, pose[2] if taken and pose is not None else None, contiguous=contiguous)
-        self.last_seq = sample.seq
-        pair = self.windows.push(sample, None if bias is None else u)
+        if self.gate.restarts(sample.seq):  # a new stream: seqs start again
+            self.windows = LabelledStream(self.T)
+        _, b = self.gate.offer(sample.seq, sample.stamp * 1e-9, raw, sample.label_pose(), bias)
+        u = None if bias is None else compensate(raw, b)  # the estimate before this sample
+        pair = self.windows.push(sample, u)
         if pair is not None:
-            self.holding.append((sample.seq, pair))
+            self.gate.hold(sample.seq, pair)
         released = []
-        while self.holding and self.holding[0][0] <= sample.seq - self.hold:
-            s0, p = self.holding.popleft()
-            if self.last_bad >= s0 or self.last_ok < s0:
-                self.rejected += 1
-            else:
+        for p, taught in self.gate.release(sample.seq):
+            if taught:
                 released.append(p)
+            else:
+                self.rejected += 1
         return pair is not None, released
 
 

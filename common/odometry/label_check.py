@@ -38,6 +38,15 @@ is learned from the labels (the noise scale σ̂, the ratio r̂) is updated only
 verdict is OK, so a bad stretch cannot widen its own tolerance. An attacker (or a drifting VIO)
 who changes the scale more slowly than the ratio's memory can still drag r̂: see docs/fused.md.
 
+**Taken and taught** (LabelGate, the one rule every consumer of labels follows): a label is
+*taken* (its heading feeds the gyro-bias estimator, its pose may be followed) when its verdict is
+OK, or UNKNOWN while the previous label was taken. A training pair ending at sample s (labels
+s−1 → s) is *taught* only once every stretch containing it was judged: it is held for the longest
+horizon and one sample, then released if no label from s on was refused and at least one was
+judged OK. The online learner (common/learning/online.LabelIntake) streams it; label_masks() runs
+it over a recording's arrays for what learns or tunes offline (batch learning, the EKF tuning, the
+evaluation's bias estimate), so both take exactly the same labels.
+
 Pure code (no Zenoh, no torch, no numpy in the per-sample path); state() / restore() are JSON-able.
 """
 
@@ -47,12 +56,15 @@ import bisect
 import collections
 import math
 from dataclasses import asdict, dataclass, fields
-from typing import Any
+from typing import Any, Generic, TypeVar
 
+import numpy as np
+
+from odomlearn.common.odometry.gyro_bias import WZ, BiasTrack, GyroBiasEstimator
 from odomlearn.common.odometry.se2 import compose_scalar, relative_scalar, wrap_scalar
 from odomlearn.common.wire.channels import DT
 
-__all__ = ["LabelCheckConfig", "LabelCheck", "OK", "UNKNOWN", "REASONS"]
+__all__ = ["LabelCheckConfig", "LabelCheck", "LabelGate", "LabelMasks", "label_masks", "OK", "UNKNOWN", "REASONS"]
 
 OK, UNKNOWN = "ok", "unknown"
 #: Why a label can be refused, in the order they are checked.
@@ -307,3 +319,130 @@ class LabelCheck:
             srt[:] = sorted(dq)
         self.counts = collections.Counter({str(k): int(v) for k, v in dict(d.get("counts", {})).items()})
         self.reset_stream()
+
+
+# ---------------------------------------------------------------------------------------------
+# Which labels are taken, which pairs are taught (module docstring): one rule, streamed or over arrays
+
+Item = TypeVar("Item")
+
+
+class LabelGate(Generic[Item]):
+    """The LabelCheck of one input stream with the rule of what it lets through (module docstring).
+
+    Per in-order sample: offer() judges its label and says whether it is taken (updating the gyro-bias
+    estimator, if given, with its heading when it is); hold() queues the sample's training pair (any
+    item: a (window, target) pair, or an index); release() hands back the held items whose stretches
+    have all been judged, each with whether it is taught. Samples whose seq does not increase start a
+    new stream (what the check learned is kept; held items are dropped, never judged)."""
+
+    def __init__(
+        self, cfg: LabelCheckConfig | None = None, *, v_max: float | None, w_max: float | None, dt: float = DT
+    ):
+        self.check = LabelCheck(cfg, v_max=v_max, w_max=w_max, dt=dt)
+        # A pair waits until every stretch containing it was judged: the longest horizon and one sample.
+        self.hold_samples = int(math.ceil(max(self.check.cfg.horizons) / dt)) + 1
+        self._new_stream()
+
+    def new_stream(self) -> None:
+        """A new stream (a restarted robot): held items and stretches start afresh."""
+        self._new_stream()
+        self.check.reset_stream()
+
+    def _new_stream(self) -> None:
+        self.holding: collections.deque[tuple[int, Item]] = collections.deque()
+        self.last_seq: int | None = None
+        self.last_bad = self.last_ok = -1  # seqs of the last refused and the last judged-good label
+        self.taken = True  # the previous label was taken (the first of a stream has nothing against it)
+
+    def restarts(self, seq: int) -> bool:
+        """Whether a sample with this seq starts a new stream (its seq does not increase)."""
+        return self.last_seq is not None and seq <= self.last_seq
+
+    def offer(
+        self, seq: int, t: float, u, pose: Pose | None, bias: GyroBiasEstimator | None = None
+    ) -> tuple[bool, float]:
+        """One sample: u its 8 raw channels, pose its valid label or None, bias the stream's gyro-bias
+        estimator (None: wz is used as it is). Returns (label taken, the bias estimate that compensates
+        this sample: the one before it, 0 without an estimator)."""
+        if self.restarts(seq):
+            self._new_stream()
+        missing = 0 if self.last_seq is None else max(seq - self.last_seq - 1, 0)
+        b = 0.0 if bias is None else bias.bias
+        verdict = self.check.step(seq, t, 0.5 * (float(u[0]) + float(u[1])), float(u[WZ]) - b, pose, missing)
+        taken = pose is not None and (verdict == OK or (verdict == UNKNOWN and self.taken))
+        self.taken = taken
+        if verdict == OK:
+            self.last_ok = seq
+        elif pose is not None and verdict != UNKNOWN:
+            self.last_bad = seq
+        if bias is not None:
+            contiguous = self.last_seq is not None and missing == 0
+            bias.update(u, pose[2] if taken and pose is not None else None, contiguous=contiguous)
+        self.last_seq = seq
+        return taken, b
+
+    def hold(self, seq: int, item: Item) -> None:
+        """Queue the training pair that ends at sample seq (offered last)."""
+        self.holding.append((seq, item))
+
+    def release(self, seq: int) -> list[tuple[Item, bool]]:
+        """The held items whose stretches are all judged by sample seq, each with whether it is taught."""
+        out = []
+        while self.holding and self.holding[0][0] <= seq - self.hold_samples:
+            s0, item = self.holding.popleft()
+            out.append((item, not (self.last_bad >= s0 or self.last_ok < s0)))
+        return out
+
+
+@dataclass
+class LabelMasks:
+    """label_masks() of a recording: per sample n."""
+
+    taken: np.ndarray  # (N,) bool: label n taken (its heading fed the bias estimator)
+    taught: np.ndarray  # (N,) bool: a training pair ending at n (labels n−1 → n) would be taught
+    counts: dict[str, int]  # the check's verdicts on the valid labels, by reason
+    bias: BiasTrack | None  # the gyro-bias estimate along the recording (when an estimator was given)
+
+
+def label_masks(
+    u,
+    labels,
+    valid,
+    *,
+    seq=None,
+    t=None,
+    dt: float = DT,
+    limits: tuple[float, float] | None = None,
+    cfg: LabelCheckConfig | None = None,
+    bias: GyroBiasEstimator | None = None,
+) -> LabelMasks:
+    """LabelGate over a recording's arrays, in order: u (N, 8) raw samples, labels (N, 3), valid (N,),
+    seq (N,) sample numbers (default 0 … N−1), t (N,) seconds (default seq·dt), limits the robot's
+    (v_max, w_max) (None: no speed check), bias an estimator to run alongside (its estimate before
+    each sample compensates that sample's wz for the check, and it takes the headings of the labels
+    taken: what the online learner's own estimator does). A pair held when the recording ends is not
+    taught, as in the streaming learner."""
+    u = np.asarray(u, dtype=np.float64).reshape(-1, 8)
+    n = len(u)
+    labels = np.asarray(labels, dtype=np.float64).reshape(n, 3)
+    valid = np.asarray(valid, dtype=bool).reshape(n) & np.all(np.isfinite(labels), axis=1)
+    seqs = np.arange(n) if seq is None else np.asarray(seq).reshape(n)
+    times = seqs * dt if t is None else np.asarray(t, dtype=np.float64).reshape(n)
+    v_max, w_max = limits if limits is not None else (None, None)
+    gate: LabelGate[int] = LabelGate(cfg, v_max=v_max, w_max=w_max, dt=dt)
+    taken, taught = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+    b_after, b_std, still = np.empty(n), np.empty(n), np.zeros(n, dtype=bool)
+    initial = 0.0 if bias is None else bias.bias
+    rows, poses, sq, ts = u.tolist(), labels.tolist(), seqs.tolist(), times.tolist()
+    for i in range(n):
+        pose = (poses[i][0], poses[i][1], poses[i][2]) if valid[i] else None
+        before = 0 if bias is None else bias.n_still
+        taken[i], _ = gate.offer(int(sq[i]), float(ts[i]), rows[i], pose, bias)
+        if bias is not None:
+            b_after[i], b_std[i], still[i] = bias.bias, bias.std, bias.n_still > before
+        gate.hold(int(sq[i]), i)
+        for j, ok in gate.release(int(sq[i])):
+            taught[j] = ok
+    track = None if bias is None else BiasTrack(b_after, b_std, still, True, bias.status(), initial)
+    return LabelMasks(taken, taught, dict(gate.check.counts), track)

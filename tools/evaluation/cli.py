@@ -33,6 +33,7 @@ from tqdm import tqdm
 from odomlearn.common.learning.model import ModelConfig
 from odomlearn.common.learning.online import OnlineConfig
 from odomlearn.common.odometry import metrics
+from odomlearn.common.odometry.fused import FusedConfig
 from odomlearn.common.odometry.gyro_bias import GyroBiasConfig
 from odomlearn.common.odometry.metrics import DEFAULT_LENGTHS
 from odomlearn.common.odometry.robot import RobotDescription
@@ -122,6 +123,22 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help=f"sessions of the outage protocol (default {outage.OutageConfig.sessions}, quick {outage.QUICK.sessions})",
     )
+    p.add_argument(
+        "--outage-starts",
+        type=int,
+        default=None,
+        metavar="N",
+        help=f"outage starts per session or test recording (default {outage.OutageConfig.per_session}, "
+        f"recordings {outage.RECORDINGS.per_session}, quick {outage.QUICK.per_session})",
+    )
+    p.add_argument(
+        "--outage-warmup",
+        type=float,
+        default=None,
+        metavar="S",
+        help=f"no outage starts in a session's first S seconds (default {outage.OutageConfig.warmup_s:g}, "
+        f"recordings {outage.RECORDINGS.warmup_s:g}, quick {outage.QUICK.warmup_s:g})",
+    )
     cli.add_robot_description(p)
     return p
 
@@ -163,6 +180,8 @@ class Run:
     train_path: str = ""
     train: datasets.TrainingStream | None = None
     tests: list[datasets.TestSequence] = field(default_factory=list)
+    holes: list[datasets.Hole] = field(default_factory=list)  # where test recordings were split
+    pieces_dropped: int = 0  # pieces between holes too short or without a label
     subset: list[datasets.TestSequence] = field(default_factory=list)  # learning-curve sequences
     fig_seq: datasets.TestSequence | None = None
     # what the methods see: samples plus the shared gyro-bias estimate (training: standstill + VIO;
@@ -220,8 +239,8 @@ def main(argv: list[str] | None = None) -> int:
     print(report.improvement_sentence(agg))
     if run.outage is not None:
         print("\nVIO outages, end-of-outage errors (median / p90):\n" + report.outage_table(run.outage.table()))
-    truth = None if run.outage is None else run.outage.to_dict()["against_truth"]
-    print("\n" + report.goals_table(report.paper_goals(agg) + report.outage_goals(_outage_table(run), truth)))
+    proto = None if run.outage is None else run.outage.to_dict()
+    print("\n" + report.goals_table(report.all_goals(agg, _outage_table(run), proto)))
     return 0
 
 
@@ -249,9 +268,16 @@ def load_data(run: Run) -> None:
             for s in tqdm(specs, desc="test sequences", unit="seq", disable=not progress)
         ]
     run.train = datasets.load_training(run.train_path, progress)
-    run.tests = [
-        datasets.load_test(p) for p in tqdm(test_paths, desc="read test set", unit="seq", disable=not progress)
-    ]
+    # No method integrates across a hole longer than the live system bridges: split there.
+    for p in tqdm(test_paths, desc="read test set", unit="seq", disable=not progress):
+        seq = datasets.load_test(p)
+        seq.continues = datasets.continues(run.train, seq)
+        pieces, holes, dropped = datasets.split_at_holes(seq, FusedConfig().bridge_gap)
+        run.tests += pieces
+        run.holes += holes
+        run.pieces_dropped += dropped
+    if not run.tests:
+        raise SystemExit("no test sequence left: every piece between data holes is too short or unlabelled")
     names = [s.name for s in run.tests]
     if len(set(names)) != len(names):
         raise SystemExit(f"test sequence names are not unique: {names}")
@@ -263,8 +289,20 @@ def load_data(run: Run) -> None:
     # Learning-curve subset: the first sequence of each test group (fixed before anything is trained).
     run.subset = [next(s for s in run.tests if s.test_type == g) for g in groups]
     run.fig_seq = next((s for s in run.tests if s.test_type == "B"), run.tests[0])
-    run.train_inputs = methods.training_inputs(run.train.data)
-    run.seq_inputs = {s.name: methods.sequence_inputs(s.data) for s in run.tests}
+    run.train_inputs = methods.training_inputs(run.train.data, limits=methods.robot_limits(run.robot))
+    # A later window of the training recording is the same power-up: its bias estimate carries on.
+    final = run.train_inputs.estimator
+    assert final is not None
+    run.seq_inputs = {
+        s.name: methods.sequence_inputs(s.data, estimator=final.copy() if s.continues else None) for s in run.tests
+    }
+    if any(s.continues for s in run.tests):
+        log.info(
+            "test recordings %s continue the training recording (same bag and grid): their gyro-bias estimate "
+            "starts from the training stream's final one, %.2f mrad/s",
+            [s.name for s in run.tests if s.continues],
+            1e3 * final.bias,
+        )
     log.info(
         "training stream %d samples; %d test sequences (%s); curve subset %s",
         len(run.train.data),
@@ -332,6 +370,7 @@ def _fit_online(run: Run, key: str, settings: dict) -> None:
         curve_fn=curve_fn if run.curve_every and key in CURVE_METHODS else None,
         desc=METHODS[key],
         progress=run.progress,
+        limits=methods.robot_limits(run.robot),
     )
     run.timings[f"train_{key}"] = res.seconds
     run.traj_fns[key] = lambda inp, p=res.predictor: methods.predictor_trajectory(inp, p)
@@ -369,9 +408,17 @@ FITTERS: dict[str, Callable[[Run, str, dict], None]] = {
 
 def fit_methods(run: Run) -> None:
     """Every method, fitted on the training stream only (methods.VARIANTS says how each row is built)."""
-    assert run.train_inputs is not None
+    assert run.train_inputs is not None and run.train_inputs.masks is not None
     run.fitted["_configs"] = {"bias_cfg": GyroBiasConfig().to_dict()}
     run.fitted["_bias_train"] = run.train_inputs.bias.final
+    masks, d = run.train_inputs.masks, run.train_inputs.data
+    run.fitted["_labels_train"] = {
+        "valid": int(d.valid.sum()),
+        "taken": int(masks.taken.sum()),
+        "steps": int(np.sum(d.valid[1:] & d.valid[:-1] & (np.diff(d.seq) == 1))),  # label steps n−1 → n
+        "taught": int(np.sum(masks.taught[1:] & d.valid[1:] & d.valid[:-1] & (np.diff(d.seq) == 1))),
+        "verdicts": masks.counts,
+    }
     for key in run.run_methods:
         family, settings = methods.VARIANTS[key]
         FITTERS[family](run, key, dict(settings))
@@ -409,24 +456,33 @@ def evaluate(run: Run) -> None:
 
 
 def outage_protocol(run: Run) -> None:
-    """The deployment protocol (tools/evaluation/outage.py): VIO outages in long sessions."""
+    """The deployment protocol (tools/evaluation/outage.py): VIO outages in long simulated sessions,
+    or, with --test recordings, in those recordings (their labels dropped in each window)."""
     args = run.args
-    if args.no_outage or args.test or args.train:
-        if not args.no_outage:
-            log.info("outage protocol skipped: it simulates its own sessions (not with --train/--test recordings)")
+    if args.no_outage:
         return
-    cfg = outage.QUICK if args.quick else outage.OutageConfig()
-    if args.outage_sessions:
-        cfg = dataclasses.replace(cfg, sessions=args.outage_sessions)
+    if args.train and not args.test:
+        log.info("outage protocol skipped: a recorded training stream with the simulated test set (give --test too)")
+        return
+    if args.test:
+        cfg = outage.RECORDINGS
+    else:
+        cfg = outage.QUICK if args.quick else outage.OutageConfig()
+        if args.outage_sessions:
+            cfg = dataclasses.replace(cfg, sessions=args.outage_sessions)
+    if args.outage_starts:
+        cfg = dataclasses.replace(cfg, per_session=args.outage_starts)
+    if args.outage_warmup is not None:
+        cfg = dataclasses.replace(cfg, warmup_s=args.outage_warmup)
     models: dict[str, object] = {m: run.models[m] for m in ("ekf", "ekf_stock", "online", "batch") if m in run.models}
+    if args.test:
+        assert run.train_inputs is not None
+        sessions = outage.recorded_sessions(run.tests, run.train_inputs.estimator)
+    else:
+        data_dir = args.data or os.path.join(run.out, "data")
+        sessions = outage.simulated_sessions(cfg, data_dir, regenerate=args.regenerate, progress=run.progress)
     run.outage = outage.run_outages(
-        cfg,
-        args.data or os.path.join(run.out, "data"),
-        run.robot,
-        models,
-        ModelConfig.for_robot(run.robot),
-        regenerate=args.regenerate,
-        progress=run.progress,
+        cfg, sessions, run.robot, models, ModelConfig.for_robot(run.robot), progress=run.progress
     )
 
 
@@ -477,13 +533,14 @@ def make_figures(run: Run) -> None:
             references,
         )
     if run.outage is not None and run.outage.trials:
+        durs = [int(d) for d in run.outage.counts()]
         figures["outage"] = "outage_errors.png"
         plots.outage_errors(
             os.path.join(out, figures["outage"]),
             f"VIO outages: error against time since the outage began ({len(run.outage.sessions)} session(s), "
-            f"{len(run.outage.trials)} outages of {max(run.outage.cfg.durations)} s)",
-            run.outage.curves,
-            list(run.outage.cfg.durations),
+            f"{len(run.outage.trials)} outages of up to {max(durs)} s)",
+            {m: c[:, : max(durs)] for m, c in run.outage.curves.items()},
+            durs,
         )
     run.fitted["_figures"], run.fitted["_curve_references"] = figures, references
 
@@ -541,9 +598,16 @@ def write_outputs(run: Run) -> dict:
         "train_samples": len(train.data),
         "train_valid": int(train.data.valid.sum()),
         "robot": run.robot.name,
+        "holes": [asdict(h) for h in run.holes],
+        "pieces_dropped": run.pieces_dropped,
+        "bridge_gap": FusedConfig().bridge_gap,
+        "labels_train": extras.get("_labels_train", {}),
         "tests": [
             {
                 "name": s.name,
+                "parent": s.parent,
+                "continues": s.continues,
+                "meta": {k: s.meta[k] for k in ("source", "window_s") if k in s.meta},
                 "type": s.test_type,
                 "path": s.path,
                 "samples": len(s),

@@ -17,6 +17,7 @@ import glob
 import logging
 import os
 import re
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -63,6 +64,8 @@ class TestSequence:
     path: str
     data: FusedArrays
     meta: dict[str, str] = field(default_factory=dict)
+    parent: str = ""  # the recording this piece was split from at a data hole ("" if it was not split)
+    continues: bool = False  # a later window of the training recording (same bag and grid: the same power-up)
 
     @property
     def duration(self) -> float:
@@ -221,11 +224,76 @@ def load_test(path: str) -> TestSequence:
     if not data.valid.any():
         raise ValueError(f"{path}: no valid label: nothing to evaluate against")
     check_rate(data)
-    gaps = int(np.sum(np.diff(data.seq) != 1))
-    if gaps:
-        log.warning("%s: %d sequence gaps; methods integrate over them as if consecutive", path, gaps)
     name = meta.get("name") or os.path.splitext(os.path.basename(path))[0]
     return TestSequence(name, test_type_of(meta, path), path, data, meta)
+
+
+def continues(train: TrainingStream, test: TestSequence) -> bool:
+    """Whether a test recording is a later window of the training recording: imported from the same
+    bag onto the same grid (`odomlearn import --start/--end`), its samples after the training's. Then
+    it is the same power-up of the robot, and the gyro-bias estimate carries over."""
+    same = all(train.meta.get(k) and train.meta.get(k) == test.meta.get(k) for k in ("source", "grid_start_ns"))
+    return bool(same and len(train.data) and len(test.data) and int(test.data.seq[0]) > int(train.data.seq[-1]))
+
+
+def samples_of(data: FusedArrays, robot: str = "eval") -> Iterator[FusedSample]:
+    """The FusedSamples of a recording held as arrays (its own seq numbers and stamps): what the
+    online learner consumes."""
+    for i in range(len(data)):
+        lab = (float(data.label[i, 0]), float(data.label[i, 1]), float(data.label[i, 2])) if data.valid[i] else None
+        yield FusedSample.from_row(robot, 0, int(data.seq[i]), int(round(data.t[i] * 1e9)), data.u[i], lab)
+
+
+def lost_before(data: FusedArrays) -> np.ndarray:
+    """(N,) samples lost just before each sample (0 for the first): from the seq numbers, or from the
+    stamps where they say more (a recording whose seq runs on across a hole in time)."""
+    lost = np.zeros(len(data), dtype=np.int64)
+    if len(data) > 1:
+        by_seq = np.diff(data.seq) - 1
+        by_time = np.rint(np.diff(data.t) / DT).astype(np.int64) - 1
+        lost[1:] = np.maximum(np.maximum(by_seq, by_time), 0)
+    return lost
+
+
+@dataclass(frozen=True)
+class Hole:
+    """A data hole longer than the bridge gap in a test recording, where it was split."""
+
+    sequence: str  # the recording
+    at_s: float  # [s] from the recording's first sample to where the hole began
+    gap_s: float  # [s] of lost samples (or a restarted stream: seq numbers that did not increase)
+    restarted: bool = False
+
+
+def split_at_holes(seq: TestSequence, max_gap_s: float) -> tuple[list[TestSequence], list[Hole], int]:
+    """The pieces of a test recording between its data holes longer than max_gap_s (and restarts of
+    its seq numbers), so that no method integrates across one: each piece starts again from its own
+    first valid label. Returns (pieces, holes, pieces dropped: fewer than 2 samples or no valid label)."""
+    d = seq.data
+    lost = lost_before(d)
+    restart = np.zeros(len(d), dtype=bool)
+    restart[1:] = np.diff(d.seq) <= 0
+    cut = np.flatnonzero((lost * DT > max_gap_s + 1e-9) | restart)
+    if len(cut) == 0:
+        return [seq], [], 0
+    holes = [Hole(seq.name, float(d.t[i - 1]) + DT, float(lost[i] * DT), bool(restart[i])) for i in cut]
+    pieces, dropped = [], 0
+    bounds = [0, *cut.tolist(), len(d)]
+    for k, (a, b) in enumerate(zip(bounds[:-1], bounds[1:]), start=1):
+        if b - a < 2 or not d.valid[a:b].any():
+            dropped += 1
+            continue
+        part = FusedArrays(t=d.t[a:b] - d.t[a], u=d.u[a:b], label=d.label[a:b], valid=d.valid[a:b], seq=d.seq[a:b])
+        pieces.append(TestSequence(f"{seq.name}.{k}", seq.test_type, seq.path, part, seq.meta, seq.name, seq.continues))
+    for h in holes:
+        log.warning(
+            "%s: %s at %.2f s: split there (no method integrates across a hole longer than %g s)",
+            seq.name,
+            "a restarted stream" if h.restarted else f"a hole of {h.gap_s:.2f} s",
+            h.at_s,
+            max_gap_s,
+        )
+    return pieces, holes, dropped
 
 
 def expand_test_paths(items: list[str]) -> list[str]:

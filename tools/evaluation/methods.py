@@ -8,6 +8,16 @@ Gyro bias (common/odometry/gyro_bias.py): every method that integrates the gyro 
 bias-compensated samples (wz minus the shared estimator's estimate at each sample). On the training
 stream the estimator uses standstills and the VIO heading (labels are training data); on a test
 sequence of the paper protocol it uses standstills only (test labels are reference, never input).
+
+Labels of the training stream are checked before anything learns or tunes from them
+(common/odometry/label_check.label_masks: the online learner's own rule, LabelGate): the bias
+estimator takes only the headings of labels taken, the EKF tuning only labels taken, batch
+learning and the FFNN only the pairs the online learner would have been taught.
+
+Gaps: a step after lost samples covers their periods too (each method's increment scaled by
+1 + lost, the EKF predicting over them), the rule of the live inference service
+(common/odometry/outputs.py) for gaps up to FusedConfig.bridge_gap; test recordings are split at
+longer holes (datasets.split_at_holes), so no method integrates across one.
 The "no bias handling" rows (`*_raw`) are the methods as they were before: raw samples, and the EKF
 subtracting the bias tune_ekf measured on the training stream.
 
@@ -53,12 +63,15 @@ from odomlearn.common.learning.online import OnlineConfig, OnlineLearner
 from odomlearn.common.learning.predictor import Predictor
 from odomlearn.common.learning.prior import prior_of
 from odomlearn.common.learning.snapshot import to_snapshot
-from odomlearn.common.learning.windowing import make_windows, training_pairs
+from odomlearn.common.learning.windowing import make_targets, make_windows, training_pairs
 from odomlearn.common.odometry import se2
-from odomlearn.common.odometry.ekf import EkfNoise, run_ekf, tune_ekf
-from odomlearn.common.odometry.gyro_bias import BiasTrack, GyroBiasConfig, estimate_bias
+from odomlearn.common.odometry.ekf import EkfNoise, PlanarEkf, tune_ekf
+from odomlearn.common.odometry.gyro_bias import BiasTrack, GyroBiasConfig, GyroBiasEstimator, estimate_bias
+from odomlearn.common.odometry.label_check import LabelCheckConfig, LabelMasks, label_masks
 from odomlearn.common.odometry.robot import RobotDescription
+from odomlearn.common.wire.channels import DT
 from odomlearn.common.wire.messages import FusedSample, WeightSnapshot
+from odomlearn.tools.evaluation.datasets import lost_before
 
 log = logging.getLogger("odomlearn.eval.methods")
 
@@ -118,10 +131,13 @@ def start_index(valid: np.ndarray) -> int:
 
 @dataclass
 class SeqInputs:
-    """A recording as the methods see it: the samples and the shared gyro-bias estimate along it."""
+    """A recording as the methods see it: the samples and the shared gyro-bias estimate along it
+    (and, for a stream whose labels teach, which labels the label check lets through)."""
 
     data: FusedArrays
     bias: BiasTrack
+    masks: LabelMasks | None = None
+    estimator: GyroBiasEstimator | None = None  # the estimator after the last sample (a recording that continues)
     _u_comp: np.ndarray | None = field(default=None, init=False, repr=False)
 
     @property
@@ -140,19 +156,49 @@ class SeqInputs:
         raise ValueError(f"unknown inputs {inputs!r}")
 
 
-def training_inputs(data: FusedArrays, cfg: GyroBiasConfig | None = None) -> SeqInputs:
-    """The training stream: the estimator sees standstills and the VIO heading (labels are training data)."""
-    return SeqInputs(data, estimate_bias(data.u, data.label[:, 2], data.valid, seq=data.seq, cfg=cfg))
+def robot_limits(robot: RobotDescription) -> tuple[float, float] | None:
+    """The robot's (v_max, w_max) for the label check (None: no speed check), as the trainer passes them."""
+    return None if robot.limits is None else (robot.limits.v_max, robot.limits.w_max)
 
 
-def sequence_inputs(data: FusedArrays, cfg: GyroBiasConfig | None = None) -> SeqInputs:
-    """A test sequence of the paper protocol: standstills only (its labels are reference, never input)."""
-    return SeqInputs(data, estimate_bias(data.u, seq=data.seq, cfg=cfg))
+def training_inputs(
+    data: FusedArrays,
+    cfg: GyroBiasConfig | None = None,
+    *,
+    limits: tuple[float, float] | None = None,
+    check: LabelCheckConfig | None = None,
+    estimator: GyroBiasEstimator | None = None,
+) -> SeqInputs:
+    """A labelled stream that teaches: its labels judged by the label check (label_masks, the online
+    learner's rule), the estimator (a new one, or `estimator` continued) on standstills and the
+    headings of the labels taken."""
+    est = estimator if estimator is not None else GyroBiasEstimator(cfg)
+    masks = label_masks(data.u, data.label, data.valid, seq=data.seq, t=data.t, limits=limits, cfg=check, bias=est)
+    assert masks.bias is not None
+    return SeqInputs(data, masks.bias, masks, est)
+
+
+def sequence_inputs(
+    data: FusedArrays, cfg: GyroBiasConfig | None = None, estimator: GyroBiasEstimator | None = None
+) -> SeqInputs:
+    """A test sequence of the paper protocol: standstills only (its labels are reference, never input);
+    `estimator`: continue that one (a later window of the training recording: the same power-up)."""
+    return SeqInputs(data, estimate_bias(data.u, seq=data.seq, cfg=cfg, estimator=estimator), estimator=estimator)
+
+
+def periods(data: FusedArrays) -> np.ndarray:
+    """(N,) sample periods each sample's step covers: 1 + the samples lost just before it (the live
+    gap rule; longer holes than the bridge gap are split off before, datasets.split_at_holes)."""
+    return 1.0 + lost_before(data)
 
 
 def integrate_from_start(data: FusedArrays, deltas: np.ndarray) -> np.ndarray:
-    """deltas (N, 3): row n is the increment of sample n. Returns est (N - s0, 3) from label[s0]."""
+    """deltas (N, 3): row n is the increment of sample n (over one period; scaled by the periods a
+    step after lost samples covers). Returns est (N - s0, 3) from label[s0]."""
     s0 = start_index(data.valid)
+    k = periods(data)
+    if np.any(k != 1.0):
+        deltas = deltas * k[:, None]
     return se2.integrate(data.label[s0], deltas[s0 + 1 :])
 
 
@@ -206,12 +252,16 @@ EKF_RATES_OVER_INTERVAL: dict[str, bool] = {"careful": True, "stock": False}
 
 def fit_ekf(train: SeqInputs, robot: RobotDescription, fusion: str = "careful", inputs: str = "bias_compensated"):
     """tune_ekf on the training stream. Compensated inputs: the shared estimator removed the bias, so
-    tuning keeps it at 0; raw inputs (before issue 8): tune_ekf measures one constant bias on it."""
+    tuning keeps it at 0; raw inputs (before issue 8): tune_ekf measures one constant bias on it.
+    Only the labels the label check takes count, and no tuning window spans lost samples (the label
+    after a gap starts a new one)."""
     d = train.data
+    usable = d.valid.copy() if train.masks is None else d.valid & train.masks.taken
+    usable[1:] &= np.diff(d.seq) == 1
     noise, report = tune_ekf(
         train.u_for(inputs),
         d.label,
-        d.valid,
+        usable,
         track_eff=robot.track_eff,
         gyro_bias=0.0 if inputs == "bias_compensated" else None,
         not_fused=EKF_FUSIONS[fusion],
@@ -221,11 +271,15 @@ def fit_ekf(train: SeqInputs, robot: RobotDescription, fusion: str = "careful", 
 
 
 def ekf_trajectory(inp: SeqInputs, ekf: EkfModel) -> np.ndarray:
+    """The EKF from label[s0] over the samples after it; a step after lost samples predicts over
+    their periods too (common/odometry/ekf.run_ekf, with each sample's own period)."""
     data = inp.data
     s0 = start_index(data.valid)
     start = data.label[s0]
     u = inp.u_for(ekf.inputs)[s0 + 1 :]
-    poses = run_ekf(u, ekf.noise, ekf.track_eff, start=start, gyro_bias=ekf.gyro_bias)
+    dts = (DT * periods(data)[s0 + 1 :]).tolist()
+    f = PlanarEkf(ekf.noise, track_eff=ekf.track_eff, start=start, gyro_bias=ekf.gyro_bias)
+    poses = np.array([f.step(row, dt)[0] for row, dt in zip(u, dts)]).reshape(-1, 3)
     return np.concatenate([start[None, :], poses])
 
 
@@ -269,10 +323,12 @@ def train_online(
     curve_fn: Callable[[Predictor], dict] | None = None,
     desc: str = "online learning",
     progress: bool = True,
+    limits: tuple[float, float] | None = None,
 ) -> TrainResult:
-    """One pass over the stream in order, as the trainer service does; optional learning curve:
-    every `curve_every` samples the learner's snapshot is evaluated by `curve_fn`."""
-    learner = OnlineLearner(model_cfg, online_cfg)
+    """One pass over the stream in order, as the trainer service does (with the robot's limits for
+    the label check); optional learning curve: every `curve_every` samples the learner's snapshot is
+    evaluated by `curve_fn`."""
+    learner = OnlineLearner(model_cfg, online_cfg, limits=limits)
     curve: list[tuple[int, dict]] = []
     losses: list[float] = []
     train_s = 0.0
@@ -304,6 +360,9 @@ def train_online(
         "pairs_seen": learner.pairs_seen,
         "steps": learner.steps,
         "pairs_unused": len(learner.pending),
+        "pairs_rejected": learner.intake.rejected,
+        "pairs_held": len(learner.intake.holding),
+        "label_verdicts": dict(learner.intake.check.counts),
         "dropped": learner.dropped,
         "final_loss_mean_last_100": float(np.mean(losses[-100:])) if losses else float("nan"),
         "lr": online_cfg.lr,
@@ -333,15 +392,21 @@ class BatchConfig:
     eps: float = 1e-8
 
 
-def stream_pairs(data: FusedArrays, T: int, u: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def stream_pairs(
+    data: FusedArrays, T: int, u: np.ndarray | None = None, keep: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """training_pairs of a recording, split at sequence gaps (no window spans a lost sample);
-    u: the samples the model sees (default data.u)."""
+    u: the samples the model sees (default data.u); keep (N,): the samples whose pair may be used
+    (LabelMasks.taught: the pairs the online learner would have been taught)."""
     u = data.u if u is None else u
     breaks = np.flatnonzero(np.diff(data.seq) != 1) + 1
     ws, ts = [], []
     for idx in np.split(np.arange(len(data)), breaks):
         if len(idx) >= T:
             w, t = training_pairs(u[idx], data.label[idx], data.valid[idx], T)
+            if keep is not None:
+                ends = idx[T - 1 :][make_targets(data.label[idx], data.valid[idx])[1][T - 1 :]]  # each pair's sample
+                w, t = w[keep[ends]], t[keep[ends]]
             ws.append(w)
             ts.append(t)
     if not ws:
@@ -365,7 +430,8 @@ def train_batch(
 ) -> TrainResult:
     t_start = time.perf_counter()
     data = train.data
-    windows, targets = stream_pairs(data, model_cfg.T, train.u_for(model_cfg.inputs))
+    keep = None if train.masks is None else train.masks.taught
+    windows, targets = stream_pairs(data, model_cfg.T, train.u_for(model_cfg.inputs), keep)
     n_train = int(round(len(windows) * (1.0 - cfg.val_fraction)))
     if n_train < cfg.batch_size or len(windows) - n_train < 1:
         raise ValueError(f"{len(windows)} pairs are too few for an 80/20 split with batch {cfg.batch_size}")

@@ -19,6 +19,13 @@ the bias estimate at t0 (held for the whole outage: no method sees a label after
 samples t0+1 … t0+D open-loop, and is compared with VIO at t0 + D: position error ‖p − p_VIO‖ [m] and
 heading error |wrap(θ − θ_VIO)| [rad].
 
+**Recordings** (`odomlearn eval --test FILES`): the same protocol on the user's own test recordings
+(each piece between data holes, datasets.split_at_holes, is a session): outages start after
+``RECORDINGS.warmup_s``, the durations that fit in a recording (a start, a warm-up and the whole
+outage inside it) are run and the others noted, and a window with lost samples is drawn again (the
+batched EKF runs at the fixed period). The recording's labels inside the window are dropped: no
+method sees one after t0, and the label at t0 + D is the reference it is scored against.
+
 Methods: wheel (stock wheel odometry), ekf (the careful EKF), ekf_stock, prior (the gyro-wheel prior),
 online (the session's online model at t0), batch (trained once on the training stream). The EKFs
 start with their velocity state from the sample at t0 (wheel vx, compensated gyro ω), like tune_ekf's
@@ -31,7 +38,9 @@ import copy
 import logging
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from functools import partial
 
 import numpy as np
 from tqdm import tqdm
@@ -41,10 +50,10 @@ from odomlearn.common.learning.predictor import Predictor
 from odomlearn.common.learning.prior import prior_of
 from odomlearn.common.odometry import se2
 from odomlearn.common.odometry.ekf import run_ekf_batch
-from odomlearn.common.odometry.gyro_bias import compensate
+from odomlearn.common.odometry.gyro_bias import GyroBiasEstimator, compensate
 from odomlearn.common.odometry.robot import RobotDescription
 from odomlearn.common.wire.channels import DT
-from odomlearn.tools.evaluation import datasets
+from odomlearn.tools.evaluation import datasets, methods
 from odomlearn.tools.evaluation.methods import (
     PREDICT_CHUNK,
     EkfModel,
@@ -77,6 +86,24 @@ class OutageConfig:
 
 
 QUICK = OutageConfig(sessions=1, session_s=420.0, warmup_s=60.0, per_session=3)
+#: The protocol on test recordings: every recording is a session; a short warm-up (the label check's
+#: longest stretch: the learner and the bias estimator have the training stream behind them) and
+#: more starts per recording than per simulated session, since recordings are few.
+RECORDINGS = OutageConfig(sessions=0, session_s=0.0, profile="recording", warmup_s=5.0, per_session=20)
+
+
+@dataclass
+class Session:
+    """One stream the protocol branches outages from: a simulated session or a test recording
+    (loaded when its turn comes: twenty minutes of samples each)."""
+
+    name: str
+    load: Callable[[], datasets.TrainingStream]
+    info: dict = field(default_factory=dict)  # seed, profile, source
+    spec: datasets.SimSpec | None = None  # simulated: its true motion can be simulated again
+    # A later window of the training recording (the same power-up): the bias estimator and the
+    # learner carry on from the training stream's end instead of starting as after a new power-up.
+    bias_start: GyroBiasEstimator | None = None
 
 
 @dataclass
@@ -98,17 +125,21 @@ class OutageResult:
     truth_errors: dict[str, np.ndarray] = field(default_factory=dict)
     online: list[dict] = field(default_factory=list)  # per session: steps, final loss, bias status
     seconds: dict[str, float] = field(default_factory=dict)
+    too_short: list[dict] = field(default_factory=list)  # per session: the durations it could not hold
 
     def table(self, errors: dict[str, np.ndarray] | None = None) -> dict[str, dict[str, dict[str, float]]]:
         """results.json "outage": {seconds: {method: {median_xy, p90_xy, median_theta, p90_theta}}}
-        (errors against VIO; `errors` gives another set, e.g. truth_errors)."""
+        (errors against VIO; `errors` gives another set, e.g. truth_errors). A duration no session
+        could hold is left out; the statistics are over the trials that ran it (counts())."""
         errors = self.errors if errors is None else errors
         out: dict[str, dict[str, dict[str, float]]] = {}
         for j, d in enumerate(self.cfg.durations):
-            out[str(d)] = {}
             for m, e in errors.items():
-                xy, th = e[:, j, 0], e[:, j, 1]
-                out[str(d)][m] = {
+                ran = np.isfinite(e[:, j, 0])
+                if not ran.any():
+                    continue
+                xy, th = e[ran, j, 0], e[ran, j, 1]
+                out.setdefault(str(d), {})[m] = {
                     "median_xy": float(np.median(xy)),
                     "p90_xy": float(np.percentile(xy, 90)),
                     "median_theta": float(np.median(th)),
@@ -125,15 +156,27 @@ class OutageResult:
             "trials": [
                 {
                     **asdict(t),
-                    "errors": {m: dict(zip(durs, self.errors[m][i].round(6).tolist())) for m in self.errors},
+                    "errors": {
+                        m: {d: v for d, v, ok in zip(durs, e[i].round(6).tolist(), np.isfinite(e[i, :, 0])) if ok}
+                        for m, e in self.errors.items()
+                    },
                 }
                 for i, t in enumerate(self.trials)
             ],
             "online": self.online,
             "seconds": self.seconds,
             "against_truth": self.table(self.truth_errors) if self.truth_errors else None,
-            "counts": {d: len(self.trials) for d in durs},
+            "counts": self.counts(),
+            "too_short": self.too_short,
         }
+
+    def counts(self) -> dict[str, int]:
+        """Trials per duration (a duration a session could not hold has none from it)."""
+        if not self.errors:
+            return {}
+        e = next(iter(self.errors.values()))
+        out = {str(d): int(np.isfinite(e[:, j, 0]).sum()) for j, d in enumerate(self.cfg.durations)}
+        return {d: n for d, n in out.items() if n}
 
 
 def session_specs(cfg: OutageConfig) -> list[datasets.SimSpec]:
@@ -150,33 +193,62 @@ def session_specs(cfg: OutageConfig) -> list[datasets.SimSpec]:
     ]
 
 
-def draw_trials(cfg: OutageConfig, index: int, valid: np.ndarray) -> list[Trial]:
+def fitting_durations(cfg: OutageConfig, n: int) -> tuple[int, ...]:
+    """The durations a stream of n samples can hold: the warm-up, then the whole outage, inside it."""
+    lo = int(round(cfg.warmup_s / DT))
+    return tuple(d for d in cfg.durations if n - 1 - int(round(d / DT)) > lo)
+
+
+def draw_trials(
+    cfg: OutageConfig, index: int, valid: np.ndarray, lost: np.ndarray | None = None, durations=None
+) -> list[Trial]:
     """Outage starts of one session: uniform after the warm-up, valid labels at the start and at the
-    end of every duration (else drawn again); numpy default_rng([trial_seed, session index])."""
-    n_max = int(round(max(cfg.durations) / DT))
-    ends = [int(round(d / DT)) for d in cfg.durations]
+    end of every duration (else drawn again); numpy default_rng([trial_seed, session index]).
+    durations: those run on this session (default all); lost (N,): samples lost before each sample,
+    a window with any is drawn again. No start can qualify: no trial (never an endless draw)."""
+    durations = tuple(cfg.durations if durations is None else durations)
+    if not durations:
+        return []
+    n_max = int(round(max(durations) / DT))
+    ends = [int(round(d / DT)) for d in durations]
     lo, hi = int(round(cfg.warmup_s / DT)), len(valid) - 1 - n_max
     if hi <= lo:
-        raise ValueError(f"a session of {len(valid) * DT:.0f} s is too short for {max(cfg.durations)} s outages")
+        raise ValueError(f"a session of {len(valid) * DT:.0f} s is too short for {max(durations)} s outages")
+    ok = valid[lo : hi + 1].copy()
+    for n in ends:
+        ok &= valid[lo + n : hi + 1 + n]
+    if lost is not None and lost.any():
+        gaps = np.concatenate([[0], np.cumsum(lost > 0)])  # gaps[i]: samples before i with a gap before them
+        starts = np.arange(lo, hi + 1)
+        ok &= gaps[starts + n_max + 1] - gaps[starts + 1] == 0
+    if not ok.any():
+        return []
     rng = np.random.default_rng([cfg.trial_seed, index])
     out: list[Trial] = []
     while len(out) < cfg.per_session:
         t0 = int(rng.integers(lo, hi + 1))
-        if valid[t0] and all(valid[t0 + n] for n in ends):
+        if ok[t0 - lo]:
             out.append(Trial(index, t0))
     return out
 
 
 def _online_snapshots(
-    base: OnlineLearner, session: datasets.TrainingStream, starts: list[int], progress: bool, desc: str
+    base: OnlineLearner,
+    session: datasets.TrainingStream,
+    starts: list[int],
+    progress: bool,
+    desc: str,
+    continues: bool = False,
 ) -> tuple[dict[int, Predictor], dict]:
     """Continue the training-stream learner on one session (the trainer's code path); the snapshot
-    at each outage start (after the learner has taken sample t0) as a Predictor."""
+    at each outage start (after the learner has taken sample t0) as a Predictor. continues: the
+    session is a later window of the training recording (the learner's stream and bias carry on)."""
     learner = copy.deepcopy(base)  # model, optimiser, normalisation, counters: the trainer's state
-    learner.intake.new_stream()
-    learner.pending.clear()
-    if learner.bias is not None:
-        learner.bias.reset()  # a new power-up: the bias estimator starts from its prior
+    if not continues:
+        learner.intake.new_stream()
+        learner.pending.clear()
+        if learner.bias is not None:
+            learner.bias.reset()  # a new power-up: the bias estimator starts from its prior
     want = sorted(set(starts))
     snaps: dict[int, Predictor] = {}
     k = 0
@@ -216,11 +288,12 @@ def _session_trials(
     robot: RobotDescription,
     models: dict[str, object],
     prior_cfg,
+    longest: int,
 ) -> dict[str, np.ndarray]:
     """Every method over the trials of one session: end poses at every duration and every second.
-    Returns method → (n_trials, n_max / 25, 3) poses after each second of the outage."""
-    cfg, T = res.cfg, prior_cfg.T
-    n = int(round(max(cfg.durations) / DT))
+    Returns method → (n_trials, longest [s], 3) poses after each second of the outage."""
+    T = prior_cfg.T
+    n = int(round(longest / DT))
     sec = int(round(1.0 / DT))
     t0s = np.array([t.t0 for t in mine])
     starts = data.label[t0s]
@@ -287,66 +360,130 @@ def _poses_every(start: np.ndarray, deltas: np.ndarray, every: int) -> np.ndarra
     return np.stack(out, axis=1)
 
 
-def run_outages(
-    cfg: OutageConfig,
-    data_dir: str,
-    robot: RobotDescription,
-    models: dict[str, object],
-    prior_cfg,
-    *,
-    regenerate: bool = False,
-    progress: bool = True,
-) -> OutageResult:
-    """The protocol over cfg.sessions sessions; models: the fitted "ekf", "ekf_stock" (EkfModel),
-    "online", "batch" (TrainResult) of the paper protocol (those missing are skipped)."""
-    res = OutageResult(cfg)
-    t_all = time.monotonic()
+def _at_marks(e: np.ndarray, marks: list[int]) -> np.ndarray:
+    """(B, n_sec, 2) → (B, durations, 2) at the given second indices; nan where one is −1 (a duration
+    the session does not run)."""
+    out = np.full((e.shape[0], len(marks), 2), np.nan)
+    for j, k in enumerate(marks):
+        if k >= 0:
+            out[:, j] = e[:, k]
+    return out
+
+
+def simulated_sessions(
+    cfg: OutageConfig, data_dir: str, *, regenerate: bool = False, progress: bool = True
+) -> list[Session]:
+    """cfg.sessions simulated sessions (cached in data_dir/outage)."""
     specs = session_specs(cfg)
     paths = [
         datasets.ensure_simulated(s, os.path.join(data_dir, "outage"), regenerate, progress)
         for s in tqdm(specs, desc="outage sessions", unit="session", disable=not progress)
     ]
+    return [
+        Session(s.name, partial(datasets.load_training, p, False), {"seed": s.seed, "profile": s.profile}, s)
+        for s, p in zip(specs, paths)
+    ]
+
+
+def recorded_sessions(tests: list[datasets.TestSequence], bias_end: GyroBiasEstimator | None = None) -> list[Session]:
+    """The test recordings (the pieces between their data holes) as sessions of the protocol;
+    bias_end: the training stream's final bias estimator (carried on where a recording continues it)."""
+
+    def stream(seq: datasets.TestSequence) -> datasets.TrainingStream:
+        return datasets.TrainingStream(seq.path, list(datasets.samples_of(seq.data)), seq.data, seq.meta)
+
+    return [
+        Session(
+            seq.name,
+            partial(stream, seq),
+            {"seed": None, "profile": seq.test_type, "source": seq.path, "continues": seq.continues},
+            bias_start=bias_end if seq.continues else None,
+        )
+        for seq in tests
+    ]
+
+
+def run_outages(
+    cfg: OutageConfig,
+    sessions: list[Session],
+    robot: RobotDescription,
+    models: dict[str, object],
+    prior_cfg,
+    *,
+    progress: bool = True,
+) -> OutageResult:
+    """The protocol over the sessions; models: the fitted "ekf", "ekf_stock" (EkfModel), "online",
+    "batch" (TrainResult) of the paper protocol (those missing are skipped)."""
+    res = OutageResult(cfg)
+    t_all = time.monotonic()
     sec = int(round(1.0 / DT))
-    marks = [int(round(d / 1.0)) - 1 for d in cfg.durations]  # index of the pose after d seconds
+    n_all = max(cfg.durations)
     errors: dict[str, list[np.ndarray]] = {}
     truth_errs: dict[str, list[np.ndarray]] = {}
-    bar = tqdm(total=len(specs) * cfg.per_session, desc="outage trials", unit="trial", disable=not progress)
-    for i, (spec, path) in enumerate(zip(specs, paths)):
-        session = datasets.load_training(path, progress=False)
-        data = session.data
-        inp = training_inputs(data)  # the estimator with standstills and the VIO heading, causal
-        mine = draw_trials(cfg, i, data.valid)
+    limits = methods.robot_limits(robot)
+    bar = tqdm(total=len(sessions) * cfg.per_session, desc="outage trials", unit="trial", disable=not progress)
+    for i, sess in enumerate(sessions):
+        stream = sess.load()
+        data = stream.data
+        # the estimator with standstills and the headings of the labels taken (the label check), causal
+        inp = training_inputs(
+            data, limits=limits, estimator=None if sess.bias_start is None else sess.bias_start.copy()
+        )
+        durs = fitting_durations(cfg, len(data))
+        lost = datasets.lost_before(data)
+        mine = draw_trials(cfg, i, data.valid, lost, durs)
+        if len(durs) < len(cfg.durations) or not mine:
+            res.too_short.append(
+                {
+                    "session": sess.name,
+                    "duration_s": len(data) * DT,
+                    "durations": [d for d in cfg.durations if d not in durs or not mine],
+                    "why": "too short" if mine or not durs else "no start with valid labels and no lost sample",
+                }
+            )
         res.sessions.append(
             {
-                "name": spec.name,
-                "seed": spec.seed,
-                "profile": spec.profile,
+                "name": sess.name,
+                **sess.info,
                 "duration_s": len(data) * DT,
                 "label_valid": float(data.valid.mean()),
                 "still_fraction": float(inp.bias.still.mean()),
                 "bias_final": inp.bias.final,
+                "durations": list(durs) if mine else [],
                 "starts_s": [round(t.t0 * DT, 2) for t in mine],
             }
         )
+        bar.update(cfg.per_session)
+        if not mine:
+            continue
         snaps: dict[int, Predictor] = {}
         if "online" in models:
             t0 = time.monotonic()
             base = models["online"]
             assert isinstance(base, TrainResult) and base.learner is not None
             snaps, info = _online_snapshots(
-                base.learner, session, [t.t0 for t in mine], progress, f"online on {spec.name}"
+                base.learner,
+                stream,
+                [t.t0 for t in mine],
+                progress,
+                f"online on {sess.name}",
+                continues=sess.bias_start is not None,
             )
-            res.online.append({"session": spec.name, **info})
+            res.online.append({"session": sess.name, **info})
             res.seconds["online_learning"] = res.seconds.get("online_learning", 0.0) + time.monotonic() - t0
-        poses = _session_trials(res, data, inp, mine, snaps, robot, models, prior_cfg)
+        longest = max(durs)
+        marks = [d - 1 if d in durs else -1 for d in cfg.durations]  # index of the pose after d seconds
+        poses = _session_trials(res, data, inp, mine, snaps, robot, models, prior_cfg, longest)
         n_sec = next(iter(poses.values())).shape[1]
         idx = np.stack([t.t0 + sec * np.arange(1, n_sec + 1) for t in mine])  # (B, n_sec) samples
         ref, ok = data.label[idx], data.valid[idx]  # VIO after every second; valid at every duration
+
         for m, p in poses.items():
-            e = _pose_errors(ref, p)  # (B, n_sec, 2)
-            e[~ok] = np.nan  # a second that ends in a VIO dropout has no reference (never at a duration)
+            e = np.full((len(mine), n_all, 2), np.nan)  # every session's curve as long as the longest outage
+            e[:, :n_sec] = _pose_errors(ref, p)
+            e[:, :n_sec][~ok] = np.nan  # a second that ends in a VIO dropout has no reference (never at a duration)
             errors.setdefault(m, []).append(e)
-        truth = _simulated_truth(spec, len(data))
+        truth = None if sess.spec is None else _simulated_truth(sess.spec, len(data))
         if truth is not None:
             # Motion since t0 in the start frame: the estimates from the VIO pose at t0, the truth from its own.
             base_est = starts_of(data, mine)[:, None, :]
@@ -354,15 +491,16 @@ def run_outages(
             rel_true = se2.relative(base_true, truth[idx])
             for m, p in poses.items():
                 e = _pose_errors(rel_true, se2.relative(base_est, p))
-                truth_errs.setdefault(m, []).append(e[:, marks])
-            truth_errs.setdefault("vio", []).append(_pose_errors(rel_true, se2.relative(base_est, ref))[:, marks])
+                truth_errs.setdefault(m, []).append(_at_marks(e, marks))
+            vio = _pose_errors(rel_true, se2.relative(base_est, ref))
+            truth_errs.setdefault("vio", []).append(_at_marks(vio, marks))
         res.trials += mine
-        bar.update(len(mine))
     bar.close()
     order = [m for m in OUTAGE_METHODS if m in errors]
     res.curves = {m: np.concatenate(errors[m]) for m in order}
-    res.errors = {m: c[:, marks] for m, c in res.curves.items()}
+    idx_d = [d - 1 for d in cfg.durations]
+    res.errors = {m: c[:, idx_d] for m, c in res.curves.items()}
     res.truth_errors = {m: np.concatenate(truth_errs[m]) for m in ["vio", *order] if m in truth_errs}
     res.seconds["total"] = time.monotonic() - t_all
-    log.info("outage protocol: %d sessions, %d starts in %.0f s", len(specs), len(res.trials), res.seconds["total"])
+    log.info("outage protocol: %d sessions, %d starts in %.0f s", len(sessions), len(res.trials), res.seconds["total"])
     return res

@@ -413,6 +413,33 @@ def paper_goals(agg: dict[str, dict[str, dict]]) -> list[Goal]:
     return out
 
 
+def recording_outage_goals(table: dict[str, dict[str, dict[str, float]]]) -> list[Goal]:
+    """The goal of the outage protocol on real recordings: at 30 s, the learned odometry's median
+    end-of-outage position error below the better EKF's and the wheels'."""
+    by = table.get("30", {})
+    if "online" not in by or not any(m in by for m in (*EKFS, "wheel")):
+        return [
+            Goal(
+                "outage",
+                "online median end-of-outage position error at 30 s below the better EKF's and the wheels'",
+                None,
+                "no 30 s outage ran",
+            )
+        ]
+    o = by["online"]["median_xy"]
+    vs = [(m, _versus(o, by[m]["median_xy"])) for m in ("ekf", "ekf_stock", "wheel") if m in by]
+    best = min((m for m in EKFS if m in by), key=lambda m: by[m]["median_xy"], default=None)
+    keep = [(m, v) for m, v in vs if m == "wheel" or m == best]
+    return [
+        Goal(
+            "outage",
+            "online median end-of-outage position error at 30 s below the better EKF's and the wheels'",
+            all(better for _, (better, _) in keep),
+            "; ".join(f"online vs {METHODS.get(m, m)}: {text} m" for m, (_, text) in keep),
+        )
+    ]
+
+
 def outage_goals(
     table: dict[str, dict[str, dict[str, float]]], truth: dict[str, dict[str, dict[str, float]]] | None = None
 ) -> list[Goal]:
@@ -460,6 +487,15 @@ def outage_goals(
             )
         )
     return out
+
+
+def all_goals(agg: dict[str, dict[str, dict]], table: dict, proto: dict | None) -> list[Goal]:
+    """Every goal of a run: the paper protocol's, the outage protocol's (on recordings: its own too)."""
+    proto = proto or {}
+    goals = paper_goals(agg) + outage_goals(table, proto.get("against_truth"))
+    if proto.get("config", {}).get("profile") == "recording":
+        goals += recording_outage_goals(table)
+    return goals
 
 
 def goals_table(goals: Sequence[Goal]) -> str:
@@ -552,6 +588,30 @@ def _lines(*parts: str | None) -> list[str]:
     return out
 
 
+def _window(meta: dict) -> str:
+    """' (seconds a–b of BAG)' for a recording imported with `odomlearn import --start/--end`."""
+    w = meta.get("window_s")
+    if not w:
+        return ""
+    a, _, b = str(w).partition(",")
+    return f" (seconds {a}–{b or 'end'} of `{meta.get('source', '?')}`)"
+
+
+def _recordings(ctx: dict) -> list[tuple[str, dict]]:
+    """(path, metadata) of each test recording once (the pieces of a split one share theirs)."""
+    return list({t["path"]: t.get("meta") or {} for t in ctx["tests"]}.items())
+
+
+def _continues(ctx: dict) -> str:
+    names = [t["name"] for t in ctx["tests"] if t.get("continues")]
+    if not names:
+        return ""
+    return (
+        f" {', '.join(names)} continue(s) the training recording (a later window of the same bag on the same grid: "
+        "the same power-up of the robot), so the gyro-bias estimate carries on from the training stream's end."
+    )
+
+
 def _header(ctx: dict) -> list[str]:
     L = ", ".join(f"{v:g}" for v in ctx["segment_lengths"])
     tests, tm = ctx["tests"], ctx["train_meta"]
@@ -562,7 +622,7 @@ def _header(ctx: dict) -> list[str]:
         f"simulated random teleoperation, simulator version {tm.get('simulator_version', '?')}, seed "
         f"{tm.get('seed', '?')}"
         if tm.get("source") == "simulator"
-        else f"recording `{ctx['train_path']}`"
+        else f"recording `{ctx['train_path']}`" + _window(tm)
     )
     dur = sum(t["duration"] for t in tests)
     per_group = ", ".join(
@@ -575,7 +635,7 @@ def _header(ctx: dict) -> list[str]:
         f"simulator seeds {min(seeds, key=int)}–{max(seeds, key=int)} (one per sequence, distinct from the "
         f"training seed), simulator version {ctx['simulator_version']}."
         if seeds
-        else "recordings."
+        else "recordings: " + ", ".join(f"`{p}`{_window(m)}" for p, m in _recordings(ctx)) + "." + _continues(ctx)
     )
     seeds_txt = (
         f"- **Seeds**: network initialisation and shuffling {ctx['seed']}"
@@ -643,7 +703,28 @@ def _knowledge_section(ctx: dict) -> list[str]:
         "it uses standstills and the VIO heading (labels are training data there). On a test sequence of the paper "
         "protocol it uses **standstills only**: test labels are reference, no method sees them. In the outage "
         "protocol it uses standstills and the VIO heading while VIO is healthy, and is frozen at the outage start.",
+        None
+        if not any(t.get("continues") for t in ctx["tests"])
+        else "A test recording that continues the training recording (a later window of the same bag: the same "
+        "power-up) starts its estimator from the training stream's final estimate, then uses its standstills only.",
+        _labels_sentence(ctx.get("labels_train") or {}),
         "\n".join(lines),
+    )
+
+
+def _labels_sentence(lab: dict) -> str | None:
+    """How many training labels the label check let through (common/odometry/label_check.py)."""
+    if not lab:
+        return None
+    refused = {k: v for k, v in (lab.get("verdicts") or {}).items() if k not in ("ok", "unknown")}
+    return (
+        "The training stream's labels are judged against the robot's own wheels and gyro before anything learns "
+        "or tunes from them (common/odometry/label_check.py, the online learner's rule for every method: "
+        f"label_masks): {lab['taken']:,} of {lab['valid']:,} valid labels taken (their headings feed the bias "
+        f"estimator, the EKF tuning uses only them), {lab['taught']:,} of {lab['steps']:,} label steps taught "
+        "(batch learning and the FFNN train on those pairs only)"
+        + ("; refused: " + ", ".join(f"{k} {v:,}" for k, v in sorted(refused.items())) if refused else "; none refused")
+        + "."
     )
 
 
@@ -663,8 +744,7 @@ def _table1_section(agg: dict) -> list[str]:
 
 
 def _goals_section(ctx: dict, agg: dict) -> list[str]:
-    proto = ctx.get("outage_protocol") or {}
-    goals = paper_goals(agg) + outage_goals(ctx.get("outage") or {}, proto.get("against_truth"))
+    goals = all_goals(agg, ctx.get("outage") or {}, ctx.get("outage_protocol"))
     g, ref = agg.get(OVERALL, {}), reference_means(agg.get(OVERALL, {}), BEST_EKF)
     heading_ties = ref is not None and any(
         _tie(_mean(g, "online", k), r) for k, r in zip(METRIC_KEYS, ref) if k in ("mate_th", "se_th")
@@ -740,7 +820,14 @@ def _outage_section(ctx: dict) -> list[str]:
         return []
     c = proto["config"]
     sess = proto["sessions"]
-    counts = f"{len(proto['trials'])} starts, each an outage of " + ", ".join(f"{d}" for d in proto["counts"]) + " s"
+    if c["profile"] == "recording":
+        counts = f"{len(proto['trials'])} starts; trials per duration: " + ", ".join(
+            f"{d} s {n}" for d, n in proto["counts"].items()
+        )
+    else:
+        counts = (
+            f"{len(proto['trials'])} starts, each an outage of " + ", ".join(f"{d}" for d in proto["counts"]) + " s"
+        )
     s_lines = ["| session | seed | profile | duration [s] | valid labels | standstill fused | final bias estimate |"]
     s_lines.append("|---|---|---|---|---|---|---|")
     for x in sess:
@@ -760,17 +847,8 @@ def _outage_section(ctx: dict) -> list[str]:
             f"({steps / len(on):.0f} per session), {proto['seconds'].get('online_learning', 0):.0f} s."
         )
     out = ["## Deployment protocol: VIO outages", ""] + _lines(
-        f"{len(sess)} sessions of {c['session_s']:g} s (profile `{c['profile']}`: random teleoperation with an "
-        "operator's 5–30 s pauses, docs/simulator.md; a new power-up each, seeds "
-        f"{c['session_seed']}–{c['session_seed'] + len(sess) - 1}). While VIO is healthy the online learner "
-        "continues on the session's labelled stream through the trainer's code path, starting from the snapshot "
-        "trained on the training stream, and the shared bias estimator runs on standstills and the VIO heading. "
-        f"Outages ({counts}: the durations share their starts, a 30 s outage is the first 30 s of the 300 s one) "
-        f"start at uniformly drawn samples after the first {c['warmup_s']:g} s (numpy default_rng([{c['trial_seed']}, "
-        "session index]); a start with an invalid label at the start or at the end of any duration is drawn again). "
-        "Each start is an independent trial from the VIO pose there, every method's state frozen then (the online "
-        "snapshot at that sample, the bias estimate held for the whole outage); errors are against VIO at the end "
-        "of each duration. The batch-learned model is the paper protocol's (trained once, not per session).",
+        _outage_setup(c, sess, counts),
+        _too_short(proto),
         "End-of-outage position error [m] and heading error [rad] against VIO, median / 90th percentile over the "
         "trials:",
         outage_table(table),
@@ -786,6 +864,55 @@ def _outage_section(ctx: dict) -> list[str]:
         "\n".join(s_lines),
     )
     return out
+
+
+def _outage_setup(c: dict, sess: list[dict], counts: str) -> str:
+    """The protocol's paragraph: simulated sessions, or the user's test recordings."""
+    trials = (
+        "Each start is an independent trial from the VIO pose there, every method's state frozen then (the online "
+        "snapshot at that sample, the bias estimate held for the whole outage); errors are against VIO at the end "
+        "of each duration. The batch-learned model is the paper protocol's (trained once, not per session)."
+    )
+    if c["profile"] == "recording":
+        return (
+            f"The same protocol on the {len(sess)} test recording(s) (the pieces between data holes): each is a "
+            "session. While its labels are there, the online learner continues on the recording's labelled stream "
+            "through the trainer's code path up to the outage start, starting from the snapshot trained on the "
+            "training stream, and the shared bias estimator runs on standstills and the headings of the labels the "
+            f"label check takes. Outages ({counts}; the durations share their starts) start at uniformly drawn "
+            f"samples after the first {c['warmup_s']:g} s of a recording (numpy default_rng([{c['trial_seed']}, "
+            "recording index])); a start with an invalid label at the start or at the end of any duration, or a "
+            "lost sample inside the window, is drawn again; a recording runs the durations it can hold. The "
+            "recording's labels inside the window are dropped (no method sees one), the label at its end is the "
+            "reference. " + trials
+        )
+    return (
+        f"{len(sess)} sessions of {c['session_s']:g} s (profile `{c['profile']}`: random teleoperation with an "
+        "operator's 5–30 s pauses, docs/simulator.md; a new power-up each, seeds "
+        f"{c['session_seed']}–{c['session_seed'] + len(sess) - 1}). While VIO is healthy the online learner "
+        "continues on the session's labelled stream through the trainer's code path, starting from the snapshot "
+        "trained on the training stream, and the shared bias estimator runs on standstills and the VIO heading. "
+        f"Outages ({counts}: the durations share their starts, a 30 s outage is the first 30 s of the 300 s one) "
+        f"start at uniformly drawn samples after the first {c['warmup_s']:g} s (numpy default_rng([{c['trial_seed']}, "
+        "session index]); a start with an invalid label at the start or at the end of any duration is drawn again). "
+        + trials
+    )
+
+
+def _too_short(proto: dict) -> str | None:
+    notes = proto.get("too_short") or []
+    if not notes:
+        return None
+    return (
+        "Not run: "
+        + "; ".join(
+            f"{n['session']} ({n['duration_s']:.0f} s): {', '.join(f'{d} s' for d in n['durations'])} "
+            f"({n['why']}: a duration needs the {proto['config']['warmup_s']:g} s warm-up and the whole outage inside "
+            "the recording)"
+            for n in notes
+        )
+        + "."
+    )
 
 
 def _figures_section(ctx: dict) -> list[str]:
@@ -943,7 +1070,29 @@ def _tests_section(ctx: dict) -> list[str]:
         f"{t['samples']:,} | {t['path_length']:.1f} | {100 * t['label_valid']:.1f} % |"
         for t in ctx["tests"]
     ]
-    return ["## Test sequences", ""] + _lines("\n".join(rows))
+    holes = ctx.get("holes") or []
+    split = None
+    if holes:
+        split = (
+            f"Split at {len(holes)} data hole(s) longer than the bridge gap ({ctx.get('bridge_gap', 0.5):g} s, "
+            "common/odometry/fused.FusedConfig.bridge_gap; shorter gaps are bridged at each step's velocity, as "
+            "the live inference service does): "
+            + "; ".join(
+                f"{h['sequence']} at {h['at_s']:.2f} s ("
+                + ("a restarted stream" if h["restarted"] else f"{h['gap_s']:.2f} s lost")
+                + ")"
+                for h in holes
+            )
+            + ". No method integrates across one: every piece is a sequence of its own, integrated from its own "
+            "first valid label"
+            + (
+                f" ({ctx['pieces_dropped']} piece(s) too short or unlabelled left out)"
+                if ctx.get("pieces_dropped")
+                else ""
+            )
+            + "."
+        )
+    return ["## Test sequences", ""] + _lines("\n".join(rows), split)
 
 
 def _timings_section(ctx: dict) -> list[str]:
