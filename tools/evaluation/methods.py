@@ -24,7 +24,7 @@ subtracting the bias tune_ekf measured on the training stream.
 - Wheel odometry: the robot description's stock wheel odometry (common/odometry/robot.py).
 - EKF, careful: common/odometry/ekf.tune_ekf on the training stream fusing gyro ω, wheel vx, vy = 0
   and (if the tuning keeps it) accelerometer ax, never the wheel ω, each sample's rates fused before
-  they are integrated over their interval (EkfNoise.rates_over_interval); run_ekf on each sequence.
+  they are integrated over their interval (EkfNoise.rates_over_interval); the filter run on each sequence.
 - EKF, stock: robot_localization's documented planar recipe (wheel vx, vy = 0, wheel ω, gyro ω,
   accelerometer ax), tuned the same way: what the Jackal runs out of the box.
 - Prior only: the gyro-wheel kinematic prior the network corrects (common/prior.py), no network.

@@ -10,6 +10,7 @@ import textwrap  # noqa: E402
 
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.ticker import NullFormatter  # noqa: E402
 
 from odomlearn.tools.evaluation.methods import METHODS  # noqa: E402
 
@@ -202,6 +203,7 @@ def outage_errors(path: str, title: str, curves: dict[str, np.ndarray], duration
         ax.set_yscale("log")
         ax.set_xticks(durations)
         ax.set_xticklabels([f"{d:g}" for d in durations])
+        ax.xaxis.set_minor_formatter(NullFormatter())  # a short axis (recordings: 30 s only) labels its minor ticks
         ax.set_xlim(5, max(durations) * 1.05)
         ax.set_xlabel("time since the outage began [s]")
         ax.set_ylabel(unit)

@@ -831,9 +831,9 @@ def _outage_section(ctx: dict) -> list[str]:
     s_lines = ["| session | seed | profile | duration [s] | valid labels | standstill fused | final bias estimate |"]
     s_lines.append("|---|---|---|---|---|---|---|")
     for x in sess:
-        b = x["bias_final"]
+        b, seed = x["bias_final"], x["seed"] if x.get("seed") is not None else "–"
         s_lines.append(
-            f"| {x['name']} | {x['seed']} | {x['profile']} | {x['duration_s']:.0f} | {100 * x['label_valid']:.1f} % | "
+            f"| {x['name']} | {seed} | {x['profile']} | {x['duration_s']:.0f} | {100 * x['label_valid']:.1f} % | "
             f"{100 * x['still_fraction']:.1f} % | {1e3 * b['bias']:+.2f} ± {1e3 * b['std']:.2f} mrad/s |".replace(
                 "-", "−"
             )
