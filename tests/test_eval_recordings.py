@@ -125,25 +125,24 @@ def test_draw_trials_never_loops_without_a_valid_start():
 
 @pytest.fixture(scope="module")
 def holed_eval(tmp_path_factory):
-    """A 250 s drive, imported like a bag and cut in time: training = the first 110 s (with a 26 s
-    hole in every stream), test = the rest (44 s, another 26 s hole, 70 s), same source and grid."""
+    """A 210 s drive, imported like a bag and cut in time: training = the first 70 s (20 s, a 26 s
+    hole in every stream, 24 s), test = the rest (44 s, another 26 s hole, 70 s), same source and grid."""
     from odomlearn.tools.evaluation.cli import main
 
     root = tmp_path_factory.mktemp("recordings")
-    tr = _drive(250.0, seed=21)
+    tr = _drive(210.0, seed=21)
     n = len(tr)
     h = int(HOLE_S / DT)
-    cut = int(110 / DT)
-    train_idx = np.concatenate([np.arange(0, 1000), np.arange(1000 + h, cut)])
+    cut = int(70 / DT)
+    train_idx = np.concatenate([np.arange(0, 500), np.arange(500 + h, cut)])
     test_idx = np.concatenate([np.arange(cut, cut + 1100), np.arange(cut + 1100 + h, n)])
     meta = {"source": "robot.bag", "grid_start_ns": "0"}
-    write_fused(str(root / "train.mcap"), _samples(tr, train_idx), {**meta, "window_s": "0,110"})
-    write_fused(str(root / "test.mcap"), _samples(tr, test_idx), {**meta, "window_s": "110,"})
+    write_fused(str(root / "train.mcap"), _samples(tr, train_idx), {**meta, "window_s": "0,70"})
+    write_fused(str(root / "test.mcap"), _samples(tr, test_idx), {**meta, "window_s": "70,"})
     out = root / "report"
     argv = ["--train", str(root / "train.mcap"), "--test", str(root / "test.mcap"), "--out", str(out)]
-    argv += ["--methods", "wheel", "prior", "ekf", "online", "--curve-every", "0", "--no-tum", "--no-progress"]
-    argv += ["--outage-starts", str(STARTS)]
-    argv += ["--log-level", "WARNING"]
+    argv += ["--methods", "wheel", "ekf", "online", "--curve-every", "0", "--no-tum", "--no-progress"]
+    argv += ["--outage-starts", str(STARTS), "--log-level", "WARNING"]
     assert main(argv) == 0
     res = json.loads((out / "results.json").read_text())
     return tr, cut, h, res, (out / "report.md").read_text()
@@ -177,7 +176,7 @@ def test_outage_protocol_on_the_test_recording(holed_eval):
         "test.2": [120, 300],
     }
     for by in table.values():
-        assert set(by) == {"wheel", "ekf", "prior", "online"}
+        assert set(by) == {"wheel", "ekf", "prior", "online"}  # the prior is a row of the protocol always
         assert all(math.isfinite(v) and v >= 0 for r in by.values() for v in r.values())
     assert all(t["t0"] * DT >= outage.RECORDINGS.warmup_s for t in proto["trials"])
     assert all(o["steps"] > 0 for o in proto["online"])  # the learner went on learning on the recording
