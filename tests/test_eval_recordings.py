@@ -205,3 +205,12 @@ def test_import_time_window(tmp_path, capsys):
     assert len(a) == 125 and a.seq[-1] + 1 == b.seq[0]  # no sample shared, none lost between
     assert bag_import.main([str(ex.path), "--topic-map", str(tm), "-o", str(tmp_path / "c.mcap"), "--start", "50"]) == 2
     assert "no fused sample in the window [50, end) s" in capsys.readouterr().err
+
+
+def test_a_missing_recording_is_one_line(tmp_path, capsys):
+    from odomlearn.tools.evaluation.cli import main
+
+    argv = ["--train", str(tmp_path / "none.mcap"), "--test", str(tmp_path), "--out", str(tmp_path / "r")]
+    assert main(argv + ["--log-level", "WARNING"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"odomlearn eval: error: no .mcap file in {tmp_path}"]

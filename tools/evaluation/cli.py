@@ -230,7 +230,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     for stage in (load_data, fit_methods, evaluate, outage_protocol, make_figures, evo_crosscheck):
         t0 = time.monotonic()
-        stage(run)
+        try:
+            stage(run)
+        except (ValueError, OSError) as exc:
+            if stage is not load_data:
+                raise
+            # A missing or unreadable recording, one without labels, not 25 Hz: one line, exit 2.
+            print(f"odomlearn eval: error: {exc}", file=sys.stderr)
+            return 2
         run.timings[stage.__name__] = time.monotonic() - t0
     run.timings["total"] = time.monotonic() - t_wall
     run.load = (load_start, os.getloadavg()[0])
@@ -277,7 +284,7 @@ def load_data(run: Run) -> None:
         run.holes += holes
         run.pieces_dropped += dropped
     if not run.tests:
-        raise SystemExit("no test sequence left: every piece between data holes is too short or unlabelled")
+        raise ValueError("no test sequence left: every piece between data holes is too short or unlabelled")
     names = [s.name for s in run.tests]
     if len(set(names)) != len(names):
         raise SystemExit(f"test sequence names are not unique: {names}")
