@@ -214,3 +214,19 @@ def test_a_missing_recording_is_one_line(tmp_path, capsys):
     assert main(argv + ["--log-level", "WARNING"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"odomlearn eval: error: no .mcap file in {tmp_path}"]
+
+
+def test_the_ekf_starts_a_recording_cut_in_motion_at_speed():
+    """A test part cut from a drive in mid-turn: the EKF's velocity state comes from its first sample
+    (as in tune_ekf's windows and the outage protocol), so its heading does not lag the turn."""
+    from odomlearn.common.odometry.ekf import EkfNoise
+    from odomlearn.tools.evaluation import methods, report
+
+    tr = simulate("round", 30.0, seed=4)
+    cut = int(10 / DT)
+    data = to_arrays(_samples(tr, np.arange(cut, cut + int(5 / DT))))
+    assert abs(data.u[0, 7]) > 0.2  # turning when the recording starts
+    inp = methods.sequence_inputs(data)
+    ekf = methods.EkfModel(EkfNoise(), 0.0, 0.5634, {}, "bias_compensated", "careful")
+    _, gt, est = report.evaluation_pairs(data, methods.ekf_trajectory(inp, ekf))
+    assert np.max(np.abs(est[:25, 2] - gt[:25, 2])) < 0.01  # the first second

@@ -65,8 +65,9 @@ from odomlearn.common.learning.prior import prior_of
 from odomlearn.common.learning.snapshot import to_snapshot
 from odomlearn.common.learning.windowing import make_targets, make_windows, training_pairs
 from odomlearn.common.odometry import se2
-from odomlearn.common.odometry.ekf import EkfNoise, PlanarEkf, tune_ekf
-from odomlearn.common.odometry.gyro_bias import BiasTrack, GyroBiasConfig, GyroBiasEstimator, estimate_bias
+from odomlearn.common.odometry.ekf import STATE, EkfNoise, PlanarEkf, tune_ekf
+from odomlearn.common.odometry.gyro_bias import WZ, BiasTrack, GyroBiasConfig, GyroBiasEstimator, estimate_bias
+from odomlearn.common.odometry.kinematics import wheel_twist
 from odomlearn.common.odometry.label_check import LabelCheckConfig, LabelMasks, label_masks
 from odomlearn.common.odometry.robot import RobotDescription
 from odomlearn.common.wire.channels import DT
@@ -271,14 +272,21 @@ def fit_ekf(train: SeqInputs, robot: RobotDescription, fusion: str = "careful", 
 
 
 def ekf_trajectory(inp: SeqInputs, ekf: EkfModel) -> np.ndarray:
-    """The EKF from label[s0] over the samples after it; a step after lost samples predicts over
-    their periods too (common/odometry/ekf.run_ekf, with each sample's own period)."""
+    """The EKF from label[s0] over the samples after it, its velocity state from sample s0 (wheel vx,
+    vy = 0, compensated ω: a recording cut in time starts in motion; tune_ekf's windows and the outage
+    protocol start the same way); a step after lost samples predicts over their periods too
+    (common/odometry/ekf.run_ekf, with each sample's own period)."""
     data = inp.data
     s0 = start_index(data.valid)
     start = data.label[s0]
-    u = inp.u_for(ekf.inputs)[s0 + 1 :]
+    u_all = inp.u_for(ekf.inputs)
+    u = u_all[s0 + 1 :]
     dts = (DT * periods(data)[s0 + 1 :]).tolist()
     f = PlanarEkf(ekf.noise, track_eff=ekf.track_eff, start=start, gyro_bias=ekf.gyro_bias)
+    state = f.state
+    state[STATE.index("vx")], _ = wheel_twist(u_all[s0, 0], u_all[s0, 1], ekf.track_eff)
+    state[STATE.index("vyaw")] = u_all[s0, WZ] - ekf.gyro_bias
+    f.restore(state, f.full_covariance)
     poses = np.array([f.step(row, dt)[0] for row, dt in zip(u, dts)]).reshape(-1, 3)
     return np.concatenate([start[None, :], poses])
 
