@@ -129,7 +129,7 @@ def batch_throughput(trace, snap, backend: str) -> None:
 
 def training(trace, n_steps: int) -> None:
     """OnlineLearner.step as the trainer runs it, and beside it (same batches, same seed, steps
-    interleaved so both see the same machine) the step as it was before issue 12: Adam's per-parameter
+    interleaved so both see the same machine) the step as it was before the batched optimiser: Adam's per-parameter
     Python loop (foreach=False). The losses must agree to 1e-6."""
     learners = {"train_step": OnlineLearner(ModelConfig(), OnlineConfig())}
     learners["train_step_loop"] = OnlineLearner(ModelConfig(), OnlineConfig())

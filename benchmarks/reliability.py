@@ -344,8 +344,8 @@ def flood(args) -> None:
 
 
 def attacks(args) -> None:
-    """The issue's table, rows 1–3, measured the same way: an attacker on the default router, outside
-    subscribers counting what arrives."""
+    """The attack table of docs/reliability.md, rows 1–3, measured the same way: an attacker on the
+    default router, outside subscribers counting what arrives."""
     import math
 
     from odomlearn.common.learning.snapshot import checksum, unsigned_fields

@@ -1,7 +1,7 @@
 """A ROS 2 node as rmw_zenoh's design describes it, in plain zenoh-python: the test's stand-in for a
 robot running rmw_zenoh_cpp (no ROS can be installed here).
 
-Written from ../shared/notes/ros2-zenoh.md and rmw_zenoh's docs/design.md, deliberately NOT from
+Written from rmw_zenoh's docs/design.md (summarised in docs/ros2.md), deliberately NOT from
 odomlearn.common.ros2: every key, token and QoS string is spelled out here by string formatting
 against the documented layout, and the attachment is built with zenoh.ext's serializer (int64,
 int64, a 16-byte buffer: 33 bytes), not with struct. CDR and type hashes come from rosbags, as

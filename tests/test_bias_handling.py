@@ -1,4 +1,5 @@
-"""Issue 8 plumbing: the learner, the model, the EKFs and the outage protocol all use the one bias estimate."""
+"""The bias handling's plumbing: the learner, the model, the EKFs and the outage protocol all use the
+one bias estimate."""
 
 import json
 import logging

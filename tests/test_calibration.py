@@ -30,7 +30,7 @@ W = Quirks(
     encoder_scale=0.95,
     chi=1.3,
 )
-L = Quirks(label_scale=1.34)  # the real bag: labels move 1.34× the wheel distance
+L = Quirks(label_scale=1.34)  # a real bag's defect: labels move 1.34× the wheel distance
 
 
 @pytest.fixture(scope="module")

@@ -38,9 +38,7 @@ def test_quick_run_writes_the_report(quick_report):
         cells = re.findall(r"(-?\d+\.\d+) ± (\d+\.\d+)", r)
         assert len(cells) == 4 and all(math.isfinite(float(a)) and math.isfinite(float(b)) for a, b in cells)
     assert "Overall (3 seq.)" in md and "Compared with the better of the two EKFs" in md and "ours | paper" in md
-    assert (
-        "## What each method knows" in md and "## Goals (issue 8)" in md and "## What the bias handling changed" in md
-    )
+    assert "## What each method knows" in md and "## Goals" in md and "## What the bias handling changed" in md
     figures = ("fig5_trajectories.png", "fig6_errors_over_time.png", "fig4_se_histograms_B.png", "learning_curve.png")
     for png in figures + ("outage_errors.png",):
         p = quick_report / png

@@ -1,4 +1,4 @@
-"""The attacks and faults of issue 11, against the real services on one router (default config: no
+"""The attacks and faults of the hardening round, against the real services on one router (default config: no
 authentication, so an attacker can put anything anywhere): forged and replayed snapshots, a hijacked
 stream, strangers' stream ids, an absurd model, and a recorder killed with SIGKILL. Outside
 subscribers count what arrives."""

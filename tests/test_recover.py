@@ -40,7 +40,7 @@ def test_cut_file_is_unreadable_then_recovered(tmp_path):
     w = cut_recording(tmp_path / "live.mcap", 100)
     cut = tmp_path / "run.mcap"
     snapshot_file(w, cut, 50)
-    with open(cut, "rb") as f, pytest.raises((McapError, ValueError, EOFError)):  # what the issue saw
+    with open(cut, "rb") as f, pytest.raises((McapError, ValueError, EOFError)):  # what a cut recording raised
         make_reader(f).get_summary()
     assert recorder.main(["--recover", str(cut)]) == 0
     assert (tmp_path / "run.mcap.cut").exists()

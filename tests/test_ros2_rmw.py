@@ -1,4 +1,4 @@
-"""rmw_zenoh's wire format, byte for byte against the documented layout (../shared/notes/ros2-zenoh.md):
+"""rmw_zenoh's wire format, byte for byte against the documented layout (rmw_zenoh's docs/design.md):
 data keys, liveliness tokens, QoS strings, the 33-byte attachment, CDR payloads, type hashes; and the
 ROS 2 outputs on in-process peer sessions (no router)."""
 
@@ -20,7 +20,7 @@ from odomlearn.common.wire.keys import ODOM_NAMES
 from odomlearn.common.wire.messages import Odometry, Pose2D
 from tests.conftest import _free_port, wait_for
 
-# The table of ../shared/notes/ros2-zenoh.md (Jazzy hashes).
+# The type hashes of ROS 2 Jazzy's messages (rosbags computes the same).
 HASHES = {
     "nav_msgs/msg/Odometry": "RIHS01_3cc97dc7fb7502f8714462c526d369e35b603cfc34d946e3f2eda2766dfec6e0",
     "sensor_msgs/msg/Imu": "RIHS01_7d9a00ff131080897a5ec7e26e315954b8eae3353c3f995c55faf71574000b5b",

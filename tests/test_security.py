@@ -107,7 +107,7 @@ def test_default_deny_with_one_allow_per_role(secure_router):
     wait_for(lambda: (s["sensor"].put(fused, b"probe"), seen["trainer"].payloads(fused))[1], 10, what="a first sample")
     puts = [
         ("sensor", fused, b"sensor"),
-        ("viewer", fused, b"viewer"),  # the hijack: a viewer account feeding samples
+        ("viewer", fused, b"viewer"),  # the hijack: a viewer account feeding samples
         ("stranger", fused, b"stranger"),
         ("trainer", weights, b"trainer"),
         ("sensor", weights, b"sensor"),

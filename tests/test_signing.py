@@ -66,7 +66,7 @@ def test_forgeries_are_refused(signer, trust):
     changed = good.model_copy(
         update={"tensors": [t0.model_copy(update={"data": bytes(len(t0.data))})] + good.tensors[1:]}
     )
-    # The attack of the issue: weights changed, checksum recomputed with the public code.
+    # The attack: weights changed, checksum recomputed with the public code.
     rechecked = changed.model_copy(update={"checksum": checksum(unsigned_fields(changed))})
     from_snapshot(rechecked)  # the checksum alone is satisfied: it is not a proof
     cases = {

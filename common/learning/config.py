@@ -34,7 +34,8 @@ class ModelConfig:
     prior: str = "gyro_wheel"  # what the output corrects (common/learning/prior.py); "none" = the paper's direct δx
     # What the window holds: "bias_compensated" = every sample's wz minus the shared gyro-bias estimate
     # (common/odometry/gyro_bias.py) at that sample, as the trainer and inference compute it live;
-    # "raw" = the sensor values (before issue 8). The snapshot carries it: inference compensates the same.
+    # "raw" = the sensor values (before the shared gyro-bias handling). The snapshot carries it:
+    # inference compensates the same.
     inputs: str = "bias_compensated"
     # Who owns the heading change: "gyro" = the (compensated) gyro's wz·dt of the gyro_wheel prior, the
     # network corrects dx, dy only (its dθ output row stays zero: the loss leaves it out, correction_mask);

@@ -1,4 +1,4 @@
-"""Planar EKF baseline of the robot_localization kind (see ../shared/notes/metrics-and-baselines.md).
+"""Planar EKF baseline of the robot_localization kind (docs/evaluation.md describes both variants).
 
 Model: the 2D subset of robot_localization's 15-state omnidirectional constant-acceleration model,
 state s = (x, y, θ, vx, vy, ω, ax) with the velocities and the acceleration in the body frame:

@@ -1,6 +1,6 @@
 """Trajectory metrics: m-ATE and Segment Error, the single implementation used everywhere.
 
-Definitions follow ../shared/notes/metrics-and-baselines.md (DPC-Net's evaluation):
+Definitions follow DPC-Net's evaluation (Peretroukhin and Kelly, 2018; docs/metrics.md):
 
 - m-ATE: both trajectories start at the ground-truth pose 0, no alignment of any kind;
   m-ATE_xy = mean_i ‖p_gt,i − p_est,i‖ [m], m-ATE_θ = mean_i |wrap(θ_gt,i − θ_est,i)| [rad].

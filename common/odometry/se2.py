@@ -1,7 +1,7 @@
 """SE(2) poses as (x, y, θ) arrays: composition, inverse, relative motion, integration.
 
 Every function accepts a single pose of shape (3,) or a stack of shape (N, 3) and broadcasts.
-Angles are wrapped to (-π, π] (see ../shared/notes/metrics-and-baselines.md).
+Angles are wrapped to (-π, π] (as the metrics need them: docs/metrics.md).
 """
 
 from __future__ import annotations

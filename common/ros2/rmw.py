@@ -1,7 +1,7 @@
 """rmw_zenoh's wire format, so that a plain Zenoh session is a ROS 2 node (Jazzy and later).
 
 Everything a ROS 2 node sees of another over rmw_zenoh_cpp, written from its design
-(../shared/notes/ros2-zenoh.md; rmw_zenoh_cpp/src/detail/liveliness_utils.cpp, qos.cpp,
+(rmw_zenoh's docs/design.md; rmw_zenoh_cpp/src/detail/liveliness_utils.cpp, qos.cpp,
 attachment_helpers.cpp), and tested byte for byte in tests/test_ros2_rmw.py:
 
 - data key ``<domain>/<topic without the outer '/'>/<pkg>::msg::dds_::<Name>_/<RIHS01_hash>``;

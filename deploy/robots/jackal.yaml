@@ -2,7 +2,7 @@
 # wheel odometry, the EKF, bag import, the simulator's nominal calibration): common/odometry/robot.py.
 # Sources: jackal/jackal on GitHub, jackal_description/urdf/jackal.urdf.xacro (wheel radius, track,
 # wheelbase, joint names, IMU joint) and jackal_control/config/control.yaml (diff-drive controller:
-# wheel_separation_multiplier, limits). See ../shared/notes/jackal.md.
+# wheel_separation_multiplier, limits).
 name: jackal
 wheel_radius: 0.098                 # m, URDF wheel radius (what the encoders are scaled with)
 track: 0.37559                      # m, left–right wheel distance (URDF)

@@ -101,7 +101,7 @@ PAPER_METHODS = {"ekf": "ekf_stock", "online": "online", "batch": "batch", "ffnn
 #: Windows per forward pass in the evaluation: with one thread, measured 1.4× (ONNX Runtime) to 2.4×
 #: (torch) faster than chunks of 4096 (the (chunk, 64, 10, 8) activations stay in cache).
 PREDICT_CHUNK = 512
-#: Rows that see raw samples (before issue 8), and the bias-handled row each one stands beside.
+#: Rows that see raw samples (before the shared gyro-bias handling), and the bias-handled row each one stands beside.
 RAW_OF = {"ekf_stock_raw": "ekf_stock", "online_raw": "online", "prior_raw": "prior", "batch_raw": "batch"}
 RAW_OF |= {"ffnn_raw": "ffnn", "online_noprior": "online"}
 #: How each row is built: (family, settings). Families: wheel, prior, ekf, online, batch; settings
@@ -253,7 +253,7 @@ EKF_RATES_OVER_INTERVAL: dict[str, bool] = {"careful": True, "stock": False}
 
 def fit_ekf(train: SeqInputs, robot: RobotDescription, fusion: str = "careful", inputs: str = "bias_compensated"):
     """tune_ekf on the training stream. Compensated inputs: the shared estimator removed the bias, so
-    tuning keeps it at 0; raw inputs (before issue 8): tune_ekf measures one constant bias on it.
+    tuning keeps it at 0; raw inputs (before the shared gyro-bias handling): tune_ekf measures one constant bias on it.
     Only the labels the label check takes count, and no tuning window spans lost samples (the label
     after a gap starts a new one)."""
     d = train.data

@@ -342,7 +342,7 @@ def drift_table(drift: dict) -> str:
 
 
 # ---------------------------------------------------------------------------------------------
-# Goals of issue 8 (benchmark figures, not test assertions)
+# Goals (benchmark figures, not test assertions)
 
 
 @dataclass
@@ -686,7 +686,7 @@ def _knowledge_section(ctx: dict) -> list[str]:
         ),
         ("Online / batch learning, FFNN", "the compensated training stream and its labels", "compensated", "–"),
         (
-            "… no bias handling (before issue 8)",
+            "… no bias handling (before the shared gyro-bias handling)",
             "the raw training stream; the EKF subtracts one bias measured on it",
             "raw",
             "–",
@@ -749,7 +749,7 @@ def _goals_section(ctx: dict, agg: dict) -> list[str]:
     heading_ties = ref is not None and any(
         _tie(_mean(g, "online", k), r) for k, r in zip(METRIC_KEYS, ref) if k in ("mate_th", "se_th")
     )
-    return ["## Goals (issue 8)", ""] + _lines(
+    return ["## Goals", ""] + _lines(
         'Benchmark figures of this run, not test assertions. "The EKF" is the better of the two EKFs, metric by '
         "metric (Overall means of the paper protocol; medians of the outage protocol).",
         goals_table(goals),
@@ -780,7 +780,7 @@ def _bias_section(agg: dict) -> list[str]:
     if not any(r in agg.get(OVERALL, {}) for r in RAW_OF):
         return []
     return ["## What the bias handling changed", ""] + _lines(
-        "Overall means without (before issue 8) and with the shared bias handling:", bias_handling_table(agg)
+        "Overall means without (raw samples) and with the shared bias handling:", bias_handling_table(agg)
     )
 
 
