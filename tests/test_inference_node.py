@@ -276,6 +276,27 @@ def test_spin_once_drops_duplicates_and_old_samples(node, outputs, peer):
     bridge.close()
 
 
+def test_late_samples_are_integrated_and_the_newest_is_published(node, outputs, peer):
+    """A backlog of late samples: every one's motion is in the poses, only the newest is published
+    (the output's last pose is always on the wire), at the pose publishing every one gives."""
+    msgs = samples(12)
+    node._work([(m, i >= 2) for i, m in enumerate(msgs)])  # samples 2..11 waited too long
+    got = outputs.wait(3)
+    assert all([o.seq for o in v] == [0, 1, 11] for v in got.values())
+    smp = node._samples()
+    assert smp["integrated"] == 12 and smp["late_published"] == 1
+    other = Keys(robot="other")
+    ref_out = {s: Collector(peer, other.odom(s), Odometry) for s in ODOM_SOURCES}
+    ref = Inference(peer, other, ROBOT, trusted=trusted(), query_timeout=0.1)
+    try:
+        handle(ref, msgs)  # the same samples, every one published (no snapshot: the same kinematic steps)
+        want = wait_for(lambda: all(len(c.all()) == 12 for c in ref_out.values()) and ref_out, 10)
+        for src, v in got.items():
+            assert pose(v[-1]) == pytest.approx(pose(want[src].all()[-1]), abs=1e-9), src
+    finally:
+        ref.close()
+
+
 def test_a_late_joiner_gets_the_latest_snapshot_by_query(peer, outputs):
     snap = codec.encode(snapshot(6))
     enc = zenoh.Encoding(codec.encoding_for(WeightSnapshot))

@@ -25,9 +25,10 @@ version). A predicted step the robot cannot physically make falls back to that p
 counted); a model that keeps doing it is unloaded and reported. Past what it can process it never
 drops a sample's motion: a sample that waited more than --max-lag seconds is *late*: it is
 integrated with the kinematic step (flagged, the covariance grows by that source's error model)
-without the model and without being published, so the output stays current and every pose
-still holds every sample's motion (status `odometry.integrated` == the samples admitted; only an
-inbox overflow, counted as shed, can lose samples, and those count as a gap). Every outgoing
+without the model and without being published (except the newest of a backlog, so the last
+pose is always on the wire), so the output stays current and every pose still holds every
+sample's motion (status `samples.integrated` == the samples admitted; only an inbox overflow,
+counted as shed, can lose samples, and those count as a gap). Every outgoing
 message is validated: one that fails its schema is counted and dropped.
 """
 
@@ -212,6 +213,7 @@ class Inference:
             "admitted": c.get("fused:admitted", 0),
             "integrated": self.odom.integrated,
             "late": c.get("fused:late", 0),
+            "late_published": c.get("published:late", 0),
             "shed": c.get("fused:shed", 0),
         }
 
@@ -339,11 +341,13 @@ class Inference:
                 self.save_state(full=False)
 
     # -- samples -----------------------------------------------------------------------------
-    def handle(self, s: FusedSample, late: bool = False) -> None:
+    def handle(self, s: FusedSample, late: bool = False, publish: bool | None = None) -> None:
         """Where a sample goes: the model's window (wz bias-compensated) → the learned δx (or the
         kinematic fallback: no model, window filling, implausible step, or the sample is late) →
         Odometries.step (corrected, fused with the label check, wheel, EKF) → one Odometry per source
-        (unless late: a late sample's motion is integrated, never published) → the state file."""
+        → the state file. A late sample's motion is integrated but not published (publish defaults to
+        not late), except the newest one of a backlog: the output's last pose is always on the wire."""
+        publish = not late if publish is None else publish
         if self._fresh_start:
             self._continue_or_not(s)
         # The model sees wz minus the shared gyro-bias estimate (before this sample), as in training.
@@ -352,12 +356,9 @@ class Inference:
         version = -1 if predictor is None else predictor.version
         d_model = None  # the kinematic fallback (flagged): no snapshot yet, the window still filling, or implausible
         d_wheel = self.robot.wheel_step(s.v_l, s.v_r)
-        if late:  # behind by more than max_lag: the motion counts, the model's time and the network do not
-            for _ in self.odom.step(s.stream, s.seq, s.stamp, s.u(), s.label_pose(), None, d_wheel, covariance=False):
-                pass
-            return
         t_start = time.perf_counter()
-        if predictor is not None and w is not None:
+        # Late (behind by more than max_lag): the motion counts, the model's time does not.
+        if not late and predictor is not None and w is not None:
             t0 = time.perf_counter()
             d_pred = as_tuple(predictor.predict(w))
             self.latency.add(time.perf_counter() - t0)
@@ -368,18 +369,34 @@ class Inference:
                 self.counters.add("model:implausible")
             if self.health.record(why):
                 self._unload()
+        estimates = self.odom.step(
+            s.stream, s.seq, s.stamp, s.u(), s.label_pose(), d_model, d_wheel, covariance=publish
+        )
+        if not publish:
+            for _ in estimates:
+                pass
+            return
         # Estimates come in publishing order: the model's first, the fused one next (what consumers
         # wait for), the two baselines after them. Each is validated before it leaves: a value outside
         # the schema is counted and dropped, never raised.
-        for e in self.odom.step(s.stream, s.seq, s.stamp, s.u(), s.label_pose(), d_model, d_wheel):
+        for e in estimates:
             self.pubs[e.source].publish(**odometry_fields(self.keys.robot, s, e, version))
         self.counters.add("published")
-        self.step_time.add(time.perf_counter() - t_start)
+        if late:
+            self.counters.add("published:late")
+        else:
+            self.step_time.add(time.perf_counter() - t_start)
         if self.odom.fused.in_outage != self._outage:  # an outage begins or ends: save now
             self._outage = self.odom.fused.in_outage
             self.save_state()
         elif self.state_path:
             self._save_recent()
+
+    def _work(self, items: list[tuple[FusedSample, bool]]) -> None:
+        """Handles drained samples in order; a late one is published when it is the newest there is."""
+        last = len(items) - 1
+        for i, (m, late) in enumerate(items):
+            self.handle(m, late, publish=not late or (i == last and not len(self.fused)))
 
     def _continue_or_not(self, s: FusedSample) -> None:
         """The first sample this process handles: continue a restored state only if it follows it."""
@@ -404,8 +421,7 @@ class Inference:
         # A backlog is worked off in slices, so that status queries and snapshots are served meanwhile.
         t_end = time.monotonic() + max_busy
         while items := self.fused.drain_marked(50):  # in order and admitted (the inbox's guard)
-            for m, late in items:
-                self.handle(m, late)
+            self._work(items)
             if time.monotonic() >= t_end:
                 break
         self.status.poll()
@@ -444,8 +460,7 @@ class Inference:
         undeclare(*self.subs)
         t_end = time.monotonic() + self.shutdown_budget
         while len(self.fused) and time.monotonic() < t_end:
-            for m, late in self.fused.drain_marked(100):
-                self.handle(m, late)
+            self._work(self.fused.drain_marked(100))
         if left := len(self.fused):
             self.counters.add("fused:discarded_at_shutdown", left)
             log.warning("shutdown: %d accepted samples not processed", left)
