@@ -119,6 +119,11 @@ class Services:
         self.procs: dict[str, subprocess.Popen] = {}
 
     def start(self, name: str, *args: str, module: str | None = None) -> subprocess.Popen:
+        if name == "inference" and module is None and "--max-lag" not in args:
+            # These tests check what inference publishes, not whether a shared CI machine keeps up: on a
+            # loaded one samples wait past the default 0.5 s and take the (unpublished) late path, which
+            # has tests of its own (test_inference_node, test_vio_faults).
+            args = (*args, "--max-lag", "60")
         log = open(self.log_dir / f"{name}.log", "w")  # noqa: SIM115 (the child process owns it)
         cmd = [
             sys.executable,
