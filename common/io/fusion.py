@@ -3,7 +3,7 @@
 Real recordings are not the simulator: the IMU runs at 50–400 Hz, wheel encoders at 10–100 Hz and a
 tracking camera at 2–200 Hz, each with its own clock jitter, drop-outs, duplicated and reordered
 messages. The model was built for 25 Hz samples in which every channel describes the same 40 ms
-interval (common.channels.DT), so everything is resampled onto one grid:
+interval (common/wire/channels.DT), so everything is resampled onto one grid:
 
 - Grid: t_n = n · 40 ms in absolute sensor time (header stamps, ns since the epoch), from the first
   grid time at which both the IMU and the wheels have data to the last such time. Aligning to

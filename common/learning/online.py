@@ -2,8 +2,8 @@
 
 Samples arrive one at a time; labelled windows queue up in arrival order; every full mini-batch of
 32 makes one Adam step on the MAE loss (lr 7e-5, β 0.9/0.999, ε 1e-8). The first ``warmup`` pairs
-also fit the frozen normalisation (common/normalization.py) before the first step. The network
-learns δx − δx_prior (common/prior.py); with prior "none" that is δx itself.
+also fit the frozen normalisation (common/learning/normalization.py) before the first step. The network
+learns δx − δx_prior (common/learning/prior.py); with prior "none" that is δx itself.
 
 With ``ModelConfig.inputs == "bias_compensated"`` (the default) the learner owns the session's
 gyro-bias estimator (common/odometry/gyro_bias.py): every sample updates it (standstill, and the VIO

@@ -53,7 +53,7 @@ _N = 7
 _P0 = 1e-9  # robot_localization's initial_estimate_covariance default
 _I = np.eye(_N)
 
-# Channel indices in the fused sample (common/channels.py: v_l, v_r, ax, ay, az, wx, wy, wz).
+# Channel indices in the fused sample (common/wire/channels.py: v_l, v_r, ax, ay, az, wx, wy, wz).
 _C_VL, _C_VR, _C_AX, _C_WZ = 0, 1, 2, 7
 
 

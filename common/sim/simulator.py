@@ -1,6 +1,6 @@
 """A physically motivated simulator of a Clearpath Jackal-class skid-steer robot in an indoor room.
 
-What it produces, at 25 Hz (common.channels.DT), in the layout of common.channels.CHANNELS:
+What it produces, at 25 Hz (common/wire/channels.DT), in the layout of common/wire/channels.CHANNELS:
 wheel ground speeds from the encoders (v_l, v_r), the IMU's specific force (ax, ay, az, gravity
 included, +9.81 on z at rest) and angular rates (wx, wy, wz), each averaged over the 40 ms sample
 interval, plus a VIO label (x, y, θ) in the frame of the start pose, as a RealSense T265 gives it.
@@ -244,7 +244,7 @@ class SimTrace:
     """25 Hz output of the simulator (N samples). See the module docstring for the timing."""
 
     t: np.ndarray  # (N,) s since the start; t[0] = 0 in the first chunk; continues across chunks
-    u: np.ndarray  # (N, 8) fused measurements in common.channels.CHANNELS order
+    u: np.ndarray  # (N, 8) fused measurements in common/wire/channels.CHANNELS order
     label: np.ndarray  # (N, 3) VIO pose (x, y, θ) in the start frame; held at the last valid value in dropouts
     label_valid: np.ndarray  # (N,) bool, False during VIO dropouts
     truth: np.ndarray  # (N, 3) true pose in the start frame

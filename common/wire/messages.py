@@ -1,6 +1,6 @@
 """The messages on the wire, as pydantic models: every network input is validated against these.
 
-Payloads are msgpack maps of these fields (see common/codec.py and docs/messages.md); the schema
+Payloads are msgpack maps of these fields (see common/wire/codec.py and docs/messages.md); the schema
 name and version travel in the Zenoh encoding, e.g. ``application/msgpack;FusedSample/v1``.
 Floats must be finite everywhere (``allow_inf_nan=False``) and physically plausible where a bound
 is cheap to state: a NaN or a 1e30 never reaches the model.
@@ -89,7 +89,7 @@ class FusedSample(Message):
         return (self.label.x, self.label.y, self.label.theta)
 
     def u(self) -> tuple[float, ...]:
-        """The 8 model channels in common.channels.CHANNELS order."""
+        """The 8 model channels in common/wire/channels.CHANNELS order."""
         return (self.v_l, self.v_r, self.ax, self.ay, self.az, self.wx, self.wy, self.wz)
 
     @classmethod

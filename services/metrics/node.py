@@ -2,7 +2,7 @@
 
 Joins each odometry stream with the VIO labels by sample sequence number, keeps the last
 --window seconds of joined poses per source for the rolling Segment Error and running sums for
-m-ATE since start (both from common/metrics.py), publishes a MetricsReport at 1 Hz and logs a
+m-ATE since start (both from common/odometry/metrics.py), publishes a MetricsReport at 1 Hz and logs a
 compact table.
 
 Outages are read from the fused odometry: a stretch of its messages not driven by VIO. The report

@@ -1,7 +1,7 @@
 """`odomlearn record -o out.mcap`: the fused stream and the four odometries into one MCAP file.
 
 Subscribes to <prefix>/<robot>/sensors/fused and odom/{fused,corrected,wheel,ekf}; every payload is
-decoded and validated by common/codec (through Inbox) and checked for order (SequenceGuard), like
+decoded and validated by common/wire/codec (through Inbox) and checked for order (SequenceGuard), like
 in every service. The file is written by common/io/recording.RecordingWriter: the fused samples
 in the common/io/fused.py format, the odometries as ROS 2 nav_msgs/msg/Odometry (ros2msg + cdr) on
 /odomlearn/odom/{fused,corrected,wheel,ekf}, so Foxglove and `ros2 bag info` open it.

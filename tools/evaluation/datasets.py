@@ -1,7 +1,7 @@
 """The evaluation data: one training stream and a test set of sequences, all fused MCAP recordings.
 
-By default both come from the simulator (services/sensor_bridge/simulator.py) and are recorded with
-common/fused_io.py into a cache folder, so a second run reads instead of simulating. Any recorded
+By default both come from the simulator (common/sim/simulator.py) and are recorded with
+common/io/fused.py into a cache folder, so a second run reads instead of simulating. Any recorded
 fused MCAP (e.g. a real bag converted by `odomlearn import`) can replace either: the evaluation only
 ever sees FusedSamples read back from MCAP files.
 
@@ -37,7 +37,7 @@ from odomlearn.common.wire.messages import FusedSample
 
 log = logging.getLogger("odomlearn.eval.data")
 
-TRAINING_SEED = 1000  # the seed services/tune_ekf.py uses; never a test seed
+TRAINING_SEED = 1000  # the seed tools/tune_ekf.py uses; never a test seed
 TEST_SEED = 2000
 TRAIN_SAMPLES = 156_579  # the paper's training stream
 QUICK_TRAIN_SAMPLES = 4_500  # 3 minutes at 25 Hz

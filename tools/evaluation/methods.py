@@ -2,7 +2,7 @@
 
 Every method starts at the first valid VIO pose of a sequence (index s0) and integrates its own
 pose increments over the whole sequence, never corrected by VIO: est[0] = label[s0] and
-est[k] = est[k-1] ⊞ δ(sample s0+k) (common/se2.integrate), so est[k] is the pose at sample s0+k.
+est[k] = est[k-1] ⊞ δ(sample s0+k) (common/odometry/se2.integrate), so est[k] is the pose at sample s0+k.
 
 Gyro bias (common/odometry/gyro_bias.py): every method that integrates the gyro sees the same
 bias-compensated samples (wz minus the shared estimator's estimate at each sample). On the training
@@ -27,16 +27,16 @@ subtracting the bias tune_ekf measured on the training stream.
   they are integrated over their interval (EkfNoise.rates_over_interval); the filter run on each sequence.
 - EKF, stock: robot_localization's documented planar recipe (wheel vx, vy = 0, wheel ω, gyro ω,
   accelerometer ax), tuned the same way: what the Jackal runs out of the box.
-- Prior only: the gyro-wheel kinematic prior the network corrects (common/prior.py), no network.
-- Networks (online, batch, FFNN, online without prior): common/predictor.Predictor on the window
+- Prior only: the gyro-wheel kinematic prior the network corrects (common/learning/prior.py), no network.
+- Networks (online, batch, FFNN, online without prior): common/learning/predictor.Predictor on the window
   of the last T samples ending at each sample. The first T-1 samples of a sequence have no full
   window; their window is padded with copies of sample 0 (a robot at rest before it starts).
 
 Training:
-- Online: common/online.OnlineLearner consumes the training FusedSamples once, in order, stepping
+- Online: common/learning/online.OnlineLearner consumes the training FusedSamples once, in order, stepping
   whenever a mini-batch is full (exactly the trainer service's loop); its final snapshot goes
-  through common/snapshot (to_snapshot → Predictor.from_snapshot) like a published one.
-- Batch: common/windowing.training_pairs on the training arrays (split at sequence gaps), the
+  through common/learning/snapshot (to_snapshot → Predictor.from_snapshot) like a published one.
+- Batch: common/learning/windowing.training_pairs on the training arrays (split at sequence gaps), the
   first 80 % of the pairs (in time) to train, the last 20 % to validate; Normalizer.fit on the
   training part with the same rule as the online learner (targets minus the prior); Adam, MAE, a
   fresh shuffle of the training part every epoch, early stopping on the validation loss and the

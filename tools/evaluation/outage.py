@@ -5,7 +5,7 @@ empty corridor, a crop row). Each **session** is a new power-up of the robot (it
 so its own gyro turn-on bias), at least 20 minutes long. While VIO is healthy:
 
 - the online learner continues on the session's own labelled stream through the trainer's code path
-  (common/learning/online.OnlineLearner.add/step), starting from the snapshot trained on the training
+  (common/learning/online.OnlineLearner.add and .step), starting from the snapshot trained on the training
   stream (model, optimiser and normalisation; a fresh bias estimator: a new power-up);
 - the shared gyro-bias estimator (common/odometry/gyro_bias.py) runs on standstills and the VIO heading.
 

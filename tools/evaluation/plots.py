@@ -87,7 +87,7 @@ def trajectories(
 
 def errors_over_time(path: str, title: str, t: np.ndarray, errors: dict[str, np.ndarray]) -> None:
     """Fig. 6: absolute position and orientation error against time. errors[m]: (N, 2) from
-    common.metrics.absolute_errors."""
+    common/odometry/metrics.absolute_errors."""
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.6))
     cut_all = set()
     for j, ax in enumerate(axes):

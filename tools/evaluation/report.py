@@ -1,6 +1,6 @@
 """Metrics per sequence, their aggregation, the report's tables and the TUM export.
 
-Metrics come from common/metrics.py only (m-ATE without alignment, Segment Error averaged over the
+Metrics come from common/odometry/metrics.py only (m-ATE without alignment, Segment Error averaged over the
 segment lengths). A method's numbers for a group of sequences are the mean ± standard deviation of
 its per-sequence values (population std, ddof = 0, so a group of one sequence reads ± 0.000).
 "Overall" pools all sequences (it is not the mean of the group means).
@@ -550,7 +550,7 @@ def per_sequence_csv(results: Sequence[SeqResult], path: str) -> None:
 
 
 def write_tum(path: str, t: np.ndarray, poses: np.ndarray, comment: str = "") -> None:
-    """Planar poses (x, y, θ) at times t [s] as a TUM trajectory (common/tum.py)."""
+    """Planar poses (x, y, θ) at times t [s] as a TUM trajectory (common/io/tum.py)."""
     tum.write_tum(path, tum.planar_rows(tum.seconds_to_ns(t), poses), comment)
 
 
@@ -664,9 +664,10 @@ def _header(ctx: dict) -> list[str]:
                 "open-loop over the whole sequence (no VIO correction); errors are taken against VIO at every sample "
                 "with a valid label.",
                 "- **Deployment protocol** (VIO outages): see its section below.",
-                f"- **Metrics** (common/metrics.py): m-ATE without alignment; Segment Error over segment lengths "
-                f"**{L} m** (absolute errors, averaged over every start, then over the lengths). Each cell is mean ± "
-                "standard deviation (population, ddof 0) over the sequences of the group; Overall pools all sequences.",
+                "- **Metrics** (common/odometry/metrics.py): m-ATE without alignment; Segment Error over "
+                f"segment lengths **{L} m** (absolute errors, averaged over every start, then over the lengths). "
+                "Each cell is mean ± standard deviation (population, ddof 0) over the sequences of the group; "
+                "Overall pools all sequences.",
                 seeds_txt,
             ]
         ),
@@ -971,7 +972,7 @@ def _method_lines(ctx: dict) -> list[str]:
         name = METHODS[key]
         if key == "wheel":
             out.append(
-                f"- **{name}**: common/kinematics.wheel_deltas with the stock effective track "
+                f"- **{name}**: common/odometry/kinematics.wheel_deltas with the stock effective track "
                 f"{f['track_eff']:.5f} m (robot description {f.get('robot', 'jackal')}), exact arcs."
             )
         elif "noise" in f:
