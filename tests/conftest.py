@@ -24,7 +24,6 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import pytest
-import torch
 import zenoh
 
 from odomlearn.common.runtime import zconf
@@ -35,17 +34,16 @@ from odomlearn.common.wire.messages import FusedSample, Message, Odometry, Pose2
 
 ROOT = Path(__file__).resolve().parent.parent
 
-# In-process training and inference on one thread, as the services and `odomlearn eval` run by default:
-# on a loaded 2-core machine two torch threads contend (measured: 1.67 s vs 0.12 s per Adam step).
-torch.set_num_threads(1)
-
 
 def pytest_configure(config: pytest.Config) -> None:
     """One math thread per process, set before any test module imports torch or numpy (this file
-    imports neither). On this 2-core machine, shared with the services the tests start (one torch
-    thread each) and with other jobs, torch's default of one thread per core makes in-process training
-    spin and wait: under load, test_online took 115 s with 2 threads and 7 s with 1. An explicit
-    setting in the environment wins; the service processes inherit it."""
+    imports neither, so a test that needs no torch does not load it), which take it from the
+    environment: in-process training and inference then run on one thread, as the services and
+    `odomlearn eval` do by default. On this 2-core machine, shared with the services the tests start
+    (one torch thread each) and with other jobs, torch's default of one thread per core makes
+    in-process training spin and wait: two threads took 1.67 s per Adam step against 0.12 s for one,
+    and under load test_online took 115 s with 2 threads and 7 s with 1. An explicit setting in the
+    environment wins; the service processes inherit it."""
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ.setdefault(var, "1")
 
