@@ -171,17 +171,21 @@ def add_stream_key(p: argparse.ArgumentParser) -> None:
     )
 
 
-def stream_key_from(args: argparse.Namespace, prog: str):
-    """The --stream-key of a command (a StreamKey), None without one (logged: what that leaves open), or
-    exit 2 with one line if the file cannot be used."""
+NO_STREAM_KEY = (
+    "no stream key: samples and odometry are neither sent with nor checked for a MAC, so any client "
+    "of the router can feed this service (fine on a loopback router of your own; docs/reliability.md)"
+)
+
+
+def stream_key_from(args: argparse.Namespace, prog: str, warn: bool = True):
+    """The --stream-key of a command (a StreamKey), None without one (logged, unless warn is False:
+    what that leaves open, NO_STREAM_KEY), or exit 2 with one line if the file cannot be used."""
     from odomlearn.common.wire.signing import KeyFileError
     from odomlearn.common.wire.streamkey import StreamKey
 
     if not args.stream_key:
-        log.warning(
-            "no stream key: samples and odometry are neither sent with nor checked for a MAC, so any client "
-            "of the router can feed this service (fine on a loopback router of your own; docs/reliability.md)"
-        )
+        if warn:
+            log.warning(NO_STREAM_KEY)
         return None
     try:
         key = StreamKey.from_file(args.stream_key)

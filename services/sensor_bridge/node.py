@@ -152,6 +152,8 @@ def make_ros2_bridge(session: zenoh.Session, args, stream_key: StreamKey | None 
         known = {t: sorted(ts)[0] for t, ts in topics(graph(session, layout)).items()}
     source = Ros2Source(session, tm, robot, layout, check=not args.no_check, known_types=known)
     bridge = LiveBridge(session, zconf.keys_from(args), source, stream_key)
+    if stream_key is None:
+        log.warning(cli.NO_STREAM_KEY)
     log.info("bridge up: %s → %s", source.description, bridge.keys.fused)
     return bridge
 
@@ -283,7 +285,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.source == "ros2":
         if args.path:
             parser.error("--source ros2 takes no PATH (the topic map names the topics)")
-        stream_key = cli.stream_key_from(args, "odomlearn bridge")
+        # Without a key, said once the ROS graph has been found (a refusal before that stays one line).
+        stream_key = cli.stream_key_from(args, "odomlearn bridge", warn=False)
         try:
             return run_node(args, lambda session: make_ros2_bridge(session, args, stream_key), user_errors=(BagError,))
         except BagError as exc:
