@@ -118,9 +118,9 @@ class Services:
 
     def start(self, name: str, *args: str, module: str | None = None) -> subprocess.Popen:
         if name == "inference" and module is None and "--max-lag" not in args:
-            # These tests check what inference publishes, not whether a shared CI machine keeps up: on a
-            # loaded one samples wait past the default 0.5 s and take the (unpublished) late path, which
-            # has tests of its own (test_inference_node, test_vio_faults).
+            # These tests check which step each output took, not whether a shared CI machine keeps up: on
+            # a loaded one samples wait past the default 0.5 s and take the late path (the kinematic
+            # step, flagged), which has tests of its own (test_inference_node, test_launch's demo).
             args = (*args, "--max-lag", "60")
         log = open(self.log_dir / f"{name}.log", "w")  # noqa: SIM115 (the child process owns it)
         cmd = [

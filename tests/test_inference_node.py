@@ -276,25 +276,21 @@ def test_spin_once_drops_duplicates_and_old_samples(node, outputs, peer):
     bridge.close()
 
 
-def test_late_samples_are_integrated_and_the_newest_is_published(node, outputs, peer):
-    """A backlog of late samples: every one's motion is in the poses, only the newest is published
-    (the output's last pose is always on the wire), at the pose publishing every one gives."""
-    msgs = samples(12)
-    node._work([(m, i >= 2) for i, m in enumerate(msgs)])  # samples 2..11 waited too long
-    got = outputs.wait(3)
-    assert all([o.seq for o in v] == [0, 1, 11] for v in got.values())
-    smp = node._samples()
-    assert smp["integrated"] == 12 and smp["late_published"] == 1
-    other = Keys(robot="other")
-    ref_out = {s: Collector(peer, other.odom(s), Odometry) for s in ODOM_SOURCES}
-    ref = Inference(peer, other, ROBOT, trusted=trusted(), query_timeout=0.1)
-    try:
-        handle(ref, msgs)  # the same samples, every one published (no snapshot: the same kinematic steps)
-        want = wait_for(lambda: all(len(c.all()) == 12 for c in ref_out.values()) and ref_out, 10)
-        for src, v in got.items():
-            assert pose(v[-1]) == pytest.approx(pose(want[src].all()[-1]), abs=1e-9), src
-    finally:
-        ref.close()
+def test_a_late_sample_gets_the_kinematic_step_flagged_and_is_published(node, outputs, peer):
+    """Samples that waited too long skip the model, never the integration or the output: each is
+    published with the kinematic step, flagged, and the model takes over again right after them."""
+    load(node, peer, snapshot(3))
+    msgs = samples(20)
+    late = set(range(12, 16))
+    for m in msgs:
+        node.handle(m, late=m.seq in late)
+    model = outputs.wait(20)["model"]
+    assert [o.seq for o in model] == list(range(20))
+    for o in model[T - 1 :]:
+        assert o.fallback == (o.seq in late), o.seq
+        if o.seq in late:
+            assert delta(o) == pytest.approx(prior_delta(msgs[o.seq]), abs=1e-12)
+    assert node._samples()["integrated"] == 20 and node.latency.count == 20 - (T - 1) - len(late)
 
 
 def test_a_late_joiner_gets_the_latest_snapshot_by_query(peer, outputs):

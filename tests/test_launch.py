@@ -102,11 +102,7 @@ def test_demo_prints_the_table(tmp_path):
     assert "did not ingest every stream" not in r.stderr, diagnostics
     labelled = sum(label is not None for _t, _u, label in sim_rows("teleop", 1, 90.0, vio_outages=((50.0, 20.0),)))
     scored = {int(row[-1]) for row in rows.values()}
-    # A machine that cannot keep up says so (the keep-up line): its late samples are integrated but not
-    # published, so metrics cannot score them; what was published is scored.
-    behind = re.search(r"could not keep up at --speed \S+: (\d+) of (\d+) samples", r.stdout)
-    published = 1.0 - (int(behind.group(1)) / int(behind.group(2)) if behind else 0.0)
-    assert len(scored) == 1 and 0.9 * labelled * published < scored.pop() <= labelled, diagnostics
+    assert len(scored) == 1 and 0.9 * labelled < scored.pop() <= labelled, diagnostics
     assert "corrected vs raw wheel odometry" in r.stdout
     # The dark room: one outage line with every source's error at its end, and the figure.
     line = re.search(r"^  outage 1: +(\d+\.\d) s, .* fused ([\d.]+)/([\d.]+), ekf .* wheel .*$", r.stdout, re.M)

@@ -38,13 +38,13 @@ def test_a_scaled_then_frozen_vio_is_refused_by_trainer_and_fused_odometry(servi
     wait_for(lambda: bridge.poll() is not None, 120, what="the bridge to finish")
     n = int(120 / DT)
 
-    def integrated() -> dict | None:  # every admitted sample's motion is in the odometry (late ones mostly unpublished)
+    def integrated() -> dict | None:  # every admitted sample's motion is in the odometry, every one published
         st = status(client, keys, "inference")
         smp = st["samples"]
         return smp if st["backlog"] == 0 and smp["integrated"] == smp["admitted"] >= n - smp["shed"] else None
 
     smp = wait_for(integrated, 60, what="inference to integrate every sample")
-    assert len(fused_out.all()) + smp["late"] - smp["late_published"] == smp["integrated"]
+    assert len(fused_out.all()) == smp["integrated"]
 
     tr = status(client, keys, "trainer")
     verdicts = tr["labels"]["verdicts"]

@@ -666,7 +666,7 @@ def keep_up_line(st: dict | None, total: int, speed: float) -> str:
     return (
         f"WARNING: this machine could not keep up at --speed {speed:g}: {late} of {total} samples "
         f"({100 * late / max(total, 1):.1f} %) came too late for the model and got the kinematic step "
-        f"(integrated, not published){lost}; --speed {fits} would keep up as it is loaded now"
+        f"(flagged fallback){lost}; --speed {fits} would keep up as it is loaded now"
     )
 
 

@@ -70,7 +70,7 @@ class Estimate:
     source: str  # common/wire/keys.ODOM_SOURCES
     pose: Pose
     delta: Pose
-    covariance: np.ndarray | None  # 3×3 (x, y, θ); None when not asked for (a late sample, not published)
+    covariance: np.ndarray | None  # 3×3 (x, y, θ); None when not asked for (covariance=False)
     fallback: bool = False
     driven_by: str | None = None  # fused only
     vio_age: float | None = None  # fused only

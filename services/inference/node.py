@@ -24,10 +24,9 @@ are newer in their trainer's lineage (SnapshotGate: no rollback, no lock-out by 
 version). A predicted step the robot cannot physically make falls back to that prior (flagged,
 counted); a model that keeps doing it is unloaded and reported. Past what it can process it never
 drops a sample's motion: a sample that waited more than --max-lag seconds is *late*: it is
-integrated with the kinematic step (flagged, the covariance grows by that source's error model)
-without the model and without being published (except the newest of a backlog, so the last
-pose is always on the wire), so the output stays current and every pose still holds every
-sample's motion (status `samples.integrated` == the samples admitted; only an inbox overflow,
+integrated with the kinematic step and published flagged (`fallback`; the covariance grows by
+that source's error model) without the model's time, so the output catches up and every pose
+holds every sample's motion (status `samples.integrated` == the samples admitted; only an inbox overflow,
 counted as shed, can lose samples, and those count as a gap). Every outgoing
 message is validated: one that fails its schema is counted and dropped.
 """
@@ -213,7 +212,6 @@ class Inference:
             "admitted": c.get("fused:admitted", 0),
             "integrated": self.odom.integrated,
             "late": c.get("fused:late", 0),
-            "late_published": c.get("published:late", 0),
             "shed": c.get("fused:shed", 0),
         }
 
@@ -341,13 +339,11 @@ class Inference:
                 self.save_state(full=False)
 
     # -- samples -----------------------------------------------------------------------------
-    def handle(self, s: FusedSample, late: bool = False, publish: bool | None = None) -> None:
+    def handle(self, s: FusedSample, late: bool = False) -> None:
         """Where a sample goes: the model's window (wz bias-compensated) → the learned δx (or the
-        kinematic fallback: no model, window filling, implausible step, or the sample is late) →
-        Odometries.step (corrected, fused with the label check, wheel, EKF) → one Odometry per source
-        → the state file. A late sample's motion is integrated but not published (publish defaults to
-        not late), except the newest one of a backlog: the output's last pose is always on the wire."""
-        publish = not late if publish is None else publish
+        kinematic fallback, flagged: no model, window filling, implausible step, or the sample is late)
+        → Odometries.step (corrected, fused with the label check, wheel, EKF) → one Odometry per
+        source → the state file. A late sample skips the model, never the integration or the output."""
         if self._fresh_start:
             self._continue_or_not(s)
         # The model sees wz minus the shared gyro-bias estimate (before this sample), as in training.
@@ -369,34 +365,19 @@ class Inference:
                 self.counters.add("model:implausible")
             if self.health.record(why):
                 self._unload()
-        estimates = self.odom.step(
-            s.stream, s.seq, s.stamp, s.u(), s.label_pose(), d_model, d_wheel, covariance=publish
-        )
-        if not publish:
-            for _ in estimates:
-                pass
-            return
         # Estimates come in publishing order: the model's first, the fused one next (what consumers
         # wait for), the two baselines after them. Each is validated before it leaves: a value outside
         # the schema is counted and dropped, never raised.
-        for e in estimates:
+        for e in self.odom.step(s.stream, s.seq, s.stamp, s.u(), s.label_pose(), d_model, d_wheel):
             self.pubs[e.source].publish(**odometry_fields(self.keys.robot, s, e, version))
         self.counters.add("published")
-        if late:
-            self.counters.add("published:late")
-        else:
+        if not late:
             self.step_time.add(time.perf_counter() - t_start)
         if self.odom.fused.in_outage != self._outage:  # an outage begins or ends: save now
             self._outage = self.odom.fused.in_outage
             self.save_state()
         elif self.state_path:
             self._save_recent()
-
-    def _work(self, items: list[tuple[FusedSample, bool]]) -> None:
-        """Handles drained samples in order; a late one is published when it is the newest there is."""
-        last = len(items) - 1
-        for i, (m, late) in enumerate(items):
-            self.handle(m, late, publish=not late or (i == last and not len(self.fused)))
 
     def _continue_or_not(self, s: FusedSample) -> None:
         """The first sample this process handles: continue a restored state only if it follows it."""
@@ -421,7 +402,8 @@ class Inference:
         # A backlog is worked off in slices, so that status queries and snapshots are served meanwhile.
         t_end = time.monotonic() + max_busy
         while items := self.fused.drain_marked(50):  # in order and admitted (the inbox's guard)
-            self._work(items)
+            for m, late in items:
+                self.handle(m, late)
             if time.monotonic() >= t_end:
                 break
         self.status.poll()
@@ -460,7 +442,8 @@ class Inference:
         undeclare(*self.subs)
         t_end = time.monotonic() + self.shutdown_budget
         while len(self.fused) and time.monotonic() < t_end:
-            self._work(self.fused.drain_marked(100))
+            for m, late in self.fused.drain_marked(100):
+                self.handle(m, late)
         if left := len(self.fused):
             self.counters.add("fused:discarded_at_shutdown", left)
             log.warning("shutdown: %d accepted samples not processed", left)
@@ -520,7 +503,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-lag",
         type=float,
         default=0.5,
-        help="seconds a sample may wait for the model; a later one is integrated with the kinematic step, unpublished",
+        help="seconds a sample may wait for the model; a later one gets the kinematic step (flagged fallback)",
     )
     p.add_argument(
         "--state",
