@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed-stamp
 TYPECHECK := build/typecheck
 MYPY_PACKAGES := -p odomlearn.common -p odomlearn.services -p odomlearn.tools
 
-.PHONY: demo test lint typecheck bench bench-outage clean robot-venv docs-check
+.PHONY: demo test test-fast lint typecheck bench bench-outage clean robot-venv docs-check
 
 $(STAMP): pyproject.toml setup.py requirements/robot.txt requirements/full.txt
 	$(PYTHON) -m venv $(VENV)
@@ -21,7 +21,11 @@ demo: $(STAMP)
 	$(VENV)/bin/odomlearn demo
 
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=15
+
+# The tests that start no router and no service process (no `integration` mark).
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not integration"
 
 # ruff (lint + format, config in pyproject.toml) and mypy ([tool.mypy]); CI runs it before the tests.
 lint: $(STAMP)
