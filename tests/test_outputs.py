@@ -96,3 +96,26 @@ def test_lost_samples_widen_every_dead_reckoned_covariance(drive):
     gap = feed(Odometries(robot), drive, 0, 1000, skip=range(900, 950))
     for k in ("model", "wheel", "fused"):  # all dead-reckoned here (the fused one in the dark room)
         assert gap[999][k].covariance[0, 0] > full[999][k].covariance[0, 0] + (0.4 * 2.0) ** 2 / 3 * 0.5
+
+
+def test_a_hole_longer_than_the_bridge_is_never_integrated_across(drive):
+    """A 26 s hole in every stream (a real recording's logger stalled): no source extrapolates across
+    it. With a VIO pose the label check does not refuse after it, every open-loop source restarts
+    there (counted); without one they hold their pose (counted), their covariance grown."""
+    robot, tr, _, labels = drive
+    hole = range(50, 700)  # 2 s → 28 s, VIO valid at 28 s (the dark room starts at 30 s)
+    od = Odometries(robot)
+    out = feed(od, drive, 0, 720, skip=hole)
+    assert od.gap_restarts == 1 and od.gap_holds == 0
+    vio = labels[700]
+    assert vio is not None
+    for k in ("model", "wheel", "ekf", "fused"):
+        p = out[700][k].pose
+        assert np.hypot(p[0] - vio[0], p[1] - vio[1]) < 0.02, k  # restarted at VIO, not 26 s of extrapolation
+    held = Odometries(robot)
+    out = feed(held, drive, 0, 1000, skip=range(740, 950))  # ends in the dark room: nothing to restart from
+    assert held.gap_holds == 1 and held.gap_restarts == 0
+    for k in ("model", "wheel", "ekf"):
+        before, after = out[739][k], out[950][k]
+        assert np.allclose(after.pose, before.pose, atol=0.05), k  # held (one step of motion at most)
+        assert after.covariance[0, 0] > before.covariance[0, 0], k
