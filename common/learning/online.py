@@ -133,6 +133,25 @@ class HeadingChoice:
         self.errors.extend(errors)
 
 
+def with_heading(
+    model: torch.nn.Module, cfg: ModelConfig, norm: Normalizer, heading: str
+) -> tuple[torch.nn.Module, ModelConfig, Normalizer]:
+    """A model trained with heading "auto", as exported with the heading chosen for it: "learned" as
+    it is, or "gyro" with its dθ correction zeroed (a copy: the last layer's dθ row and the dθ target
+    mean), so every backend gives the prior's dθ exactly."""
+    cfg = dataclasses.replace(cfg, heading=heading)
+    if heading != "gyro":
+        return model, cfg, norm
+    model = copy.deepcopy(model)
+    head: torch.nn.Linear = model.output  # type: ignore[assignment]
+    with torch.no_grad():
+        head.weight[2].zero_()
+        head.bias[2].zero_()
+    norm = Normalizer.from_message(norm.to_message())
+    norm.target_mean[2] = 0.0
+    return model, cfg, norm
+
+
 class LabelIntake:
     """From samples to verified training pairs (module docstring): the windows, and the label check
     with its rule of which labels are taken and which pairs taught (label_check.LabelGate, the one
@@ -281,15 +300,7 @@ class OnlineLearner:
         self.model.eval()
         model, cfg, norm = self.model, self.model_cfg, self.norm
         if self.heading is not None:
-            cfg = dataclasses.replace(cfg, heading=self.heading.choice())
-            if cfg.heading == "gyro":
-                model = copy.deepcopy(self.model)
-                head: torch.nn.Linear = model.output  # type: ignore[assignment]
-                with torch.no_grad():
-                    head.weight[2].zero_()
-                    head.bias[2].zero_()
-                norm = Normalizer.from_message(norm.to_message())
-                norm.target_mean[2] = 0.0
+            model, cfg, norm = with_heading(model, cfg, norm, self.heading.choice())
         return to_snapshot(
             model,
             cfg,

@@ -59,7 +59,7 @@ from tqdm import tqdm
 from odomlearn.common.io.fused import FusedArrays
 from odomlearn.common.learning.model import CorrectionLoss, ModelConfig, build_model
 from odomlearn.common.learning.normalization import Normalizer
-from odomlearn.common.learning.online import OnlineConfig, OnlineLearner
+from odomlearn.common.learning.online import HeadingChoice, OnlineConfig, OnlineLearner, with_heading
 from odomlearn.common.learning.predictor import Predictor
 from odomlearn.common.learning.prior import prior_of
 from odomlearn.common.learning.snapshot import to_snapshot
@@ -509,8 +509,20 @@ def train_batch(
     if best[2] is None:
         raise RuntimeError(f"{desc}: no epoch gave a finite validation loss")
     model.load_state_dict(best[2])
+    # Heading "auto": the online learner's rule (HeadingChoice, 30 s blocks) on the held-back tail,
+    # the validation part the model never trained on; too short a tail keeps the gyro's heading.
+    export_cfg, heading_info = model_cfg, None
+    if model_cfg.heading == "auto":
+        choice = HeadingChoice()
+        model.eval()
+        with torch.no_grad():
+            d_th = model(torch.from_numpy(x_va)).numpy()[:, 2] * norm.target_std[2] + norm.target_mean[2]
+        choice.add(-r_va[:, 2], d_th - r_va[:, 2])
+        model, export_cfg, norm = with_heading(model, model_cfg, norm, choice.choice())
+        heading_info = choice.status()
+        log.info("%s: heading %s on the validation tail (%s)", desc, export_cfg.heading, heading_info)
     seconds = time.perf_counter() - t_start
-    predictor = snapshot_predictor(model, model_cfg, norm, version=1, step=steps, samples_seen=len(data))
+    predictor = snapshot_predictor(model, export_cfg, norm, version=1, step=steps, samples_seen=len(data))
     info = {
         "n_pairs": len(windows),
         "n_train": n_train,
@@ -524,5 +536,6 @@ def train_batch(
         "max_epochs": cfg.max_epochs,
         "patience": cfg.patience,
         "early_stopped": len(history) < cfg.max_epochs,
+        "heading": heading_info,
     }
     return TrainResult(predictor, seconds, steps, info, [], losses)
