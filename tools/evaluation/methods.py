@@ -376,6 +376,7 @@ def train_online(
         "lr": online_cfg.lr,
         "batch_size": online_cfg.batch_size,
         "warmup": online_cfg.warmup,
+        "heading": None if learner.heading is None else learner.heading.status(),
     }
     log.info("%s: %d steps on %d samples in %.1f s", desc, learner.steps, learner.samples_seen, train_s)
     if learner.bias is not None:

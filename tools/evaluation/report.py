@@ -738,9 +738,10 @@ def _table1_section(agg: dict) -> list[str]:
         "the stock EKF's pose lag the rates by one sample), both with the shared bias compensation; "
         "online, batch learning and the FFNN on compensated inputs; raw wheel odometry and the prior the networks "
         "correct. The rows marked *no bias handling* are the methods as they were before (raw gyro samples; the "
-        "EKF subtracting the training stream's bias), for comparison. The networks' heading change is the "
-        "compensated gyro's (docs/model.md, `heading=\"gyro\"`): their θ columns equal the prior's by construction, "
-        "what they add is in the (x, y) columns.",
+        "EKF subtracting the training stream's bias), for comparison. The networks' heading formulation is "
+        "chosen from the training data (docs/model.md, `heading=\"auto\"`; each method's choice is in its line "
+        "below): where it chose the compensated gyro, their θ columns equal the prior's by construction and what "
+        "they add is in the (x, y) columns.",
     )
 
 
@@ -756,8 +757,8 @@ def _goals_section(ctx: dict, agg: dict) -> list[str]:
         goals_table(goals),
         None
         if not heading_ties
-        else "Why the heading columns tie: the networks leave the heading change to the compensated gyro "
-        '(docs/model.md, `heading="gyro"`), and the careful EKF, fusing the same compensated gyro with a small '
+        else "Why the heading columns tie: the networks' heading choice (docs/model.md, `heading=\"auto\"`) kept the "
+        "compensated gyro's heading change, and the careful EKF, fusing the same compensated gyro with a small '
         "variance, integrates it too. Neither can do better than the gyro on heading without an absolute "
         "reference; what the learned correction adds over the EKFs and the prior is translation (the (x, y) "
         "columns). Before the careful EKF fused each sample's rates before integrating them, its pose lagged "
@@ -999,7 +1000,7 @@ def _method_lines(ctx: dict) -> list[str]:
         elif "steps" in f and "pairs_seen" in f:
             out.append(
                 f"- **{name}**: common/learning/online.OnlineLearner (the trainer service's loop), prior "
-                f"`{f['arch']['prior']}`, heading `{f['arch'].get('heading', 'learned')}`, "
+                f"`{f['arch']['prior']}`, heading `{f['arch'].get('heading', 'learned')}`{_heading_choice(f)}, "
                 f"inputs `{f['arch'].get('inputs', 'raw')}`, lr {f['lr']:g}, batch {f['batch_size']}, normalisation "
                 f"fitted on the first {f['warmup']} pairs; one pass in recording order over {f['samples_seen']:,} "
                 f"samples = {f['pairs_seen']:,} labelled windows → {f['steps']:,} Adam steps "
@@ -1019,7 +1020,7 @@ def _method_lines(ctx: dict) -> list[str]:
             hist = "; ".join(f"{h['epoch']}: {h['train_loss']:.4f} / {h['val_loss']:.4f}" for h in f["history"])
             out.append(
                 f"- **{name}**: {desc}, prior `{arch['prior']}`, inputs `{arch.get('inputs', 'raw')}`, heading "
-                f"`{arch.get('heading', 'learned')}`; "
+                f"`{arch.get('heading', 'learned')}`{_heading_choice(f)}; "
                 f"{f['n_train']:,} training / {f['n_val']:,} validation pairs (contiguous 80/20 split in time, the "
                 f"training part shuffled every epoch); Adam lr {f['lr']:g}, batch {f['batch_size']}, MAE; at most "
                 f"{f['max_epochs']} epochs, early stopping with patience {f['patience']} on the validation loss, best "
@@ -1028,6 +1029,19 @@ def _method_lines(ctx: dict) -> list[str]:
                 f"Epoch: train / validation loss (standardised MAE over the corrected components): {hist}."
             )
     return out
+
+
+def _heading_choice(f: dict) -> str:
+    """What a method's heading "auto" chose, and on what (the HeadingChoice status it reported)."""
+    h = f.get("heading")
+    if not h:
+        return ""
+    if not h.get("blocks"):
+        return f" (chose `{h['choice']}`: too few labels for one {h['block_s'] * 0.04:.0f} s block)"
+    return (
+        f" (chose `{h['choice']}` over {h['blocks']} blocks of {h['block_s'] * 0.04:.0f} s: accumulated heading "
+        f"error {1e3 * h['error_gyro']:.1f} mrad with the gyro's, {1e3 * h['error_learned']:.1f} mrad corrected)"
+    )
 
 
 def _methods_section(ctx: dict) -> list[str]:
