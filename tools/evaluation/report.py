@@ -739,7 +739,7 @@ def _table1_section(agg: dict) -> list[str]:
         "online, batch learning and the FFNN on compensated inputs; raw wheel odometry and the prior the networks "
         "correct. The rows marked *no bias handling* are the methods as they were before (raw gyro samples; the "
         "EKF subtracting the training stream's bias), for comparison. The networks' heading formulation is "
-        "chosen from the training data (docs/model.md, `heading=\"auto\"`; each method's choice is in its line "
+        'chosen from the training data (docs/model.md, `heading="auto"`; each method\'s choice is in its line '
         "below): where it chose the compensated gyro, their θ columns equal the prior's by construction and what "
         "they add is in the (x, y) columns.",
     )
@@ -757,8 +757,8 @@ def _goals_section(ctx: dict, agg: dict) -> list[str]:
         goals_table(goals),
         None
         if not heading_ties
-        else "Why the heading columns tie: the networks' heading choice (docs/model.md, `heading=\"auto\"`) kept the "
-        "compensated gyro's heading change, and the careful EKF, fusing the same compensated gyro with a small '
+        else 'Why the heading columns tie: the networks\' heading choice (docs/model.md, `heading="auto"`) kept the '
+        "compensated gyro's heading change, and the careful EKF, fusing the same compensated gyro with a small "
         "variance, integrates it too. Neither can do better than the gyro on heading without an absolute "
         "reference; what the learned correction adds over the EKFs and the prior is translation (the (x, y) "
         "columns). Before the careful EKF fused each sample's rates before integrating them, its pose lagged "
