@@ -211,9 +211,12 @@ def test_a_missing_recording_is_one_line(tmp_path, capsys):
     from odomlearn.tools.evaluation.cli import main
 
     argv = ["--train", str(tmp_path / "none.mcap"), "--test", str(tmp_path), "--out", str(tmp_path / "r")]
-    assert main(argv + ["--log-level", "WARNING"]) == 2
+    with pytest.raises(SystemExit) as exc:
+        main(argv + ["--log-level", "WARNING"])
+    assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == [f"odomlearn eval: error: no .mcap file in {tmp_path}"]
+    assert len(err) == 1 and err[0].startswith(f"odomlearn eval: error: {tmp_path / 'none.mcap'}: no such file")
+    assert not (tmp_path / "r").exists()  # nothing written before the check
 
 
 def test_the_ekf_starts_a_recording_cut_in_motion_at_speed():
