@@ -119,3 +119,31 @@ def test_a_hole_longer_than_the_bridge_is_never_integrated_across(drive):
         before, after = out[739][k], out[950][k]
         assert np.allclose(after.pose, before.pose, atol=0.05), k  # held (one step of motion at most)
         assert after.covariance[0, 0] > before.covariance[0, 0], k
+
+
+def test_a_start_without_vio_anchors_every_source_on_the_first_vio_pose_accepted(drive):
+    """A service (re)started while VIO is missing starts the odom frame at the origin; the first VIO
+    pose it accepts moves every source there (the frame was a placeholder), instead of the fused
+    odometry correcting 0.1 m/s at a time towards a VIO it should have been on all along."""
+    robot, tr, d, labels = drive
+    start = 400  # 16 s into the drive, far from the origin
+    late_vio = [None] * 5 + labels[start + 5 : start + 200]
+    od = Odometries(robot)
+    out = {}
+    for k, i in enumerate(range(start, start + 200)):
+        ests = od.step(9, i, E + i * 40_000_000, tr.u[i], late_vio[k], tuple(d[i]))
+        out[i] = {e.source: e for e in ests}
+    followed = [i for i in out if out[i]["fused"].driven_by == "vio"]
+    assert followed, "VIO never accepted"
+    i0 = followed[0]
+    for i in range(i0, start + 200):
+        vio = labels[i]
+        if vio is None:
+            continue
+        for k in ("model", "wheel", "ekf"):
+            p = out[i][k].pose
+            assert np.hypot(p[0] - vio[0], p[1] - vio[1]) < 0.1, (k, i)  # dead-reckoned from VIO, not the origin
+        if out[i]["fused"].driven_by == "vio":
+            p = out[i]["fused"].pose
+            assert np.hypot(p[0] - vio[0], p[1] - vio[1]) < 1e-9, i
+    assert np.hypot(*labels[start + 5][:2]) > 0.5  # the case that matters: VIO far from the origin

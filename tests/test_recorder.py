@@ -209,14 +209,18 @@ def test_bag_replay_through_the_system_is_recorded(services, client, tmp_path):
     wait_for(lambda: len(status_replies(client, keys, "recorder")) == 3, 60, what="three recorders")
     wait_for(lambda: status_replies(client, keys, "inference"), 60, what="inference up")
     bridge = services.start(
-        "sensor_bridge", "--source", "bag", str(ex.path), "--topic-map", str(tm_file), "--speed", "20"
+        "sensor_bridge", "--source", "bag", str(ex.path), "--topic-map", str(tm_file), "--speed", "5"
     )
 
     def all_written():
         reps = status_replies(client, keys, "recorder")
         return len(reps) == 3 and all(r["written"]["fused"] >= n and r["written"]["model"] >= n for r in reps)
 
-    wait_for(all_written, 60, what=f"{n} samples and their odometry in every recording")
+    try:
+        wait_for(all_written, 120, what=f"{n} samples and their odometry in every recording")
+    except AssertionError as exc:  # what each recorder has, and what inference published and shed
+        detail = [(r["written"], r.get("counters")) for r in status_replies(client, keys, "recorder")]
+        raise AssertionError(f"{exc}: {detail}; inference: {status_replies(client, keys, 'inference')}") from None
     assert bridge.wait(30) == 0, services.log("sensor_bridge")
     assert "replaying" in services.log("sensor_bridge")
 

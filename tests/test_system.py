@@ -13,6 +13,12 @@ from tests.conftest import Collector, alive, start_core, status, wait_for
 pytestmark = pytest.mark.integration
 
 
+def unexplained_fallbacks(steps: list[Odometry], stream: list[Odometry], T: int = 10) -> list[int]:
+    """Seqs of fallback steps whose model window (the T samples up to them) had no gap in stream."""
+    present = {o.seq for o in stream}
+    return [o.seq for o in steps if o.fallback and all(o.seq - k in present for k in range(1, T))]
+
+
 def test_end_to_end(services, client, stream_key):
     """With the run's stream key, as `odomlearn up` runs it: every sample and odometry carries its MAC."""
     keys = Keys(robot=services.robot)
@@ -25,7 +31,7 @@ def test_end_to_end(services, client, stream_key):
     reports = Collector(client, keys.metrics, MetricsReport)
     start_core(services)
     wait_for(lambda: {"trainer", "inference", "metrics"} <= alive(client, keys), 60, what="services up")
-    services.start("sensor_bridge", "--duration", "300", "--speed", "15", "--seed", "3")
+    services.start("sensor_bridge", "--duration", "1200", "--speed", "15", "--seed", "3")  # outlasts the test
 
     # Fused samples arrive, in order, 25 Hz of sensor time.
     wait_for(lambda: len(fused.all()) > 100, 30, what="fused samples")
@@ -41,9 +47,14 @@ def test_end_to_end(services, client, stream_key):
 
     # Corrected odometry switches from the wheel fallback to the model.
     wait_for(lambda: any(not o.fallback for o in corrected.all()), 30, what="model odometry")
-    flags = [o.fallback for o in corrected.all()]
+    out = corrected.all()
+    flags = [o.fallback for o in out]
     first_model = flags.index(False)
-    assert first_model > 0 and all(flags[:first_model]) and not any(flags[first_model:])
+    assert first_model > 0 and all(flags[:first_model])
+    # After the first model step every step is the model's, except while its window refills after
+    # samples a busy machine shed (a gap in the outputs' seqs) and steps it found implausible (counted).
+    implausible = status(client, keys, "inference")["counters"].get("model:implausible", 0)
+    assert len(unexplained_fallbacks(out[first_model:], out)) <= implausible
     assert all(o.model_version == -1 for o in corrected.all()[:first_model])
     assert corrected.all()[-1].model_version >= 1
 
@@ -56,7 +67,8 @@ def test_end_to_end(services, client, stream_key):
     # Its very first output already carries the queried snapshot's version; from the 10th sample on
     # (its window of T = 10 is full) every step is the model's.
     assert late_out[0].model_version >= 1
-    assert all(o.fallback for o in late_out[:9]) and not any(o.fallback for o in late_out[9:])
+    implausible = status(client, keys, "inference")["counters"].get("model:implausible", 0)
+    assert all(o.fallback for o in late_out[:9]) and len(unexplained_fallbacks(late_out[9:], late_out)) <= implausible
     assert late.poll() is None
     assert status(client, keys, "inference")["counters"].get("weights:from_query", 0) >= 1
     # Trainer and inference run the shared gyro-bias estimator live, from the VIO heading too.

@@ -344,9 +344,11 @@ class FusedOdometry:
             p1 = 1.0 if p0 >= 1.0 else min(1.0, p0 + _progress(c, dt_s, math.hypot(vio_step[0], vio_step[1])))
             frac = 1.0 if p0 >= 1.0 else (p1 - p0) / (1.0 - p0)
             self.progress = p1
-        elif self._continuous():
-            # VIO's own line ran on through the gap (judged against a pose the fused odometry followed):
-            # what separates them is the dead-reckoning's error, so the fused pose re-anchors on VIO.
+        elif self.t_good is None or self._continuous():
+            # The first VIO pose ever accepted (the odom frame had started at the origin, without VIO),
+            # or VIO's own line ran on through the gap (judged against a pose the fused odometry
+            # followed): what separates them is the dead-reckoning's error, so the fused pose
+            # re-anchors on VIO.
             motion = self._dead_reckon(delta, kind, dt_s, k)
             self.reanchors += 1
             self.pose, self.progress = vio, 1.0

@@ -178,7 +178,7 @@ class Odometries:
         d_corr = self.fallback_delta(u_comp) if d_model is None else as_tuple(d_model)
         zero = (0.0, 0.0, 0.0)
         first = self.corrected is None
-        if first:  # anchor every odometry at the first VIO pose seen (the origin if none)
+        if first:  # anchor every odometry at the first VIO pose seen (the origin until there is one)
             self._anchor(label or zero)
         assert self.corrected is not None and self.wheel is not None and self.ekf is not None
         k = self.fused.bridged(missing)  # sample periods this step covers (1: a gap too long, held)
@@ -190,6 +190,7 @@ class Odometries:
         self.fused.rate_var = self.bias.std**2  # what an outage beginning now freezes with the estimate
         # The label check (inside the fused odometry) compares VIO with the wheels' speed and the gyro.
         sensor = (0.5 * (float(u[0]) + float(u[1])), float(u_comp[7]))
+        never_vio = self.fused.t_good is None  # no VIO pose accepted yet: the odom frame is a placeholder
         fe = self.fused.step(t, label, d_corr, "wheel" if fallback else "learned", missing, sensor=sensor)
         restart = None
         if missing and k == 1:  # a gap too long to bridge: restart from this VIO pose, or hold
@@ -197,6 +198,8 @@ class Odometries:
                 restart, self.gap_restarts = label, self.gap_restarts + 1
             else:
                 self.gap_holds += 1
+        if restart is None and never_vio and not first and label is not None and fe.driven_by == "vio":
+            restart = label  # the first VIO pose accepted: the open-loop sources start there, not at the origin
         if restart is not None:
             self._anchor(restart)
         elif missing:
