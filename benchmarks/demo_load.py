@@ -68,6 +68,7 @@ def run_demo(label: str, args, hogs: int) -> dict:
     stop.set()
     for q in procs:
         q.join(5)
+    (run_dir / "demo.out").write_text(out)  # the whole table, as `make demo` prints it
     if p.returncode != 0:
         raise SystemExit(f"{label}: demo exited {p.returncode}:\n{err[-3000:]}")
     rows = {m.group(1): tuple(float(x) for x in m.groups()[1:5]) for m in ROW.finditer(out)}
