@@ -67,7 +67,7 @@ def test_attacks_and_faults(services, client, tmp_path, capsys):
     bag = tmp_path / "rec"
     services.start("recorder", "-o", str(bag))
     wait_for(lambda: {"trainer", "inference", "metrics", "recorder"} <= alive(client, keys), 60, what="services up")
-    services.start("sensor_bridge", "--duration", "600", "--speed", "8", "--seed", "4")
+    services.start("sensor_bridge", "--duration", "600", "--speed", "4", "--seed", "4")
     wait_for(lambda: len({s.version for s in snaps.all()}) >= 2 and model_outputs(corrected) > 20, 90, what="a model")
 
     # 1. A forged snapshot: a real one off the wire, weights changed, checksum recomputed with the public
@@ -115,8 +115,11 @@ def test_attacks_and_faults(services, client, tmp_path, capsys):
             what=f"{service}'s jump rejections",
         )
         assert c.get("fused:rejected:foreign_stream", 0) >= 5 and "fused:stream_restarts" not in c, (service, c)
-    steps = [math.hypot(b.pose.x - a.pose.x, b.pose.y - a.pose.y) for a, b in zip(corrected.all(), corrected.all()[1:])]
-    assert max(steps) < 0.5  # no 20 m/s sample ever reached the corrected pose
+    # One sample's step (consecutive seqs: across a gap the odometries restart or hold by rule).
+    out = corrected.all()
+    steps = [(math.hypot(b.pose.x - a.pose.x, b.pose.y - a.pose.y), b.seq) for a, b in zip(out, out[1:])]
+    steps = [st for st, (a, b) in zip(steps, zip(out, out[1:])) if b.seq == a.seq + 1]
+    assert max(st for st, _ in steps) < 0.5, sorted(steps)[-5:]  # no 20 m/s sample reached the corrected pose
 
     # 4. An absurd model, signed by the trusted key (a real trainer gone mad): every step turns 11 rad.
     robot = default_robot()

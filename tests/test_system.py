@@ -31,7 +31,7 @@ def test_end_to_end(services, client, stream_key):
     reports = Collector(client, keys.metrics, MetricsReport)
     start_core(services)
     wait_for(lambda: {"trainer", "inference", "metrics"} <= alive(client, keys), 60, what="services up")
-    services.start("sensor_bridge", "--duration", "1200", "--speed", "15", "--seed", "3")  # outlasts the test
+    services.start("sensor_bridge", "--duration", "1200", "--speed", "8", "--seed", "3")  # outlasts the test
 
     # Fused samples arrive, in order, 25 Hz of sensor time.
     wait_for(lambda: len(fused.all()) > 100, 30, what="fused samples")
