@@ -25,7 +25,7 @@ METRIC_KEYS = ("mate_xy", "mate_th", "se_xy", "se_th")
 METRIC_HEADERS = ("m-ATE_(x,y) [m]", "m-ATE_θ [rad]", "SE_(x,y) [m]", "SE_θ [rad]")
 OVERALL = "Overall"
 
-#: The paper's Table 1 (mean, std), also in shared/notes/metrics-and-baselines.md (Overall rows).
+#: The paper's Table 1 (mean, std), Overall rows.
 PAPER_TABLE1: dict[str, dict[str, tuple[tuple[float, float], ...]]] = {
     "A": {
         "ekf": ((0.692, 0.213), (0.821, 0.334), (0.099, 0.043), (0.069, 0.032)),
