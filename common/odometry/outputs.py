@@ -70,7 +70,7 @@ class Estimate:
     source: str  # common/wire/keys.ODOM_SOURCES
     pose: Pose
     delta: Pose
-    covariance: np.ndarray | None  # 3×3 (x, y, θ); None when not asked for (covariance=False)
+    covariance: np.ndarray  # 3×3 (x, y, θ)
     fallback: bool = False
     driven_by: str | None = None  # fused only
     vio_age: float | None = None  # fused only
@@ -154,13 +154,11 @@ class Odometries:
         label: Pose | None,
         d_model: Pose | None,
         d_wheel: Pose | None = None,
-        covariance: bool = True,
     ) -> Iterator[Estimate]:
         """One accepted (in-order) sample: u the 8 channels, label the VIO pose or None, d_model the
         learned δx or None when no model could predict it (the corrected odometry then takes the
         kinematic fallback, flagged: see fallback_delta), d_wheel the sample's wheel δ if the caller
-        has it already, covariance False to skip the published covariances (a late sample: its motion
-        is integrated, nothing is published). Yields the estimates in publishing order — the
+        has it already. Yields the estimates in publishing order — the
         corrected one as soon as it is known, then the fused one, then wheel and EKF — and must be
         run to its end."""
         if self.stream is not None and stream != self.stream:
@@ -170,7 +168,6 @@ class Odometries:
         self.stream, self.seq, self.stamp = stream, seq, stamp
         self.integrated += 1
         t = stamp * 1e-9
-        cov = (lambda f: f()) if covariance else (lambda f: None)  # noqa: E731
         if d_wheel is None:
             d_wheel = self.robot.wheel_step(u[0], u[1])
         fallback = d_model is None
@@ -210,14 +207,12 @@ class Odometries:
         moved = not first and restart is None
         if moved:
             self.corrected.step(scaled(d_corr), _WHEEL if fallback else _LEARNED)
-        yield Estimate(
-            "model", self.corrected.pose, scaled(d_corr) if moved else zero, cov(self._cov_corrected), fallback
-        )
+        yield Estimate("model", self.corrected.pose, scaled(d_corr) if moved else zero, self._cov_corrected(), fallback)
         yield Estimate(
             "fused",
             fe.pose,
             fe.delta,
-            cov(lambda: publishable(fe.covariance)),
+            publishable(fe.covariance),
             fallback=fe.driven_by == "wheel",
             driven_by=fe.driven_by,
             vio_age=fe.vio_age,
@@ -227,19 +222,19 @@ class Odometries:
         self.bias.frozen = fe.outage
         self.bias.update(u, None if good is None else good[2], contiguous=missing == 0)
         if not moved:
-            yield Estimate("wheel", self.wheel.pose, zero, cov(self._cov_wheel))
-            yield Estimate("ekf", as_tuple(self.ekf.pose), zero, cov(lambda: self.ekf.covariance))
+            yield Estimate("wheel", self.wheel.pose, zero, self._cov_wheel())
+            yield Estimate("ekf", as_tuple(self.ekf.pose), zero, self.ekf.covariance)
             return
         self.models["learned"].observe(t, self.corrected, good, kind=_LEARNED)
         self.wheel.step(scaled(d_wheel))
         self.models["wheel"].observe(t, self.wheel, good)
-        yield Estimate("wheel", self.wheel.pose, scaled(d_wheel), cov(self._cov_wheel))
+        yield Estimate("wheel", self.wheel.pose, scaled(d_wheel), self._cov_wheel())
         prev_ekf = as_tuple(self.ekf.pose)
         ekf_pose, ekf_cov = self.ekf.step(u_comp, self.dt * k)
         pose = as_tuple(ekf_pose)
         # The EKF's own covariance, its heading variance capped at π² like every other (beyond that
         # the heading is unknown; its open-loop P grows without bound).
-        yield Estimate("ekf", pose, relative_scalar(prev_ekf, pose), cov(lambda: publishable(ekf_cov)))
+        yield Estimate("ekf", pose, relative_scalar(prev_ekf, pose), publishable(ekf_cov))
 
     def _anchor(self, start: Pose) -> None:
         """(Re)start the open-loop odometries at a pose: the first sample's, or after a long gap."""

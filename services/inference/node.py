@@ -458,7 +458,6 @@ def odometry_fields(robot: str, s: FusedSample, e: Estimate, version: int) -> di
     """The Odometry message fields of one source's estimate for sample s."""
     fused = e.source == "fused"
     c = e.correction
-    assert e.covariance is not None, "a published estimate has its covariance"
     return dict(
         robot=robot,
         stream=s.stream,
