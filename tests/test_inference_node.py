@@ -276,21 +276,47 @@ def test_spin_once_drops_duplicates_and_old_samples(node, outputs, peer):
     bridge.close()
 
 
-def test_a_late_sample_gets_the_kinematic_step_flagged_and_is_published(node, outputs, peer):
-    """Samples that waited too long skip the model, never the integration or the output: each is
-    published with the kinematic step, flagged, and the model takes over again right after them."""
+def test_a_backlog_is_one_model_call_and_only_its_newest_late_sample_is_published(node, outputs, peer):
+    """A backlog keeps every sample's motion *and* its model prediction: one batched call for all
+    of its windows, the same steps as one sample at a time; late samples behind a newer one in hand
+    are integrated but not published, the newest always is."""
     load(node, peer, snapshot(3))
-    msgs = samples(20)
-    late = set(range(12, 16))
-    for m in msgs:
-        node.handle(m, late=m.seq in late)
-    model = outputs.wait(20)["model"]
-    assert [o.seq for o in model] == list(range(20))
-    for o in model[T - 1 :]:
-        assert o.fallback == (o.seq in late), o.seq
-        if o.seq in late:
-            assert delta(o) == pytest.approx(prior_delta(msgs[o.seq]), abs=1e-12)
-    assert node._samples()["integrated"] == 20 and node.latency.count == 20 - (T - 1) - len(late)
+    msgs = samples(40)
+    handle(node, msgs[:20])  # on time, one by one
+    batch_calls, predict_batch = [], node.predictor.predict_batch
+    node.predictor.predict_batch = lambda w: batch_calls.append(len(w)) or predict_batch(w)
+    late = set(range(20, 35))
+    node.handle_many([(m, m.seq in late) for m in msgs[20:]])  # a backlog of 20, its first 15 late
+    model = outputs.wait(40 - 15)["model"]
+    assert [o.seq for o in model] == list(range(20)) + list(range(35, 40))  # late 20–34 had 35 in hand
+    assert batch_calls == [20]
+    # Every step is the model's, as one sample at a time would have it: the pose after the backlog
+    # is the one-by-one integration of the predictions for the same windows.
+    assert not any(o.fallback for o in model[T - 1 :])
+    u = np.array([s.u() for s in msgs], dtype=np.float32)
+    steps = [tuple(predict_batch(u[None, i - T + 1 : i + 1])[0]) for i in range(20, 40)]
+    np.testing.assert_allclose(pose(model[-1]), integrate(pose(model[19]), steps)[-1], atol=1e-9)
+    smp = node._samples()
+    assert smp["integrated"] == 40 and smp["unpublished"] == 15
+    assert node.latency.count == 40 - (T - 1)
+
+
+def test_an_outage_boundary_is_published_even_inside_a_late_backlog(node, outputs):
+    """The sample at which the fused odometry leaves VIO is published though late and not the
+    newest: consumers see every outage begin and end where it happened."""
+    plain = samples(60, labelled=False)
+    path = integrate(START, [prior_delta(m) for m in plain[1:]])  # VIO that agrees with the sensors
+    msgs = [  # VIO on the first 30 samples, then dark
+        m.model_copy(update=dict(label=Pose2D(x=p[0], y=p[1], theta=p[2]), label_valid=True)) if m.seq < 30 else m
+        for m, p in zip(plain, path)
+    ]
+    handle(node, msgs[:20])
+    node.handle_many([(m, True) for m in msgs[20:]])
+    wait_for(lambda: outputs.by_source["fused"].all()[-1].seq == 59, 5, what="the backlog's newest")
+    fused = outputs.by_source["fused"].all()
+    dark = [o for o in fused if o.driven_by != "vio"]
+    assert dark and 30 <= dark[0].seq < 59  # the outage's first estimate, published from inside the backlog
+    assert node.odom.fused.in_outage and node._samples()["unpublished"] >= 20
 
 
 def test_a_late_joiner_gets_the_latest_snapshot_by_query(peer, outputs):

@@ -70,6 +70,10 @@ def test_demo_prints_the_table(tmp_path):
             str(run_dir),
             "--trainer-args",
             "--publish-every 5 --warmup 64",
+            # Every estimate published even on a loaded machine (a late one is otherwise not, while
+            # a newer is in hand: tests/test_inference_node.py), so the table scores every pose.
+            "--inference-args",
+            "--max-lag 60",
             "--vio-outages",
             "50:20",
         ],

@@ -657,16 +657,18 @@ def keep_up_line(st: dict | None, total: int, speed: float) -> str:
         return "inference did not answer its status query: whether it kept up is unknown"
     smp = st.get("samples", {})
     late, shed, integrated = int(smp.get("late", 0)), int(smp.get("shed", 0)), int(smp.get("integrated", 0))
+    unpublished = int(smp.get("unpublished", 0))
     if not late and not shed:
-        return f"inference kept up at {speed:g}×: every one of {integrated} samples had its model prediction in time"
+        return f"inference kept up at {speed:g}×: every one of {integrated} samples was handled in time"
     # What it managed at this speed, with a 20 % margin: the speed this machine sustains as loaded now.
     on_time = max(0.0, 1.0 - (late + shed) / max(total, 1))
     fits = max(1, int(speed * on_time * 0.8))
-    lost = f", {shed} lost (an overflowing inbox: a gap in every odometry)" if shed else ""
+    lost = f", and {shed} were lost (an overflowing inbox: a gap in every odometry)" if shed else ""
     return (
         f"WARNING: this machine could not keep up at --speed {speed:g}: {late} of {total} samples "
-        f"({100 * late / max(total, 1):.1f} %) came too late for the model and got the kinematic step "
-        f"(flagged fallback){lost}; --speed {fits} would keep up as it is loaded now"
+        f"({100 * late / max(total, 1):.1f} %) waited longer than --max-lag; each was still integrated with its "
+        f"model prediction, but {unpublished} estimates were not published (a newer one was in hand){lost}; "
+        f"--speed {fits} would keep up as it is loaded now"
     )
 
 

@@ -8,6 +8,8 @@ The .msg definition is the type's text followed by each dependency as ``====…\
 
 from __future__ import annotations
 
+import struct
+
 import numpy as np
 
 from odomlearn.common.odometry.rotations import yaw_quaternion
@@ -105,7 +107,36 @@ def odometry_msg(o: Odometry, dt: float = DT):
     )
 
 
-def serialize_odometry(o: Odometry) -> bytes:
+_CDR_LE = b"\x00\x01\x00\x00"  # encapsulation: CDR, little-endian
+_STAMP = struct.Struct("<iI")
+_ODOM_DOUBLES = struct.Struct("<85d")  # position 3, orientation 4, pose covariance 36, twist 6, its covariance 36
+
+
+def _cdr_string(body: bytearray, text: str) -> None:
+    """A CDR string: aligned to 4 from the body's start, uint32 length with the NUL, bytes, NUL."""
+    b = text.encode() + b"\x00"
+    body += b"\x00" * (-len(body) % 4)
+    body += struct.pack("<I", len(b)) + b
+
+
+def serialize_odometry(o: Odometry, dt: float = DT) -> bytes:
+    """The CDR of odometry_msg(o), written directly: byte for byte what rosbags' serialize_cdr makes
+    of it (tests/test_ros2_msgs.py), at a fraction of the cost (inference publishes four a sample)."""
+    body = bytearray(_STAMP.pack(o.stamp // 1_000_000_000, o.stamp % 1_000_000_000))
+    _cdr_string(body, o.frame_id)
+    _cdr_string(body, o.child_frame_id)
+    body += b"\x00" * (-len(body) % 8)  # the doubles align to 8
+    qx, qy, qz, qw = yaw_quaternion(o.pose.theta)
+    cov = pose_covariance(o.covariance)
+    d = o.delta
+    body += _ODOM_DOUBLES.pack(
+        o.pose.x, o.pose.y, 0.0, qx, qy, qz, qw, *cov, d.x / dt, d.y / dt, 0.0, 0.0, 0.0, d.theta / dt, *([0.0] * 36)
+    )
+    return _CDR_LE + bytes(body)
+
+
+def serialize_odometry_rosbags(o: Odometry) -> bytes:
+    """The reference: rosbags' generic CDR serializer on odometry_msg(o)."""
     return bytes(typestore().serialize_cdr(odometry_msg(o), ODOMETRY_TYPE))
 
 

@@ -150,14 +150,15 @@ class Inference:
         self._fresh_start = True  # the next sample is the first this process handles
         self._outage = False
         self._restore()
-        # A sample that waited more than max_lag seconds is late (counted): integrated cheaply, not
-        # published, so the output stays current when the input outruns the service; the buffer is
-        # bounded either way (past it the oldest are shed, counted, and seen as a gap).
+        # A sample that waited more than max_lag seconds is late (counted): a backlog is worked off in
+        # batches, its late samples integrated but only the newest published (handle_many), so the
+        # output catches up. The buffer is bounded (past it the oldest are shed, counted, a gap): a
+        # stall of a minute at 8x (a snapshot load, a loaded machine) must not reach that bound.
         self.fused = Inbox(
             FusedSample,
             self.counters,
             "fused",
-            maxsize=1000,  # more than max_lag's worth even at 50× (625 samples): memory stays bounded
+            maxsize=15_000,  # 75 s at 8×, 10 min at 1× (~2 KB a sample: memory stays bounded)
             robot=keys.robot,
             policy="newest",
             max_age=max_lag,
@@ -206,12 +207,13 @@ class Inference:
         }
 
     def _samples(self) -> dict[str, int]:
-        """Every admitted sample's motion is integrated; late ones without the model or a publication."""
+        """Every admitted sample's motion is integrated; late ones behind a newer one are not published."""
         c = self.counters.snapshot()
         return {
             "admitted": c.get("fused:admitted", 0),
             "integrated": self.odom.integrated,
             "late": c.get("fused:late", 0),
+            "unpublished": c.get("unpublished", 0),
             "shed": c.get("fused:shed", 0),
         }
 
@@ -340,24 +342,60 @@ class Inference:
 
     # -- samples -----------------------------------------------------------------------------
     def handle(self, s: FusedSample, late: bool = False) -> None:
-        """Where a sample goes: the model's window (wz bias-compensated) → the learned δx (or the
-        kinematic fallback, flagged: no model, window filling, implausible step, or the sample is late)
-        → Odometries.step (corrected, fused with the label check, wheel, EKF) → one Odometry per
-        source → the state file. A late sample skips the model, never the integration or the output."""
+        """One sample (see handle_many)."""
+        self.handle_many([(s, late)])
+
+    def handle_many(self, items: list[tuple[FusedSample, bool]]) -> None:
+        """Where samples go, in arrival order: each one's window (wz bias-compensated) → one model call
+        for all of them → each one's learned δx (or the kinematic fallback, flagged: no model, window
+        filling, implausible step) → Odometries.step (corrected, fused with the label check, wheel,
+        EKF) → one Odometry per source → the state file.
+
+        A backlog is worked off as one batch: the network costs ~0.2 ms a window batched against
+        ~0.5 ms alone, so every sample keeps its model prediction when the service falls behind; the
+        windows of a batch see the gyro-bias estimate as it stood before the batch (it moves by
+        µrad/s per sample). A late sample (it waited more than --max-lag) with a newer one already in
+        hand is integrated but not published (counted ``unpublished``): its estimate is stale and
+        publishing it is most of a step's cost; the batch's newest sample, and any at which the
+        fused odometry enters or leaves an outage, are always published. Then the small restart state
+        (every --state-every seconds of sensor time)."""
+        if not items:
+            return
         if self._fresh_start:
-            self._continue_or_not(s)
-        # The model sees wz minus the shared gyro-bias estimate (before this sample), as in training.
-        w = self.window.push(s.seq, compensate(s.u(), self.odom.bias.bias))
+            self._continue_or_not(items[0][0])
+        t_start = time.perf_counter()
+        bias = self.odom.bias.bias
+        windows = [self.window.push(s.seq, compensate(s.u(), bias)) for s, _ in items]
+        predictor = self.predictor
+        full = [i for i, w in enumerate(windows) if w is not None]
+        preds: dict[int, tuple[float, float, float]] = {}
+        if predictor is not None and full:
+            t0 = time.perf_counter()
+            if len(full) == 1:  # the live path: one window, no batch to build
+                out = predictor.predict(windows[full[0]])[None]
+            else:
+                out = predictor.predict_batch(np.stack([windows[i] for i in full]))
+            per = (time.perf_counter() - t0) / len(full)
+            for i, d in zip(full, out):
+                preds[i] = as_tuple(d)
+                self.latency.add(per)
+        last = len(items) - 1
+        for i, (s, late) in enumerate(items):
+            self._step(s, preds.get(i), publish=not late or i == last)
+        if self.state_path:  # once a batch: an fsync'ed file per sample would cost more than the step
+            self._save_recent()
+        per_step = (time.perf_counter() - t_start) / len(items)
+        for _ in items:
+            self.step_time.add(per_step)
+
+    def _step(self, s: FusedSample, d_pred: tuple[float, float, float] | None, publish: bool) -> None:
+        """One sample's motion into every odometry, and its four estimates out (if publish)."""
+        # The model's version as this sample's estimate used it (an unload below counts from the next).
         predictor = self.predictor
         version = -1 if predictor is None else predictor.version
         d_model = None  # the kinematic fallback (flagged): no snapshot yet, the window still filling, or implausible
         d_wheel = self.robot.wheel_step(s.v_l, s.v_r)
-        t_start = time.perf_counter()
-        # Late (behind by more than max_lag): the motion counts, the model's time does not.
-        if not late and predictor is not None and w is not None:
-            t0 = time.perf_counter()
-            d_pred = as_tuple(predictor.predict(w))
-            self.latency.add(time.perf_counter() - t0)
+        if predictor is not None and d_pred is not None:
             why = self.bound.violation(d_pred, d_wheel, s.wz)
             if why is None:
                 d_model = d_pred
@@ -368,16 +406,19 @@ class Inference:
         # Estimates come in publishing order: the model's first, the fused one next (what consumers
         # wait for), the two baselines after them. Each is validated before it leaves: a value outside
         # the schema is counted and dropped, never raised.
-        for e in self.odom.step(s.stream, s.seq, s.stamp, s.u(), s.label_pose(), d_model, d_wheel):
-            self.pubs[e.source].publish(**odometry_fields(self.keys.robot, s, e, version))
-        self.counters.add("published")
-        if not late:
-            self.step_time.add(time.perf_counter() - t_start)
-        if self.odom.fused.in_outage != self._outage:  # an outage begins or ends: save now
+        estimates = self.odom.step(s.stream, s.seq, s.stamp, s.u(), s.label_pose(), d_model, d_wheel)
+        if publish:  # each as soon as it is known
+            for e in estimates:
+                self.pubs[e.source].publish(**odometry_fields(self.keys.robot, s, e, version))
+        held = [] if publish else list(estimates)  # the generator must run to its end either way
+        switched = self.odom.fused.in_outage != self._outage
+        if held and switched:  # an outage's first and last samples are always published
+            for e in held:
+                self.pubs[e.source].publish(**odometry_fields(self.keys.robot, s, e, version))
+        self.counters.add("published" if publish or switched else "unpublished")
+        if switched:  # an outage begins or ends: save now
             self._outage = self.odom.fused.in_outage
             self.save_state()
-        elif self.state_path:
-            self._save_recent()
 
     def _continue_or_not(self, s: FusedSample) -> None:
         """The first sample this process handles: continue a restored state only if it follows it."""
@@ -402,8 +443,7 @@ class Inference:
         # A backlog is worked off in slices, so that status queries and snapshots are served meanwhile.
         t_end = time.monotonic() + max_busy
         while items := self.fused.drain_marked(50):  # in order and admitted (the inbox's guard)
-            for m, late in items:
-                self.handle(m, late)
+            self.handle_many(items)
             if time.monotonic() >= t_end:
                 break
         self.status.poll()
@@ -442,8 +482,7 @@ class Inference:
         undeclare(*self.subs)
         t_end = time.monotonic() + self.shutdown_budget
         while len(self.fused) and time.monotonic() < t_end:
-            for m, late in self.fused.drain_marked(100):
-                self.handle(m, late)
+            self.handle_many(self.fused.drain_marked(100))
         if left := len(self.fused):
             self.counters.add("fused:discarded_at_shutdown", left)
             log.warning("shutdown: %d accepted samples not processed", left)
@@ -502,7 +541,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-lag",
         type=float,
         default=0.5,
-        help="seconds a sample may wait for the model; a later one gets the kinematic step (flagged fallback)",
+        help="seconds a sample may wait; a later one is integrated (with its model prediction) but published "
+        "only if no newer sample is in hand (status samples.unpublished)",
     )
     p.add_argument(
         "--state",
