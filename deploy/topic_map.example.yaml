@@ -36,6 +36,10 @@ wheels:
   # With type: odometry the twist (v, ω) gives v_l,r = v ∓ ω·track/2, using the effective track of
   # the controller that published it (Jackal: wheel_separation_multiplier 1.5 × 0.37559 m):
   # track: 0.563385
+  # mirror: false                 # type odometry: true for a left-handed odometry frame (y and yaw negated:
+  #                               # its pose and twist are mirrored back before anything else)
+  # twist_frame: child            # type odometry: parent when the twist's linear part is in the odom frame
+  #                               # (then v = vx·cos ψ + vy·sin ψ, ψ the pose's own yaw)
 
 labels:                           # optional: inference runs without, training and metrics need labels
   topic: /vio/pose                # nav_msgs/msg/Odometry, geometry_msgs/msg/PoseStamped or PoseWithCovarianceStamped
@@ -45,6 +49,8 @@ labels:                           # optional: inference runs without, training a
   # rotation: {rpy_deg: [-90, 0, -90]}  # the label sensor's frame in base_link when its poses are not
   #                               # REP-103 (here a camera optical frame): its 3D motion is then turned
   #                               # into base_link's (extrinsic yaw must be 0 with it)
+  # mirror: false                 # true for label poses in a left-handed frame (y and yaw negated):
+  #                               # mirrored back first, then scale, extrinsic and rotation apply
 
 fusion:
   label_gap_s: 0.2                # labels further apart than this are invalid in between (never bridged)

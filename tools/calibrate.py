@@ -161,10 +161,11 @@ def _converged(tm: TopicMap, new: TopicMap, robot: RobotDescription) -> bool:
     R1 = (new.imu.rotation or robot.imu_mount).matrix()
     angle = float(np.degrees(np.arccos(np.clip((np.trace(R0.T @ R1) - 1) / 2, -1, 1))))
     off = abs(tm.imu.time_offset_s - new.imu.time_offset_s)
-    if (tm.imu.gyro_scale, tm.wheels.field, tm.wheels.joints) != (
+    if (tm.imu.gyro_scale, tm.wheels.field, tm.wheels.joints, tm.wheels.mirror) != (
         new.imu.gyro_scale,
         new.wheels.field,
         new.wheels.joints,
+        new.wheels.mirror,
     ):
         return False
     if tm.labels is not None and new.labels is not None and tm.labels.rotation != new.labels.rotation:

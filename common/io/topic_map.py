@@ -85,6 +85,12 @@ class WheelMap(_Model):
     # m, odometry: v_l,r = v ∓ ω · track / 2 (default: the robot description's effective track, i.e.
     # that of the controller that published the twist)
     track: float | None = Field(None, gt=0, le=20)
+    # odometry: its frames are left-handed (y and yaw negated, a mirrored convention): the pose (x, y, ψ)
+    # and the twist (vx, vy, ω) are read as (x, −y, −ψ) and (vx, −vy, −ω), before anything else
+    mirror: bool = False
+    # odometry: the frame of the twist's linear part: child (base_link, REP-105) or parent (odom: the
+    # forward speed is then vx·cos ψ + vy·sin ψ, with ψ the pose's own yaw)
+    twist_frame: Literal["child", "parent"] = "child"
 
     @model_validator(mode="after")
     def _sides(self) -> WheelMap:
@@ -97,6 +103,9 @@ class WheelMap(_Model):
                 raise ValueError("joints: a joint is listed twice")
         if self.type == "odometry" and (self.radius is not None or self.joints):
             raise ValueError("radius and joints are for type joint_state (an odometry twist has neither)")
+        if (self.type == "joint_state" or self.joints) and (self.mirror or self.twist_frame != "child"):
+            # A JointState has no frame: a mirrored one has its joints' sides swapped.
+            raise ValueError("mirror and twist_frame are for type odometry (a JointState's mirror: swap its sides)")
         return self
 
 
@@ -114,6 +123,9 @@ class LabelMap(_Model):
     # Given, the labels are the sensor's 3D motion since its first pose, turned into base_link's (its
     # world frame then does not matter); the extrinsic's yaw must then be 0 (it is part of the rotation).
     rotation: Rotation | None = None
+    # The label frames are left-handed (y and yaw negated): each pose is reflected (x, y, ψ) → (x, −y, −ψ)
+    # (a 3D pose: p → S p, R → S R S, S = diag(1, −1, 1)) before the scale, extrinsic and rotation.
+    mirror: bool = False
 
     @model_validator(mode="after")
     def _yaw_once(self) -> LabelMap:
@@ -202,6 +214,20 @@ def planar_pose(msg, msgtype: str) -> tuple[float, float, float]:
     return float(pose.position.x), float(pose.position.y), quaternion_yaw(q.x, q.y, q.z, q.w)
 
 
+MIRROR = np.diag([1.0, -1.0, 1.0])  # the reflection y → −y of a left-handed frame
+
+
+def mirrored_planar(x: float, y: float, yaw: float) -> tuple[float, float, float]:
+    """A planar pose of a left-handed frame in the right-handed one: (x, −y, −ψ)."""
+    return x, -y, -yaw
+
+
+def mirrored_3d(p: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A 3D pose of a left-handed frame in the right-handed one: (S p, S R S), S = diag(1, −1, 1). Its
+    yaw is −ψ and its planar position (x, −y): the same as mirrored_planar."""
+    return MIRROR @ p, MIRROR @ R @ MIRROR
+
+
 def pose_3d(msg, msgtype: str) -> tuple[np.ndarray, np.ndarray] | None:
     """(position (3,), rotation matrix) of an Odometry, PoseStamped or PoseWithCovarianceStamped;
     None for a zero quaternion."""
@@ -278,9 +304,11 @@ class MessageDecoder:
 
     imu: (ax, ay, az, wx, wy, wz) = R · (accel_scale · a, gyro_scale · ω); wheels: (v_l, v_r) [m/s]
     from the joints (rate × radius × sign, averaged per side; the rate from the velocity field or the
-    differentiated positions, common/io/wheel_fields.py) or an odometry twist (v ∓ ω·track/2); labels: the
-    base pose (x, y, yaw) = (sensor pose / scale) ⊞ extrinsic⁻¹, or with labels.rotation the sensor's
-    3D motion since its first pose in base_link's frame. Stamps are header stamps plus the map's time
+    differentiated positions, common/io/wheel_fields.py) or an odometry twist (v ∓ ω·track/2; mirrored
+    and turned into the child frame first when the map says so); labels: the base pose (x, y, yaw) =
+    (sensor pose / scale) ⊞ extrinsic⁻¹, or with labels.rotation the sensor's 3D motion since its first
+    pose in base_link's frame, the sensor pose mirrored first with labels.mirror (the extrinsic and the
+    rotation are then in the right-handed base_link). Stamps are header stamps plus the map's time
     offsets. Radius, track and mount default to the robot description's. keep_label_poses: every
     label's 3D pose is kept in stats.label_poses (for the label-frame check of a recording).
     """
@@ -314,6 +342,7 @@ class MessageDecoder:
         }
         self.ext = None
         self.label_scale = 1.0
+        self.label_mirror = tm.labels is not None and tm.labels.mirror
         self.label_R: np.ndarray | None = None  # labels.rotation: the sensor frame in base_link
         self.label_t = np.zeros(3)
         self._label0: tuple[np.ndarray, np.ndarray] | None = None
@@ -344,9 +373,8 @@ class MessageDecoder:
     def wheels(self, msg, recv: int) -> tuple[int, np.ndarray] | None:
         t = self._stamp("wheels", msg, recv)
         if self.wheel_type == ODOMETRY_TYPE:
-            tw = msg.twist.twist
-            v, om = float(tw.linear.x), float(tw.angular.z)
-            d = self.odom_deriv.add(t, list(planar_pose(msg, ODOMETRY_TYPE)), [v, om, float(tw.linear.y)])
+            pose, (v, om, vy) = self._odometry(msg)
+            d = self.odom_deriv.add(t, list(pose), [v, om, vy])
             self.stats.fields = self.odom_deriv.comparison()
             self.stats.twist_world = self.odom_deriv.world.comparison()
             self.stats.position_out_of_order = self.odom_deriv.out_of_order
@@ -391,6 +419,21 @@ class MessageDecoder:
             return None
         return t, np.array([sums[0] / counts[0], sums[1] / counts[1]])
 
+    def _odometry(self, msg) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """An odometry's pose (x, y, ψ) and body-frame twist (forward, yaw rate, lateral): mirrored
+        first (wheels.mirror), then the twist's linear part turned into the child frame by the
+        (mirrored) yaw when it is the parent's (wheels.twist_frame). Mirroring vy and ψ together leaves
+        vx·cos ψ + vy·sin ψ as it was, so the forward speed does not depend on that order."""
+        tw = msg.twist.twist
+        pose = planar_pose(msg, ODOMETRY_TYPE)
+        vx, vy, om = float(tw.linear.x), float(tw.linear.y), float(tw.angular.z)
+        if self.tm.wheels.mirror:
+            pose, vy, om = mirrored_planar(*pose), -vy, -om
+        if self.tm.wheels.twist_frame == "parent":
+            c, s = math.cos(pose[2]), math.sin(pose[2])
+            vx, vy = vx * c + vy * s, vy * c - vx * s
+        return pose, (vx, om, vy)
+
     def label(self, msg, recv: int) -> tuple[int, np.ndarray] | None:
         t = self._stamp("labels", msg, recv)
         msgtype = self.label_type or ODOMETRY_TYPE
@@ -398,12 +441,14 @@ class MessageDecoder:
             pose3 = pose_3d(msg, msgtype)
             if pose3 is None:
                 return None
-            p, R = pose3
+            p, R = mirrored_3d(*pose3) if self.label_mirror else pose3
             if self.keep_label_poses and len(self.stats.label_poses) < MAX_RAW_LABELS:
                 self.stats.label_poses.append((t, np.concatenate([p, R.ravel()])))
             if self.label_R is not None:
                 return t, self._sensor_motion(p / self.label_scale, R)
         x, y, yaw = planar_pose(msg, msgtype)
+        if self.label_mirror:
+            x, y, yaw = mirrored_planar(x, y, yaw)
         pose = np.array([x / self.label_scale, y / self.label_scale, yaw])
         return t, se2.compose(pose, self.ext)  # sensor pose ⊞ (sensor → base)
 

@@ -11,8 +11,9 @@ Quirks inject the errors `odomlearn calibrate` and the consistency checks must f
 known true value: another IMU mount or rate, an accelerometer that reports acceleration instead of
 specific force, a gyro in deg/s, a noisier accelerometer, stamp offsets, a label scale, a label
 sensor frame that is not REP-103 (a camera optical frame), a JointState velocity field in the wrong
-unit (positions right), a robot that publishes only its controller's odometry, slower wheels, the
-floor's skid-steer track factor χ (the effective track is χ × the geometric track), and the URDF
+unit (positions right), a robot that publishes only its controller's odometry, that odometry's
+twist in its parent frame, wheel odometry or labels in mirrored (left-handed) frames, slower wheels,
+the floor's skid-steer track factor χ (the effective track is χ × the geometric track), and the URDF
 (/robot_description) and static transforms (/tf_static) a robot_state_publisher records.
 """
 
@@ -67,6 +68,10 @@ class Quirks:
     label_rpy_deg: tuple[float, float, float] | None = None
     wheels: str = "joint_state"  # joint_state: JointState and wheel odometry; odometry: wheel odometry only
     odom_twist_in_parent: bool = False  # the wheel odometry's twist.linear in odom (the world), not base_link
+    # The wheel odometry / the labels in a mirrored (left-handed) frame: y and yaw negated (and the
+    # twist's y and ω), as robot_localization's 2014 test bag has them.
+    odom_mirrored: bool = False
+    label_mirrored: bool = False
     urdf: bool = False  # record /robot_description (the URDF, std_msgs/String) and /tf_static (the IMU joint)
     chi: float | None = None  # one floor everywhere with this skid-steer track factor (None: the room's floors)
     stamp_jitter: bool = True  # header-stamp jitter (IMU σ 0.2 ms, wheels and labels σ 1 ms)
@@ -272,7 +277,10 @@ def _wheel_messages(m: _Msgs, raw, rng, params, q: Quirks) -> list:
         vx, vy = v, 0.0
         if q.odom_twist_in_parent:  # the twist's linear part in odom, not base_link (REP-105 says child)
             vx, vy = v * math.cos(odom_pose[2]), v * math.sin(odom_pose[2])
-        odom = m.odometry(int(stamp[j]), j, "odom", "base_link", pose, (vx, om), vy)
+        w = om
+        if q.odom_mirrored:  # y → −y: the pose's y and yaw, the twist's y and yaw rate change sign
+            pose, vy, w = m.pose(odom_pose[0], -odom_pose[1], 0, -odom_pose[2]), -vy, -om
+        odom = m.odometry(int(stamp[j]), j, "odom", "base_link", pose, (vx, w), vy)
         out.append((int(recv[j]) + 100_000, ODOM_TOPIC, odom))
     return out
 
@@ -296,6 +304,9 @@ def _label_messages(m: _Msgs, raw, trace, rng, q: Quirks, label_type: str, label
     if q.label_rpy_deg is not None:
         p, quat = _sensor_frame_poses(base, ext, q.label_rpy_deg)
         p *= q.label_scale
+        if q.label_mirrored:  # S p and S R S (S = diag(1, −1, 1)): the quaternion's x and z negated
+            p[:, 1] *= -1
+            quat[:, [0, 2]] *= -1
         return [
             (
                 int(recv[j]),
@@ -306,6 +317,8 @@ def _label_messages(m: _Msgs, raw, trace, rng, q: Quirks, label_type: str, label
         ]
     world = se2.compose(np.array(EXAMPLE_WORLD), se2.compose(base, ext))
     world[:, :2] *= q.label_scale
+    if q.label_mirrored:
+        world[:, 1:] *= -1  # y and yaw
     return [
         (int(recv[j]), label_topic, m.label(label_type, int(stamp[j]), int(j), *world[j])) for j in np.flatnonzero(keep)
     ]
@@ -414,6 +427,8 @@ def true_topic_map(fmt: str, params, q: Quirks = Quirks()) -> dict:
         labels["scale"] = q.label_scale
     if q.label_time_offset_s:
         labels["time_offset_s"] = -q.label_time_offset_s
+    if q.label_mirrored:
+        labels["mirror"] = True
     wheel_gap = max(0.2, round(3 * q.wheel_every / 200.0, 2))
     imu_gap = max(0.1, round(3 * q.imu_every / 200.0, 2))
     wheels: dict = {
@@ -429,6 +444,8 @@ def true_topic_map(fmt: str, params, q: Quirks = Quirks()) -> dict:
         wheels = {"topic": ODOM_TOPIC, "type": "odometry", "track": round(params.track_nominal, 6)}
         if q.odom_twist_in_parent:
             wheels["field"] = "position"
+        if q.odom_mirrored:
+            wheels["mirror"] = True
     return {
         "imu": imu,
         "wheels": wheels,
