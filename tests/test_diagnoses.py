@@ -2,8 +2,9 @@
 
 For each defect a real recording had — a gyro in deg/s; a JointState velocity field 0.007× the rate
 of its positions (a TurtleBot3's); labels that are a camera optical frame's poses; IMU stamps 150 ms
-late; a robot whose wheels are only its controller's nav_msgs/Odometry, with a deg/s gyro; another
-robot's description for a bag that has its URDF — an example bag with exactly that defect
+late; a robot whose wheels are only its controller's nav_msgs/Odometry, with a deg/s gyro, with its
+twist in the parent frame, or in a mirrored (left-handed) frame; another robot's description for a
+bag that has its URDF — an example bag with exactly that defect
 (common/sim/example_bag.py DEFECTS) is imported with the map a user would have written. Every fix
 printed (the refusal's line and the CHECK warnings) is parsed back from the printed text
 (common/io/fixes.py), applied to the topic map and the robot description, and the bag imported
@@ -37,6 +38,7 @@ CASES = {
     "imu-lag": ({"imu.time_offset_s": None}, "jackal", "imu.time_offset", "warn", {"imu.time_offset_s"}),
     "odometry-gyro-deg": ({"imu.gyro_scale": None}, "jackal", "imu.gyro_units", "refuse", {"imu.gyro_scale"}),
     "odometry-parent-twist": ({"wheels.field": None}, "jackal", "wheels.field", "refuse", {"wheels.field"}),
+    "odometry-mirrored": ({"wheels.mirror": None}, "jackal", "wheels.sides", "refuse", {"wheels.mirror"}),
     "urdf": (
         {"wheels.radius": None},
         "turtlebot3_burger",
@@ -149,10 +151,19 @@ def test_every_printed_fix_applied_makes_the_import_pass(defect, defect_bags, tm
     code3, printed3, _, out = run_import(capsys, tmp_path, ex.path, None, rd if defect == "urdf" else None, "prop")
     assert code3 == 0, printed3
     proposed = yaml.safe_load(out.split("\nwrote ")[0])
+    if defect in MIRROR_IMAGE:
+        # The proposal measures the IMU mount against the wheels before any check runs: it takes the
+        # mirrored odometry as right and mirrors the IMU (accel_scale −1) and the labels to it, a
+        # consistent mirror image of the drive that imports (docs/bags.md, Limits).
+        assert proposed["imu"]["accel_scale"] == -1.0 and "mirror" not in proposed["wheels"], out
+        return
     for key in keys - {"robot.wheel_radius", "robot.track", "imu.time_offset_s"}:
         section, name = key.split(".")
         assert name in proposed[section], (key, out)
 
+
+# Defects whose proposal is the drive's mirror image rather than the fix (both import).
+MIRROR_IMAGE = {"odometry-mirrored"}
 
 # What each defect's finding says, in the words no passing import may print again (as a CHECK or an error).
 MARKERS = {
@@ -162,6 +173,7 @@ MARKERS = {
     "imu-lag": "stamps lag the wheels",
     "odometry-gyro-deg": "deg/s",
     "odometry-parent-twist": "parent frame",
+    "odometry-mirrored": "turn against the gyro",
     "urdf": "is not this robot's",
 }
 

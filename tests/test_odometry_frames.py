@@ -69,10 +69,11 @@ def test_the_mirrored_parent_frame_bag_imports_as_the_plain_one(examples):
 def test_without_the_keys_the_checks_refuse_as_before(examples, caplog):
     """Without the mirrors the gyro is the odd one out of the yaw vote (with or without twist_frame):
     refused, the printed fix mirrors the IMU (imu.rotation with accel_scale −1, which the data cannot
-    tell from mirrored wheels and labels). Either that or the two mirrors applied, the bag imports.
-    The parent-frame twist alone is only warned about on this drive (it reads 0.95× its pose's rate,
-    r = 0.95; the odometry-parent-twist defect of tests/test_diagnoses.py turns more and is refused),
-    and twist_frame: parent takes the warning away."""
+    tell from mirrored wheels and labels), and the line names the two mirrors as the other
+    explanation. Either one applied, the bag imports. The parent-frame twist alone is only warned
+    about on this drive (it reads 0.95× its pose's rate, r = 0.95; the odometry-parent-twist defect
+    of tests/test_diagnoses.py turns more and is refused), and twist_frame: parent takes the warning
+    away."""
     path, plain_map = examples["mirrored"].path, examples["plain"].topic_map
     for tm in (plain_map, _with(plain_map, {"twist_frame": "parent"})):
         with pytest.raises(BagError, match="imu: the gyro's yaw axis is inverted") as exc:
@@ -81,6 +82,7 @@ def test_without_the_keys_the_checks_refuse_as_before(examples, caplog):
         fix = fixes.parse(line)
         assert fix is not None and set(fix) == {"imu.rotation", "imu.accel_scale"}, line
         assert fix["imu.accel_scale"] == -1.0, line
+        assert "wheels.mirror: true (a JointState: its sides swapped) and labels.mirror: true instead" in line
         imu_mirrored, _ = fixes.apply(tm, None, fix)
         import_bag(path, parse_topic_map(imu_mirrored), JACKAL)
     caplog.set_level("WARNING")

@@ -323,6 +323,13 @@ def _joints(tm: TopicMap | None, flip: str) -> dict | None:
     return {"wheels.joints": js}
 
 
+def _odometry_mirror(tm: TopicMap | None) -> dict | None:
+    """wheel odometry: wheels.mirror flipped (y, yaw and ω negated: the fix of its inverted yaw rate)."""
+    if tm is None or tm.wheels.joints or tm.wheels.type == "joint_state":
+        return None
+    return {"wheels.mirror": not tm.wheels.mirror}
+
+
 def _check_yaw(a: Analysis, sig: Signals, robot: RobotDescription, has_labels: bool, tm: TopicMap | None) -> None:
     r_gw, r_gl, r_wl, r_v = _yaw_correlations(sig, robot, has_labels)
     for k, r in (("r_gyro_wheels", r_gw), ("r_gyro_labels", r_gl), ("r_wheels_labels", r_wl), ("r_speed", r_v)):
@@ -338,18 +345,17 @@ def _check_yaw(a: Analysis, sig: Signals, robot: RobotDescription, has_labels: b
     if odd == "gyro":
         a.add("refuse", "imu.yaw_axis", f"imu: the gyro's yaw axis is inverted ({pairs})")
     elif odd == "wheels":
-        fix = _joints(tm, "side")
+        joints, mirror = _joints(tm, "side"), _odometry_mirror(tm)
+        cause = "left and right are swapped"
+        if mirror:
+            cause = "the wheel odometry's yaw is inverted (a mirrored, left-handed odometry frame)"
+        elif not joints:
+            cause += "; fix: swap side left/right of every joint in wheels.joints (wheel odometry: wheels.mirror)"
         a.add(
             "refuse",
             "wheels.sides",
-            f"wheels: the wheels turn against the gyro and the labels ({pairs}): left and right are swapped"
-            + (
-                ""
-                if fix
-                else "; fix: swap side left/right of every joint in wheels.joints (wheel odometry: its "
-                "twist's angular.z is inverted)"
-            ),
-            fix,
+            f"wheels: the wheels turn against the gyro and the labels ({pairs}): {cause}",
+            joints or mirror,
         )
     elif odd == "labels":
         a.add(
@@ -407,10 +413,16 @@ def _check_mount(a: Analysis, mount: MountEstimate | None, rotation: np.ndarray 
     )
     fix, note = _mount_fix(mount, rotation, tm)
     for f in yaw_axis:
-        alt = "or, if it is the wheels that are swapped, swap side left/right in wheels.joints"
         both = "imu/wheels" in f.message
+        alt = "or, if it is the wheels that are swapped, swap side left/right in wheels.joints" if both else ""
+        if not both and mount.accel_sign < 0:
+            # The IMU a mirror image of the wheels and the labels: the data cannot tell which side is.
+            alt = (
+                "or, if it is the wheels and the labels that are mirrored (left-handed frames), wheels.mirror: true "
+                "(a JointState: its sides swapped) and labels.mirror: true instead"
+            )
         a.findings[a.findings.index(f)] = signals.finding(
-            f.level, f.what, f.message, fix, "; ".join(x for x in (note, alt if both else "") if x)
+            f.level, f.what, f.message, fix, "; ".join(x for x in (note, alt) if x)
         )
     if a.refusals:
         return

@@ -104,6 +104,10 @@ DEFECTS: dict[str, tuple[Quirks, str]] = {
         Quirks(wheels="odometry", odom_twist_in_parent=True),
         "wheels only as nav_msgs/Odometry whose twist is in odom (the world frame), not base_link",
     ),
+    "odometry-mirrored": (
+        Quirks(wheels="odometry", odom_mirrored=True),
+        "wheels only as nav_msgs/Odometry in a mirrored (left-handed) frame: its y, yaw and yaw rate negated",
+    ),
     "urdf": (Quirks(urdf=True), "the robot's URDF on /robot_description and its IMU joint on /tf_static"),
 }
 
