@@ -26,7 +26,7 @@ ROW = re.compile(r"^(corrected|wheel|ekf|fused)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)
 OUTAGE = re.compile(
     r"^  outage (\d+): +([\d.]+) s, +([\d.]+) m driven: fused ([\d.]+)/([\d.]+), .*corrected ([\d.]+)/([\d.]+)", re.M
 )
-SAMPLES = re.compile(r"samples admitted=(\d+) integrated=(\d+) late=(\d+) shed=(\d+)")
+SAMPLES = re.compile(r"samples admitted=(\d+) integrated=(\d+) late=(\d+) unpublished=(\d+) shed=(\d+)")
 COLUMNS = ("SE_xy", "SE_th", "mATE_xy", "mATE_th")
 
 
@@ -99,9 +99,10 @@ def show(r: dict) -> None:
         print(f"    outage {i}: {dur:.1f} s, {dist:.1f} m: fused {fxy:.3f} m / {fth:.3f} rad, ", end="")
         print(f"corrected {cxy:.3f} m / {cth:.3f} rad")
     if r["samples"]:
-        a, i, late, shed = r["samples"]
+        a, i, late, unpublished, shed = r["samples"]
         print(
-            f"    inference: admitted {a}, integrated {i} ({'all' if a == i else 'NOT all'}), late {late}, shed {shed}"
+            f"    inference: admitted {a}, integrated {i} ({'all' if a == i else 'NOT all'}), late {late}, "
+            f"unpublished {unpublished}, shed {shed}"
         )
     print(f"    {r['keep']}")
     print(f"    run directory {r['run_dir']}")

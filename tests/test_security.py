@@ -87,8 +87,10 @@ def test_a_wrong_password_is_refused(secure_router):
 
 def test_default_deny_with_one_allow_per_role(secure_router):
     _, s = secure_router
-    seen = {r: Got() for r in ("trainer", "inference", "metrics", "viewer")}
+    seen = {r: Got() for r in ("trainer", "inference", "metrics", "viewer", "sensor")}
     subs = [s["viewer"].declare_subscriber(f"{R}/**", seen["viewer"])]
+    # The bridge reads the fused odometry only (a replay waits for inference), nothing else of odom/.
+    subs += [s["sensor"].declare_subscriber(f"{R}/odom/{src}", seen["sensor"]) for src in ("fused", "corrected")]
     subs += [s[r].declare_subscriber(f"{R}/sensors/fused", seen[r]) for r in ("trainer", "inference", "metrics")]
     subs += [s["inference"].declare_subscriber(f"{R}/model/weights", seen["inference"])]
     subs += [s["metrics"].declare_subscriber(f"{R}/odom/*", seen["metrics"])]
@@ -103,6 +105,7 @@ def test_default_deny_with_one_allow_per_role(secure_router):
         s["viewer"].liveliness().declare_token(f"{R}/alive/streams/3"),
     ]
     fused, weights, corrected = f"{R}/sensors/fused", f"{R}/model/weights", f"{R}/odom/corrected"
+    fused_odom = f"{R}/odom/fused"
     # Wait until the allowed paths work (subscriptions propagated), then try everything else.
     wait_for(lambda: (s["sensor"].put(fused, b"probe"), seen["trainer"].payloads(fused))[1], 10, what="a first sample")
     puts = [
@@ -114,11 +117,12 @@ def test_default_deny_with_one_allow_per_role(secure_router):
         ("inference", weights, b"inference"),
         ("stranger", weights, b"stranger"),  # in the dictionary, in no role: it once loaded its v14000000
         ("inference", corrected, b"inference"),
+        ("inference", fused_odom, b"inference"),
         ("viewer", corrected, b"viewer"),
         ("metrics", corrected, b"metrics"),
         ("sensor", corrected, b"sensor"),
     ]
-    allowed = {("sensor", fused), ("trainer", weights), ("inference", corrected)}
+    allowed = {("sensor", fused), ("trainer", weights), ("inference", corrected), ("inference", fused_odom)}
     pubs = {}  # the allowed ones as the services publish: declared publishers, which learn the matching
     # subscribers from the router (and send nothing without); every other one as a bare put, sent anyway
     for who, key, payload in puts:
@@ -141,6 +145,7 @@ def test_default_deny_with_one_allow_per_role(secure_router):
     assert others("inference", weights) == [b"trainer"]
     assert others("metrics", corrected) == [b"inference"]  # not the viewer's
     assert others("viewer", corrected) == [b"inference"]  # not metrics' or the sensor's
+    assert others("sensor", fused_odom) == [b"inference"] and others("sensor", corrected) == []
     # Weight queries: only the trainer's queryable answers; the stranger's is never even asked.
     answers = [r.ok.payload.to_bytes() for r in s["inference"].get(weights, timeout=2.0) if r.ok is not None]
     assert answers == [b"trainer's"]

@@ -23,6 +23,7 @@ import collections
 import contextlib
 import logging
 import os
+import re
 import secrets
 import shlex
 import shutil
@@ -573,7 +574,7 @@ def run_up(
         print(format_outages(final))
         st = query_status(session, keys, "inference")
         admitted = int((st or {}).get("samples", {}).get("admitted", 0))
-        print(keep_up_line(st, admitted, args.speed))
+        print(keep_up_line(st, admitted, args.speed, replay_pace(args.run_dir_abs)))
         return 0
     return 0
 
@@ -636,7 +637,7 @@ def run_demo(
     print(format_table(final))
     print(format_outages(final))
     print(verdict(final))
-    print(keep_up_line(query_status(session, keys, "inference"), total, args.speed))
+    print(keep_up_line(query_status(session, keys, "inference"), total, args.speed, replay_pace(args.run_dir_abs)))
     if traj is not None:
         traj.close()
         png = demo_plot.plot(
@@ -651,19 +652,40 @@ def run_demo(
     return 0
 
 
-def keep_up_line(st: dict | None, total: int, speed: float) -> str:
-    """One line: did inference keep up with the replay speed, and if not, what speed would."""
+REPLAY = re.compile(r"([\d.]+) s of data in ([\d.]+) s \(held back ([\d.]+) s waiting for inference\)")
+
+
+def replay_pace(run_dir: str) -> tuple[float, float, float] | None:
+    """(data seconds, wall seconds, seconds held back for inference) of the bridge's finished replay."""
+    m = REPLAY.search(finished_line(run_dir))
+    return None if m is None else (float(m.group(1)), float(m.group(2)), float(m.group(3)))
+
+
+def keep_up_line(st: dict | None, total: int, speed: float, pace: tuple[float, float, float] | None = None) -> str:
+    """One line: did the run keep up with the replay speed, and if not, what speed would. Two ways of
+    falling behind: the replay waited for inference (the bridge's --max-lead: slower, nothing lost),
+    or inference fell behind a source that does not wait (late samples, unpublished or shed)."""
     if st is None:
         return "inference did not answer its status query: whether it kept up is unknown"
     smp = st.get("samples", {})
     late, shed, integrated = int(smp.get("late", 0)), int(smp.get("shed", 0)), int(smp.get("integrated", 0))
     unpublished = int(smp.get("unpublished", 0))
-    if not late and not shed:
-        return f"inference kept up at {speed:g}×: every one of {integrated} samples was handled in time"
+    data_s, wall_s, held_s = pace if pace is not None else (0.0, 0.0, 0.0)
+    held = held_s > 0.05 * max(wall_s, 1e-9)  # more than 5 % of the replay spent waiting
+    if not late and not shed and not held:
+        return f"inference kept up at {speed:g}×: every one of {integrated} samples was handled and published in time"
+    lost = f", and {shed} were lost (an overflowing inbox: a gap in every odometry)" if shed else ""
+    if held:
+        ran = data_s / max(wall_s, 1e-9)
+        fits = max(1, int(ran * 0.8))
+        return (
+            f"WARNING: this machine could not keep up at --speed {speed:g}: the replay waited {held_s:.0f} s of its "
+            f"{wall_s:.0f} s for inference and ran at {ran:.1f}× on average; {late} samples came late and "
+            f"{unpublished} estimates were not published{lost}; --speed {fits} would keep up as it is loaded now"
+        )
     # What it managed at this speed, with a 20 % margin: the speed this machine sustains as loaded now.
     on_time = max(0.0, 1.0 - (late + shed) / max(total, 1))
     fits = max(1, int(speed * on_time * 0.8))
-    lost = f", and {shed} were lost (an overflowing inbox: a gap in every odometry)" if shed else ""
     return (
         f"WARNING: this machine could not keep up at --speed {speed:g}: {late} of {total} samples "
         f"({100 * late / max(total, 1):.1f} %) waited longer than --max-lag; each was still integrated with its "

@@ -28,6 +28,7 @@ from odomlearn.common.sim.simulator import PROFILES
 from odomlearn.common.wire.keys import Keys
 from odomlearn.common.wire.messages import FusedSample
 from odomlearn.common.wire.streamkey import StreamKey
+from odomlearn.services.sensor_bridge.pacing import Pacer
 
 log = logging.getLogger("odomlearn.bridge")
 
@@ -45,9 +46,13 @@ class Bridge:
         speed: float,
         start_ns: int | None = None,
         stream_key: StreamKey | None = None,
+        max_lead: float | None = None,
+        pace_stall: float = 5.0,
     ) -> None:
         self.keys, self.speed = keys, speed
         self.stream = new_stream_id()
+        # A replay waits for inference rather than outrun it (pacing.py); None: never (a live source).
+        self.pacer = None if max_lead is None else Pacer(session, keys, self.stream, max_lead, pace_stall, stream_key)
         self.pub = Publisher(session, keys.fused, FusedSample, auth=stream_key)
         self.token = session.liveliness().declare_token(keys.alive("sensor_bridge"))
         # The stream's own token: subscribers admit this stream id only while it exists and the
@@ -56,9 +61,7 @@ class Bridge:
         self.counters = Counters()
         self.published = 0
         # Its counters like every service's, so that `odomlearn status` hears from everyone alive.
-        self.status = StatusResponder(
-            session, keys.status("sensor_bridge"), self.counters, lambda: {"stream": self.stream}
-        )
+        self.status = StatusResponder(session, keys.status("sensor_bridge"), self.counters, self._status_extra)
         self.items: Iterator[tuple[int, Row]] = iter(items)
         self.start_ns = time.time_ns() if start_ns is None else start_ns
         self.t0 = time.monotonic()
@@ -68,12 +71,19 @@ class Bridge:
             10.0, lambda: log.info("published %d samples (%.0f s of data) | %s", self.published, self.t, self.counters)
         )
 
+    def _status_extra(self) -> dict:
+        return {"stream": self.stream, "data_s": self.t, "held_s": 0.0 if self.pacer is None else self.pacer.held}
+
     def spin_once(self, max_wait: float = 0.05) -> bool:
-        """Publishes every sample that is due, then waits (at most max_wait) for the next one.
-        Returns False once the source is exhausted."""
+        """Publishes every sample that is due, then waits (at most max_wait) for the next one, or for
+        inference while the replay is ahead of it. Returns False once the source is exhausted."""
         self.status.poll()
         while self.next is not None:
             seq, (t, u, label) = self.next
+            if self.pacer is not None and self.pacer.ahead(seq):
+                # The schedule moves with the wait: after it, the replay goes on at --speed, no burst.
+                self.t0 += self.pacer.hold(max_wait)
+                return True
             if self.speed > 0:
                 delay = self.t0 + t / self.speed - time.monotonic()
                 if delay > 0:
@@ -83,8 +93,13 @@ class Bridge:
             self.t = t
             self._status()
             self.next = next(self.items, None)
+        held = 0.0 if self.pacer is None else self.pacer.held
         log.info(
-            "source finished: %d samples, %.1f s of data in %.1f s", self.published, self.t, time.monotonic() - self.t0
+            "source finished: %d samples, %.1f s of data in %.1f s (held back %.1f s waiting for inference)",
+            self.published,
+            self.t,
+            time.monotonic() - self.t0 + held,
+            held,
         )
         return False
 
@@ -100,6 +115,8 @@ class Bridge:
         self.token.undeclare()
         self.status.undeclare()
         self.pub.undeclare()
+        if self.pacer is not None:
+            self.pacer.undeclare()
 
 
 class LiveBridge(Bridge):
@@ -193,6 +210,21 @@ def build_parser() -> argparse.ArgumentParser:
         "--duration", type=float, default=None, help="seconds of data to publish, then exit (default: run forever)"
     )
     p.add_argument("--speed", type=float, default=1.0, help="playback speed factor (0: as fast as possible)")
+    p.add_argument(
+        "--max-lead",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="sim/bag/mcap: hold a sample while it would lead inference's newest fused estimate by more than "
+        "S seconds of data, so a loaded machine replays slower instead of losing output (0: never hold)",
+    )
+    p.add_argument(
+        "--pace-stall",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="stop holding for an inference that has published nothing for S seconds (gone or stalled)",
+    )
     g = p.add_argument_group("VIO outages and faults put into the labels (sim, bag, mcap; off by default)")
     g.add_argument(
         "--vio-outage",
@@ -325,7 +357,8 @@ def main(argv: list[str] | None = None) -> int:
     stream_key = cli.stream_key_from(args, "odomlearn bridge")
 
     def make(session: zenoh.Session) -> Bridge:
-        bridge = Bridge(session, zconf.keys_from(args), items, args.speed, start_ns, stream_key)
+        lead = args.max_lead if args.max_lead > 0 else None
+        bridge = Bridge(session, zconf.keys_from(args), items, args.speed, start_ns, stream_key, lead, args.pace_stall)
         log.info("%s at %gx on %s", what, args.speed, bridge.keys.fused)
         return bridge
 
