@@ -73,7 +73,7 @@ def run_demo(label: str, args, hogs: int) -> dict:
         raise SystemExit(f"{label}: demo exited {p.returncode}:\n{err[-3000:]}")
     rows = {m.group(1): tuple(float(x) for x in m.groups()[1:5]) for m in ROW.finditer(out)}
     outages = [tuple(float(x) for x in m.groups()[1:]) for m in OUTAGE.finditer(out)]
-    keep = next((ln for ln in out.splitlines() if "keep up" in ln), "(no keep-up line)")
+    keep = next((ln for ln in out.splitlines() if "keep up" in ln or "kept up" in ln), "(no keep-up line)")
     inf = (run_dir / "inference.log").read_text()
     samples = SAMPLES.findall(inf)
     return {

@@ -269,7 +269,8 @@ def faults(args) -> None:
 
 
 def overload(args) -> None:
-    up = Up(speed=args.speed, duration=100000)
+    # A source that does not wait (as a live robot): a replay would otherwise hold for inference.
+    up = Up(speed=args.speed, duration=100000, extra=["--bridge-args", "--max-lead 0"])
     names = ("router", "trainer", "inference", "metrics", "bridge")
     try:
         with session(up) as s:

@@ -60,7 +60,7 @@ __all__ = ["Estimate", "Odometries", "STATE_FORMAT"]
 
 Pose = tuple[float, float, float]
 STATE_FORMAT = 1
-_LEARNED, _WHEEL = 0, 1  # Propagation kinds of the corrected odometry's steps
+_LEARNED, _KINEMATIC = 0, 1  # Propagation kinds of the corrected odometry's steps (model, gyro-wheel fallback)
 
 
 @dataclass(frozen=True)
@@ -206,7 +206,7 @@ class Odometries:
         scaled = lambda d: d if k == 1 else (d[0] * k, d[1] * k, d[2] * k)  # noqa: E731
         moved = not first and restart is None
         if moved:
-            self.corrected.step(scaled(d_corr), _WHEEL if fallback else _LEARNED)
+            self.corrected.step(scaled(d_corr), _KINEMATIC if fallback else _LEARNED)
         yield Estimate("model", self.corrected.pose, scaled(d_corr) if moved else zero, self._cov_corrected(), fallback)
         yield Estimate(
             "fused",

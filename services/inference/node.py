@@ -265,8 +265,8 @@ class Inference:
         return loaded
 
     def _unload(self) -> None:
-        """The loaded model keeps predicting steps the robot cannot make: back to the wheels until the
-        trainer publishes a newer snapshot (this version and its predecessors are refused)."""
+        """The loaded model keeps predicting steps the robot cannot make: back to the kinematic fallback
+        until the trainer publishes a newer snapshot (this version and its predecessors are refused)."""
         assert self.loaded is not None
         self.gate.block(self.loaded)
         h = self.health
@@ -280,7 +280,7 @@ class Inference:
         }
         log.error(
             "model %s unloaded: %d of its last %d steps were physically impossible (last: %s); "
-            "wheel odometry until a newer snapshot arrives",
+            "the kinematic fallback (the gyro-wheel prior) until a newer snapshot arrives",
             self.loaded,
             h.bad,
             len(h.recent),
