@@ -146,6 +146,7 @@ def test_exported_tum_files_give_our_mate_in_evo(tmp_path):
         assert abs(xy - a_xy) < 1e-6 and abs(th - a_th) < 1e-6, name
 
 
+@pytest.mark.integration  # spawns a process
 @pytest.mark.skipif(
     shutil.which("evo_ape", path=os.path.dirname(sys.executable)) is None,
     reason="evo_ape CLI not installed next to this python",

@@ -140,6 +140,7 @@ print(p.backend, *p.predict(verify(snap).probe[1]).tolist())
 """
 
 
+@pytest.mark.integration  # spawns a process
 def test_verification_and_onnx_inference_need_no_torch(tmp_path):
     cfg = ModelConfig()
     snap = snapshot_of(cfg)

@@ -8,7 +8,11 @@ import re
 import subprocess
 import zipfile
 
+import pytest
+
 from tests.conftest import ROOT, Installed
+
+pytestmark = pytest.mark.integration  # builds the wheel and installs it into a venv (processes)
 
 
 def _deploy_files() -> set[str]:
