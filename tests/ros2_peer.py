@@ -11,6 +11,12 @@ It publishes what a robot's drivers publish (sensor_msgs/Imu, sensor_msgs/JointS
 nav_msgs/Odometry) from the simulator's physics-rate streams, with node and publisher tokens and an
 attachment on every sample; and it subscribes to odomlearn's outputs with a wildcard type hash, as
 `ros2 topic echo` on another distro would, checking each sample's attachment.
+
+As a Humble node (``DesignPeer(session, distro="humble")``) it does what rmw_zenoh's humble branch
+does: Humble has no type hashes, so the hash chunk of every data key and token is the literal
+``TypeHashNotSupported`` (the branch's rmw_publisher_data.cpp / rmw_subscription_data.cpp), and its
+subscribers declare exactly that key, so they never hear a publisher of another distribution.
+Everything else (token layout, QoS field, attachment) is the same on both branches.
 """
 
 from __future__ import annotations
@@ -19,19 +25,26 @@ import hashlib
 import math
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import zenoh
 import zenoh.ext
 
 DEFAULT_QOS = "::,10:,:,:,,"  # the doc's example: reliable, volatile, keep-last 10
+NO_HASH = "TypeHashNotSupported"  # Humble's type-hash chunk
 
 
 def jazzy():
     from rosbags.typesys import Stores, get_typestore
 
     return get_typestore(Stores.ROS2_JAZZY)
+
+
+def humble():
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_HUMBLE)
 
 
 def dds_name(rostype: str) -> str:
@@ -53,9 +66,12 @@ class DesignPeer:
     session: zenoh.Session
     domain: int = 0
     node: str = "robot_driver"
-    ts: object = field(default_factory=jazzy)
+    distro: str = "jazzy"  # or "humble"
+    ts: object = None  # the distribution's types (rosbags), by default
 
     def __post_init__(self) -> None:
+        if self.ts is None:
+            self.ts = humble() if self.distro == "humble" else jazzy()
         self.zid = str(self.session.zid())
         self.tokens = [
             self.session.liveliness().declare_token(f"@ros2_lv/{self.domain}/{self.zid}/0/0/NN/%/%/{self.node}")
@@ -66,11 +82,17 @@ class DesignPeer:
         self.lock = threading.Lock()
         self.subs: list = []
 
+    def type_hash(self, rostype: str) -> str:
+        return NO_HASH if self.distro == "humble" else self.ts.hash_rihs01(rostype)
+
+    def key(self, topic: str, rostype: str) -> str:
+        return f"{self.domain}/{topic.strip('/')}/{dds_name(rostype)}/{self.type_hash(rostype)}"
+
     # -- publishing as a ROS 2 node ------------------------------------------------------------
     def advertise(self, topic: str, rostype: str) -> str:
         """Declares the publisher token and the Zenoh publisher; returns the data key."""
-        h = self.ts.hash_rihs01(rostype)
-        key = f"{self.domain}/{topic.strip('/')}/{dds_name(rostype)}/{h}"
+        h = self.type_hash(rostype)
+        key = self.key(topic, rostype)
         eid = len(self.pubs) + 1
         token = (
             f"@ros2_lv/{self.domain}/{self.zid}/0/{eid}/MP/%/%/{self.node}/"
@@ -89,8 +111,9 @@ class DesignPeer:
         pub.put(bytes(self.ts.serialize_cdr(msg, rostype)), attachment=att)
 
     # -- subscribing like ros2 topic echo ------------------------------------------------------
-    def echo(self, pattern: str, rostype: str) -> None:
-        """Subscribes to <domain>/<pattern>/<dds type>/* (any type hash)."""
+    def echo(self, pattern: str, rostype: str, exact: bool = False) -> None:
+        """Subscribes to <domain>/<pattern>/<dds type>/* (any type hash), or, exact, to the key with this
+        node's own hash chunk, as an rmw_zenoh subscription does."""
 
         def on_sample(sample: zenoh.Sample) -> None:
             try:
@@ -106,7 +129,8 @@ class DesignPeer:
             with self.lock:
                 self.received.append(Received(str(sample.key_expr), int(seq), int(stamp), bytes(gid), msg))
 
-        self.subs.append(self.session.declare_subscriber(f"{self.domain}/{pattern}/{dds_name(rostype)}/*", on_sample))
+        key = self.key(pattern, rostype) if exact else f"{self.domain}/{pattern}/{dds_name(rostype)}/*"
+        self.subs.append(self.session.declare_subscriber(key, on_sample))
 
     def got(self) -> list[Received]:
         with self.lock:

@@ -1,6 +1,7 @@
 """ROS 2 in and out: a ROS 2 peer written from rmw_zenoh's design (tests/ros2_peer.py) drives the
 whole system through `odomlearn bridge --source ros2`, and reads our outputs as a ROS node would;
-the zenoh-bridge-ros2dds layout on in-process sessions."""
+the same peer as a Humble node (TypeHashNotSupported) against `--ros-distro humble`, and the
+zenoh-bridge-ros2dds layout, on in-process sessions."""
 
 from __future__ import annotations
 
@@ -141,6 +142,123 @@ def test_ros2_peer_drives_the_system_and_reads_its_odometry(services, client, ro
         ), (topic, graph)
     codes = services.stop_all()
     assert all(c == 0 for c in codes.values()), codes
+
+
+def direct_peers():
+    """Two peer sessions connected to each other, no router: (the ROS side, ours)."""
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    ros = zenoh.open(zconf.config("peer", listen=[ep]))
+    return ros, zenoh.open(peer_config(ep))
+
+
+def design_topic_map():
+    """The topic map of the peer's drivers (tests/ros2_peer.py)."""
+    from odomlearn.common.io import bags
+
+    return bags.parse_topic_map(
+        {
+            "imu": {"topic": "/imu/data", "rotation": {"rpy_deg": list(ros2_peer.IMU_RPY_DEG)}},
+            "wheels": {
+                "topic": "/joint_states",
+                "type": "joint_state",
+                "joints": [
+                    {"name": "left_wheel_joint", "side": "left"},
+                    {"name": "right_wheel_joint", "side": "right"},
+                ],
+            },
+            "labels": {"topic": "/vio/odom"},
+        }
+    )
+
+
+def test_humble_node_sees_and_receives_our_outputs_with_ros_distro_humble():
+    """inference --ros2 --ros-distro humble: a Humble node (rmw_zenoh's humble branch) finds our
+    publishers on the graph with TypeHashNotSupported and receives every source on the exact key its
+    own subscription declares; a Jazzy node's exact subscription hears nothing of it."""
+    from odomlearn.common.ros2.cli import Ros2Options
+    from odomlearn.services.inference.node import build_parser
+
+    args = build_parser().parse_args(["--ros2", "--ros-distro", "humble", "--robot", "jackal"])
+    ros, ours = direct_peers()
+    with ros, ours:
+        humble = ros2_peer.DesignPeer(ros, distro="humble", node="humble_echo")
+        jazzy = ros2_peer.DesignPeer(ros, node="jazzy_echo")
+        for name in ODOM_NAMES.values():
+            humble.echo(f"jackal/odom/{name}", "nav_msgs/msg/Odometry", exact=True)
+            jazzy.echo(f"jackal/odom/{name}", "nav_msgs/msg/Odometry", exact=True)
+        out = Ros2Options.from_args(args).outputs(ours, "jackal")
+        probe = ours.declare_publisher(humble.key("/jackal/odom/fused", "nav_msgs/msg/Odometry"))
+        wait_for(lambda: probe.matching_status.matching, 10, what="the Humble subscription, seen from our session")
+        probe.undeclare()
+        z = r"[0-9a-f]+/\d+/\d+"
+        for name in ODOM_NAMES.values():
+            pattern = (
+                rf"@ros2_lv/0/{z}/MP/%/%/odomlearn_inference/%jackal%odom%{name}/"
+                rf"nav_msgs::msg::dds_::Odometry_/TypeHashNotSupported/{re.escape(QOS)}"
+            )
+            wait_for(lambda p=pattern: any(re.fullmatch(p, g) for g in humble.graph()), 10, what=f"{name}'s token")
+        from tests.test_ros2_rmw import odometry
+
+        for i in range(1, 4):
+            for src in ODOM_NAMES:
+                out.publish(odometry(src, i))
+        wait_for(lambda: len(humble.got()) >= 3 * len(ODOM_NAMES), 10, what="our odometry at the Humble node")
+        got = humble.got()
+        assert {r.key for r in got} == {
+            f"0/jackal/odom/{n}/nav_msgs::msg::dds_::Odometry_/TypeHashNotSupported" for n in ODOM_NAMES.values()
+        }
+        assert humble.bad_attachments == 0 and all(r.msg.header.frame_id == "odom" for r in got)
+        assert jazzy.got() == []  # rmw_zenoh subscriptions hear their own distribution only
+        out.close()
+        humble.close()
+        jazzy.close()
+
+
+def test_bridge_source_ros2_humble_receives_a_humble_node():
+    """bridge --source ros2 --ros-distro humble: a Humble node's IMU, wheels and VIO (keys and tokens
+    with TypeHashNotSupported) become fused samples; the bridge's subscriptions are on the graph with
+    Humble's hash chunk."""
+    from odomlearn.common.odometry.robot import default_robot
+    from odomlearn.common.ros2 import cli as ros2cli
+    from odomlearn.common.ros2.source import Ros2Source
+    from odomlearn.services.sensor_bridge.node import build_parser
+
+    layout = ros2cli.layout(build_parser().parse_args(["--source", "ros2", "--ros-distro", "humble"]))
+    assert layout.distro == "humble"
+    messages, _ = ros2_peer.robot_messages(ros2_peer.humble(), 6.0, seed=5)
+    ros, ours = direct_peers()
+    with ros, ours:
+        peer = ros2_peer.DesignPeer(ros, distro="humble")
+        keys = {t: peer.advertise(t, typ) for t, typ in ros2_peer.TOPIC_TYPES.items()}
+        assert keys["/imu/data"] == "0/imu/data/sensor_msgs::msg::dds_::Imu_/TypeHashNotSupported"
+        source = Ros2Source(ours, design_topic_map(), default_robot(), layout, check=False)
+        pubs = [p for p, *_ in peer.pubs.values()]
+        wait_for(lambda: all(p.matching_status.matching for p in pubs), 10, what="the bridge's subscriptions")
+        for _, topic, msg in messages:
+            peer.publish(topic, msg)
+        counts = {r: sum(1 for m in messages if m[1] == t) for r, t in design_topic_map().topics().items()}
+        rows: list = []
+        wait_for(
+            lambda: (
+                rows.extend(source.poll(0.05))
+                or all(source.counters.snapshot().get(f"{r}:accepted") == n for r, n in counts.items())
+            ),
+            20,
+            what="every message",
+        )
+        rows += source.poll(0.05)
+        z = r"[0-9a-f]+/\d+/\d+"
+        graph = peer.graph()
+        for topic, typ in ros2_peer.TOPIC_TYPES.items():
+            pattern = (
+                rf"@ros2_lv/0/{z}/MS/%/%/odomlearn_bridge/{topic.replace('/', '%')}/"
+                rf"{ros2_peer.dds_name(typ)}/TypeHashNotSupported/2::,5:,:,:,,"
+            )
+            assert any(re.fullmatch(pattern, g) for g in graph), (topic, graph)
+        assert not any("rejected" in k for k in source.counters.snapshot()), source.counters.snapshot()
+        source.close()
+        peer.close()
+    assert len(rows) > 100  # 6 s at 25 Hz, less the fusion's window
 
 
 def test_ros2dds_layout_same_fusion_as_a_bag():

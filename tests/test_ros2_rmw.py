@@ -56,6 +56,70 @@ def test_data_key():
     assert rmw.ros2dds_key("/imu/data") == "imu/data" and rmw.ros2dds_key("/imu/data", "/bot1") == "bot1/imu/data"
 
 
+def test_humble_writes_type_hash_not_supported_in_keys_and_tokens():
+    """rmw_zenoh's humble branch: the hash chunk of data keys and of endpoint tokens is the literal
+    TypeHashNotSupported; the token layout, QoS field and GID are those of Jazzy."""
+    assert rmw.type_hash(ODOMETRY_TYPE, "humble") == "TypeHashNotSupported"
+    assert rmw.topic_key(0, "/jackal/odom/fused", ODOMETRY_TYPE, distro="humble") == (
+        "0/jackal/odom/fused/nav_msgs::msg::dds_::Odometry_/TypeHashNotSupported"
+    )
+    pub = rmw.Entity(
+        0,
+        ZID,
+        0,
+        1,
+        "MP",
+        "/",
+        "/",
+        "odomlearn_inference",
+        "/jackal/odom/fused",
+        ODOMETRY_TYPE,
+        type_hash=rmw.type_hash(ODOMETRY_TYPE, "humble"),
+        qos=rmw.Qos(depth=10),
+    )
+    assert pub.token() == (
+        f"@ros2_lv/0/{ZID}/0/1/MP/%/%/odomlearn_inference/%jackal%odom%fused/nav_msgs::msg::dds_::Odometry_/"
+        "TypeHashNotSupported/::,10:,:,:,,"
+    )
+    assert rmw.parse_token(pub.token()) == pub
+    # Jazzy and every later distribution: the RIHS01 hash.
+    for distro in ("jazzy", "kilted", "lyrical", "rolling"):
+        assert rmw.type_hash(ODOMETRY_TYPE, distro) == HASHES[ODOMETRY_TYPE]
+    with pytest.raises(rmw.Ros2FormatError):
+        rmw.type_hash(ODOMETRY_TYPE, "noetic")
+    with pytest.raises(rmw.Ros2FormatError):
+        rmw.type_hash("not/a/type/at all", "humble")
+
+
+def test_ros_distro_flag_env_and_default(monkeypatch):
+    """--ros-distro, else ROS_DISTRO, else jazzy; inference's outputs, the bridge's layout and the
+    launcher's service flags all carry it."""
+    import argparse
+
+    from odomlearn.common.ros2 import cli as ros2cli
+    from odomlearn.services.inference.node import build_parser as inference_parser
+    from odomlearn.services.sensor_bridge.node import build_parser as bridge_parser
+    from odomlearn.tools import launcher
+
+    monkeypatch.delenv("ROS_DISTRO", raising=False)
+    args = inference_parser().parse_args(["--ros2"])
+    assert ros2cli.Ros2Options.from_args(args).distro == "jazzy"
+    monkeypatch.setenv("ROS_DISTRO", "humble")
+    assert ros2cli.Ros2Options.from_args(args).distro == "humble"
+    assert ros2cli.layout(bridge_parser().parse_args(["--source", "ros2"])).distro == "humble"
+    args = inference_parser().parse_args(["--ros2", "--ros-distro", "kilted"])
+    assert ros2cli.Ros2Options.from_args(args).distro == "kilted"
+    monkeypatch.setenv("ROS_DISTRO", "noetic")  # a ROS 1 shell
+    with pytest.raises(SystemExit, match="ROS_DISTRO='noetic'.*--ros-distro"):
+        ros2cli.distro(argparse.Namespace(ros_distro=None))
+    with pytest.raises(SystemExit):
+        inference_parser().parse_args(["--ros2", "--ros-distro", "foxy"])
+    up = launcher.build_parser("up").parse_args(["--ros-distro", "humble"])
+    assert launcher.ros2_inference_args(up)[-2:] == ["--ros-distro", "humble"]
+    assert launcher.ros2_distro_args(up) == ["--ros-distro", "humble"]
+    assert launcher.ros2_distro_args(launcher.build_parser("demo").parse_args([])) == []
+
+
 @pytest.mark.parametrize(
     "qos,text",
     [

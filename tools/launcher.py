@@ -364,6 +364,9 @@ def build_parser(command: str) -> argparse.ArgumentParser:
         help="publish the odometry as ROS 2 topics /<robot>/odom/<name> (domain: env ROS_DOMAIN_ID)",
     )
     g.add_argument("--ros2-tf", action="store_true", help="also broadcast odom → base_link on /tf")
+    from odomlearn.common.ros2.cli import add_distro_arg
+
+    add_distro_arg(g)  # passed on to inference and to the bridge (its --source ros2)
     cli.add_robot_description(p)
     return p
 
@@ -378,11 +381,17 @@ def router_protocol(router_config: str) -> str:
     return "tls" if "tls/" in text else "tcp"
 
 
+def ros2_distro_args(args: argparse.Namespace) -> list[str]:
+    """--ros-distro for the inference service and the bridge (its --source ros2) when given; without
+    it they read ROS_DISTRO from the environment they inherit, as this process does."""
+    return ["--ros-distro", args.ros_distro] if args.ros_distro else []
+
+
 def ros2_inference_args(args: argparse.Namespace) -> list[str]:
     """The inference service's ROS 2 flags for `up`/`demo` (on unless --no-ros2)."""
     if not args.ros2:
         return ["--no-ros2"]
-    return ["--ros2"] + (["--ros2-tf"] if args.ros2_tf else [])
+    return ["--ros2"] + (["--ros2-tf"] if args.ros2_tf else []) + ros2_distro_args(args)
 
 
 def new_run_dir(command: str) -> str:
@@ -432,6 +441,7 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
                 "account either): the ROS 2 topics stay inside odomlearn; extend the policy or pass --no-ros2"
             )
     bridge_args = f"--profile {args.profile} --seed {args.seed} --speed {args.speed}"
+    bridge_args += "".join(f" {a}" for a in ros2_distro_args(args))
     if args.duration is not None:
         bridge_args += f" --duration {args.duration}"
     for spec in filter(None, (v.strip() for v in args.vio_outages.split(","))):
@@ -470,12 +480,12 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
         flush=True,
     )
     if args.ros2:
-        from odomlearn.common.ros2.cli import check_robot_name, domain_from_env
+        from odomlearn.common.ros2.cli import check_robot_name, distro, domain_from_env
         from odomlearn.common.ros2.outputs import odom_topic
 
         check_robot_name(args.robot)
         print(
-            f"ROS 2 (rmw_zenoh, ROS_DOMAIN_ID={domain_from_env()}): ros2 topic echo "
+            f"ROS 2 (rmw_zenoh, {distro(args)}, ROS_DOMAIN_ID={domain_from_env()}): ros2 topic echo "
             f"{odom_topic(args.robot, 'fused')} (nodes connect to {endpoint}; docs/ros2.md)",
             flush=True,
         )

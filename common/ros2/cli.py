@@ -6,6 +6,7 @@ import argparse
 import os
 from dataclasses import dataclass
 
+from odomlearn.common.ros2 import rmw
 from odomlearn.common.ros2.node import Layout
 from odomlearn.common.wire.keys import ODOM_NAMES
 
@@ -24,6 +25,19 @@ def domain_from_env() -> int:
     return value
 
 
+def distro_from_env() -> str:
+    """ROS_DISTRO (what sourcing a ROS 2 installation sets), else jazzy; one rmw_zenoh has, or exit."""
+    raw = os.environ.get("ROS_DISTRO", "").strip().lower()
+    if not raw:
+        return rmw.DEFAULT_DISTRO
+    if raw not in rmw.DISTRO_HASH_RULES:
+        raise SystemExit(
+            f"error: ROS_DISTRO={raw!r} is not a ROS 2 distribution rmw_zenoh is released for "
+            f"({', '.join(rmw.DISTROS)}): pass --ros-distro"
+        )
+    return raw
+
+
 def _env_flag(name: str) -> bool:
     return os.environ.get(name, "").strip().lower() in ("1", "true", "yes", "on")
 
@@ -40,6 +54,17 @@ def add_domain_arg(g) -> None:
         default=None,
         metavar="N",
         help="ROS 2 domain (default: env ROS_DOMAIN_ID, else 0)",
+    )
+    add_distro_arg(g)
+
+
+def add_distro_arg(g) -> None:
+    g.add_argument(
+        "--ros-distro",
+        choices=rmw.DISTROS,
+        default=None,
+        help="the ROS 2 distribution of the other nodes: humble writes TypeHashNotSupported where jazzy and "
+        "later write RIHS01 type hashes, in data keys and graph tokens (default: env ROS_DISTRO, else jazzy)",
     )
 
 
@@ -93,19 +118,24 @@ def domain(args: argparse.Namespace) -> int:
     return domain_from_env() if getattr(args, "ros_domain_id", None) is None else int(args.ros_domain_id)
 
 
+def distro(args: argparse.Namespace) -> str:
+    return distro_from_env() if getattr(args, "ros_distro", None) is None else str(args.ros_distro)
+
+
 def layout(args: argparse.Namespace) -> Layout:
     try:
-        return Layout(args.ros2_layout, domain(args), args.ros2dds_namespace)
+        return Layout(args.ros2_layout, domain(args), args.ros2dds_namespace, distro(args))
     except ValueError as exc:
         raise SystemExit(f"error: {exc}") from None
 
 
 @dataclass(frozen=True)
 class Ros2Options:
-    """What a service publishes on ROS 2: the domain and the /tf source (None: no /tf)."""
+    """What a service publishes on ROS 2: the domain, the /tf source (None: no /tf), the distribution."""
 
     domain: int = 0
     tf_source: str | None = None
+    distro: str = rmw.DEFAULT_DISTRO
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> Ros2Options | None:
@@ -113,9 +143,9 @@ class Ros2Options:
         if not args.ros2:
             return None
         check_robot_name(args.robot)
-        return cls(domain(args), args.ros2_tf_source if args.ros2_tf else None)
+        return cls(domain(args), args.ros2_tf_source if args.ros2_tf else None, distro(args))
 
     def outputs(self, session, robot: str, counters=None):
         from odomlearn.common.ros2.outputs import Ros2Outputs
 
-        return Ros2Outputs(session, robot, self.domain, self.tf_source, counters=counters)
+        return Ros2Outputs(session, robot, self.domain, self.tf_source, counters=counters, distro=self.distro)

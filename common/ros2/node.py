@@ -3,6 +3,8 @@
 A Ros2Node declares its node token (NN); each publisher its MP token and a Zenoh publisher on the
 topic's data key, and stamps every sample with the 33-byte attachment (sequence number, source
 time, GID); each subscription its MS token and a Zenoh subscriber on the topic with any type hash.
+The node's distribution (``distro``: humble, jazzy, …) decides the type-hash chunk of its keys and
+tokens (rmw.type_hash): Humble's literal TypeHashNotSupported, or the RIHS01 hash of Jazzy and later.
 Undeclaring removes the tokens, so the graph (`ros2 node list`, `ros2 topic list`) is always what
 runs. Formats: common/ros2/rmw.py.
 
@@ -42,10 +44,13 @@ class Layout:
     kind: str = "rmw_zenoh"  # or "ros2dds"
     domain: int = 0  # rmw_zenoh: ROS_DOMAIN_ID
     namespace: str = "/"  # ros2dds: the bridge's namespace
+    distro: str = rmw.DEFAULT_DISTRO  # rmw_zenoh: the hash chunk of our subscription tokens
 
     def __post_init__(self) -> None:
         if self.kind not in ("rmw_zenoh", "ros2dds"):
             raise ValueError(f"unknown ROS 2 layout {self.kind!r} (rmw_zenoh or ros2dds)")
+        if self.distro not in rmw.DISTRO_HASH_RULES:
+            raise ValueError(f"unknown ROS 2 distribution {self.distro!r} ({', '.join(rmw.DISTROS)})")
         if not 0 <= self.domain <= 232:
             raise ValueError(f"ROS_DOMAIN_ID {self.domain} is outside 0–232")
 
@@ -61,8 +66,16 @@ DEFAULT_LAYOUT = Layout()
 class Ros2Node:
     """A ROS 2 node: its liveliness token lives as long as this object (close() or session end)."""
 
-    def __init__(self, session: zenoh.Session, name: str, namespace: str = "/", domain: int = 0) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        name: str,
+        namespace: str = "/",
+        domain: int = 0,
+        distro: str = rmw.DEFAULT_DISTRO,
+    ) -> None:
         self.session, self.name, self.namespace, self.domain = session, name, namespace, domain
+        self.distro = rmw.check_distro(distro)
         self.zid = str(session.zid())
         self.node_id = _next_id(self.zid)
         self.entity = rmw.Entity(domain, self.zid, self.node_id, self.node_id, "NN", "/", namespace, name)
@@ -81,6 +94,7 @@ class Ros2Node:
             self.name,
             topic=topic,
             msgtype=msgtype,
+            type_hash=rmw.type_hash(msgtype, self.distro),
             qos=qos,
         )
 
@@ -111,7 +125,7 @@ class Ros2Publisher:
 
     def __init__(self, session: zenoh.Session, entity: rmw.Entity) -> None:
         self.entity = entity
-        self.key = rmw.topic_key(entity.domain, entity.topic or "", entity.msgtype or "")
+        self.key = rmw.topic_key(entity.domain, entity.topic or "", entity.msgtype or "", entity.type_hash)
         self.gid = entity.gid()
         self.seq = 0
         self._pub = session.declare_publisher(
@@ -136,7 +150,8 @@ class Ros2Publisher:
 
 
 class Ros2Subscription:
-    """A Zenoh subscriber on a topic's data key with any type hash, and its MS token."""
+    """A Zenoh subscriber on a topic's data key with any type hash (so a Humble publisher is heard by
+    a node configured for Jazzy and the other way round), and its MS token with the node's hash."""
 
     def __init__(
         self, node: Ros2Node, topic: str, msgtype: str | None, callback: Callable[[zenoh.Sample], None], qos: rmw.Qos

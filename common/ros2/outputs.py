@@ -50,16 +50,18 @@ class Ros2Outputs:
         tf_source: str | None = None,
         node_name: str = "odomlearn_inference",
         counters: Counters | None = None,
+        distro: str = rmw.DEFAULT_DISTRO,
     ) -> None:
         if tf_source is not None and tf_source not in ODOM_NAMES:
             raise ValueError(f"--ros2-tf-source {tf_source!r}: one of {', '.join(ODOM_NAMES)}")
-        self.node = Ros2Node(session, node_name, "/", domain)
+        self.node = Ros2Node(session, node_name, "/", domain, distro)
         self.robot, self.tf_source = robot, tf_source
         self.counters = counters or Counters()
         self.pubs = {src: self.node.publisher(odom_topic(robot, src), ODOMETRY_TYPE) for src in ODOM_NAMES}
         self.tf = self.node.publisher("/tf", TF_TYPE, rmw.TF_QOS) if tf_source else None
         log.info(
-            "ROS 2 (rmw_zenoh, domain %d): node /%s publishing %s%s",
+            "ROS 2 (rmw_zenoh, %s, domain %d): node /%s publishing %s%s",
+            distro,
             domain,
             node_name,
             ", ".join(odom_topic(robot, s) for s in ODOM_NAMES),

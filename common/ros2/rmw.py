@@ -1,10 +1,15 @@
-"""rmw_zenoh's wire format, so that a plain Zenoh session is a ROS 2 node (Jazzy and later).
+"""rmw_zenoh's wire format, so that a plain Zenoh session is a ROS 2 node (Humble, Jazzy and later).
 
 Everything a ROS 2 node sees of another over rmw_zenoh_cpp, written from its design
 (rmw_zenoh's docs/design.md; rmw_zenoh_cpp/src/detail/liveliness_utils.cpp, qos.cpp,
 attachment_helpers.cpp), and tested byte for byte in tests/test_ros2_rmw.py:
 
-- data key ``<domain>/<topic without the outer '/'>/<pkg>::msg::dds_::<Name>_/<RIHS01_hash>``;
+- data key ``<domain>/<topic without the outer '/'>/<pkg>::msg::dds_::<Name>_/<type hash>``, the
+  hash being ``RIHS01_<hex>`` on Jazzy and later and the literal ``TypeHashNotSupported`` on Humble
+  (rmw_zenoh's humble branch, rmw_publisher_data.cpp and rmw_subscription_data.cpp: Humble has no
+  type hashes); ``DISTRO_HASH_RULES`` is the one place that says which distribution does what.
+  Nothing else differs between the branches on the wire: the same token layout, QoS field and
+  33-byte attachment;
 - liveliness tokens ``@ros2_lv/<domain>/<zid>/<node id>/<entity id>/<kind>/<enclave>/<namespace>/
   <node>[/<topic>/<type>/<hash>/<qos>]`` with every '/' inside a field written '%' (kinds NN node,
   MP publisher, MS subscription, SS service, SC client) — what `ros2 node list` and
@@ -35,6 +40,13 @@ ATTACHMENT_SIZE = 33
 GID_SIZE = 16
 _ATTACHMENT = struct.Struct("<qqB")
 HUMBLE_HASH = "TypeHashNotSupported"  # what Humble's rmw_zenoh puts in the hash field
+
+#: ROS 2 distribution → what rmw_zenoh writes in the type-hash chunk of keys and tokens: "none" (the
+#: literal HUMBLE_HASH) or "rihs01" (the RIHS01 hash of the type, compiled into every node). These are
+#: the distributions rmw_zenoh_cpp is released for.
+DISTRO_HASH_RULES = {"humble": "none", "jazzy": "rihs01", "kilted": "rihs01", "lyrical": "rihs01", "rolling": "rihs01"}
+DISTROS = tuple(DISTRO_HASH_RULES)
+DEFAULT_DISTRO = "jazzy"
 
 # rmw's enums (rmw/types.h)
 RELIABLE, BEST_EFFORT = 1, 2
@@ -92,21 +104,38 @@ def ros_type_name(dds: str) -> str:
     return f"{m.group(1)}/{m.group(2)}/{m.group(3)}"
 
 
+def check_distro(distro: str) -> str:
+    """The distribution's name if rmw_zenoh has it; Ros2FormatError otherwise."""
+    if distro not in DISTRO_HASH_RULES:
+        raise Ros2FormatError(f"ROS 2 distribution {distro!r}: rmw_zenoh has {', '.join(DISTROS)}")
+    return distro
+
+
 @functools.lru_cache(maxsize=64)
-def type_hash(msgtype: str) -> str:
-    """The RIHS01 type hash a Jazzy (and later) node compiles in for this type."""
+def _rihs01(msgtype: str) -> str:
     from odomlearn.common.ros2.msgs import jazzy_typestore
 
     return jazzy_typestore().hash_rihs01(msgtype)
 
 
-def topic_key(domain: int, topic: str, msgtype: str, hash_: str | None = None) -> str:
-    """The Zenoh key a message of this topic is published on."""
-    return f"{int(domain)}/{strip_slashes(topic)}/{dds_type_name(msgtype)}/{hash_ or type_hash(msgtype)}"
+def type_hash(msgtype: str, distro: str = DEFAULT_DISTRO) -> str:
+    """The type-hash chunk a node of this distribution puts in its keys and tokens: the RIHS01 hash it
+    compiled in (Jazzy and later; the types odomlearn uses have the same definition, hence the same
+    hash, in every one of them), or Humble's literal TypeHashNotSupported."""
+    if DISTRO_HASH_RULES[check_distro(distro)] == "none":
+        dds_type_name(msgtype)  # still a type name
+        return HUMBLE_HASH
+    return _rihs01(msgtype)
+
+
+def topic_key(domain: int, topic: str, msgtype: str, hash_: str | None = None, distro: str = DEFAULT_DISTRO) -> str:
+    """The Zenoh key a message of this topic is published on (hash_: this chunk as given)."""
+    return f"{int(domain)}/{strip_slashes(topic)}/{dds_type_name(msgtype)}/{hash_ or type_hash(msgtype, distro)}"
 
 
 def topic_key_any_hash(domain: int, topic: str, msgtype: str | None = None) -> str:
-    """What a subscriber declares: any type hash (Humble's or another distro's), any type if None."""
+    """What our subscriptions declare: any type hash (Humble's or another distro's), any type if None.
+    rmw_zenoh's own subscribers declare their exact key (topic_key) and so hear their distro only."""
     return f"{int(domain)}/{strip_slashes(topic)}/{dds_type_name(msgtype) if msgtype else '*'}/*"
 
 

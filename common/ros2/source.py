@@ -1,12 +1,12 @@
 """ROS 2 topics in: live IMU, wheels and labels → FusedSamples, by the same code path as a bag.
 
 `odomlearn bridge --source ros2 --topic-map FILE` subscribes to the map's topics (rmw_zenoh keys
-with any type hash, or zenoh-bridge-ros2dds keys), and every message goes the way a bag's does:
-validated (size, attachment, CDR header, type against the role), deserialised with rosbags,
-converted by the topic map's MessageDecoder (common/io/topic_map.py), resampled by LiveFusion —
-fuse() on a sliding window (common/io/fusion.py) — and checked for physical consistency
-(common/io/consistency.py) once enough motion has been seen. Nothing in a Zenoh callback but a
-copy into a queue; the bridge's loop does the rest.
+with any type hash, Humble's or a later distribution's, or zenoh-bridge-ros2dds keys), and every
+message goes the way a bag's does: validated (size, attachment, CDR header, type against the role),
+deserialised with rosbags, converted by the topic map's MessageDecoder (common/io/topic_map.py),
+resampled by LiveFusion — fuse() on a sliding window (common/io/fusion.py) — and checked for
+physical consistency (common/io/consistency.py) once enough motion has been seen. Nothing in a Zenoh
+callback but a copy into a queue; the bridge's loop does the rest.
 
 Without a map, Ros2Capture records the graph's IMU / JointState / Odometry / Pose topics for a few
 seconds and acts as a bag for the proposal (common/io/proposal.py) and for `odomlearn calibrate ros2`.
@@ -84,7 +84,9 @@ class _Inputs:
         self.layout = layout
         self.queue: queue.Queue[_Raw] = queue.Queue(maxsize=200_000)
         self.counters = Counters()
-        self.node = Ros2Node(session, node_name, "/", layout.domain) if layout.kind == "rmw_zenoh" else None
+        self.node = (
+            Ros2Node(session, node_name, "/", layout.domain, layout.distro) if layout.kind == "rmw_zenoh" else None
+        )
         self.subs: list = []
         for topic, typ in topic_types.items():
             cb = self._callback(topic)
@@ -197,7 +199,11 @@ class Ros2Source:
         self._new_fusion()
         self.description = (
             f"live ROS 2 topics ({layout.kind}, "
-            + (f"domain {layout.domain}" if layout.kind == "rmw_zenoh" else f"namespace {layout.namespace}")
+            + (
+                f"{layout.distro}, domain {layout.domain}"
+                if layout.kind == "rmw_zenoh"
+                else f"namespace {layout.namespace}"
+            )
             + "): "
             + ", ".join(f"{r} {t}" for r, t in self.roles.items())
         )
