@@ -104,10 +104,15 @@ class Ros2Node:
         return pub
 
     def subscription(
-        self, topic: str, msgtype: str | None, callback: Callable[[zenoh.Sample], None], qos: rmw.Qos = rmw.SENSOR_QOS
+        self,
+        topic: str,
+        msgtype: str | tuple[str, ...] | None,
+        callback: Callable[[zenoh.Sample], None],
+        qos: rmw.Qos = rmw.SENSOR_QOS,
     ) -> Ros2Subscription:
-        """msgtype None: any type on this topic (the type is read from each sample's key); the MS
-        token then is declared once the first sample told the type."""
+        """msgtype None: any type on this topic; several types: any of them (one Zenoh subscriber per
+        type, each a key an access policy can name). The type of each sample is read from its key; the
+        MS token is then declared once the first sample told the type."""
         sub = Ros2Subscription(self, topic, msgtype, callback, qos)
         self.endpoints.append(sub)
         return sub
@@ -154,15 +159,24 @@ class Ros2Subscription:
     a node configured for Jazzy and the other way round), and its MS token with the node's hash."""
 
     def __init__(
-        self, node: Ros2Node, topic: str, msgtype: str | None, callback: Callable[[zenoh.Sample], None], qos: rmw.Qos
+        self,
+        node: Ros2Node,
+        topic: str,
+        msgtype: str | tuple[str, ...] | None,
+        callback: Callable[[zenoh.Sample], None],
+        qos: rmw.Qos,
     ) -> None:
-        self.node, self.topic, self.msgtype, self.qos = node, topic, msgtype, qos
-        self.key = rmw.topic_key_any_hash(node.domain, topic, msgtype)
+        types = (msgtype,) if isinstance(msgtype, str) else tuple(msgtype or ())
+        self.node, self.topic, self.qos = node, topic, qos
+        self.msgtype = types[0] if len(types) == 1 else None
+        self.keys = [rmw.topic_key_any_hash(node.domain, topic, t) for t in types] or [
+            rmw.topic_key_any_hash(node.domain, topic)
+        ]
         self.tokens: dict[str, object] = {}
         self._lock = threading.Lock()
-        if msgtype is not None:
-            self.announce(msgtype)
-        self._sub = node.session.declare_subscriber(self.key, callback)
+        if self.msgtype is not None:
+            self.announce(self.msgtype)
+        self._subs = [node.session.declare_subscriber(k, callback) for k in self.keys]
 
     def announce(self, msgtype: str) -> None:
         """Declares the MS token for a type (safe to call from the service loop, once per type)."""
@@ -173,7 +187,8 @@ class Ros2Subscription:
             self.tokens[msgtype] = self.node.session.liveliness().declare_token(entity.token())
 
     def undeclare(self) -> None:
-        self._sub.undeclare()
+        for s in self._subs:
+            s.undeclare()
         for t in self.tokens.values():
             t.undeclare()  # type: ignore[attr-defined]
         self.tokens.clear()

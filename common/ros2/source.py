@@ -80,7 +80,13 @@ def detect_type(payload: bytes, candidates) -> str | None:
 class _Inputs:
     """Subscriptions to a set of topics in one layout; callbacks only queue a copy of the sample."""
 
-    def __init__(self, session: zenoh.Session, layout: Layout, topic_types: dict[str, str | None], node_name: str):
+    def __init__(
+        self,
+        session: zenoh.Session,
+        layout: Layout,
+        topic_types: dict[str, str | tuple[str, ...] | None],
+        node_name: str,
+    ):
         self.layout = layout
         self.queue: queue.Queue[_Raw] = queue.Queue(maxsize=200_000)
         self.counters = Counters()
@@ -92,8 +98,8 @@ class _Inputs:
             cb = self._callback(topic)
             if self.node is not None:
                 self.subs.append(self.node.subscription(topic, typ, cb))
-            else:
-                self.subs.append(session.declare_subscriber(layout.subscribe_key(topic, typ), cb))
+            else:  # the plain topic key, whatever the type
+                self.subs.append(session.declare_subscriber(layout.subscribe_key(topic, None), cb))
 
     def _callback(self, topic: str):
         def on_sample(sample: zenoh.Sample) -> None:
@@ -186,10 +192,10 @@ class Ros2Source:
             self.allowed["wheels"] = (JOINT_STATE_TYPE if tm.wheels.type == "joint_state" else ODOMETRY_TYPE,)
         self.types: dict[str, str] = {}  # role → type, fixed by the first valid message
         self.known = dict(known_types or {})  # topic → type (the graph's, for ros2dds)
-        per_topic: dict[str, str | None] = {t: None for t in dict.fromkeys(self.roles.values())}
+        # Each topic's possible types, spelled out in its keys (a secured router's policy names them).
+        per_topic: dict[str, tuple[str, ...]] = {}
         for role, topic in self.roles.items():
-            if len(self.allowed[role]) == 1:
-                per_topic[topic] = self.allowed[role][0]
+            per_topic[topic] = tuple(dict.fromkeys((*per_topic.get(topic, ()), *self.allowed[role])))
         self.inputs = _Inputs(session, layout, per_topic, "odomlearn_bridge")
         self.counters = self.inputs.counters
         self.decoder: MessageDecoder | None = None
