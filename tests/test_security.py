@@ -25,7 +25,7 @@ from tests.conftest import ROOT, _free_port, wait_for
 pytestmark = pytest.mark.integration
 
 R = "odomlearn/jackal"
-ROLES = ("router", "sensor", "trainer", "inference", "metrics", "viewer", "stranger")
+ROLES = ("router", "sensor", "trainer", "inference", "metrics", "viewer", "ros2_viewer", "ros2_source", "stranger")
 REFUSED_UNTIL_CLOSE: list = []  # entities the router refused: never undeclared (test_default_deny_...)
 
 
@@ -72,6 +72,7 @@ def secure_router(tmp_path_factory):
     )
     with zenoh.open(conf):
         sessions = {r: client(endpoint, r, creds[r]) for r in ROLES if r != "router"}
+        sessions["ros2_viewer_2"] = client(endpoint, "ros2_viewer", creds["ros2_viewer"])  # a second ROS node
         yield endpoint, sessions
         for s in sessions.values():
             s.close()
@@ -180,6 +181,103 @@ def test_default_deny_with_one_allow_per_role(secure_router):
     REFUSED_UNTIL_CLOSE.extend(refused)
     for e in (*subs, *serving, *tokens, *pubs.values()):
         e.undeclare()
+
+
+def test_ros2_roles_read_our_outputs_and_feed_the_bridge(secure_router):
+    """ROS 2 nodes on the secured router: inference publishes its rmw_zenoh topics and tokens (what `up
+    --secure` runs); a ros2_viewer receives /jackal/odom/fused and sees the graph but publishes
+    nothing (its put and its MP token go nowhere); a ros2_source feeds the bridge (the sensor role)
+    IMU and VIO topics but cannot put on odomlearn's outputs."""
+    from odomlearn.common.ros2 import rmw
+    from odomlearn.common.ros2.node import Ros2Node
+    from odomlearn.common.ros2.outputs import Ros2Outputs
+    from odomlearn.common.wire.keys import ODOM_NAMES
+    from tests import ros2_peer
+    from tests.test_ros2_rmw import odometry
+
+    _, s = secure_router
+    odom = rmw.topic_key(0, "/jackal/odom/fused", "nav_msgs/msg/Odometry")
+    viewed, fed = Got(), Got()
+    # The ROS side, written from rmw_zenoh's design: a viewer (ros2 topic echo) and a driver.
+    viewer = ros2_peer.DesignPeer(s["ros2_viewer"], node="echo")
+    viewer.echo("jackal/odom/fused", "nav_msgs/msg/Odometry", exact=True)
+    subs = [s["ros2_viewer"].declare_subscriber(odom, viewed)]
+    driver = ros2_peer.DesignPeer(s["ros2_source"], node="driver")
+    imu = driver.advertise("/imu/data", "sensor_msgs/msg/Imu")
+    vio = driver.advertise("/vio/odom", "nav_msgs/msg/Odometry")
+    # Ours: inference's outputs and the bridge's subscriptions, by the services' own code.
+    out = Ros2Outputs(s["inference"], "jackal")
+    bridge = Ros2Node(s["sensor"], "odomlearn_bridge")
+    for topic, typ in (("/imu/data", "sensor_msgs/msg/Imu"), ("/vio/odom", "nav_msgs/msg/Odometry")):
+        bridge.subscription(topic, typ, fed)
+    wait_for(lambda: (out.publish(odometry("fused", 1)), viewer.got())[1], 10, what="/jackal/odom/fused at the viewer")
+    messages, _ = ros2_peer.robot_messages(driver.ts, 1.0)
+    first = {t: m for _, t, m in reversed(messages)}
+    wait_for(lambda: (driver.publish("/imu/data", first["/imu/data"]), fed.payloads(imu))[1], 10, what="IMU")
+    wait_for(lambda: (driver.publish("/vio/odom", first["/vio/odom"]), fed.payloads(vio))[1], 10, what="VIO")
+    assert viewer.bad_attachments == 0 and viewer.got()[0].msg.header.frame_id == "odom"
+    # The viewer's and the driver's puts on /jackal/odom/fused, and every other output's, reach no one.
+    s["ros2_viewer_2"].put(odom, b"viewer")
+    for name in ODOM_NAMES.values():
+        s["ros2_source"].put(rmw.topic_key(0, f"/jackal/odom/{name}", "nav_msgs/msg/Odometry"), b"source")
+    s["ros2_source"].put(rmw.topic_key(0, "/tf", "tf2_msgs/msg/TFMessage"), b"source")
+    n_imu = len(fed.payloads(imu))
+    driver.publish("/imu/data", first["/imu/data"])  # after them on the same link: once it is through, so are they
+    wait_for(lambda: len(fed.payloads(imu)) > n_imu, 5, what="the last IMU message")
+    # Tokens: the viewer may declare its node and subscriptions, not a publisher; the driver its node
+    # and publishers (DesignPeer declared NN and MP tokens above); inference its own.
+    z, h = str(s["ros2_viewer"].zid()), viewer.type_hash("nav_msgs/msg/Odometry")
+    endpoint = f"%jackal%odom%fused/nav_msgs::msg::dds_::Odometry_/{h}/::,10:,:,:,,"
+    viewer_tokens = {  # DesignPeer declared the NN token
+        "NN": f"@ros2_lv/0/{z}/0/0/NN/%/%/echo",
+        "MS": f"@ros2_lv/0/{z}/0/1/MS/%/%/echo/{endpoint}",
+        "MP": f"@ros2_lv/0/{z}/0/2/MP/%/%/echo/{endpoint}",
+    }
+    declared = {k: s["ros2_viewer"].liveliness().declare_token(viewer_tokens[k]) for k in ("MS", "MP")}
+
+    def graph(who: str) -> set[str]:
+        return {str(r.ok.key_expr) for r in s[who].liveliness().get("@ros2_lv/0/**", timeout=2.0) if r.ok}
+
+    wait_for(lambda: viewer_tokens["MS"] in graph("sensor"), 10, what="the viewer's subscription on the graph")
+    seen = graph("sensor")  # the bridge's view of the graph (its topic proposal reads it)
+    assert viewer_tokens["NN"] in seen and viewer_tokens["MP"] not in seen
+    zs = str(s["ros2_source"].zid())
+    assert f"@ros2_lv/0/{zs}/0/0/NN/%/%/driver" in seen
+    assert sorted(t.split("/")[9] for t in seen if t.startswith(f"@ros2_lv/0/{zs}/0/") and "/MP/" in t) == [
+        "%imu%data",
+        "%vio%odom",
+    ]
+    ours = graph("ros2_viewer_2")  # another ROS node's `ros2 topic list`: inference's publishers
+    assert len([t for t in ours if "/MP/%/%/odomlearn_inference/%jackal%odom%" in t]) == len(ODOM_NAMES), ours
+    assert any(t.endswith("/NN/%/%/odomlearn_bridge") for t in ours)
+    assert viewer_tokens["MP"] not in ours
+    graph("ros2_viewer")  # a barrier on the viewer's link: what the router forwarded to it is through
+    assert viewed.payloads(odom) and b"viewer" not in viewed.payloads(odom)
+    assert b"source" not in viewed.payloads(odom) and all(r.key == odom for r in viewer.got())
+    assert len(fed.payloads(vio)) >= 1
+    # Refused ones are kept until their session closes (see test_default_deny_...): the MP token.
+    REFUSED_UNTIL_CLOSE.append(declared.pop("MP"))
+    for t in declared.values():
+        t.undeclare()
+    for sub in subs:
+        sub.undeclare()
+    out.close()
+    bridge.close()
+    viewer.close()
+    driver.close()
+
+
+def test_up_secure_writes_passwords_for_the_ros2_roles_too(tmp_path):
+    """`up --secure` without --credentials: one random password per role, the ROS 2 accounts included;
+    a given dictionary may leave the ROS 2 accounts out."""
+    from odomlearn.tools import launcher
+
+    path, creds = launcher.run_credentials(str(tmp_path), None)
+    assert set(creds) == {*launcher.ROLES, "ros2_viewer", "ros2_source"} and len(set(creds.values())) == len(creds)
+    assert launcher.read_credentials(path) == creds and (Path(path).stat().st_mode & 0o077) == 0
+    given = tmp_path / "given"
+    given.write_text("".join(f"{r}:pw-{r}\n" for r in launcher.ROLES))
+    assert set(launcher.run_credentials(str(tmp_path), str(given))[1]) == set(launcher.ROLES)
 
 
 # -- TLS -----------------------------------------------------------------------------------------

@@ -55,6 +55,9 @@ SERVICES = ("trainer", "inference", "metrics")
 PROGRAMS = ("router", "trainer", "inference", "metrics", "bridge")
 # Zenoh accounts of the secure config, and the account each program uses (the launcher: viewer).
 ROLES = ("router", "sensor", "trainer", "inference", "metrics", "viewer")
+# Accounts for ROS 2 nodes (rmw_zenoh) on the secure router: none of odomlearn's programs uses them; a
+# new dictionary gets a password for each, a given one may leave them out (then no ROS node logs in).
+ROS2_ROLES = ("ros2_viewer", "ros2_source")
 PROGRAM_ROLE = {
     "router": "router",
     "trainer": "trainer",
@@ -147,7 +150,7 @@ def run_credentials(run_dir: str, path: str | None) -> tuple[str, dict[str, str]
         if missing:
             cli.fail(f"{path} has no password for {', '.join(missing)}: one user:password line per role")
         return os.path.abspath(path), creds
-    creds = {r: secrets.token_urlsafe(18) for r in ROLES}
+    creds = {r: secrets.token_urlsafe(18) for r in (*ROLES, *ROS2_ROLES)}
     path = os.path.join(run_dir, "credentials")
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as f:
@@ -435,10 +438,12 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
         # The launcher itself watches as the viewer (liveliness, status, metrics: read only).
         os.environ["ODOMLEARN_ZENOH_USER"], os.environ["ODOMLEARN_ZENOH_PASSWORD"] = "viewer", creds["viewer"]
         log.info("secure router (%s), credentials %s", router_config, dictionary)
-        if args.ros2:
-            log.warning(
-                "--secure: the router's default-deny policy has no rule for ROS 2 keys (rmw_zenoh nodes have no "
-                "account either): the ROS 2 topics stay inside odomlearn; extend the policy or pass --no-ros2"
+        ros2 = [r for r in ROS2_ROLES if r in creds]
+        if ros2:
+            log.info(
+                "ROS 2 nodes log in as %s (passwords in %s; docs/ros2.md, A secured router)",
+                " or ".join(ros2),
+                dictionary,
             )
     bridge_args = f"--profile {args.profile} --seed {args.seed} --speed {args.speed}"
     bridge_args += "".join(f" {a}" for a in ros2_distro_args(args))
