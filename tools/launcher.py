@@ -55,6 +55,9 @@ SERVICES = ("trainer", "inference", "metrics")
 PROGRAMS = ("router", "trainer", "inference", "metrics", "bridge")
 # Zenoh accounts of the secure config, and the account each program uses (the launcher: viewer).
 ROLES = ("router", "sensor", "trainer", "inference", "metrics", "viewer")
+# Accounts for ROS 2 nodes (rmw_zenoh) on the secure router: none of odomlearn's programs uses them; a
+# new dictionary gets a password for each, a given one may leave them out (then no ROS node logs in).
+ROS2_ROLES = ("ros2_viewer", "ros2_source")
 PROGRAM_ROLE = {
     "router": "router",
     "trainer": "trainer",
@@ -147,7 +150,7 @@ def run_credentials(run_dir: str, path: str | None) -> tuple[str, dict[str, str]
         if missing:
             cli.fail(f"{path} has no password for {', '.join(missing)}: one user:password line per role")
         return os.path.abspath(path), creds
-    creds = {r: secrets.token_urlsafe(18) for r in ROLES}
+    creds = {r: secrets.token_urlsafe(18) for r in (*ROLES, *ROS2_ROLES)}
     path = os.path.join(run_dir, "credentials")
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as f:
@@ -364,6 +367,9 @@ def build_parser(command: str) -> argparse.ArgumentParser:
         help="publish the odometry as ROS 2 topics /<robot>/odom/<name> (domain: env ROS_DOMAIN_ID)",
     )
     g.add_argument("--ros2-tf", action="store_true", help="also broadcast odom → base_link on /tf")
+    from odomlearn.common.ros2.cli import add_distro_arg
+
+    add_distro_arg(g)  # passed on to inference and to the bridge (its --source ros2)
     cli.add_robot_description(p)
     return p
 
@@ -378,11 +384,17 @@ def router_protocol(router_config: str) -> str:
     return "tls" if "tls/" in text else "tcp"
 
 
+def ros2_distro_args(args: argparse.Namespace) -> list[str]:
+    """--ros-distro for the inference service and the bridge (its --source ros2) when given; without
+    it they read ROS_DISTRO from the environment they inherit, as this process does."""
+    return ["--ros-distro", args.ros_distro] if args.ros_distro else []
+
+
 def ros2_inference_args(args: argparse.Namespace) -> list[str]:
     """The inference service's ROS 2 flags for `up`/`demo` (on unless --no-ros2)."""
     if not args.ros2:
         return ["--no-ros2"]
-    return ["--ros2"] + (["--ros2-tf"] if args.ros2_tf else [])
+    return ["--ros2"] + (["--ros2-tf"] if args.ros2_tf else []) + ros2_distro_args(args)
 
 
 def new_run_dir(command: str) -> str:
@@ -426,12 +438,15 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
         # The launcher itself watches as the viewer (liveliness, status, metrics: read only).
         os.environ["ODOMLEARN_ZENOH_USER"], os.environ["ODOMLEARN_ZENOH_PASSWORD"] = "viewer", creds["viewer"]
         log.info("secure router (%s), credentials %s", router_config, dictionary)
-        if args.ros2:
-            log.warning(
-                "--secure: the router's default-deny policy has no rule for ROS 2 keys (rmw_zenoh nodes have no "
-                "account either): the ROS 2 topics stay inside odomlearn; extend the policy or pass --no-ros2"
+        ros2 = [r for r in ROS2_ROLES if r in creds]
+        if ros2:
+            log.info(
+                "ROS 2 nodes log in as %s (passwords in %s; docs/ros2.md, A secured router)",
+                " or ".join(ros2),
+                dictionary,
             )
     bridge_args = f"--profile {args.profile} --seed {args.seed} --speed {args.speed}"
+    bridge_args += "".join(f" {a}" for a in ros2_distro_args(args))
     if args.duration is not None:
         bridge_args += f" --duration {args.duration}"
     for spec in filter(None, (v.strip() for v in args.vio_outages.split(","))):
@@ -470,12 +485,12 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
         flush=True,
     )
     if args.ros2:
-        from odomlearn.common.ros2.cli import check_robot_name, domain_from_env
+        from odomlearn.common.ros2.cli import check_robot_name, distro, domain_from_env
         from odomlearn.common.ros2.outputs import odom_topic
 
         check_robot_name(args.robot)
         print(
-            f"ROS 2 (rmw_zenoh, ROS_DOMAIN_ID={domain_from_env()}): ros2 topic echo "
+            f"ROS 2 (rmw_zenoh, {distro(args)}, ROS_DOMAIN_ID={domain_from_env()}): ros2 topic echo "
             f"{odom_topic(args.robot, 'fused')} (nodes connect to {endpoint}; docs/ros2.md)",
             flush=True,
         )

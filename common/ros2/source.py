@@ -1,12 +1,12 @@
 """ROS 2 topics in: live IMU, wheels and labels → FusedSamples, by the same code path as a bag.
 
 `odomlearn bridge --source ros2 --topic-map FILE` subscribes to the map's topics (rmw_zenoh keys
-with any type hash, or zenoh-bridge-ros2dds keys), and every message goes the way a bag's does:
-validated (size, attachment, CDR header, type against the role), deserialised with rosbags,
-converted by the topic map's MessageDecoder (common/io/topic_map.py), resampled by LiveFusion —
-fuse() on a sliding window (common/io/fusion.py) — and checked for physical consistency
-(common/io/consistency.py) once enough motion has been seen. Nothing in a Zenoh callback but a
-copy into a queue; the bridge's loop does the rest.
+with any type hash, Humble's or a later distribution's, or zenoh-bridge-ros2dds keys), and every
+message goes the way a bag's does: validated (size, attachment, CDR header, type against the role),
+deserialised with rosbags, converted by the topic map's MessageDecoder (common/io/topic_map.py),
+resampled by LiveFusion — fuse() on a sliding window (common/io/fusion.py) — and checked for
+physical consistency (common/io/consistency.py) once enough motion has been seen. Nothing in a Zenoh
+callback but a copy into a queue; the bridge's loop does the rest.
 
 Without a map, Ros2Capture records the graph's IMU / JointState / Odometry / Pose topics for a few
 seconds and acts as a bag for the proposal (common/io/proposal.py) and for `odomlearn calibrate ros2`.
@@ -80,18 +80,26 @@ def detect_type(payload: bytes, candidates) -> str | None:
 class _Inputs:
     """Subscriptions to a set of topics in one layout; callbacks only queue a copy of the sample."""
 
-    def __init__(self, session: zenoh.Session, layout: Layout, topic_types: dict[str, str | None], node_name: str):
+    def __init__(
+        self,
+        session: zenoh.Session,
+        layout: Layout,
+        topic_types: dict[str, str | tuple[str, ...] | None],
+        node_name: str,
+    ):
         self.layout = layout
         self.queue: queue.Queue[_Raw] = queue.Queue(maxsize=200_000)
         self.counters = Counters()
-        self.node = Ros2Node(session, node_name, "/", layout.domain) if layout.kind == "rmw_zenoh" else None
+        self.node = (
+            Ros2Node(session, node_name, "/", layout.domain, layout.distro) if layout.kind == "rmw_zenoh" else None
+        )
         self.subs: list = []
         for topic, typ in topic_types.items():
             cb = self._callback(topic)
             if self.node is not None:
                 self.subs.append(self.node.subscription(topic, typ, cb))
-            else:
-                self.subs.append(session.declare_subscriber(layout.subscribe_key(topic, typ), cb))
+            else:  # the plain topic key, whatever the type
+                self.subs.append(session.declare_subscriber(layout.subscribe_key(topic, None), cb))
 
     def _callback(self, topic: str):
         def on_sample(sample: zenoh.Sample) -> None:
@@ -184,10 +192,10 @@ class Ros2Source:
             self.allowed["wheels"] = (JOINT_STATE_TYPE if tm.wheels.type == "joint_state" else ODOMETRY_TYPE,)
         self.types: dict[str, str] = {}  # role → type, fixed by the first valid message
         self.known = dict(known_types or {})  # topic → type (the graph's, for ros2dds)
-        per_topic: dict[str, str | None] = {t: None for t in dict.fromkeys(self.roles.values())}
+        # Each topic's possible types, spelled out in its keys (a secured router's policy names them).
+        per_topic: dict[str, tuple[str, ...]] = {}
         for role, topic in self.roles.items():
-            if len(self.allowed[role]) == 1:
-                per_topic[topic] = self.allowed[role][0]
+            per_topic[topic] = tuple(dict.fromkeys((*per_topic.get(topic, ()), *self.allowed[role])))
         self.inputs = _Inputs(session, layout, per_topic, "odomlearn_bridge")
         self.counters = self.inputs.counters
         self.decoder: MessageDecoder | None = None
@@ -197,7 +205,11 @@ class Ros2Source:
         self._new_fusion()
         self.description = (
             f"live ROS 2 topics ({layout.kind}, "
-            + (f"domain {layout.domain}" if layout.kind == "rmw_zenoh" else f"namespace {layout.namespace}")
+            + (
+                f"{layout.distro}, domain {layout.domain}"
+                if layout.kind == "rmw_zenoh"
+                else f"namespace {layout.namespace}"
+            )
             + "): "
             + ", ".join(f"{r} {t}" for r, t in self.roles.items())
         )
