@@ -61,3 +61,11 @@ def test_a_failing_command_fails_the_check(tmp_path):
 def test_the_fast_blocks_run_as_written(doc: Path, tmp_path):
     results = docs_check.check_document(doc, tmp_path, slow=False)
     assert results and all(r.ok for r in results), docs_check.report(results)
+
+
+def test_the_parameters_page_is_current():
+    """docs/parameters.md is what the commands' own parsers say (regenerate: python -m
+    odomlearn.tools.parameters --write)."""
+    from odomlearn.tools import parameters
+
+    assert parameters.PAGE.read_text() == parameters.page(), "docs/parameters.md is stale: regenerate it"
