@@ -193,9 +193,10 @@ class Ros2Source:
         self.types: dict[str, str] = {}  # role → type, fixed by the first valid message
         self.known = dict(known_types or {})  # topic → type (the graph's, for ros2dds)
         # Each topic's possible types, spelled out in its keys (a secured router's policy names them).
-        per_topic: dict[str, tuple[str, ...]] = {}
+        per_topic: dict[str, str | tuple[str, ...] | None] = {}
         for role, topic in self.roles.items():
-            per_topic[topic] = tuple(dict.fromkeys((*per_topic.get(topic, ()), *self.allowed[role])))
+            before = per_topic.get(topic) or ()
+            per_topic[topic] = tuple(dict.fromkeys((*before, *self.allowed[role])))
         self.inputs = _Inputs(session, layout, per_topic, "odomlearn_bridge")
         self.counters = self.inputs.counters
         self.decoder: MessageDecoder | None = None

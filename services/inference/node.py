@@ -365,16 +365,17 @@ class Inference:
             self._continue_or_not(items[0][0])
         t_start = time.perf_counter()
         bias = self.odom.bias.bias
-        windows = [self.window.push(s.seq, compensate(s.u(), bias)) for s, _ in items]
+        pushed = [self.window.push(s.seq, compensate(s.u(), bias)) for s, _ in items]
         predictor = self.predictor
-        full = [i for i, w in enumerate(windows) if w is not None]
+        full = [i for i, w in enumerate(pushed) if w is not None]
+        windows = [w for w in pushed if w is not None]
         preds: dict[int, tuple[float, float, float]] = {}
-        if predictor is not None and full:
+        if predictor is not None and windows:
             t0 = time.perf_counter()
-            if len(full) == 1:  # the live path: one window, no batch to build
-                out = predictor.predict(windows[full[0]])[None]
+            if len(windows) == 1:  # the live path: one window, no batch to build
+                out = predictor.predict(windows[0])[None]
             else:
-                out = predictor.predict_batch(np.stack([windows[i] for i in full]))
+                out = predictor.predict_batch(np.stack(windows))
             per = (time.perf_counter() - t0) / len(full)
             for i, d in zip(full, out):
                 preds[i] = as_tuple(d)
