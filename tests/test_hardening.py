@@ -135,10 +135,16 @@ def test_attacks_and_faults(services, client, tmp_path, capsys):
             build_model(cfg), cfg, mad, robot=keys.robot, version=1, step=1, samples_seen=1, lineage=new_lineage()
         )
     )
-    client.put(keys.weights, codec.encode(absurd), encoding=ENC[WeightSnapshot])
-    inf = wait_for(
-        lambda: (st := status(client, keys, "inference")) and st.get("model_unloaded") and st, 30, what="unloaded"
-    )
+    # The trainer paused meanwhile: its next real snapshot (every 5 steps here) would otherwise replace the
+    # absurd one before its tenth impossible step on a loaded machine, and nothing would be unloaded.
+    services.procs["trainer"].send_signal(signal.SIGSTOP)
+    try:
+        client.put(keys.weights, codec.encode(absurd), encoding=ENC[WeightSnapshot])
+        inf = wait_for(
+            lambda: (st := status(client, keys, "inference")) and st.get("model_unloaded") and st, 30, what="unloaded"
+        )
+    finally:
+        services.procs["trainer"].send_signal(signal.SIGCONT)
     assert inf["model_unloaded"]["version"] == 1 and inf["counters"]["model:implausible"] >= 10
     assert services.alive("inference")
     loaded = inf["counters"]["weights:loaded"]

@@ -373,7 +373,7 @@ class Inference:
         if predictor is not None and windows:
             t0 = time.perf_counter()
             if len(windows) == 1:  # the live path: one window, no batch to build
-                out = predictor.predict(windows[0])[None]
+                out = [predictor.predict(windows[0])]
             else:
                 out = predictor.predict_batch(np.stack(windows))
             per = (time.perf_counter() - t0) / len(full)
