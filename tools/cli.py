@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("odomlearn.services.recorder.node", "record the Zenoh streams to MCAP (ROS 2 nav_msgs/Odometry)"),
     "export": ("odomlearn.tools.export", "export trajectories in TUM format for evo"),
     "keygen": ("odomlearn.tools.keygen", "make the Ed25519 key pair that signs weight snapshots"),
+    "view": ("odomlearn.tools.view", "live view in rerun: paths, covariance, outages, errors, service health"),
     "status": ("odomlearn.tools.status", "alive services, counters, shed, gaps, snapshot, latency (one robot or all)"),
     "calibrate": (
         "odomlearn.tools.calibrate",
@@ -31,7 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 ALIASES = {"sensor_bridge": "bridge", "sensor-bridge": "bridge"}
 #: The import names of requirements/full.txt, which the robot install (requirements/robot.txt) leaves out.
-FULL_ONLY = frozenset({"torch", "supervisor", "matplotlib", "tqdm"})
+FULL_ONLY = frozenset({"torch", "supervisor", "matplotlib", "tqdm", "rerun", "foxglove"})
 
 
 def usage() -> str:
@@ -65,8 +66,8 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(
             f"{prog}: error: needs {exc.name}, which this install lacks: the robot install (requirements/robot.txt) "
-            "has no torch, supervisor, matplotlib or tqdm; run it where everything is installed: pip install "
-            "odomlearn (from a checkout: pip install ., or make test's .venv)",
+            "has no torch, supervisor, matplotlib, tqdm, rerun-sdk or foxglove-sdk; run it where everything is "
+            "installed: pip install odomlearn (from a checkout: pip install ., or make test's .venv)",
             file=sys.stderr,
         )
         return 2

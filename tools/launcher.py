@@ -348,6 +348,15 @@ def build_parser(command: str) -> argparse.ArgumentParser:
     )
     p.add_argument("--record-args", default="", help="extra arguments for the recorder (odomlearn record --help)")
     p.add_argument(
+        "--view",
+        action="store_true",
+        help="also run the live view (odomlearn view: rerun; native viewer with a display, else the web viewer, "
+        "whose URL is printed), started before the bridge",
+    )
+    p.add_argument(
+        "--view-args", default="", help='extra arguments for the view, e.g. "--save run.rrd" (odomlearn view --help)'
+    )
+    p.add_argument(
         "--bridge-args",
         default="",
         help='extra arguments for the bridge, e.g. "--source bag BAG --topic-map MAP" (relative paths in every '
@@ -383,6 +392,36 @@ def ros2_inference_args(args: argparse.Namespace) -> list[str]:
     if not args.ros2:
         return ["--no-ros2"]
     return ["--ros2"] + (["--ros2-tf"] if args.ros2_tf else [])
+
+
+def view_arguments(args: argparse.Namespace) -> str:
+    """The view's flags for `up --view`/`demo --view`: free ports for its web viewer and data relay unless
+    --view-args names them (a second run beside the first must not fail on 9090), and its address printed
+    here, where the user is looking, rather than only in view.log."""
+    from odomlearn.tools import view
+
+    extra = shlex.split(args.view_args)
+    web = view.DEFAULT_WEB_PORT if "--web-port" in extra else router_port_or_free(view.DEFAULT_WEB_PORT)
+    grpc = view.DEFAULT_GRPC_PORT if "--grpc-port" in extra else router_port_or_free(view.DEFAULT_GRPC_PORT)
+    out = ([] if "--web-port" in extra else ["--web-port", str(web)]) + (
+        [] if "--grpc-port" in extra else ["--grpc-port", str(grpc)]
+    )
+    mode = view.viewer_mode(extra[extra.index("--viewer") + 1] if "--viewer" in extra[:-1] else "auto")
+    if mode == "web" and "--web-port" not in extra and "--grpc-port" not in extra:
+        print(f"live view: {view.web_url(web, grpc)}", flush=True)
+    elif mode == "web":
+        print("live view: its URL is in RUN_DIR/view.log", flush=True)
+    return " ".join(shlex.quote(a) for a in out + extra)
+
+
+def router_port_or_free(port: int) -> int:
+    """port if nothing listens on it, else any free one."""
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+            return port
+        except OSError:
+            return free_port()
 
 
 def new_run_dir(command: str) -> str:
@@ -439,6 +478,9 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
     record_args = ""
     if args.record:
         record_args = f"-o {shlex.quote(args.record)} {args.record_args}"
+    view_args = ""
+    if args.view:
+        view_args = view_arguments(args)
     env = dict(
         os.environ,
         ODOMLEARN_RUN_DIR=run_dir,
@@ -455,6 +497,8 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
         ODOMLEARN_METRICS_ARGS=args.metrics_args,
         ODOMLEARN_RECORD="true" if args.record else "false",
         ODOMLEARN_RECORD_ARGS=record_args,
+        ODOMLEARN_VIEW="true" if args.view else "false",
+        ODOMLEARN_VIEW_ARGS=view_args,
         ODOMLEARN_PREFIX=args.prefix,
         ODOMLEARN_ROUTER_CONFIG=router_config,
         ODOMLEARN_CLIENT_CONFIG=client_config,
@@ -491,7 +535,7 @@ def main(argv: list[str] | None = None, command: str = "up") -> int:
             log.warning("bad metrics report: %s", exc)
 
     code = 0
-    waiting = SERVICES + (("recorder",) if args.record else ())
+    waiting = SERVICES + (("recorder",) if args.record else ()) + (("view",) if args.view else ())
     try:
         with zenoh.open(zconf.config("client", connect=[endpoint], file=args.config)) as session:
             sub = session.declare_subscriber(keys.metrics, on_report)
