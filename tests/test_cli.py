@@ -127,10 +127,14 @@ def test_a_one_line_systemexit_is_exit_status_2(monkeypatch, capsys):
 def test_the_robot_install_names_are_the_full_requirements():
     """`odomlearn trainer` on the robot says which install has what it lacks: FULL_ONLY must be the
     import names of requirements/full.txt."""
+    import_name = {"rerun-sdk": "rerun", "foxglove-sdk": "foxglove"}  # where they differ
     names = {
-        re.split(r"[<>=!~\[ ]", ln.strip())[0].lower()
-        for ln in (ROOT / "requirements" / "full.txt").read_text().splitlines()
-        if ln.strip() and not ln.startswith("#")
+        import_name.get(n, n)
+        for n in (
+            re.split(r"[<>=!~\[ ]", ln.strip())[0].lower()
+            for ln in (ROOT / "requirements" / "full.txt").read_text().splitlines()
+            if ln.strip() and not ln.startswith("#")
+        )
     }
     assert names == set(odomlearn_cli.FULL_ONLY)
 

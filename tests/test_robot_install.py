@@ -92,7 +92,7 @@ def test_robot_venv_runs_inference_without_torch(router, client, tmp_path):
     subprocess.run([py, "-c", imports], check=True, timeout=60)
     setup_s = time.monotonic() - t0
     # What needs the full install says so in one line, and which install has it.
-    for command, lacks in (("trainer", "needs torch"), ("up", "no torch and no supervisord")):
+    for command, lacks in (("trainer", "needs torch"), ("view", "needs rerun"), ("up", "no torch and no supervisord")):
         r = subprocess.run(
             [py, "-m", "odomlearn.tools.cli", command], capture_output=True, text=True, timeout=60, cwd=tmp_path
         )

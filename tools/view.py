@@ -55,6 +55,10 @@ COLORS = {
     "outage": (255, 150, 0),
 }
 PATHS = ("vio", *(ODOM_NAMES[s] for s in ODOM_SOURCES))
+# Heights above the plane [m], so that seen from above the fused path is drawn over VIO (which it follows
+# exactly while VIO is healthy) and the outage stretches over both.
+Z = {"vio": 0.0, "wheel": 0.002, "ekf": 0.004, "corrected": 0.006, "fused": 0.008, "outage": 0.012}
+BACKGROUND = (32, 32, 36)  # the paths panel's, in the light theme too: VIO is drawn near-white
 DEFAULT_WEB_PORT, DEFAULT_GRPC_PORT = 9090, 9876
 
 
@@ -102,8 +106,8 @@ class Polyline:
                 self.pts.append(last)
             self.min_step *= 2.0
 
-    def array3(self) -> np.ndarray:
-        a = np.zeros((len(self.pts), 3), dtype=np.float32)
+    def array3(self, z: float = 0.0) -> np.ndarray:
+        a = np.full((len(self.pts), 3), z, dtype=np.float32)
         if self.pts:
             a[:, :2] = self.pts
         return a
@@ -157,11 +161,12 @@ class ViewLogger:
         *,
         path_every: float = 1.0,
         pose_every: float = 0.2,
+        series_every: float = 0.5,
         ellipse_every: float = 1.0,
         path_cap: int = 4000,
         clock=time.time,
     ) -> None:
-        self.rec, self.robot, self.clock = rec, robot, clock
+        self.rec, self.robot, self.clock, self.series_every = rec, robot, clock, series_every
         self.path_every, self.pose_every, self.ellipse_every, self.path_cap = (
             path_every,
             pose_every,
@@ -194,7 +199,7 @@ class ViewLogger:
         self.outage_dirty = False
         self.reported: set[tuple[int, int]] = set()
         self.outage_no = 0
-        self._next_path = self._next_pose = 0.0
+        self._next_path = self._next_pose = self._next_series = 0.0
         self._next_ellipse_stamp = 0.0
 
     def _admit_stream(self, stream: int) -> bool:
@@ -214,8 +219,20 @@ class ViewLogger:
         self.resets += 1
         self._reset_state()
         self._set_time(0.0)
-        self.rec.log(self.world, rr.Clear(recursive=True))
+        for entity in self.entities():  # one flat clear each (recursive clears are deprecated in rerun)
+            self.rec.log(entity, rr.Clear(recursive=False))
         return True
+
+    def entities(self) -> list[str]:
+        """The spatial entities of the robot, which a new stream clears."""
+        w = self.world
+        return [
+            *(f"{w}/path/{p}" for p in PATHS),
+            *(f"{w}/pose/{p}" for p in PATHS),
+            f"{w}/ellipse/fused",
+            f"{w}/outages",
+            f"{w}/outage_ends",
+        ]
 
     def _set_time(self, stamp_s: float | None = None) -> float:
         now = self.clock()
@@ -318,9 +335,11 @@ class ViewLogger:
             if key in self.reported:
                 continue
             self.reported.add(key)
+            # In the order of the demo's outage lines (common/odometry/tables.py).
             errs = ", ".join(
-                f"{ODOM_NAMES[s]} {e.xy:.3f} m/{e.theta:.3f} rad"
-                for s, e in sorted(out.errors.items(), key=lambda kv: kv[0])
+                f"{ODOM_NAMES[s]} {out.errors[s].xy:.3f} m/{out.errors[s].theta:.3f} rad"
+                for s in ("fused", "ekf", "wheel", "model")
+                if s in out.errors
             )
             nees = out.errors.get("fused")
             held = "" if nees is None or nees.nees is None else f"; fused NEES {nees.nees:.1f}"
@@ -359,6 +378,11 @@ class ViewLogger:
     def flush(self, force: bool = False) -> None:
         """Sends what has accumulated: time series every call (one batch per entity), the paths and
         poses when their period has passed (or force)."""
+        now = self.clock()
+        # Batched: each send is one chunk in the viewer, and thousands of tiny chunks make it lag.
+        if not force and now < self._next_series:
+            return self._spatial(now, force)
+        self._next_series = now + self.series_every
         for entity, rows in self.series.items():
             if rows:
                 a = np.asarray(rows, dtype=float)
@@ -368,7 +392,9 @@ class ViewLogger:
                     columns=rr.Scalars.columns(scalars=a[:, 2]),
                 )
                 rows.clear()
-        now = self.clock()
+        self._spatial(now, force)
+
+    def _spatial(self, now: float, force: bool) -> None:
         if force or now >= self._next_pose:
             self._next_pose = now + self.pose_every
             self._log_poses()
@@ -384,11 +410,10 @@ class ViewLogger:
             self.rec.log(
                 f"{self.world}/pose/{name}",
                 rr.Arrows3D(
-                    origins=[[x, y, 0.0]],
+                    origins=[[x, y, Z[name]]],
                     vectors=[[0.5 * math.cos(th), 0.5 * math.sin(th), 0.0]],
                     colors=[COLORS[name]],
                     radii=rr.Radius.ui_points(3.0),
-                    labels=[name],
                 ),
             )
 
@@ -400,7 +425,7 @@ class ViewLogger:
                 width = 2.5 if name in ("vio", "fused") else 1.5
                 self.rec.log(
                     f"{self.world}/path/{name}",
-                    rr.LineStrips3D([line.array3()], colors=[COLORS[name]], radii=rr.Radius.ui_points(width)),
+                    rr.LineStrips3D([line.array3(Z[name])], colors=[COLORS[name]], radii=rr.Radius.ui_points(width)),
                 )
         if self.outage_dirty:
             self.outage_dirty = False
@@ -408,7 +433,7 @@ class ViewLogger:
                 self.rec.log(
                     f"{self.world}/outages",
                     rr.LineStrips3D(
-                        [o.array3() for o in self.outages],
+                        [o.array3(Z["outage"]) for o in self.outages],
                         colors=[COLORS["outage"]],
                         radii=rr.Radius.ui_points(5.0),
                         labels=[f"outage {i + 1}" for i in range(len(self.outages))],
@@ -418,7 +443,7 @@ class ViewLogger:
                 self.rec.log(
                     f"{self.world}/outage_ends",
                     rr.Points3D(
-                        [[e["x"], e["y"], 0.0] for e in self.outage_ends],
+                        [[e["x"], e["y"], Z["outage"]] for e in self.outage_ends],
                         colors=[COLORS["outage"]],
                         radii=rr.Radius.ui_points(6.0),
                         labels=[e["label"] for e in self.outage_ends],
@@ -426,9 +451,19 @@ class ViewLogger:
                 )
 
 
-def blueprint(robot: str) -> rrb.Blueprint:
-    """The first screen: the paths seen from above on the left, the time series on the right."""
+def blueprint(robot: str, window_s: float = 120.0) -> rrb.Blueprint:
+    """The first screen: the paths seen from above on the left, the time series of the last window_s
+    seconds (wall clock) on the right."""
     p = f"plots/{robot}"
+    recent = rrb.VisibleTimeRange(
+        "wall",
+        start=rrb.TimeRangeBoundary.cursor_relative(seconds=-window_s),
+        end=rrb.TimeRangeBoundary.cursor_relative(),
+    )
+
+    def series(name: str, origin: str) -> rrb.TimeSeriesView:
+        return rrb.TimeSeriesView(name=name, origin=origin, time_ranges=recent)
+
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
@@ -436,23 +471,28 @@ def blueprint(robot: str) -> rrb.Blueprint:
                     name=f"{robot}: paths in odom (VIO white, fused green, corrected blue, EKF red, wheel grey)",
                     origin="world",
                     contents=f"world/{robot}/**",
+                    # From above, y up on screen, following the fused pose: the odom frame as a map about 12 m across.
                     eye_controls=rrb.EyeControls3D(
-                        position=[0.0, -0.01, 40.0], look_target=[0, 0, 0], eye_up=[0, 1, 0]
+                        position=[0.0, -0.01, 10.0],
+                        look_target=[0, 0, 0],
+                        eye_up=[0, 1, 0],
+                        tracking_entity=f"world/{robot}/pose/fused",
                     ),
-                    line_grid=rrb.LineGrid3D(visible=True, spacing=1.0),
+                    line_grid=rrb.LineGrid3D(visible=True, spacing=1.0, color=(70, 70, 76)),
+                    background=BACKGROUND,
                 ),
                 rrb.TextLogView(name="outages: error at their end (metrics)", origin=f"log/{robot}"),
                 row_shares=[5, 1],
             ),
             rrb.Vertical(
-                rrb.TimeSeriesView(name="position error vs VIO [m]", origin=f"{p}/error_xy"),
-                rrb.TimeSeriesView(name="heading error vs VIO [rad]", origin=f"{p}/error_theta"),
-                rrb.TimeSeriesView(name="rolling SE_xy [m] (metrics)", origin=f"{p}/se_xy"),
-                rrb.TimeSeriesView(name="rolling SE_θ [rad] (metrics)", origin=f"{p}/se_theta"),
+                series("position error vs VIO [m]", f"{p}/error_xy"),
+                series("heading error vs VIO [rad]", f"{p}/error_theta"),
+                series("rolling SE_xy [m] (metrics)", f"{p}/se_xy"),
+                series("rolling SE_θ [rad] (metrics)", f"{p}/se_theta"),
                 rrb.Horizontal(
-                    rrb.TimeSeriesView(name="model version", origin=f"{p}/model_version"),
-                    rrb.TimeSeriesView(name="inference shed/late", origin=f"{p}/inference"),
-                    rrb.TimeSeriesView(name="latency [ms]", origin=f"{p}/latency"),
+                    series("model version", f"{p}/model_version"),
+                    series("inference shed/late/unpublished", f"{p}/inference"),
+                    series("inference latency [ms]", f"{p}/latency"),
                 ),
             ),
             column_shares=[3, 2],
