@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import importlib.util
 import math
 import os
 import shutil
@@ -249,13 +250,25 @@ def start_view(services, *args: str):
 @pytest.mark.integration
 def test_a_saved_real_run_holds_every_entity(services, client, tmp_path, stream_key):
     rrd = tmp_path / "run.rrd"
-    start_view(services, "--viewer", "none", "--save", str(rrd))
+    fox = _free_port()
+    start_view(services, "--viewer", "none", "--save", str(rrd), "--foxglove", "--foxglove-port", str(fox))
     keys = Keys(services.robot)
     wait_for(lambda: "view" in alive(client, keys), 30, what="the view's token")
     reports = Collector(client, keys.metrics, MetricsReport)
     start_system(services)
     wait_for(lambda: any(r.outages for r in reports.all()), 40, interval=0.2, what="a report with the outage")
     time.sleep(1.5)  # the view's next batch and status poll
+    if importlib.util.find_spec("foxglove") is not None:  # --foxglove beside it: the robot's topics advertised
+        import json
+
+        from websockets.sync.client import connect
+
+        with connect(f"ws://127.0.0.1:{fox}", subprotocols=["foxglove.sdk.v1"]) as ws:
+            topics: set[str] = set()
+            while f"/{services.robot}/scene" not in topics:
+                msg = json.loads(ws.recv(timeout=10))
+                topics |= {c["topic"] for c in msg.get("channels", [])}
+        assert f"/{services.robot}/pose/vio" in topics
     assert services.stop("view") == 0, services.log("view")
     rows = entities(rrd)
     r = services.robot
@@ -434,3 +447,95 @@ def test_view_help_and_cli_entry():
         [sys.executable, "-m", "odomlearn.tools.cli", "view", "--help"], capture_output=True, text=True, cwd=ROOT
     )
     assert done.returncode == 0 and "--save FILE.rrd" in done.stdout and "--viewer" in done.stdout
+
+
+# ---------------------------------------------------------------------------------------------
+# Foxglove: the same messages on a Foxglove WebSocket (foxglove-sdk), read by a ws-protocol client
+# ---------------------------------------------------------------------------------------------
+
+
+def decoder(channel: dict):
+    """payload → message for one advertised channel: protobuf from the schema the server sends, or JSON."""
+    import base64
+    import json
+
+    if channel["encoding"] == "json":
+        return json.loads
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    files = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(channel["schema"]))
+    pool = descriptor_pool.DescriptorPool()
+    added: set[str] = set()
+    pending = list(files.file)
+    while pending:  # dependencies first, whatever order the set lists them in
+        f = pending.pop(0)
+        if all(d in added for d in f.dependency):
+            pool.Add(f)
+            added.add(f.name)
+        else:
+            pending.append(f)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(channel["schemaName"])).FromString
+
+
+def test_foxglove_serves_every_stream_with_its_schema():
+    import json
+    import struct
+
+    pytest.importorskip("foxglove", reason="odomlearn view --foxglove needs foxglove-sdk (requirements/full.txt)")
+    from websockets.sync.client import connect
+
+    from odomlearn.tools.view_foxglove import FoxgloveSink
+
+    sink = FoxgloveSink("jackal", port=0, scene_every=0.0)
+    try:
+        with connect(f"ws://127.0.0.1:{sink.port}", subprotocols=["foxglove.sdk.v1"]) as ws:
+            channels: dict[int, dict] = {}
+            while len(channels) < 9:  # five poses, the scene, errors, metrics, inference
+                msg = json.loads(ws.recv(timeout=10))
+                if msg["op"] == "advertise":
+                    channels.update({c["id"]: c for c in msg["channels"]})
+            by_topic = {c["topic"]: c for c in channels.values()}
+            wanted = ["/jackal/pose/fused", "/jackal/scene", "/jackal/errors", "/jackal/metrics", "/jackal/inference"]
+            subs = [{"id": i, "channelId": by_topic[t]["id"]} for i, t in enumerate(wanted)]
+            ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+            time.sleep(0.3)  # the server takes the subscription before the messages are logged
+            drive(sink, 130)
+            sink.on_metrics(report(outage=(80, 120)))
+            sink.on_status(view.parse_status({"samples": {"shed": 0, "late": 3}, "model_latency": {"p99_ms": 0.9}}))
+            sink.flush(force=True)
+            got: dict[str, object] = {}
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline:  # to the last message of each (the scene after the report)
+                try:
+                    frame = ws.recv(timeout=1.0)
+                except TimeoutError:
+                    break
+                if isinstance(frame, str):
+                    continue
+                op, sub, _t = struct.unpack_from("<BIQ", frame)
+                assert op == 1  # message data
+                topic = wanted[sub]
+                got[topic] = decoder(by_topic[topic])(frame[13:])
+    finally:
+        sink.close()
+    assert by_topic["/jackal/pose/fused"]["schemaName"] == "foxglove.PoseInFrame"
+    assert by_topic["/jackal/scene"]["schemaName"] == "foxglove.SceneUpdate"
+    pose = got["/jackal/pose/fused"]
+    assert pose.frame_id == "odom" and 0.0 <= pose.pose.position.x <= 0.05 * 129 + 1e-9 and pose.pose.orientation.w == 1
+    scene = {e.id: e for e in got["/jackal/scene"].entities}
+    assert {"path/vio", "path/fused", "path/wheel", "outages", "ellipse/fused"} <= set(scene)
+    assert scene["outages"].texts[0].text.startswith("2 s outage: fused 0.100 m")
+    assert "wheel" in got["/jackal/errors"]["xy"] or "fused" in got["/jackal/errors"]["xy"]
+    assert got["/jackal/metrics"]["model_version"] == 4 and got["/jackal/metrics"]["se_xy"]["ekf"] == 0.01
+    assert got["/jackal/inference"]["late"] == 3 and got["/jackal/inference"]["model_p99_ms"] == 0.9
+
+
+def test_the_shipped_foxglove_layout_is_the_generated_one():
+    import json
+
+    pytest.importorskip("foxglove")
+    from odomlearn.tools.view_foxglove import layout
+
+    shipped = json.loads((ROOT / "deploy" / "foxglove-layout.json").read_text())
+    assert shipped == json.loads(layout().to_json()), "regenerate it: python -c 'from odomlearn.tools.view_foxglove "
+    'import write_layout; write_layout("deploy/foxglove-layout.json")\''

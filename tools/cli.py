@@ -32,7 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 ALIASES = {"sensor_bridge": "bridge", "sensor-bridge": "bridge"}
 #: The import names of requirements/full.txt, which the robot install (requirements/robot.txt) leaves out.
-FULL_ONLY = frozenset({"torch", "supervisor", "matplotlib", "tqdm", "rerun"})
+FULL_ONLY = frozenset({"torch", "supervisor", "matplotlib", "tqdm", "rerun", "foxglove"})
 
 
 def usage() -> str:
@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(
             f"{prog}: error: needs {exc.name}, which this install lacks: the robot install (requirements/robot.txt) "
-            "has no torch, supervisor, matplotlib, tqdm or rerun-sdk; run it where everything is "
+            "has no torch, supervisor, matplotlib, tqdm, rerun-sdk or foxglove-sdk; run it where everything is "
             "installed: pip install odomlearn (from a checkout: pip install ., or make test's .venv)",
             file=sys.stderr,
         )

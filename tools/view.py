@@ -638,6 +638,8 @@ class View:
         self.drain()
         for h in self.handlers():
             h.flush(force=True)
+        for sink in self.sinks:
+            sink.close()
         self.token.undeclare()
         log.info("view closed: %s | %s", dict(self.logger.counts), self.counters)
 
@@ -702,8 +704,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.foxglove:
         from odomlearn.tools.view_foxglove import FoxgloveSink
 
-        extra.append(FoxgloveSink(keys.robot, args.foxglove_port, args.bind))
-        print(f"foxglove: ws://{args.bind}:{args.foxglove_port}", flush=True)
+        sink = FoxgloveSink(keys.robot, args.foxglove_port, args.bind, path_cap=args.path_points)
+        extra.append(sink)
+        print(f"foxglove: ws://{args.bind}:{sink.port} (layout: deploy/foxglove-layout.json)", flush=True)
     try:
         return run_node(
             args,
