@@ -275,7 +275,7 @@ def test_a_saved_real_run_holds_every_entity(services, client, tmp_path, stream_
     missing = [e.format(r=r) for e in ENTITIES if e.format(r=r) not in rows]
     assert not missing, (missing, sorted(rows), services.log("view")[-2000:])
     assert rows[f"plots/{r}/error_xy/wheel"] > 100
-    assert "rejected" not in services.log("view").split("view closed:")[-1], services.log("view")[-1500:]
+    assert "rejected" not in services.log("view").split("view closed after")[-1], services.log("view")[-1500:]
 
 
 def panel_pixels(img, left: float = 0.55, top: float = 0.1, bottom: float = 0.75) -> tuple[int, int, int]:
@@ -412,7 +412,7 @@ def test_the_view_survives_the_system_restarting_under_it(tmp_path):
             if p.poll() is None:
                 p.kill()
                 p.wait()
-    assert "samples" in services.log("view").split("view closed:")[-1]
+    assert "samples" in services.log("view").split("view closed after")[-1]
 
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")

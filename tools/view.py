@@ -298,7 +298,8 @@ class ViewLogger:
             self.outages[-1].add(pose[0], pose[1])
             self.outage_dirty = True
         elif self.in_outage:
-            self.outage_ends.append({"end_stamp": o.stamp, "x": pose[0], "y": pose[1], "label": "outage ended"})
+            # Unlabelled until the metrics report gives its errors; one shorter than its --outage-min stays so.
+            self.outage_ends.append({"end_stamp": o.stamp, "x": pose[0], "y": pose[1], "label": ""})
             self.outage_dirty = True
         self.in_outage = outage
         self._scalar(f"{self.plots}/vio_age", o.vio_age or 0.0, COLORS["outage"], "fused: s since VIO")
@@ -436,7 +437,6 @@ class ViewLogger:
                         [o.array3(Z["outage"]) for o in self.outages],
                         colors=[COLORS["outage"]],
                         radii=rr.Radius.ui_points(5.0),
-                        labels=[f"outage {i + 1}" for i in range(len(self.outages))],
                     ),
                 )
             if self.outage_ends:
@@ -594,6 +594,7 @@ class View:
         self._counters_every = Every(1.0, lambda: self.logger.on_view_counters(self.counters.snapshot()))
         self._report = Every(30.0, lambda: log.info("view: %s | %s", dict(self.logger.counts), self.counters))
         self.first_path_at: float | None = None
+        self._started, self._cpu0 = time.monotonic(), time.process_time()
 
     def handlers(self):
         """Every consumer of the validated messages: the rerun logger and any extra sink (Foxglove)."""
@@ -641,7 +642,15 @@ class View:
         for sink in self.sinks:
             sink.close()
         self.token.undeclare()
-        log.info("view closed: %s | %s", dict(self.logger.counts), self.counters)
+        wall, cpu = time.monotonic() - self._started, time.process_time() - self._cpu0
+        log.info(
+            "view closed after %.0f s, %.1f s of CPU (%.1f %% of one core): %s | %s",
+            wall,
+            cpu,
+            100.0 * cpu / max(wall, 1e-9),
+            dict(self.logger.counts),
+            self.counters,
+        )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -659,7 +668,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grpc-port", type=int, default=DEFAULT_GRPC_PORT, help="rerun data relay (gRPC) port")
     p.add_argument("--memory-limit", default="1GiB", help="the relay's buffer for late-joining web viewers")
     p.add_argument("--status-every", type=float, default=1.0, help="seconds between inference status queries")
-    p.add_argument("--path-points", type=int, default=4000, help="points per path before it is thinned")
+    p.add_argument("--path-points", type=int, default=2000, help="points per path before it is thinned")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (wall clock)")
     p.add_argument("--foxglove", action="store_true", help="also serve the streams on a Foxglove WebSocket")
     p.add_argument("--foxglove-port", type=int, default=8765, help="Foxglove WebSocket port")

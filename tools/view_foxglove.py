@@ -219,7 +219,7 @@ class FoxgloveSink:
             if outage:
                 self.outages[-1].add(pose[0], pose[1])
             elif self.in_outage:
-                self.ends.append((pose[0], pose[1], "outage ended"))
+                self.ends.append((pose[0], pose[1], ""))  # labelled when the metrics report gives its errors
             self.in_outage = outage
 
     def on_metrics(self, r: MetricsReport) -> None:
@@ -241,7 +241,7 @@ class FoxgloveSink:
                 for s in ("fused", "ekf", "wheel", "model")
                 if s in out.errors
             )
-            if self.ends and self.ends[-1][2] == "outage ended":
+            if self.ends and not self.ends[-1][2]:
                 x, y, _ = self.ends[-1]
                 self.ends[-1] = (x, y, f"{out.duration_s:.0f} s outage: {text}")
 
@@ -287,6 +287,7 @@ class FoxgloveSink:
                             color=_color("outage"),
                         )
                         for x, y, t in self.ends
+                        if t
                     ],
                 )
             )
