@@ -78,7 +78,7 @@ def layout(robot: str = LAYOUT_ROBOT):
         ]
         return fl.SplitItem(content=fl.PlotPanel(title=title, config=fl.PlotConfig(paths=series, show_legend=True)))
 
-    topics = {
+    topics: dict[str, fl.BaseRendererTopicSettings] = {
         f"{base}/pose/{p}": fl.BaseRendererPoseTopicSettings(visible=True, type="arrow", color=_hex(p)) for p in PATHS
     }
     topics[f"{base}/scene"] = fl.BaseRendererSceneUpdateTopicSettings(visible=True)
