@@ -415,6 +415,28 @@ def test_the_view_survives_the_system_restarting_under_it(tmp_path):
     assert "samples" in services.log("view").split("view closed after")[-1]
 
 
+@pytest.mark.integration
+def test_every_robot_gets_its_own_entity_tree(services, client, tmp_path):
+    """`--robot '*'`: two bridges of two robots, one view, each robot's paths under world/<robot>."""
+    rrd = tmp_path / "fleet.rrd"
+    start_view(services, "--robot", "*", "--viewer", "none", "--save", str(rrd))
+    robots = [f"{services.robot}a", f"{services.robot}b"]
+    wait_for(lambda: "multiview up" in services.log("view"), 30, what="the view")
+    for r in robots:
+        services.start(
+            f"bridge_{r}", "--robot", r, "--duration", "6", "--speed", "3", module="odomlearn.services.sensor_bridge"
+        )
+    for r in robots:
+        wait_for(lambda r=r: f"first trajectory logged ({r})" in services.log("view"), 30, what=f"{r}'s first path")
+    for r in robots:
+        wait_for(lambda r=r: services.procs[f"bridge_{r}"].poll() is not None, 30, what=f"{r}'s drive")
+    assert services.stop("view") == 0, services.log("view")
+    rows = entities(rrd)
+    for r in robots:
+        assert rows[f"world/{r}/path/vio"] > 0 and rows[f"world/{r}/pose/vio"] > 0, sorted(rows)
+    assert "view of 2 robots closed" in services.log("view")
+
+
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
 
 

@@ -36,7 +36,7 @@ from odomlearn.common.runtime import cli, zconf
 from odomlearn.common.runtime.client import query_status
 from odomlearn.common.runtime.lifecycle import run_node
 from odomlearn.common.runtime.node import Counters, Every, Inbox, SequenceGuard, StreamLiveness, source_is
-from odomlearn.common.wire.keys import ODOM_NAMES, ODOM_SOURCES, Keys
+from odomlearn.common.wire.keys import ODOM_NAMES, ODOM_SOURCES, Keys, check_chunk
 from odomlearn.common.wire.messages import FusedSample, MetricsReport, Odometry
 from odomlearn.common.wire.streamkey import StreamKey
 
@@ -451,9 +451,15 @@ class ViewLogger:
                 )
 
 
-def blueprint(robot: str, window_s: float = 120.0) -> rrb.Blueprint:
+def blueprint(robots: str | list[str], window_s: float = 120.0) -> rrb.Blueprint:
     """The first screen: the paths seen from above on the left, the time series of the last window_s
-    seconds (wall clock) on the right."""
+    seconds (wall clock) on the right; one tab per robot when there are several."""
+    if isinstance(robots, str):
+        return rrb.Blueprint(robot_layout(robots, window_s), collapse_panels=True)
+    return rrb.Blueprint(rrb.Tabs(*(robot_layout(r, window_s) for r in robots)), collapse_panels=True)
+
+
+def robot_layout(robot: str, window_s: float = 120.0) -> rrb.Horizontal:
     p = f"plots/{robot}"
     recent = rrb.VisibleTimeRange(
         "wall",
@@ -464,40 +470,38 @@ def blueprint(robot: str, window_s: float = 120.0) -> rrb.Blueprint:
     def series(name: str, origin: str) -> rrb.TimeSeriesView:
         return rrb.TimeSeriesView(name=name, origin=origin, time_ranges=recent)
 
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Vertical(
-                rrb.Spatial3DView(
-                    name=f"{robot}: paths in odom (VIO white, fused green, corrected blue, EKF red, wheel grey)",
-                    origin="world",
-                    contents=f"world/{robot}/**",
-                    # From above, y up on screen, following the fused pose: the odom frame as a map about 12 m across.
-                    eye_controls=rrb.EyeControls3D(
-                        position=[0.0, -0.01, 10.0],
-                        look_target=[0, 0, 0],
-                        eye_up=[0, 1, 0],
-                        tracking_entity=f"world/{robot}/pose/fused",
-                    ),
-                    line_grid=rrb.LineGrid3D(visible=True, spacing=1.0, color=(70, 70, 76)),
-                    background=BACKGROUND,
+    return rrb.Horizontal(
+        rrb.Vertical(
+            rrb.Spatial3DView(
+                name=f"{robot}: paths in odom (VIO white, fused green, corrected blue, EKF red, wheel grey)",
+                origin="world",
+                contents=f"world/{robot}/**",
+                # From above, y up on screen, following the fused pose: the odom frame as a map about 12 m across.
+                eye_controls=rrb.EyeControls3D(
+                    position=[0.0, -0.01, 10.0],
+                    look_target=[0, 0, 0],
+                    eye_up=[0, 1, 0],
+                    tracking_entity=f"world/{robot}/pose/fused",
                 ),
-                rrb.TextLogView(name="outages: error at their end (metrics)", origin=f"log/{robot}"),
-                row_shares=[5, 1],
+                line_grid=rrb.LineGrid3D(visible=True, spacing=1.0, color=(70, 70, 76)),
+                background=BACKGROUND,
             ),
-            rrb.Vertical(
-                series("position error vs VIO [m]", f"{p}/error_xy"),
-                series("heading error vs VIO [rad]", f"{p}/error_theta"),
-                series("rolling SE_xy [m] (metrics)", f"{p}/se_xy"),
-                series("rolling SE_θ [rad] (metrics)", f"{p}/se_theta"),
-                rrb.Horizontal(
-                    series("model version", f"{p}/model_version"),
-                    series("inference shed/late/unpublished", f"{p}/inference"),
-                    series("inference latency [ms]", f"{p}/latency"),
-                ),
-            ),
-            column_shares=[3, 2],
+            rrb.TextLogView(name="outages: error at their end (metrics)", origin=f"log/{robot}"),
+            row_shares=[5, 1],
         ),
-        collapse_panels=True,
+        rrb.Vertical(
+            series("position error vs VIO [m]", f"{p}/error_xy"),
+            series("heading error vs VIO [rad]", f"{p}/error_theta"),
+            series("rolling SE_xy [m] (metrics)", f"{p}/se_xy"),
+            series("rolling SE_θ [rad] (metrics)", f"{p}/se_theta"),
+            rrb.Horizontal(
+                series("model version", f"{p}/model_version"),
+                series("inference shed/late/unpublished", f"{p}/inference"),
+                series("inference latency [ms]", f"{p}/latency"),
+            ),
+        ),
+        column_shares=[3, 2],
+        name=robot,
     )
 
 
@@ -547,6 +551,7 @@ class View:
         duration: float | None = None,
         maxsize: int = 2000,
         extra_sinks: list | None = None,
+        subscribe: bool = True,
     ) -> None:
         self.keys, self.logger = keys, logger
         self.sinks = extra_sinks or []
@@ -586,9 +591,11 @@ class View:
         self.metrics = Inbox(
             MetricsReport, self.counters, name="metrics", robot=keys.robot, maxsize=100, policy="newest"
         )
-        self.subs = [session.declare_subscriber(keys.fused, self.fused)]
-        self.subs += [session.declare_subscriber(keys.odom(s), self.odom[s]) for s in ODOM_SOURCES]
-        self.subs.append(session.declare_subscriber(keys.metrics, self.metrics))
+        self.subs = []
+        if subscribe:  # else a MultiView feeds the inboxes from its wildcard subscriptions
+            self.subs = [session.declare_subscriber(keys.fused, self.fused)]
+            self.subs += [session.declare_subscriber(keys.odom(s), self.odom[s]) for s in ODOM_SOURCES]
+            self.subs.append(session.declare_subscriber(keys.metrics, self.metrics))
         self.token = session.liveliness().declare_token(keys.alive("view"))
         self.status = StatusPoller(session, keys, status_every)
         self._counters_every = Every(1.0, lambda: self.logger.on_view_counters(self.counters.snapshot()))
@@ -622,13 +629,16 @@ class View:
 
     def spin_once(self, period: float = 0.1) -> bool:
         time.sleep(period)  # batch 100 ms of messages per rerun log: cheaper than one log per message
+        return self.step()
+
+    def step(self) -> bool:
         self.drain()
         self._counters_every()
         for h in self.handlers():
             h.flush()
-        if self.first_path_at is None and self.logger.counts["fused"] > 0:
+        if self.first_path_at is None and any(p.pts for p in self.logger.paths.values()):
             self.first_path_at = time.monotonic()
-            log.info("first trajectory logged")
+            log.info("first trajectory logged%s", "" if self.subs else f" ({self.keys.robot})")
         self._report()
         return self.deadline is None or time.monotonic() < self.deadline
 
@@ -651,6 +661,96 @@ class View:
             dict(self.logger.counts),
             self.counters,
         )
+
+
+class MultiView:
+    """`--robot '*'`: one View per robot that shows up on the wildcard keys (at most ``max_robots``), each
+    with its own entity tree, inboxes, guards and status queries. A new robot's View is made in the loop
+    (it declares a token and starts a thread: never inside a Zenoh callback); the messages that arrive
+    before it are left out, counted ``new_robot``."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        prefix: str,
+        rec: rr.RecordingStream,
+        stream_key: StreamKey | None = None,
+        *,
+        status_every: float = 1.0,
+        duration: float | None = None,
+        path_cap: int = 2000,
+        max_robots: int = 16,
+    ) -> None:
+        self.session, self.prefix, self.rec, self.stream_key = session, prefix, rec, stream_key
+        self.status_every, self.path_cap, self.max_robots = status_every, path_cap, max_robots
+        self.counters = Counters()
+        self.deadline = None if duration is None else time.monotonic() + duration
+        self.views: dict[str, View] = {}
+        self._seen: set[str] = set()
+        self._lock = threading.Lock()
+        source_of = {name: src for src, name in ODOM_NAMES.items()}
+        n = len(prefix.split("/"))
+
+        def route(kind: str):
+            def callback(sample: zenoh.Sample) -> None:
+                parts = str(sample.key_expr).split("/")
+                robot = parts[n]
+                v = self.views.get(robot)
+                if v is None:
+                    self._admit(robot)
+                    return
+                if kind == "fused":
+                    v.fused(sample)
+                elif kind == "metrics":
+                    v.metrics(sample)
+                elif (src := source_of.get(parts[-1])) is not None:
+                    v.odom[src](sample)
+
+            return callback
+
+        self.subs = [
+            session.declare_subscriber(f"{prefix}/*/sensors/fused", route("fused")),
+            session.declare_subscriber(f"{prefix}/*/odom/*", route("odom")),
+            session.declare_subscriber(f"{prefix}/*/metrics/se", route("metrics")),
+        ]
+
+    def _admit(self, robot: str) -> None:
+        """In the Zenoh callback: note a robot for the loop to add (a valid key chunk, within the cap)."""
+        try:
+            check_chunk(robot, "robot")
+        except ValueError:
+            self.counters.add("rejected:robot_name")
+            return
+        with self._lock:
+            if robot in self._seen or len(self._seen) < self.max_robots:
+                self._seen.add(robot)
+                self.counters.add("new_robot")
+            else:
+                self.counters.add("rejected:too_many_robots")
+
+    def spin_once(self, period: float = 0.1) -> bool:
+        time.sleep(period)
+        with self._lock:
+            new = sorted(self._seen - set(self.views))
+        for robot in new:
+            keys = Keys(robot=robot, prefix=self.prefix)
+            logger = ViewLogger(self.rec, robot, path_cap=self.path_cap)
+            self.views[robot] = View(
+                self.session, keys, logger, self.stream_key, status_every=self.status_every, subscribe=False
+            )
+            log.info("robot %s: its own entity tree world/%s, plots/%s", robot, robot, robot)
+        if new:  # one tab per robot; sending it again makes it the active layout
+            self.rec.send_blueprint(blueprint(sorted(self.views)))
+        for v in list(self.views.values()):
+            v.step()
+        return self.deadline is None or time.monotonic() < self.deadline
+
+    def close(self) -> None:
+        for sub in self.subs:
+            sub.undeclare()
+        for v in self.views.values():
+            v.close()
+        log.info("view of %d robots closed | %s", len(self.views), self.counters)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -676,7 +776,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def open_recording(args: argparse.Namespace, robot: str) -> tuple[rr.RecordingStream, str]:
+def open_recording(args: argparse.Namespace, robot: str | list[str]) -> tuple[rr.RecordingStream, str]:
     """The recording stream and its sinks; returns what to tell the user."""
     rec = rr.RecordingStream(APP_ID)
     sinks: list = []
@@ -702,12 +802,32 @@ def open_recording(args: argparse.Namespace, robot: str) -> tuple[rr.RecordingSt
 
 def main(argv: list[str] | None = None) -> int:
     args = cli.parse_args(build_parser(), argv)
-    keys = zconf.keys_from(args)
+    every_robot = args.robot == "*"
+    keys = Keys(prefix=args.prefix) if every_robot else zconf.keys_from(args)
+    if every_robot and args.foxglove:
+        cli.fail("--foxglove serves one robot: give --robot NAME")
     stream_key = cli.stream_key_from(args, "odomlearn view")
     if args.save and not os.path.isdir(os.path.dirname(os.path.abspath(args.save))):
         cli.fail(f"directory of --save {args.save} does not exist")
-    rec, said = open_recording(args, keys.robot)
+    rec, said = open_recording(args, [] if every_robot else keys.robot)
     print(said, flush=True)
+    if every_robot:
+        try:
+            return run_node(
+                args,
+                lambda session: MultiView(
+                    session,
+                    args.prefix,
+                    rec,
+                    stream_key,
+                    status_every=args.status_every,
+                    duration=args.duration,
+                    path_cap=args.path_points,
+                ),
+            )
+        finally:
+            rec.flush()
+            rec.disconnect()
     logger = ViewLogger(rec, keys.robot, path_cap=args.path_points)
     extra: list = []
     if args.foxglove:
