@@ -401,8 +401,8 @@ def view_arguments(args: argparse.Namespace) -> str:
     from odomlearn.tools import view
 
     extra = shlex.split(args.view_args)
-    web = view.DEFAULT_WEB_PORT if "--web-port" in extra else router_port_or_free(view.DEFAULT_WEB_PORT)
-    grpc = view.DEFAULT_GRPC_PORT if "--grpc-port" in extra else router_port_or_free(view.DEFAULT_GRPC_PORT)
+    web = view.DEFAULT_WEB_PORT if "--web-port" in extra else port_or_free(view.DEFAULT_WEB_PORT)
+    grpc = view.DEFAULT_GRPC_PORT if "--grpc-port" in extra else port_or_free(view.DEFAULT_GRPC_PORT)
     out = ([] if "--web-port" in extra else ["--web-port", str(web)]) + (
         [] if "--grpc-port" in extra else ["--grpc-port", str(grpc)]
     )
@@ -414,7 +414,7 @@ def view_arguments(args: argparse.Namespace) -> str:
     return " ".join(shlex.quote(a) for a in out + extra)
 
 
-def router_port_or_free(port: int) -> int:
+def port_or_free(port: int) -> int:
     """port if nothing listens on it, else any free one."""
     with socket.socket() as s:
         try:
