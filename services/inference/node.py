@@ -372,10 +372,8 @@ class Inference:
         preds: dict[int, tuple[float, float, float]] = {}
         if predictor is not None and windows:
             t0 = time.perf_counter()
-            if len(windows) == 1:  # the live path: one window, no batch to build
-                out = [predictor.predict(windows[0])]
-            else:
-                out = predictor.predict_batch(np.stack(windows))
+            out: list | np.ndarray  # one window (the live path, no batch to build) or a batch
+            out = [predictor.predict(windows[0])] if len(windows) == 1 else predictor.predict_batch(np.stack(windows))
             per = (time.perf_counter() - t0) / len(full)
             for i, d in zip(full, out):
                 preds[i] = as_tuple(d)
