@@ -264,7 +264,6 @@ def test_bridge_source_ros2_humble_receives_a_humble_node():
 def test_ros2dds_layout_same_fusion_as_a_bag():
     """zenoh-bridge-ros2dds keys (the topic under the bridge namespace, raw CDR, no attachment, no type
     in the key): Ros2Source gives the samples fuse() gives for the same messages decoded as a bag's."""
-    from odomlearn.common.io import bags
     from odomlearn.common.io.fusion import fuse
     from odomlearn.common.io.topic_map import MessageDecoder, streams_from_rows
     from odomlearn.common.odometry.robot import default_robot
@@ -273,20 +272,7 @@ def test_ros2dds_layout_same_fusion_as_a_bag():
 
     ts = ros2_peer.jazzy()
     messages, _ = ros2_peer.robot_messages(ts, 12.0, seed=5)
-    tm = bags.parse_topic_map(
-        {
-            "imu": {"topic": "/imu/data", "rotation": {"rpy_deg": list(ros2_peer.IMU_RPY_DEG)}},
-            "wheels": {
-                "topic": "/joint_states",
-                "type": "joint_state",
-                "joints": [
-                    {"name": "left_wheel_joint", "side": "left"},
-                    {"name": "right_wheel_joint", "side": "right"},
-                ],
-            },
-            "labels": {"topic": "/vio/odom"},
-        }
-    )
+    tm = design_topic_map()
     robot = default_robot()
     ep = f"tcp/127.0.0.1:{_free_port()}"
     with (
