@@ -144,7 +144,7 @@ class Inference:
         self.health = ModelHealth()
         self.unloaded: dict | None = None  # the last model unloaded for impossible steps (status)
         self.latency = LatencyLog()
-        self.step_time = LatencyLog()  # the whole handle() of a published sample (what --speed must fit)
+        self.step_time = LatencyLog()  # handle_many()'s time per sample, a batch's shared out (what --speed must fit)
         self.odom = Odometries(robot, ekf_noise=self.ekf_noise, gyro_bias=gyro_bias, fused=fused)
         self.state_path, self.state_max_gap, self.state_every = state_path, state_max_gap, state_every
         self._fresh_start = True  # the next sample is the first this process handles
