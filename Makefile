@@ -17,8 +17,10 @@ $(STAMP): pyproject.toml setup.py requirements/robot.txt requirements/full.txt
 	$(PY) -m pip install --quiet -e '.[test,dev]'
 	touch $(STAMP)
 
+# DEMO_ARGS adds flags, e.g. `make demo DEMO_ARGS=--view` (the live view beside it: docs/view.md).
+DEMO_ARGS ?=
 demo: $(STAMP)
-	$(VENV)/bin/odomlearn demo
+	$(VENV)/bin/odomlearn demo $(DEMO_ARGS)
 
 test: $(STAMP)
 	$(PY) -m pytest -q --durations=15
