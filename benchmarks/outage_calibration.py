@@ -53,10 +53,11 @@ from odomlearn.common.learning.online import OnlineConfig, OnlineLearner
 from odomlearn.common.learning.predictor import Predictor
 from odomlearn.common.learning.windowing import StreamWindow, make_windows
 from odomlearn.common.odometry.ekf import PlanarEkf, load_ekf_config
+from odomlearn.common.odometry.error_model import OutageWalks, Propagation, publishable
 from odomlearn.common.odometry.gyro_bias import compensate
 from odomlearn.common.odometry.outputs import Odometries
 from odomlearn.common.odometry.robot import default_robot
-from odomlearn.common.odometry.se2 import wrap_scalar
+from odomlearn.common.odometry.se2 import as_tuple, relative_scalar, wrap_scalar
 from odomlearn.common.sim.simulator import JackalSimulator
 from odomlearn.common.wire import codec
 from odomlearn.common.wire.channels import DT
@@ -64,7 +65,14 @@ from odomlearn.common.wire.messages import FusedSample, WeightSnapshot
 
 log = logging.getLogger("benchmark.outage")
 CHI2_95 = {3: 7.815, 2: 5.991, 1: 3.841}
-SOURCES = ("fused_learned", "fused_wheel", "ekf")
+SOURCES = ("fused_learned", "corrected", "fused_wheel", "ekf", "ekf_own_P")
+LABELS = {
+    "fused_learned": "fused (learned)",
+    "corrected": "corrected",
+    "fused_wheel": "fused (wheel)",
+    "ekf": "EKF",
+    "ekf_own_P": "EKF (own P)",
+}
 
 
 @dataclass
@@ -185,6 +193,7 @@ def run_seed(seed: int, args, robot, noise, gyro_bias, results: dict, params: di
         if not ends:
             continue
         last = max(ends.values())
+        service = copy.deepcopy(od)  # the whole service through the outage: the corrected odometry
         # Through the outage no label reaches the trainer (the snapshot out at its start predicts it
         # all) nor the bias estimator (the service freezes it once the fused odometry is in outage).
         bias = copy.deepcopy(od.bias)
@@ -195,11 +204,22 @@ def run_seed(seed: int, args, robot, noise, gyro_bias, results: dict, params: di
             bias.update(tr.u[k], None)
         u_out = compensate(tr.u[i + 1 : last + 1], applied)
         d_out = model.batch(np.concatenate([rows[i - T + 2 : i + 1], u_out]), int(model.owner[i]))  # i + 1 … last
+        at_end = {end: dur for dur, end in ends.items()}
+        for j, k in enumerate(range(i + 1, last + 1)):
+            for est in service.step(1, k, stamps[k], tr.u[k], None, d_out[j]):
+                if est.source == "model" and k in at_end:
+                    results[at_end[k]]["corrected"].add(_err(np.array(labels[k]), est.pose), est.covariance)
         for dur, end in ends.items():
             m = end - i
             branch(od, i, end, u_out[:m], d_out[:m], d_wheel, labels, stamps, robot, noise, gyro_bias, results[dur])
-    log.info("seed %d: fused status %s; gyro bias %s", seed, od.fused.status(), od.bias.status())
-    params[seed] = {k: m.params() for k, m in od.models.items()}
+    log.info(
+        "seed %d: fused status %s; gyro bias %s; frozen-bias fit %s",
+        seed,
+        od.fused.status(),
+        od.bias.status(),
+        od.frozen.status(),
+    )
+    params[seed] = {k: m.params() for k, m in od.models.items()} | {"frozen_bias": od.frozen.status()}
 
 
 def branch(od, i, end, u_out, d_out, d_wheel, labels, stamps, robot, noise, gyro_bias, res) -> None:
@@ -213,10 +233,21 @@ def branch(od, i, end, u_out, d_out, d_wheel, labels, stamps, robot, noise, gyro
             d = d_out[j] if learned else d_wheel[k]
             est = fz.step(stamps[k] * 1e-9, None, d, "learned" if learned else "wheel")
         res[name].add(_err(truth, est.pose), est.covariance)
+    # The EKF restarted at the last VIO pose: its published covariance (its fitted error model and
+    # the frozen-bias terms, as the service computes them) and its own filter P.
     ekf = PlanarEkf(noise, robot.track_eff, start=labels[i], gyro_bias=gyro_bias)
+    prop, walks = Propagation(labels[i], 1, robot.sample_period), OutageWalks(labels[i])
+    f = od.fused
     for j in range(end - i):
+        prev = as_tuple(ekf.pose)
+        walks.update((j + 1) * DT > od.fused_cfg.stale_after + 1e-9, prev, f.rate_var, f.rate_walk)
         pose, P = ekf.step(u_out[j], robot.sample_period)
-    res["ekf"].add(_err(truth, tuple(pose)), P)
+        prop.step(relative_scalar(prev, as_tuple(pose)))
+        walks.step(prop.pose, DT, DT)
+    m = od.models["ekf"]
+    fitted = prop.covariance([m.theta], intercept=m.label_noise) + walks.covariance(prop.pose, f.rate_walk)
+    res["ekf"].add(_err(truth, tuple(pose)), publishable(fitted))
+    res["ekf_own_P"].add(_err(truth, tuple(pose)), P)
 
 
 def _err(truth: np.ndarray, pose) -> np.ndarray:
@@ -307,7 +338,9 @@ def _load_raw(path: str) -> dict[float, dict[str, Trials]]:
 
 def plot(results: dict[float, dict[str, Trials]], path: str) -> None:
     """Left: the fraction inside the 95 % ellipsoid per duration and source, the goal's band shaded.
-    Right: the fused (learned) odometry's NEES distribution per duration against χ²(3)."""
+    Middle and right: reliability diagrams of the fused (learned) and the corrected odometry (the
+    fraction of end-of-outage errors inside the ellipsoid of each nominal level, 50–99 %, per
+    duration; on the diagonal if calibrated, above it if conservative)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -315,31 +348,33 @@ def plot(results: dict[float, dict[str, Trials]], path: str) -> None:
     from scipy.stats import chi2
 
     durations = sorted(results)
-    labels = {"fused_learned": "fused (learned)", "fused_wheel": "fused (wheel)", "ekf": "EKF"}
-    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2))
+    fig, (a, *rel) = plt.subplots(1, 3, figsize=(15, 4.4))
     a.axhspan(90, 98, color="tab:green", alpha=0.15, label="goal 90–98 %")
-    style = {"fused_learned": ("o-", 3, 9), "fused_wheel": ("s-", 2, 6), "ekf": ("^--", 1, 6)}  # EKF under the others
+    style = {"fused_learned": ("o-", 5, 9), "corrected": ("D-", 4, 7), "fused_wheel": ("s-", 3, 6), "ekf": ("^-", 2, 6)}
+    style["ekf_own_P"] = ("v--", 1, 6)  # under the others
     for s in SOURCES:
         fmt, z, ms = style[s]
         inside = [100 * results[d][s].summary()["inside95"] for d in durations]
-        a.plot(durations, inside, fmt, label=labels[s], zorder=z, markersize=ms)
+        a.plot(durations, inside, fmt, label=LABELS[s], zorder=z, markersize=ms)
     a.set_xscale("log")
     a.minorticks_off()
     a.set_xticks(durations, [f"{d:g}" for d in durations])
     a.set_xlabel("outage [s]")
     a.set_ylabel("end-of-outage errors inside the 95 % ellipsoid [%]")
     a.set_ylim(0, 101)
-    a.legend(loc="lower left")
-    x = np.linspace(0, 20, 400)
-    b.plot(x, chi2.cdf(x, 3), "k--", label="χ²(3): calibrated")
-    for d in durations:
-        nees = np.sort(results[d]["fused_learned"].summary(full=True)["nees"])
-        b.step(nees, np.arange(1, len(nees) + 1) / len(nees), where="post", label=f"{d:g} s")
-    b.axvline(CHI2_95[3], color="gray", lw=0.8)
-    b.set_xlim(0, 20)
-    b.set_xlabel("NEES (3 DOF) of the fused (learned) odometry")
-    b.set_ylabel("fraction of outages")
-    b.legend(loc="lower right")
+    a.legend(loc="lower left", fontsize=8)
+    levels = np.linspace(0.5, 0.99, 50)
+    for ax, src in zip(rel, ("fused_learned", "corrected")):
+        ax.plot(100 * levels, 100 * levels, "k--", lw=1, label="calibrated")
+        for d in durations:
+            nees = results[d][src].summary(full=True)["nees"]
+            ax.plot(100 * levels, [100 * np.mean(nees <= chi2.ppf(q, 3)) for q in levels], label=f"{d:g} s")
+        ax.set_xlim(50, 100)
+        ax.set_ylim(0, 101)
+        ax.set_xlabel("nominal level of the ellipsoid (3 DOF) [%]")
+        ax.set_ylabel("errors inside [%]")
+        ax.set_title(f"reliability: {LABELS[src]}")
+        ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

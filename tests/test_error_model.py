@@ -12,8 +12,10 @@ from odomlearn.common.odometry.error_model import (
     LEARNED_PRIOR,
     N_PARAMS,
     PARAMS,
+    EndedWalks,
     ErrorModel,
     ErrorModelConfig,
+    OutageWalks,
     Propagation,
     RateWalk,
     covariance,
@@ -164,3 +166,33 @@ def test_rate_walk_is_its_definition_and_its_constant_part_the_bias_basis():
         RateWalk.from_state(walk.state()).covariance(poses[-1], p, q).tolist()
         == walk.covariance(poses[-1], p, q).tolist()
     )
+
+
+def test_ended_walks_keep_what_each_outage_cost_as_the_robot_drives_on():
+    """An outage's RateWalk, ended and baked into EndedWalks, gives at every later position what the
+    walk itself gives with no more gyro steps (its heading error stays, its lever arm grows); two
+    outages add; OutageWalks begins and ends them on the freeze flag and survives a state round trip."""
+    rng = np.random.default_rng(7)
+    d = np.column_stack([rng.uniform(0, 0.016, 900), rng.normal(0, 1e-3, 900), rng.normal(0, 0.02, 900)])
+    start, p, q = (12.0, -7.0, 0.3), 3e-8, 4e-10
+    prop, walks = Propagation(start), OutageWalks(start)
+    first, second = RateWalk(start), None
+    for k in range(900):
+        frozen = k < 300 or 500 <= k < 700
+        if k == 500:
+            second = RateWalk(prop.pose)
+        walks.update(frozen, prop.pose, p, q)
+        pose = prop.step(d[k])
+        walks.step(pose, DT, DT)
+        for w, on in ((first, k < 300), (second, 500 <= k < 700)):
+            if w is not None:
+                w.step(pose, DT if on else 0.0, DT if on else 0.0)
+    assert second is not None
+    walks.update(False, prop.pose, p, q)
+    ref = first.covariance(prop.pose, p, q) + second.covariance(prop.pose, p, q)
+    assert np.allclose(walks.covariance(prop.pose, q), ref, rtol=1e-7, atol=1e-16)
+    ended = EndedWalks(start)
+    ended.add(first, p, q)
+    assert np.allclose(ended.covariance(prop.pose), first.covariance(prop.pose, p, q), rtol=1e-7, atol=1e-16)
+    again = OutageWalks.from_state(walks.state())
+    assert again.covariance(prop.pose, q).tolist() == walks.covariance(prop.pose, q).tolist()

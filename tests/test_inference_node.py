@@ -256,7 +256,9 @@ def test_every_source_has_a_covariance_that_grows_open_loop(node, outputs):
         # Open loop after the first sample (the only VIO pose): the position uncertainty grows.
         var_xy = [o.covariance[0] + o.covariance[4] for o in out[src][1:]]
         assert all(b > a for a, b in zip(var_xy, var_xy[1:])), src
-    assert out["ekf"][0].covariance == pytest.approx([1e-9, 0, 0, 0, 1e-9, 0, 0, 0, 1e-9])  # the EKF's own P0
+    # The EKF publishes its path's fitted error model (before any fit: the prior's VIO noise), not its P.
+    assert out["ekf"][0].covariance == pytest.approx([1e-5, 0, 0, 0, 1e-5, 0, 0, 0, 1e-5])
+    assert out["ekf"][0].covariance == out["wheel"][0].covariance
     fused = out["fused"]
     assert fused[0].driven_by == "vio" and fused[0].vio_age == 0.0
     assert all(o.driven_by == "wheel" and o.fallback and o.vio_age > 0 for o in fused[1:])  # no model loaded

@@ -147,3 +147,19 @@ def test_a_start_without_vio_anchors_every_source_on_the_first_vio_pose_accepted
             p = out[i]["fused"].pose
             assert np.hypot(p[0] - vio[0], p[1] - vio[1]) < 1e-9, i
     assert np.hypot(*labels[start + 5][:2]) > 0.5  # the case that matters: VIO far from the origin
+
+
+def test_an_outage_leaves_its_frozen_bias_term_on_the_open_loop_gyro_headings(drive):
+    """Through the dark room the bias estimate is frozen: the corrected and EKF covariances carry its
+    heading drift (a walk begun at the freeze), and keep what it cost once VIO is back."""
+    robot, tr, _, _ = drive
+    od = Odometries(robot)
+    during = feed(od, drive, 0, int(45 / 0.04))
+    assert od.bias.frozen and od.walks["model"].walk is not None and od.walks["ekf"].walk is not None
+    q = od.fused.rate_walk
+    walk_tt = od.walks["model"].covariance(od.corrected.pose, q)[2, 2]
+    assert walk_tt > 0 and during[int(45 / 0.04) - 1]["model"].covariance[2, 2] > walk_tt
+    feed(od, drive, int(45 / 0.04), len(tr))
+    assert not od.bias.frozen and od.walks["model"].walk is None
+    assert od.walks["model"].covariance(od.corrected.pose, q)[2, 2] >= walk_tt  # the heading error stays
+    assert od.status()["frozen_bias"]["fitted"] is False  # 60 s of VIO: the configured terms are used

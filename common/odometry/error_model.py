@@ -54,6 +54,8 @@ __all__ = [
     "ErrorModel",
     "Propagation",
     "RateWalk",
+    "EndedWalks",
+    "OutageWalks",
     "PARAMS",
     "N_PARAMS",
     "covariance",
@@ -366,6 +368,82 @@ class RateWalk:
         if len(o) != 2 or not all(math.isfinite(float(v)) for v in o):
             raise ValueError("rate walk: bad origin")
         return cls((float(o[0]), float(o[1]), 0.0), d["sums"])
+
+
+class EndedWalks:
+    """The RateWalk terms of dead-reckonings that have ended, kept by an open-loop odometry (the
+    corrected one keeps the heading error of every outage it crossed with a frozen bias estimate).
+    Each is quadratic in the end position, p and q fixed when it ended, so their sum is six 3×3
+    coefficients about one origin: O(1) however many outages a session has."""
+
+    def __init__(self, origin=(0.0, 0.0, 0.0), coef=None) -> None:
+        self.origin = (float(origin[0]), float(origin[1]))
+        self.c = np.zeros((6, 3, 3)) if coef is None else np.asarray(coef, dtype=float).reshape(6, 3, 3)
+        if not np.all(np.isfinite(self.c)):
+            raise ValueError("ended walks: non-finite coefficients")
+
+    def add(self, walk: RateWalk, p: float, q: float) -> None:
+        ox, oy = self.origin
+        f = lambda dx, dy: walk.covariance((ox + dx, oy + dy), p, q)  # noqa: E731
+        f00, fp0, fm0, f0p, f0m, fpp = f(0, 0), f(1, 0), f(-1, 0), f(0, 1), f(0, -1), f(1, 1)
+        cx, cxx = 0.5 * (fp0 - fm0), 0.5 * (fp0 + fm0) - f00
+        cy, cyy = 0.5 * (f0p - f0m), 0.5 * (f0p + f0m) - f00
+        self.c += np.stack([f00, cx, cy, cxx, cyy, fpp - f00 - cx - cy - cxx - cyy])
+
+    def covariance(self, pose) -> np.ndarray:
+        X, Y = float(pose[0]) - self.origin[0], float(pose[1]) - self.origin[1]
+        c = self.c
+        return c[0] + X * c[1] + Y * c[2] + X * X * c[3] + Y * Y * c[4] + X * Y * c[5]
+
+    def state(self) -> dict:
+        return {"origin": list(self.origin), "coef": self.c.ravel().tolist()}
+
+    @classmethod
+    def from_state(cls, d: dict) -> EndedWalks:
+        o = d["origin"]
+        if len(o) != 2 or not all(math.isfinite(float(v)) for v in o):
+            raise ValueError("ended walks: bad origin")
+        return cls((float(o[0]), float(o[1])), d["coef"])
+
+
+class OutageWalks:
+    """The frozen-bias heading terms of one open-loop odometry: the RateWalk of the outage under way
+    (begun with the estimate's variance p when the bias estimate froze) and the EndedWalks of those
+    it has crossed. The walk's density q is passed at use (it is fitted online)."""
+
+    def __init__(self, origin=(0.0, 0.0, 0.0)) -> None:
+        self.walk: RateWalk | None = None
+        self.p = 0.0
+        self.ended = EndedWalks(origin)
+
+    def update(self, frozen: bool, pose, p: float, q: float) -> None:
+        """Before the step of a sample: begin a walk when the estimate freezes, end it when it thaws."""
+        if frozen and self.walk is None:
+            self.walk, self.p = RateWalk(pose), float(p)
+        elif not frozen and self.walk is not None:
+            self.ended.add(self.walk, self.p, q)
+            self.walk = None
+
+    def step(self, pose_after, w: float, g: float) -> None:
+        if self.walk is not None:
+            self.walk.step(pose_after, w, g)
+
+    def covariance(self, pose, q: float) -> np.ndarray:
+        P = self.ended.covariance(pose)
+        return P if self.walk is None else P + self.walk.covariance(pose, self.p, q)
+
+    def state(self) -> dict:
+        return {"walk": None if self.walk is None else self.walk.state(), "p": self.p, "ended": self.ended.state()}
+
+    @classmethod
+    def from_state(cls, d: dict) -> OutageWalks:
+        w = cls()
+        w.walk = None if d["walk"] is None else RateWalk.from_state(d["walk"])
+        w.p = float(d["p"])
+        if not (math.isfinite(w.p) and w.p >= 0.0):
+            raise ValueError("outage walks: bad p")
+        w.ended = EndedWalks.from_state(d["ended"])
+        return w
 
 
 def basis(d, X: float, Y: float) -> np.ndarray:

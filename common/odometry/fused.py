@@ -37,14 +37,16 @@ difference is the dead-reckoning's error, so the fused pose *re-anchors* on VIO 
 ``reanchors``), as a filter fusing an absolute pose would. After an outage too long for any of the
 check's stretches, or after a jump, VIO may have relocalised, and the hand-over is gradual.
 
-**Covariance.** Following VIO: diag(vio_std²) plus the square of what is still to be corrected.
+**Covariance.** Following VIO: the noise of one VIO pose plus the square of what is still to be
+corrected; that noise is the dead-reckoners' fitted one (their windows' two-ended constants, halved)
+once the learned model has been fitted, ``vio_std_xy`` / ``vio_std_theta`` before.
 Dead-reckoning: the covariance when it began, propagated with its lever arm, plus the error model
 of each step's source propagated through the integration (common/odometry/error_model.Propagation),
 plus the VIO noise of the pose it will be compared with, plus the heading-rate error of the gyro-bias
 estimate frozen for the outage (error_model.RateWalk: the estimate's own variance when dead-reckoning
-began, ``rate_var``, and the estimator's bias random walk, ``rate_walk``, on the learned steps, whose
-heading is the compensated gyro's); lost samples add the motion the robot could have made (its
-velocity limits) in the time they cover.
+began, ``rate_var``, and the bias random walk, ``rate_walk``, on the learned steps, whose heading is
+the compensated gyro's; both as the owner fits them online: common/odometry/frozen_bias.py); lost
+samples add the motion the robot could have made (its velocity limits) in the time they cover.
 
 **Gaps.** Up to ``bridge_gap`` seconds of lost samples are bridged at the step's own velocity (the
 dead-reckoning step covers them, as every other source's does); a longer gap is not integrated
@@ -91,8 +93,8 @@ class FusedConfig:
     max_correction_rate: float = 0.1  # [rad/s] … or turns faster than this
     done_xy: float = 1e-4  # [m] a correction smaller than this is complete
     done_theta: float = 1e-4  # [rad]
-    vio_std_xy: float = 0.01  # [m] std of a followed VIO pose (the published covariance)
-    vio_std_theta: float = 0.01  # [rad]
+    vio_std_xy: float = 0.01  # [m] std of a followed VIO pose until the learned error model is fitted
+    vio_std_theta: float = 0.01  # [rad] (then the fitted VIO noise is published)
 
     def __post_init__(self) -> None:
         if self.converge_time is None and self.converge_distance is None:
@@ -187,6 +189,13 @@ class FusedOdometry:
     # -- helpers -----------------------------------------------------------------------------
     def _thetas(self) -> list[np.ndarray]:
         return [self.models[k].theta for k in DEAD_RECKONING]
+
+    def _p_vio(self) -> np.ndarray:
+        """Covariance of a followed VIO pose: its noise as fitted online (what the dead-reckoners'
+        windows measure of VIO) once the learned model has been fitted; the configured one before."""
+        if self.models["learned"].fitted:
+            return np.diag(self._noise())
+        return self.P_vio.copy()
 
     def _noise(self) -> np.ndarray:
         """Label noise of one VIO pose: half the fitted two-ended constants of the learned model."""
@@ -311,7 +320,7 @@ class FusedOdometry:
             self.pose, self.t_good, self.following, self._vio_last = vio, t, True, vio
             self.vio_prev, self.t_vio_prev = vio, t
             self.gate = Propagation(vio, len(DEAD_RECKONING), self.dt)
-            self.cov = self.P_vio.copy()
+            self.cov = self._p_vio()
         else:  # no VIO yet: the odom frame starts at the origin, dead-reckoned
             self.pose = (0.0, 0.0, 0.0)
             self.dr = Propagation(self.pose, len(DEAD_RECKONING), self.dt)
@@ -353,7 +362,7 @@ class FusedOdometry:
             self.reanchors += 1
             self.pose, self.progress = vio, 1.0
             self.t_good, self._vio_last, self.following, self.dr, self.walk = t, vio, True, None, None
-            self.cov = self.P_vio.copy()
+            self.cov = self._p_vio()
             return (0.0, 0.0, 0.0), motion
         else:  # the first accepted pose after dead-reckoning: still dead-reckoned; the correction begins next
             motion = self._dead_reckon(delta, kind, dt_s, k)  # its pose and covariance: the outage's end
@@ -375,7 +384,7 @@ class FusedOdometry:
         self.t_good, self._vio_last, self.following, self.dr, self.walk = t, vio, True, None, None
         pending = (pose[0] - vio[0], pose[1] - vio[1], wrap_scalar(pose[2] - vio[2]))
         if not resumed:
-            self.cov = self.P_vio + np.diag(np.square(pending))
+            self.cov = self._p_vio() + np.diag(np.square(pending))
         return pending, motion
 
     def _continuous(self) -> bool:

@@ -2,7 +2,7 @@
 
     corrected  the learned δx (the kinematic fallback, flagged, while no model can predict), open-loop
     wheel      the robot description's stock wheel odometry, open-loop
-    ekf        the planar EKF baseline (common/odometry/ekf.py) with its own covariance
+    ekf        the planar EKF baseline (common/odometry/ekf.py), open-loop
     fused      VIO while healthy, the learned δx through outages (common/odometry/fused.py)
 
 All start at the first VIO pose seen (the origin if the first sample has none); a new stream (a
@@ -14,9 +14,13 @@ learned and wheel δ scaled, the EKF predicting over them) and every covariance 
 robot could have made meanwhile (its velocity limits). A longer gap is never integrated across:
 the open-loop sources restart from the sample's VIO pose if it has one that the label check does not
 refuse (``gap_restarts``), else hold their pose (``gap_holds``), their covariance grown the same
-way; the fused odometry holds and hands over to VIO when it is accepted again. The covariance of the corrected and wheel
-odometries is their online-fitted error model (common/odometry/error_model.py) propagated from the
-anchor; the fits use only VIO poses the fused odometry accepted (a VIO jump never enters them).
+way; the fused odometry holds and hands over to VIO when it is accepted again. The covariance of the corrected, wheel
+and EKF odometries is their online-fitted error model (common/odometry/error_model.py) propagated
+from the anchor (the EKF's own P is not published: its process noise is tuned for its path, and its
+σ is metres for centimetres of error); the fits use only VIO poses the fused odometry accepted (a
+VIO jump never enters them). The corrected odometry adds, for every outage it crossed, the heading
+drift of the bias estimate frozen there (error_model.RateWalk, kept as EndedWalks once it ends), the
+terms of the frozen-bias fit (common/odometry/frozen_bias.py), as the fused odometry does.
 The gyro-bias estimator (common/odometry/gyro_bias.py) is fed the same accepted VIO headings and is
 frozen while VIO is out; its estimate before each sample compensates that sample's wz for the EKF (and,
 in the service, for the model's window), as everywhere else (docs/model.md).
@@ -44,9 +48,11 @@ from odomlearn.common.odometry.error_model import (
     WHEEL_PRIOR,
     ErrorModel,
     ErrorModelConfig,
+    OutageWalks,
     Propagation,
     publishable,
 )
+from odomlearn.common.odometry.frozen_bias import FrozenBiasFit
 from odomlearn.common.odometry.fused import FusedConfig, FusedOdometry
 from odomlearn.common.odometry.gyro_bias import GyroBiasConfig, GyroBiasEstimator, compensate
 from odomlearn.common.odometry.kinematics import gyro_wheel_step
@@ -115,15 +121,16 @@ class Odometries:
         self.stream: int | None = None
         self.seq: int | None = None
         self.stamp: int | None = None
-        self.models = {
-            "learned": ErrorModel(LEARNED_PRIOR, self.em_cfg),
-            "wheel": ErrorModel(WHEEL_PRIOR, self.em_cfg),
-        }
+        self.models = _fresh_models(self.em_cfg)
         self.fused = self._fused_machine(self.models)
         self.bias = GyroBiasEstimator(self.bias_cfg, self.dt)
+        self.frozen = FrozenBiasFit(self.bias_cfg)
         self.corrected: Propagation | None = None
         self.wheel: Propagation | None = None
         self.ekf: PlanarEkf | None = None
+        self.ekf_prop: Propagation | None = None  # the EKF's path as steps: its fitted covariance
+        # The frozen-bias heading terms of the open-loop sources whose heading is the compensated gyro's.
+        self.walks = {"model": OutageWalks(), "ekf": OutageWalks()}
 
     def _fused_machine(self, models: dict[str, ErrorModel]) -> FusedOdometry:
         return FusedOdometry(
@@ -171,7 +178,8 @@ class Odometries:
         if d_wheel is None:
             d_wheel = self.robot.wheel_step(u[0], u[1])
         fallback = d_model is None
-        u_comp = compensate(u, self.bias.bias)  # wz − the estimate before this sample: the EKF's input
+        b_applied = self.bias.bias
+        u_comp = compensate(u, b_applied)  # wz − the estimate before this sample: the EKF's input
         d_corr = self.fallback_delta(u_comp) if d_model is None else as_tuple(d_model)
         zero = (0.0, 0.0, 0.0)
         first = self.corrected is None
@@ -184,7 +192,10 @@ class Odometries:
             lost = self.fused.lost_motion(missing)
             for m in self.models.values():
                 m.reset_windows()
-        self.fused.rate_var = self.bias.std**2  # what an outage beginning now freezes with the estimate
+        # What an outage beginning now freezes with the estimate: its error variance and the bias walk,
+        # as measured by acting out freezes while VIO is healthy (the configured ones until fitted).
+        self.fused.rate_var = self.frozen.k * self.bias.std**2
+        self.fused.rate_walk = self.frozen.q
         # The label check (inside the fused odometry) compares VIO with the wheels' speed and the gyro.
         sensor = (0.5 * (float(u[0]) + float(u[1])), float(u_comp[7]))
         never_vio = self.fused.t_good is None  # no VIO pose accepted yet: the odom frame is a placeholder
@@ -203,10 +214,16 @@ class Odometries:
             self.corrected.inject(lost)
             self.wheel.inject(lost)
             self.ekf.inject(lost)
+            assert self.ekf_prop is not None
+            self.ekf_prop.inject(lost)
         scaled = lambda d: d if k == 1 else (d[0] * k, d[1] * k, d[2] * k)  # noqa: E731
         moved = not first and restart is None
+        # The bias estimate freezes for an outage: the gyro headings drift; what it cost stays after.
+        self.walks["model"].update(fe.outage, self.corrected.pose, self.fused.rate_var, self.fused.rate_walk)
+        self.walks["ekf"].update(fe.outage, as_tuple(self.ekf.pose), self.fused.rate_var, self.fused.rate_walk)
         if moved:
             self.corrected.step(scaled(d_corr), _KINEMATIC if fallback else _LEARNED)
+            self.walks["model"].step(self.corrected.pose, k * self.dt, 0.0 if fallback else k * self.dt)
         yield Estimate("model", self.corrected.pose, scaled(d_corr) if moved else zero, self._cov_corrected(), fallback)
         yield Estimate(
             "fused",
@@ -221,31 +238,55 @@ class Odometries:
         good = label if fe.driven_by == "vio" else None  # only what the fused odometry accepted
         self.bias.frozen = fe.outage
         self.bias.update(u, None if good is None else good[2], contiguous=missing == 0)
+        self.frozen.update(  # the corrected odometry's heading step, as if the estimate had frozen earlier
+            t,
+            float(d_corr[2]),
+            b_applied,
+            self.dt,
+            None if good is None else good[2],
+            self.bias.bias,
+            self.bias.std**2,
+            contiguous=missing == 0,
+        )
         if not moved:
             yield Estimate("wheel", self.wheel.pose, zero, self._cov_wheel())
-            yield Estimate("ekf", as_tuple(self.ekf.pose), zero, self.ekf.covariance)
+            yield Estimate("ekf", as_tuple(self.ekf.pose), zero, self._cov_ekf())
             return
         self.models["learned"].observe(t, self.corrected, good, kind=_LEARNED)
         self.wheel.step(scaled(d_wheel))
         self.models["wheel"].observe(t, self.wheel, good)
         yield Estimate("wheel", self.wheel.pose, scaled(d_wheel), self._cov_wheel())
         prev_ekf = as_tuple(self.ekf.pose)
-        ekf_pose, ekf_cov = self.ekf.step(u_comp, self.dt * k)
+        ekf_pose, _ = self.ekf.step(u_comp, self.dt * k)
         pose = as_tuple(ekf_pose)
-        # The EKF's own covariance, its heading variance capped at π² like every other (beyond that
-        # the heading is unknown; its open-loop P grows without bound).
-        yield Estimate("ekf", pose, relative_scalar(prev_ekf, pose), publishable(ekf_cov))
+        step = relative_scalar(prev_ekf, pose)
+        assert self.ekf_prop is not None
+        self.ekf_prop.step(step)
+        self.walks["ekf"].step(pose, k * self.dt, k * self.dt)
+        self.models["ekf"].observe(t, self.ekf_prop, good)
+        yield Estimate("ekf", pose, step, self._cov_ekf())
 
     def _anchor(self, start: Pose) -> None:
         """(Re)start the open-loop odometries at a pose: the first sample's, or after a long gap."""
         self.corrected = Propagation(start, 2, self.dt)
         self.wheel = Propagation(start, 1, self.dt)
         self.ekf = PlanarEkf(self.ekf_noise, self.robot.track_eff, start=start, gyro_bias=self.gyro_bias)
+        self.ekf_prop = Propagation(start, 1, self.dt)
+        self.walks = {"model": OutageWalks(start), "ekf": OutageWalks(start)}
 
     def _cov_corrected(self) -> np.ndarray:
         assert self.corrected is not None
         th = [self.models["learned"].theta, self.models["wheel"].theta]
-        return publishable(self.corrected.covariance(th, intercept=self.models["learned"].label_noise))
+        P = self.corrected.covariance(th, intercept=self.models["learned"].label_noise)
+        return publishable(P + self.walks["model"].covariance(self.corrected.pose, self.fused.rate_walk))
+
+    def _cov_ekf(self) -> np.ndarray:
+        """The EKF's path under its own fitted error model, like the wheel odometry's: its filter P
+        only says what its tuned process noise implies (metres of σ for centimetres of error)."""
+        assert self.ekf_prop is not None
+        m = self.models["ekf"]
+        P = self.ekf_prop.covariance([m.theta], intercept=m.label_noise)
+        return publishable(P + self.walks["ekf"].covariance(self.ekf_prop.pose, self.fused.rate_walk))
 
     def _cov_wheel(self) -> np.ndarray:
         assert self.wheel is not None
@@ -258,6 +299,7 @@ class Odometries:
             "fused": self.fused.status(),
             "error_model": {k: m.status() for k, m in self.models.items()},
             "gyro_bias": self.bias.status(),
+            "frozen_bias": self.frozen.status(),
             "lost_samples": self.lost_samples,
             "integrated": self.integrated,
             "gap_restarts": self.gap_restarts,
@@ -285,17 +327,20 @@ class Odometries:
             "fused": self.fused.state(),
             "bias": self.bias.state(),
             "lost_samples": self.lost_samples,
+            "ekf_prop": None if self.ekf_prop is None else self.ekf_prop.state(),
+            "walks": {k: w.state() for k, w in self.walks.items()},
         }
         if models:
             st["models"] = {k: m.state() for k, m in self.models.items()}
             st["labels"] = self.fused.check.state()
+            st["frozen_bias"] = self.frozen.state()
         return st
 
     def restore(self, raw: dict, recent: dict | None = None) -> None:
         """Continue from state(); recent: a newer state(models=False) of the same stream, applied over
         it (ignored if it is not newer). Raises ValueError (one line) if the state cannot be used."""
         st = _validated(raw)
-        saved_models, saved_labels = st.models, st.labels
+        saved_models, saved_labels, saved_frozen = st.models, st.labels, st.frozen_bias
         if saved_models is None:
             raise ValueError("no error models in the state")
         if st.robot != self.robot.name:
@@ -306,8 +351,10 @@ class Odometries:
                 st = r
         try:
             models = {k: ErrorModel.from_state(v) for k, v in saved_models.items()}
-            if set(models) != {"learned", "wheel"}:
-                raise ValueError("error models missing")
+            # States saved before the EKF had its own fit: it starts one afresh.
+            models = _fresh_models(self.em_cfg, only={"ekf"} - set(models)) | models
+            if set(models) != set(_PRIORS):
+                raise ValueError("error models missing or unknown")
             fused = self._fused_machine(models)
             fused.restore(st.fused)
             if saved_labels is not None:
@@ -316,10 +363,22 @@ class Odometries:
             ekf = PlanarEkf(self.ekf_noise, self.robot.track_eff, gyro_bias=self.gyro_bias)
             ekf.restore(st.ekf_state, st.ekf_cov)
             bias = GyroBiasEstimator.from_state(st.bias)
+            frozen = FrozenBiasFit(self.bias_cfg) if saved_frozen is None else FrozenBiasFit.from_state(saved_frozen)
+            frozen.break_link()  # its open probes lost the samples in between: the fit stays
+            ekf_prop = (
+                Propagation(as_tuple(ekf.pose), 1, self.dt)
+                if st.ekf_prop is None
+                else Propagation.from_state(st.ekf_prop)
+            )
+            walks = {k: OutageWalks(corrected.pose) for k in ("model", "ekf")}
+            walks |= {k: OutageWalks.from_state(v) for k, v in (st.walks or {}).items()}
+            if set(walks) != {"model", "ekf"}:
+                raise ValueError("unknown outage walks")
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"inconsistent ({exc})") from None
-        self.models, self.fused, self.bias = models, fused, bias
-        self.corrected, self.wheel, self.ekf = corrected, wheel, ekf
+        self.models, self.fused, self.bias, self.frozen = models, fused, bias, frozen
+        self.corrected, self.wheel, self.ekf, self.ekf_prop = corrected, wheel, ekf, ekf_prop
+        self.walks = walks
         self.stream, self.seq, self.stamp = st.stream, st.seq, st.stamp
         self.lost_samples = st.lost_samples
         self.restored = True
@@ -359,6 +418,18 @@ class SavedState(BaseModel):
     fused: dict[str, Any]
     bias: dict[str, Any]
     lost_samples: Annotated[int, Field(ge=0)] = 0
+    # Absent in states saved before they existed (then started afresh):
+    ekf_prop: dict[str, Any] | None = None
+    walks: dict[str, dict[str, Any]] | None = None
+    frozen_bias: dict[str, Any] | None = None  # the full part only
+
+
+_PRIORS = {"learned": LEARNED_PRIOR, "wheel": WHEEL_PRIOR, "ekf": LEARNED_PRIOR}  # the EKF's heading is the gyro's too
+
+
+def _fresh_models(cfg: ErrorModelConfig, only: set[str] | None = None) -> dict[str, ErrorModel]:
+    """The error models of the open-loop sources (all, or only those named), before any fit."""
+    return {k: ErrorModel(p, cfg) for k, p in _PRIORS.items() if only is None or k in only}
 
 
 def _validated(raw: dict) -> SavedState:
