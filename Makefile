@@ -45,7 +45,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/compute.py
 	$(PY) benchmarks/latency.py
 
-# The fused odometry's covariance at the end of VIO outages (about 12 min, so not in bench; docs/fused.md).
+# The covariances at the end of VIO outages (about 17 min, so not in bench; docs/fused.md).
 bench-outage: $(STAMP)
 	@mkdir -p var
 	nice -n 5 $(PY) benchmarks/outage_calibration.py --seeds 1 2 3 --json var/outage_calibration.json \

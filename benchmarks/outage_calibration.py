@@ -12,16 +12,21 @@ off the running service: the fused odometry is copied and fed the samples with t
 the bias estimate frozen as the service freezes it; at the end it is compared with the VIO pose there
 (the error the hand-over then removes). This is the VIO-outage protocol of `odomlearn eval`
 (tools/evaluation/outage.py: states frozen at the start, errors against VIO at the end, durations
-sharing their starts) on the live service's state, whose covariance it checks. Three dead-reckonings per outage:
+sharing their starts) on the live service's state, whose covariance it checks. Five rows per outage:
 
     fused (learned)  the fused odometry as it is, driven by the learned δx
-    fused (wheel)    the same state driven by the raw wheel δ (a worst case: without a model the
+    corrected        the corrected odometry as published (open-loop since the drive's start: the
+                     whole service is copied and run through the outage, VIO hidden)
+    fused (wheel)    the same fused state driven by the raw wheel δ (a worst case: without a model the
                      service now dead-reckons with the gyro-wheel prior, which is better)
-    EKF              the EKF baseline restarted at the last VIO pose with its own covariance
+    EKF              the EKF baseline restarted at the last VIO pose, with the covariance the service
+                     publishes for it (its path's fitted error model and the frozen-bias terms)
+    EKF (own P)      the same EKF under its own filter covariance (not published: for comparison)
 
 Reported per duration: the fraction of end-of-outage errors inside the 95 % ellipsoid of the
 source's covariance (3 DOF: NEES ≤ 7.81; also position alone ≤ 5.99 and heading alone ≤ 3.84), the
-mean NEES (3 if calibrated), median errors. The goal for the fused odometry is 90–98 % inside.
+mean NEES (3 if calibrated), median errors. The goal for the fused and the corrected odometry is
+90–98 % inside with a mean NEES of 2–4.
 Outages branched from one drive overlap in time and share that drive's model errors: the effective
 number of independent outages is smaller than n, the more so the longer the outage.
 
@@ -30,8 +35,9 @@ number of independent outages is smaller than n, the more so the longer the outa
     python benchmarks/outage_calibration.py --from-raw FILE.npz [--plot FILE.png]   # figures again, no run
 
 One line per duration and source (per-component mean NEES: 2 for position and 1 for heading if
-calibrated); about 12 minutes on the shared 2-core machine (run it with nice -n 5; --cache DIR keeps
-the trained snapshots for a rerun, which then takes about 11). Results: docs/fused.md.
+calibrated); about 17 minutes on the shared 2-core machine (run it with nice -n 5; --cache DIR keeps
+the trained snapshots for a rerun, which then takes about 15), half of it running the whole service
+through each outage for the corrected row. Results: docs/fused.md.
 """
 
 from __future__ import annotations

@@ -14,11 +14,11 @@ heading VIO turned through, is the error an outage beginning there would have ha
     e(H) = Σ (δθ + (b̂ − b̂₀)·dt) − Δθ_VIO,   E[e²] = c₀ + c₁·H + k·p₀·H² + q·H³/3
 
 (c₀ the two VIO headings' noise, c₁ white noise per second: the gyro's, VIO's heading walk; k·p₀ the
-frozen estimate's error, q the walk of what the estimate tracks). The steps are the learned model's,
-so a gyro scale error the model corrects is not taken for bias drift. What the estimate tracks is
-not only the bias: on the simulated Jackal (a 1 % gyro scale error) it follows scale × turn rate
-too, moves 5× more than the bias walks, and a frozen estimate costs that much more heading; the
-fit sees it, the configuration cannot. Its turn-related part may also be in the learned error model
+frozen estimate's error, q the walk of what the estimate tracks). The steps are the corrected
+odometry's, what an outage integrates. What the estimate tracks is not only the bias: on the
+simulated Jackal (a 1 % gyro scale error) it follows scale × turn rate too, the fitted walk is
+1.6–10× the simulator's bias walk, and a frozen estimate costs that much more heading; the fit sees
+it, the configuration cannot (docs/fused.md). Its turn-related part may also be in the learned error model
 (its persistent rotation terms): counted twice, which errs on the conservative side. Terms per
 radian turned were tried and dropped: on steady turning they are collinear with the time terms.
 Weighted least squares on e² (weights 1/(2 m²), m the predicted E[e²]), forgotten over
