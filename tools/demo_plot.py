@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from typing import Any
 
 import numpy as np
 import zenoh
@@ -155,7 +156,11 @@ def draw(
     seq0 = min(vio)
     zooms = sorted(sorted(long, key=lambda o: o[0] - o[1])[:MAX_ZOOMS])  # the longest, in time order
     fig = plt.figure(figsize=(15, 11.5 if zooms else 6.5), layout="constrained")
-    top, bottom = fig.subfigures(2, 1, height_ratios=[6.5, 5.0]) if zooms else (fig, None)
+    top: Any = fig
+    bottom: Any = None
+    if zooms:
+        rows: Any = fig.subfigures(2, 1, height_ratios=[6.5, 5.0])
+        top, bottom = rows[0], rows[1]
     ax, ae = top.subplots(1, 2, gridspec_kw={"width_ratios": [1.0, 1.25]})
     v = _broken(_array(vio))
     ax.plot(v[:, 1], v[:, 2], **STYLE["vio"])
@@ -227,7 +232,7 @@ def _zoom(az, vio: dict, poses: dict, cov: dict, a: int, b: int, seq0: int, dt: 
         if src == "fused" and tip is not None:
             rows.append((end, *compose_scalar(vio[start], relative_scalar(p[start], tip))))
         path = np.array(rows)
-        label = STYLE[src]["label"].split(" (")[0]
+        label = str(STYLE[src]["label"]).split(" (")[0]
         if end is not None and path[-1, 0] == end:
             e = float(np.hypot(path[-1, 1] - vio[end][0], path[-1, 2] - vio[end][1]))
             label += f": {e:.3f} m at the end"

@@ -267,7 +267,7 @@ class FrozenBiasFit:
         fit.t_fit = None if st["t_fit"] is None else float(st["t_fit"])
         fit.next_probe = -math.inf if st["next_probe"] is None else float(st["next_probe"])
         fit.n_obs, fit.rejected, fit.breaks = int(st["n_obs"]), int(st["rejected"]), int(st["breaks"])
-        fit.probes = [tuple(float(v) for v in p) for p in st["probes"]]  # type: ignore[misc]
+        fit.probes = [tuple(float(v) for v in p) for p in st["probes"]]
         fit.due = [(float(d), int(i), int(h)) for d, i, h in st["due"]]
         heapq.heapify(fit.due)
         arrays = (fit.phi, fit.A, fit.b)
