@@ -18,9 +18,10 @@ way; the fused odometry holds and hands over to VIO when it is accepted again. T
 and EKF odometries is their online-fitted error model (common/odometry/error_model.py) propagated
 from the anchor (the EKF's own P is not published: its process noise is tuned for its path, and its
 σ is metres for centimetres of error); the fits use only VIO poses the fused odometry accepted (a
-VIO jump never enters them). The corrected odometry adds, for every outage it crossed, the heading
-drift of the bias estimate frozen there (error_model.RateWalk, kept as EndedWalks once it ends), the
-terms of the frozen-bias fit (common/odometry/frozen_bias.py), as the fused odometry does.
+VIO jump never enters them). The corrected and EKF odometries, whose headings are the compensated
+gyro's, add for every outage they crossed the heading drift of the bias estimate frozen there
+(error_model.OutageWalks: the walk under way and the ended ones), with the terms of the frozen-bias
+fit (common/odometry/frozen_bias.py), as the fused odometry does.
 The gyro-bias estimator (common/odometry/gyro_bias.py) is fed the same accepted VIO headings and is
 frozen while VIO is out; its estimate before each sample compensates that sample's wz for the EKF (and,
 in the service, for the model's window), as everywhere else (docs/model.md).
