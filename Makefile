@@ -29,11 +29,13 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not integration"
 
-# ruff (lint + format, config in pyproject.toml) and mypy ([tool.mypy]); CI runs it before the tests.
+# ruff (lint + format, config in pyproject.toml), mypy ([tool.mypy]) and the import layers
+# ([tool.importlinter]); CI runs it before the tests.
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	@$(MAKE) --no-print-directory typecheck
+	cd $(TYPECHECK) && PYTHONPATH=. $(abspath $(VENV))/bin/lint-imports --config $(CURDIR)/pyproject.toml --no-cache
 
 typecheck: $(STAMP)
 	@mkdir -p $(TYPECHECK)/odomlearn
