@@ -19,3 +19,9 @@ repos:
         language: system
         types: [python]
         pass_filenames: false
+      - id: import-layers
+        name: import layers (make imports)
+        entry: make --no-print-directory imports
+        language: system
+        types: [python]
+        pass_filenames: false

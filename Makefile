@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed-stamp
 TYPECHECK := build/typecheck
 MYPY_PACKAGES := -p odomlearn.common -p odomlearn.services -p odomlearn.tools
 
-.PHONY: demo test test-fast lint typecheck bench bench-outage clean robot-venv docs-check
+.PHONY: demo test test-fast lint typecheck imports bench bench-outage clean robot-venv docs-check
 
 $(STAMP): pyproject.toml setup.py requirements/robot.txt requirements/full.txt
 	$(PYTHON) -m venv $(VENV)
@@ -35,6 +35,9 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	@$(MAKE) --no-print-directory typecheck
+	@$(MAKE) --no-print-directory imports
+
+imports: typecheck
 	cd $(TYPECHECK) && PYTHONPATH=. $(abspath $(VENV))/bin/lint-imports --config $(CURDIR)/pyproject.toml --no-cache
 
 typecheck: $(STAMP)
