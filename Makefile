@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed-stamp
 TYPECHECK := build/typecheck
 MYPY_PACKAGES := -p odomlearn.common -p odomlearn.services -p odomlearn.tools
 
-.PHONY: demo test test-fast lint typecheck imports bench bench-outage clean robot-venv docs-check
+.PHONY: demo test test-fast lint typecheck imports symlink-tree bench bench-outage clean robot-venv docs-check
 
 $(STAMP): pyproject.toml setup.py requirements/robot.txt requirements/full.txt
 	$(PYTHON) -m venv $(VENV)
@@ -37,14 +37,16 @@ lint: $(STAMP)
 	@$(MAKE) --no-print-directory typecheck
 	@$(MAKE) --no-print-directory imports
 
-imports: typecheck
+imports: $(STAMP) symlink-tree
 	cd $(TYPECHECK) && PYTHONPATH=. $(abspath $(VENV))/bin/lint-imports --config $(CURDIR)/pyproject.toml --no-cache
 
-typecheck: $(STAMP)
-	@mkdir -p $(TYPECHECK)/odomlearn
-	@for d in common services tools deploy; do ln -sfn ../../../$$d $(TYPECHECK)/odomlearn/$$d; done
+typecheck: $(STAMP) symlink-tree
 	cd $(TYPECHECK) && $(abspath $(VENV))/bin/mypy --config-file $(CURDIR)/pyproject.toml \
 		--python-executable $(abspath $(PY)) $(MYPY_PACKAGES)
+
+symlink-tree:
+	@mkdir -p $(TYPECHECK)/odomlearn
+	@for d in common services tools deploy; do ln -sfn ../../../$$d $(TYPECHECK)/odomlearn/$$d; done
 
 bench: $(STAMP)
 	$(PY) benchmarks/compute.py
