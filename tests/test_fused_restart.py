@@ -79,12 +79,13 @@ def test_kill_9_mid_outage_the_restarted_inference_continues_the_fused_odometry(
         )
         first.kill()  # SIGKILL: no clean shutdown, no last save
         first.wait()
-        before = fused.all()
-        last = before[-1]
-        assert last.driven_by == "wheel" and last.vio_age > 7.0  # no model here: the flagged wheel fallback
         lost_until = drive.sent + 25  # the robot drives on for a second that nobody processes …
         wait_for(lambda: drive.sent >= lost_until, 10, what="samples lost while inference is down")
         drive.go.clear()  # … then waits for the restart (the dark room must outlast it)
+        # What the killed process published, including what was still in flight at the kill.
+        before = fused.all()
+        last = before[-1]
+        assert last.driven_by == "wheel" and last.vio_age > 7.0  # no model here: the flagged wheel fallback
         services.start("inference", *args)
         wait_for(lambda: "inference" in alive(client, keys), 60, what="inference up again")
         drive.go.set()
