@@ -63,6 +63,7 @@ __all__ = [
     "WHEEL_PRIOR",
     "cap_heading",
     "publishable",
+    "ridge_nnls",
 ]
 
 #: The parameters θ, in order (units: x, y in m, θ in rad).
@@ -667,15 +668,8 @@ class ErrorModel:
 
     def solve(self) -> None:
         """NNLS on the accumulated normal equations plus the prior ridge: θ ← θ_prior · φ."""
-        k = self.cfg.prior_weight
-        A = self.fit.A + k * np.eye(N_PARAMS)
-        b = self.fit.b + k * np.ones(N_PARAMS)
-        try:
-            L = np.linalg.cholesky(A)
-        except np.linalg.LinAlgError:
-            return
-        phi, _ = nnls(L.T, np.linalg.solve(L, b))
-        if np.all(np.isfinite(phi)):
+        phi = ridge_nnls(self.fit.A, self.fit.b, np.full(N_PARAMS, self.cfg.prior_weight))
+        if phi is not None:
             self.theta = self.prior * phi
             self.fitted = True
 
@@ -748,6 +742,18 @@ class ErrorModel:
             # JSON has no infinity: a horizon not started yet is saved as null
             m.next_start = {h: -math.inf if v is None else float(v) for h, v in zip(cfg.horizons, starts)}
         return m
+
+
+def ridge_nnls(A: np.ndarray, b: np.ndarray, alpha: np.ndarray) -> np.ndarray | None:
+    """The non-negative φ of the normal equations A φ = b with a ridge α_j pulling each φ_j toward 1
+    (parameters in units of their prior): (A + diag α) φ = b + α. None if A + diag α is not positive
+    definite or the solution is not finite (the caller keeps its previous fit)."""
+    try:
+        L = np.linalg.cholesky(A + np.diag(alpha))
+    except np.linalg.LinAlgError:
+        return None
+    phi, _ = nnls(L.T, np.linalg.solve(L, b + alpha))
+    return phi if np.all(np.isfinite(phi)) else None
 
 
 def _pure(prop: Propagation, mark, kind: int) -> bool:

@@ -39,8 +39,8 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 import numpy as np
-from scipy.optimize import nnls
 
+from odomlearn.common.odometry.error_model import ridge_nnls
 from odomlearn.common.odometry.gyro_bias import GyroBiasConfig
 
 __all__ = ["FrozenBiasConfig", "FrozenBiasFit"]
@@ -222,14 +222,8 @@ class FrozenBiasFit:
     def _solve(self) -> None:
         """NNLS on the normal equations plus a ridge toward the prior worth prior_weight errors."""
         alpha = self.cfg.prior_weight * np.diag(self.A) / max(self.n_eff, 1.0)  # per parameter: scale-free
-        A = self.A + np.diag(alpha)
-        rhs = self.b + alpha
-        try:
-            L = np.linalg.cholesky(A)
-        except np.linalg.LinAlgError:
-            return
-        phi, _ = nnls(L.T, np.linalg.solve(L, rhs))
-        if np.all(np.isfinite(phi)):
+        phi = ridge_nnls(self.A, self.b, alpha)
+        if phi is not None:
             self.phi = phi
 
     # -- persistence ------------------------------------------------------------------------
