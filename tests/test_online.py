@@ -1,6 +1,8 @@
 """The online learner: arrival-order mini-batches, frozen normalisation, learning, checkpoint resume."""
 
 import copy
+import os
+import tempfile
 
 import numpy as np
 import torch
@@ -90,8 +92,45 @@ def test_snapshot_predicts_like_the_learner():
         learner.train_available()
     model, cfg, norm = from_snapshot(learner.snapshot("r", 1), ModelConfig())
     x = torch.randn(3, 10, 8)
-    learner.model.eval()
+    published = learner.published_model()
     # The default heading is "auto": this short stream cannot support the network's dθ, so the
-    # snapshot carries the gyro's (its dθ row zeroed); dx and dy are the learner's.
+    # snapshot carries the gyro's (its dθ row zeroed); dx and dy are the learner's published weights'.
     assert cfg.heading == "gyro"
-    assert torch.allclose(model(x)[:, :2], learner.model(x)[:, :2]) and torch.all(model(x)[:, 2] == 0)
+    assert torch.allclose(model(x)[:, :2], published(x)[:, :2]) and torch.all(model(x)[:, 2] == 0)
+    assert published is not learner.model  # the weights' average, not the raw weights
+
+
+def test_weight_average_is_an_ema_of_the_trained_weights():
+    """The published weights follow the raw ones with the documented decay; without averaging
+    they are the raw ones; a checkpoint brings the average back."""
+    raw = OnlineLearner(ModelConfig(), OnlineConfig(warmup=64, average_steps=0))
+    avg = OnlineLearner(ModelConfig(), OnlineConfig(warmup=64, average_steps=20))
+    stream = list(kinematic_stream(900))
+    torch.manual_seed(5)  # the same dropout masks for both runs
+    for s in stream:
+        raw.add(s)
+        raw.train_available()
+    torch.manual_seed(5)
+    expected = [p.detach().clone() for p in avg.model.parameters()]
+    for s in stream:
+        avg.add(s)
+        while avg.ready():
+            avg.step()
+            n = avg.average.n
+            w = 1.0 / min(n, 20)
+            expected = [e + w * (p.detach() - e) for e, p in zip(expected, avg.model.parameters())]
+    assert avg.steps == raw.steps > 20
+    assert raw.published_model() is raw.model
+    for p, q in zip(raw.model.parameters(), avg.model.parameters()):  # averaging never changes training
+        assert torch.equal(p, q)
+    for e, p in zip(expected, avg.published_model().parameters()):
+        assert torch.allclose(e, p, atol=1e-6)
+    assert any(not torch.allclose(p, q) for p, q in zip(avg.published_model().parameters(), avg.model.parameters()))
+    with tempfile.TemporaryDirectory() as d:
+        path = os.path.join(d, "ckpt.pt")
+        avg.save_checkpoint(path, version=3)
+        again = OnlineLearner(ModelConfig(), OnlineConfig(warmup=64, average_steps=20))
+        assert again.load_checkpoint(path) == 3
+        assert again.average.n == avg.average.n
+        for p, q in zip(again.published_model().parameters(), avg.published_model().parameters()):
+            assert torch.equal(p, q)

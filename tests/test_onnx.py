@@ -95,6 +95,22 @@ def test_both_backends_pass_the_probe_and_agree(cfg):
     np.testing.assert_allclose(onnx_p.predict(windows[0]), torch_p.predict(windows[0]), atol=1e-6, rtol=0)
 
 
+@pytest.mark.parametrize("backend", ["onnx", "torch"])
+def test_a_standstill_window_gives_no_motion(backend):
+    """The network alone moves at rest (its targets' mean); the predictor gives δx = 0 when the
+    newest sample's wheels stand still, unless the gyro turns (stuck wheel data, not a standstill)."""
+    cfg = ModelConfig()
+    p = Predictor.from_snapshot(snapshot_of(cfg), cfg, backend=backend)
+    w = np.random.default_rng(2).normal(0, 0.3, (3, cfg.T, cfg.C)).astype(np.float32)
+    w[:, -1, 0:2] = [[0.0, 0.0], [0.0009, -0.0009], [0.0, 0.0]]  # v_l, v_r [m/s]
+    w[:, -1, 7] = [0.01, -0.02, 0.3]  # wz [rad/s]: the last one turns
+    d = p.predict_batch(w)
+    assert np.all(d[:2] == 0.0) and np.all(p.predict(w[0]) == 0.0)
+    assert np.linalg.norm(d[2]) > 1e-4
+    w[:, -1, 0:2] = 0.2  # driving: the network's δx, not zero
+    assert np.all(np.linalg.norm(p.predict_batch(w)[:, :2], axis=1) > 1e-3)
+
+
 def test_a_snapshot_that_does_not_reproduce_its_probe_is_refused():
     cfg = ModelConfig()
     snap = snapshot_of(cfg)

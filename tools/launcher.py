@@ -696,6 +696,7 @@ def run_demo(
     print(format_table(final))
     print(format_outages(final))
     print(verdict(final))
+    print(ONE_DRIVE.format(seed=args.seed))
     print(keep_up_line(query_status(session, keys, "inference"), total, args.speed, replay_pace(args.run_dir_abs)))
     if traj is not None:
         traj.close()
@@ -710,6 +711,12 @@ def run_demo(
             print(f"trajectories: {png}")
     return 0
 
+
+#: One drive ranks nothing: the lines above compare the methods on this seed's drive only.
+ONE_DRIVE = (
+    "(one drive, seed {seed}, is one sample: on other seeds the ranking changes; docs/model.md has seeds 1-5, "
+    "or run it again with --seed N)"
+)
 
 REPLAY = re.compile(r"([\d.]+) s of data in ([\d.]+) s \(held back ([\d.]+) s waiting for inference\)")
 

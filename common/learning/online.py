@@ -68,6 +68,41 @@ class OnlineConfig:
     warmup: int = 256  # labelled pairs used to fit the normalisation before training starts
     seed: int = 0
     max_pending: int = 50_000  # pairs kept waiting when training lags; the oldest are dropped
+    average_steps: int = 800  # horizon [optimiser steps] of the published weights' EMA; 0: the raw weights
+
+
+class WeightAverage:
+    """What is published: an exponential moving average of the trained weights, while training goes
+    on with the raw ones. Trained in arrival order, the raw weights follow the last minute's data, so
+    successive snapshots carry different translation biases (a scale and a sideways crab that swing
+    from one snapshot to the next, docs/model.md); the average over ``steps`` optimiser steps
+    (800: about 17 minutes of 25 Hz labels) keeps what they share. Until ``steps`` updates have
+    been made it is the plain mean of the weights after each of them (decay n/(n + 1)), then an
+    exponential average with decay 1 − 1/steps."""
+
+    def __init__(self, model: torch.nn.Module, steps: int) -> None:
+        if steps < 1:
+            raise ValueError(f"average steps must be >= 1, got {steps}")
+        self.steps = steps
+        self.model = copy.deepcopy(model).eval()
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+        self.n = 0
+
+    def update(self, model: torch.nn.Module) -> None:
+        self.n += 1
+        w = 1.0 / min(self.n, self.steps)  # weight of the new weights: 1 − decay
+        with torch.no_grad():
+            mine = list(self.model.parameters()) + list(self.model.buffers())
+            theirs = list(model.parameters()) + list(model.buffers())
+            torch._foreach_lerp_(mine, theirs, w)
+
+    def state(self) -> dict[str, Any]:
+        return {"model": self.model.state_dict(), "n": self.n, "steps": self.steps}
+
+    def restore(self, d: dict[str, Any]) -> None:
+        self.model.load_state_dict(d["model"])
+        self.n = int(d["n"])
 
 
 class HeadingChoice:
@@ -230,6 +265,7 @@ class OnlineLearner:
         )
         self.loss_fn = CorrectionLoss(self.model_cfg)
         self.heading = HeadingChoice() if self.model_cfg.heading == "auto" else None
+        self.average = WeightAverage(self.model, self.cfg.average_steps) if self.cfg.average_steps else None
         self.pending: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque()
         self.norm: Normalizer | None = None
         self.steps = 0
@@ -282,6 +318,8 @@ class OnlineLearner:
         loss = self.loss_fn(out, y)
         loss.backward()
         self.opt.step()
+        if self.average is not None:
+            self.average.update(self.model)
         self.steps += 1
         self.last_loss = float(loss.detach())
         return self.last_loss
@@ -294,11 +332,12 @@ class OnlineLearner:
         return n
 
     def snapshot(self, robot: str, version: int) -> WeightSnapshot:
-        """The published model. With heading "auto" it carries the heading the data support: "learned",
+        """The published model: the weights' average (WeightAverage), or the raw weights with
+        average_steps 0. With heading "auto" it carries the heading the data support: "learned",
         or "gyro" with the dθ correction zeroed (the prior's dθ exactly, on every backend)."""
         assert self.norm is not None, "no normalisation yet: nothing has been learned"
         self.model.eval()
-        model, cfg, norm = self.model, self.model_cfg, self.norm
+        model, cfg, norm = self.published_model(), self.model_cfg, self.norm
         if self.heading is not None:
             model, cfg, norm = with_heading(model, cfg, norm, self.heading.choice())
         return to_snapshot(
@@ -311,6 +350,10 @@ class OnlineLearner:
             samples_seen=self.samples_seen,
             lineage=self.lineage,
         )
+
+    def published_model(self) -> torch.nn.Module:
+        """The module whose weights snapshot() publishes (in eval mode)."""
+        return self.model if self.average is None else self.average.model
 
     # -- checkpoints (local disk, written by us: torch.load(weights_only=True) only) -----------
     def save_checkpoint(self, path: str, version: int, with_pending: bool = False) -> None:
@@ -331,6 +374,7 @@ class OnlineLearner:
             "bias": None if self.bias is None else self.bias.state(),
             "labels": self.intake.check.state(),
             "heading": None if self.heading is None else self.heading.state(),
+            "average": None if self.average is None else self.average.state(),
         }
         if with_pending and self.pending:
             state["pending_windows"] = torch.from_numpy(np.stack([p[0] for p in self.pending]))
@@ -404,7 +448,15 @@ class OnlineLearner:
                 pending = list(zip(w, t))
         except Exception as exc:
             raise CheckpointError("inconsistent", f"{type(exc).__name__}: {str(exc)[:200]}") from None
-        self.model, self.opt, self.norm = model, opt, norm
+        average = None
+        if self.cfg.average_steps:
+            average = WeightAverage(model, self.cfg.average_steps)  # an older checkpoint: from its weights
+            if state.get("average"):
+                try:
+                    average.restore(state["average"])
+                except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+                    log.warning("checkpoint %s: weight average not restored, restarted (%s)", path, exc)
+        self.model, self.opt, self.norm, self.average = model, opt, norm, average
         self.steps, self.samples_seen, self.pairs_seen = counters
         self.lineage = str(state.get("lineage") or new_lineage())
         self.pending.extend(pending)

@@ -21,6 +21,8 @@ from odomlearn.common.learning.config import ModelConfig
 from odomlearn.common.learning.normalization import Normalizer
 from odomlearn.common.learning.prior import prior_of
 from odomlearn.common.learning.snapshot import PROBE_TOLERANCE, SnapshotError, VerifiedSnapshot, verify
+from odomlearn.common.odometry.kinematics import wheels_still
+from odomlearn.common.wire.channels import CHANNELS
 
 if TYPE_CHECKING:
     import torch
@@ -28,6 +30,7 @@ if TYPE_CHECKING:
     from odomlearn.common.wire.messages import WeightSnapshot
 
 BACKENDS = ("onnx", "torch")
+_VL, _VR, _WZ = CHANNELS.index("v_l"), CHANNELS.index("v_r"), CHANNELS.index("wz")
 DEFAULT_BACKEND = "onnx"
 
 
@@ -99,10 +102,20 @@ class Predictor:
             raise SnapshotError("probe_mismatch", f"{self.backend}: max |Δδx| {err:.3g} > {PROBE_TOLERANCE:g}")
         return err
 
-    def _forward(self, windows: np.ndarray) -> np.ndarray:
-        """(M, T, C) raw windows → (M, 3) δx: the one definition of what surrounds the network."""
+    def network_deltas(self, windows: np.ndarray) -> np.ndarray:
+        """(M, T, C) raw windows → (M, 3) δx of the network and its prior, without the standstill rule
+        of _forward (for diagnostics: benchmarks/learner_steadiness.py)."""
         y = self.net(self.norm.inputs(windows))
         return self.norm.untarget(y.astype(np.float64)) + prior_of(self.cfg, windows)
+
+    def _forward(self, windows: np.ndarray) -> np.ndarray:
+        """(M, T, C) raw windows → (M, 3) δx: the one definition of what surrounds the network.
+        A window whose newest sample is a standstill (kinematics.wheels_still) gives δx = 0: the
+        network's output at rest is its targets' mean, which is motion (docs/model.md)."""
+        d = self.network_deltas(windows)
+        last = windows[:, -1, :]
+        d[wheels_still(last[:, _VL], last[:, _VR], last[:, _WZ])] = 0.0
+        return d
 
     def predict(self, window: np.ndarray) -> np.ndarray:
         """One (T, C) window → (3,) δx."""

@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from odomlearn.common.odometry.kinematics import STILL_SPEED
 from odomlearn.common.wire.channels import CHANNELS, DT
 
 __all__ = [
@@ -73,7 +74,7 @@ class GyroBiasConfig:
     gyro_noise_density: float = 5e-4  # [rad/s/√Hz] gyro white noise (angle random walk)
     vio_yaw_noise: float = 2e-3  # [rad] white noise of one VIO heading
     vio_yaw_walk: float = 2e-3  # [rad/√m] VIO heading drift per √(distance travelled)
-    still_speed: float = 1e-3  # [m/s] both |v_l|, |v_r| below this: a standstill candidate
+    still_speed: float = STILL_SPEED  # [m/s] both |v_l|, |v_r| below this: a standstill candidate
     still_settle: int = 10  # [samples] candidate standstill samples skipped before they count (0.4 s)
     gate_sigma: float = 4.0  # innovation gate [standard deviations]
 

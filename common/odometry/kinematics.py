@@ -17,6 +17,18 @@ import math
 
 import numpy as np
 
+#: Standstill, as the wheels report it: both wheel speeds below STILL_SPEED [m/s]. The gyro-bias
+#: estimator takes such samples as bias measurements; the learned odometry does not move on them.
+STILL_SPEED = 1e-3
+#: ...and the (bias-compensated) gyro below STILL_RATE [rad/s]: a differential drive cannot turn with
+#: both wheels still, so a gyro that says otherwise means the wheel data are stuck, not the robot.
+STILL_RATE = 0.05
+
+
+def wheels_still(v_l, v_r, wz) -> np.ndarray:
+    """True where the robot stands still by its wheels (and its gyro agrees): see STILL_SPEED."""
+    return (np.abs(v_l) <= STILL_SPEED) & (np.abs(v_r) <= STILL_SPEED) & (np.abs(wz) <= STILL_RATE)
+
 
 def arc_deltas(dist, dth) -> np.ndarray:
     """(dx, dy, dθ) of a constant-curvature arc of length dist turning by dth, in the frame at its

@@ -249,6 +249,13 @@ class Trainer:
         self.pub.undeclare()
 
 
+def _steps(text: str) -> int:
+    n = int(text)
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, got {n}")
+    return n
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = cli.parser("odomlearn trainer", "Train the odometry model online and publish weight snapshots.")
     p.add_argument("--publish-every", type=int, default=50, help="optimiser steps between snapshots")
@@ -274,6 +281,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=OnlineConfig.lr, help="Adam learning rate")
     p.add_argument("--batch-size", type=int, default=OnlineConfig.batch_size)
     p.add_argument("--warmup", type=int, default=OnlineConfig.warmup, help="pairs that fit the normalisation")
+    p.add_argument(
+        "--average-steps",
+        type=_steps,
+        default=OnlineConfig.average_steps,
+        help="optimiser steps the published weights are averaged over (0: publish the raw weights, the paper's)",
+    )
     p.add_argument("--seed", type=int, default=0, help="weight initialisation seed")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     cli.add_robot_description(p)
@@ -299,7 +312,13 @@ def main(argv: list[str] | None = None) -> int:
     lim = robot.limits
     learner = OnlineLearner(
         ModelConfig.for_robot(robot),
-        OnlineConfig(batch_size=args.batch_size, lr=args.lr, warmup=args.warmup, seed=args.seed),
+        OnlineConfig(
+            batch_size=args.batch_size,
+            lr=args.lr,
+            warmup=args.warmup,
+            seed=args.seed,
+            average_steps=args.average_steps,
+        ),
         limits=None if lim is None else (lim.v_max, lim.w_max),
     )
     return run_node(

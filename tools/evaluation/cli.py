@@ -23,7 +23,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -376,8 +376,12 @@ def _fit_ekf(run: Run, key: str, settings: dict) -> None:
 
 def _fit_online(run: Run, key: str, settings: dict) -> None:
     assert run.train is not None
+    settings = dict(settings)
+    average = settings.pop("average_steps", None)
     cfg = ModelConfig.for_robot(run.robot, **settings)
     online_cfg = OnlineConfig(seed=run.args.seed)
+    if average is not None:
+        online_cfg = replace(online_cfg, average_steps=int(average))
 
     def curve_fn(p):
         return _subset_metrics(run, lambda inp: methods.predictor_trajectory(inp, p))
@@ -403,7 +407,9 @@ def _fit_online(run: Run, key: str, settings: dict) -> None:
         "ms_per_step": 1e3 * res.seconds / max(1, res.steps),
     }
     run.curves[key] = res.curve
-    run.fitted["_configs"]["online_cfg"] = asdict(online_cfg)
+    if average is None:  # the online rows share every setting but the averaging, which each row has in its config
+        run.fitted["_configs"]["online_cfg"] = asdict(online_cfg)
+    run.fitted[key]["average_steps"] = online_cfg.average_steps
 
 
 def _fit_batch(run: Run, key: str, settings: dict) -> None:

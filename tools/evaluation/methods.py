@@ -81,6 +81,7 @@ METHODS: dict[str, str] = {
     "ekf_stock": "EKF (stock: wheel vx, vy, ω + gyro ω)",
     "ekf": "EKF (careful: gyro ω, wheel vx)",
     "online": "Online learning",
+    "online_unaveraged": "Online learning, raw weights (the paper's)",
     "batch": "Batch learning",
     "ffnn": "FFNN",
     "wheel": "Wheel odometry (raw)",
@@ -105,11 +106,13 @@ PREDICT_CHUNK = 512
 RAW_OF = {"ekf_stock_raw": "ekf_stock", "online_raw": "online", "prior_raw": "prior", "batch_raw": "batch"}
 RAW_OF |= {"ffnn_raw": "ffnn", "online_noprior": "online"}
 #: How each row is built: (family, settings). Families: wheel, prior, ekf, online, batch; settings
-#: are ModelConfig fields for the networks and the prior, (fusion, inputs) for the EKFs.
+#: are ModelConfig fields for the networks and the prior (and OnlineConfig.average_steps for online
+#: learning: "0" publishes the raw weights, as the paper does), (fusion, inputs) for the EKFs.
 VARIANTS: dict[str, tuple[str, dict[str, str]]] = {
     "ekf_stock": ("ekf", {"fusion": "stock", "inputs": "bias_compensated"}),
     "ekf": ("ekf", {"fusion": "careful", "inputs": "bias_compensated"}),
     "online": ("online", {}),
+    "online_unaveraged": ("online", {"average_steps": "0"}),
     "batch": ("batch", {}),
     "ffnn": ("batch", {"arch": "ffnn"}),
     "wheel": ("wheel", {}),
