@@ -106,7 +106,8 @@ def run_seed(seed: int, horizons: list[int], minutes: float, hold_minutes: float
     hb = estimate_bias(held.u, held.label[:, 2], held.label_valid)
     hw = make_windows(hb.compensated(held.u), T)
     learner = OnlineLearner(cfg, OnlineConfig(seed=seed, average_steps=0))  # the raw weights; averages below
-    averages = {h: WeightAverage(learner.model, h) for h in horizons}
+    after = OnlineConfig().average_after  # the learner's default warm-up before the average starts
+    averages = {h: WeightAverage(learner.model, h, after) for h in horizons}
     variants = ["raw"] + [f"ema{h}" for h in horizons]
     snaps: dict[str, list[dict]] = {v: [] for v in variants}
     times: list[float] = []

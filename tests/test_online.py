@@ -104,7 +104,7 @@ def test_weight_average_is_an_ema_of_the_trained_weights():
     """The published weights follow the raw ones with the documented decay; without averaging
     they are the raw ones; a checkpoint brings the average back."""
     raw = OnlineLearner(ModelConfig(), OnlineConfig(warmup=64, average_steps=0))
-    avg = OnlineLearner(ModelConfig(), OnlineConfig(warmup=64, average_steps=20))
+    avg = OnlineLearner(ModelConfig(), OnlineConfig(warmup=64, average_steps=20, average_after=5))
     stream = list(kinematic_stream(900))
     torch.manual_seed(5)  # the same dropout masks for both runs
     for s in stream:
@@ -117,7 +117,8 @@ def test_weight_average_is_an_ema_of_the_trained_weights():
         while avg.ready():
             avg.step()
             n = avg.average.n
-            w = 1.0 / min(n, 20)
+            assert n == max(avg.average.updates - 5, 0)
+            w = 1.0 / min(n, 20) if n else 1.0  # the raw weights for the first 5 steps
             expected = [e + w * (p.detach() - e) for e, p in zip(expected, avg.model.parameters())]
     assert avg.steps == raw.steps > 20
     assert raw.published_model() is raw.model
@@ -129,7 +130,7 @@ def test_weight_average_is_an_ema_of_the_trained_weights():
     with tempfile.TemporaryDirectory() as d:
         path = os.path.join(d, "ckpt.pt")
         avg.save_checkpoint(path, version=3)
-        again = OnlineLearner(ModelConfig(), OnlineConfig(warmup=64, average_steps=20))
+        again = OnlineLearner(ModelConfig(), OnlineConfig(warmup=64, average_steps=20, average_after=5))
         assert again.load_checkpoint(path) == 3
         assert again.average.n == avg.average.n
         for p, q in zip(again.published_model().parameters(), avg.published_model().parameters()):

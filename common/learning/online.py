@@ -69,40 +69,47 @@ class OnlineConfig:
     seed: int = 0
     max_pending: int = 50_000  # pairs kept waiting when training lags; the oldest are dropped
     average_steps: int = 800  # horizon [optimiser steps] of the published weights' EMA; 0: the raw weights
+    average_after: int = 200  # optimiser steps before the average starts (the raw weights are published)
 
 
 class WeightAverage:
-    """What is published: an exponential moving average of the trained weights, while training goes
-    on with the raw ones. Trained in arrival order, the raw weights follow the last minute's data, so
-    successive snapshots carry different translation biases (a scale and a sideways crab that swing
-    from one snapshot to the next, docs/model.md); the average over ``steps`` optimiser steps
-    (800: about 17 minutes of 25 Hz labels) keeps what they share. Until ``steps`` updates have
-    been made it is the plain mean of the weights after each of them (decay n/(n + 1)), then an
-    exponential average with decay 1 − 1/steps."""
+    """What is published: an average of the trained weights, while training goes on with the raw
+    ones. Trained in arrival order, the raw weights follow the last minute's data, so successive
+    snapshots carry different translation biases (a scale and a sideways crab that swing from one
+    snapshot to the next, docs/model.md); the average keeps what they share. For the first ``after``
+    updates (200: about 4 minutes of 25 Hz labels) it is the raw weights: the model is still
+    learning fast then, and a mean over that stretch lags it (on a real recording of 64 steps, an
+    average from the first step cost 21 % of m-ATE_xy). From then on it is the plain mean of the
+    weights after each update until ``steps`` of them have been averaged, then an exponential
+    average with decay 1 − 1/steps (800: about 17 minutes of labels)."""
 
-    def __init__(self, model: torch.nn.Module, steps: int) -> None:
-        if steps < 1:
-            raise ValueError(f"average steps must be >= 1, got {steps}")
-        self.steps = steps
+    def __init__(self, model: torch.nn.Module, steps: int, after: int = 200) -> None:
+        if steps < 1 or after < 0:
+            raise ValueError(f"average over steps >= 1 after >= 0 updates, got {steps} after {after}")
+        self.steps, self.after = steps, after
         self.model = copy.deepcopy(model).eval()
         for p in self.model.parameters():
             p.requires_grad_(False)
-        self.n = 0
+        self.updates = 0  # every update
+        self.n = 0  # updates averaged (after the first ``after``)
 
     def update(self, model: torch.nn.Module) -> None:
-        self.n += 1
-        w = 1.0 / min(self.n, self.steps)  # weight of the new weights: 1 − decay
+        self.updates += 1
+        if self.updates > self.after:
+            self.n += 1
+        w = 1.0 / min(self.n, self.steps) if self.n else 1.0  # weight of the new weights: 1 − decay
         with torch.no_grad():
             mine = list(self.model.parameters()) + list(self.model.buffers())
             theirs = list(model.parameters()) + list(model.buffers())
             torch._foreach_lerp_(mine, theirs, w)
 
     def state(self) -> dict[str, Any]:
-        return {"model": self.model.state_dict(), "n": self.n, "steps": self.steps}
+        return {"model": self.model.state_dict(), "n": self.n, "updates": self.updates, "steps": self.steps}
 
     def restore(self, d: dict[str, Any]) -> None:
         self.model.load_state_dict(d["model"])
         self.n = int(d["n"])
+        self.updates = int(d.get("updates", self.n + self.after))
 
 
 class HeadingChoice:
@@ -265,7 +272,8 @@ class OnlineLearner:
         )
         self.loss_fn = CorrectionLoss(self.model_cfg)
         self.heading = HeadingChoice() if self.model_cfg.heading == "auto" else None
-        self.average = WeightAverage(self.model, self.cfg.average_steps) if self.cfg.average_steps else None
+        c = self.cfg
+        self.average = WeightAverage(self.model, c.average_steps, c.average_after) if c.average_steps else None
         self.pending: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque()
         self.norm: Normalizer | None = None
         self.steps = 0
@@ -450,7 +458,7 @@ class OnlineLearner:
             raise CheckpointError("inconsistent", f"{type(exc).__name__}: {str(exc)[:200]}") from None
         average = None
         if self.cfg.average_steps:
-            average = WeightAverage(model, self.cfg.average_steps)  # an older checkpoint: from its weights
+            average = WeightAverage(model, self.cfg.average_steps, self.cfg.average_after)  # older ones: its weights
             if state.get("average"):
                 try:
                     average.restore(state["average"])

@@ -287,6 +287,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=OnlineConfig.average_steps,
         help="optimiser steps the published weights are averaged over (0: publish the raw weights, the paper's)",
     )
+    p.add_argument(
+        "--average-after",
+        type=_steps,
+        default=OnlineConfig.average_after,
+        help="optimiser steps before the average starts (until then the raw weights are published)",
+    )
     p.add_argument("--seed", type=int, default=0, help="weight initialisation seed")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     cli.add_robot_description(p)
@@ -318,6 +324,7 @@ def main(argv: list[str] | None = None) -> int:
             warmup=args.warmup,
             seed=args.seed,
             average_steps=args.average_steps,
+            average_after=args.average_after,
         ),
         limits=None if lim is None else (lim.v_max, lim.w_max),
     )
