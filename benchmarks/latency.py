@@ -9,7 +9,8 @@ this run with the same snapshot:
   step_<backend>, step_<backend>_25hz   the whole Inference.handle (window, model, wheel, EKF, 3 publishes)
   predict_batch_<backend>      Predictor.predict_batch per chunk of 4096 windows (the evaluation's path)
   train_step, train_step_loop  OnlineLearner.step on a mini-batch of 32 (the trainer's code), and the step
-                               as it was before (Adam's per-parameter loop), interleaved, same losses
+                               as it was before (Adam's per-parameter loop), interleaved, same losses;
+  train_step_unaveraged        interleaved too: the step without the published weights' average
   sensor_to_corrected_<backend>   an inference *process* behind a router process: from an outside
                                client's put of a FusedSample to its arrival of the Odometry on odom/corrected
   restart_to_first_output_<backend>   SIGKILL that process, spawn a new one: spawn → first model output at
@@ -129,10 +130,12 @@ def batch_throughput(trace, snap, backend: str) -> None:
 
 def training(trace, n_steps: int) -> None:
     """OnlineLearner.step as the trainer runs it, and beside it (same batches, same seed, steps
-    interleaved so both see the same machine) the step as it was before the batched optimiser: Adam's per-parameter
-    Python loop (foreach=False). The losses must agree to 1e-6."""
+    interleaved so all see the same machine) the step as it was before the batched optimiser: Adam's per-parameter
+    Python loop (foreach=False; the losses must agree to 1e-6), and the step without the published
+    weights' average (average_steps=0: what the average costs)."""
     learners = {"train_step": OnlineLearner(ModelConfig(), OnlineConfig())}
     learners["train_step_loop"] = OnlineLearner(ModelConfig(), OnlineConfig())
+    learners["train_step_unaveraged"] = OnlineLearner(ModelConfig(), OnlineConfig(average_steps=0))
     ref = learners["train_step_loop"]
     ref.opt = torch.optim.Adam(
         ref.model.parameters(), lr=ref.cfg.lr, betas=(ref.cfg.beta1, ref.cfg.beta2), eps=ref.cfg.eps, foreach=False
@@ -152,6 +155,7 @@ def training(trace, n_steps: int) -> None:
             break
     dloss = float(np.max(np.abs(np.subtract(losses["train_step"], losses["train_step_loop"]))))
     line("train_step_loop", times["train_step_loop"][10:], "batch 32, before: Adam's per-parameter loop")
+    line("train_step_unaveraged", times["train_step_unaveraged"][10:], "batch 32, without the weight average")
     line(
         "train_step", times["train_step"][10:], f"batch 32, OnlineLearner.step; max |Δloss| {dloss:.1e} over {n_steps}"
     )
