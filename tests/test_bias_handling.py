@@ -169,5 +169,6 @@ def test_auto_heading_chooses_what_the_data_support():
         assert snap.arch["heading"] == want
         p = Predictor.from_snapshot(snap, expected=cfg, backend="onnx")  # an "auto" consumer takes either
         w = np.stack([p_[0] for p_ in list(learner.pending)[:4]] or [np.zeros((10, 8), np.float32)])
+        w[:, -1, 0:2] += 0.3  # driving (at a standstill every δx is zero, whichever the heading)
         d = p.predict_batch(w)
         assert np.allclose(d[:, 2], prior_of(cfg, w)[:, 2], atol=1e-12) == (want == "gyro")
