@@ -10,6 +10,7 @@ needs no package index, and cannot see torch. `make robot-venv` does the real pi
 
 import importlib.metadata
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -92,10 +93,13 @@ def test_robot_venv_runs_inference_without_torch(router, client, tmp_path):
     subprocess.run([py, "-c", imports], check=True, timeout=60)
     setup_s = time.monotonic() - t0
     # What needs the full install says so in one line, and which install has it.
-    for command, lacks in (("trainer", "needs torch"), ("view", "needs rerun"), ("up", "no torch and no supervisord")):
-        r = subprocess.run(
-            [py, "-m", "odomlearn.tools.cli", command], capture_output=True, text=True, timeout=60, cwd=tmp_path
-        )
+    # The robot venv has no supervisord; one elsewhere on PATH (a system package, an activated dev venv)
+    # is found by `up`, which then lacks torch only.
+    env = dict(os.environ, PATH=f"{py.parent}{os.pathsep}/usr/local/bin{os.pathsep}/usr/bin{os.pathsep}/bin")
+    no_sup = "no torch and no supervisord" if shutil.which("supervisord", path=env["PATH"]) is None else "no torch"
+    for command, lacks in (("trainer", "needs torch"), ("view", "needs rerun"), ("up", no_sup)):
+        cmd = [py, "-m", "odomlearn.tools.cli", command]
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=60, cwd=tmp_path, env=env)
         line = one_line_error(r, command)
         assert lacks in line and "pip install odomlearn" in line and "robot" in line, line
     assert not (tmp_path / "var").exists()
