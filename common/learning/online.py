@@ -83,7 +83,7 @@ class WeightAverage:
     weights after each update until ``steps`` of them have been averaged, then an exponential
     average with decay 1 − 1/steps (800: about 17 minutes of labels)."""
 
-    def __init__(self, model: torch.nn.Module, steps: int, after: int = 200) -> None:
+    def __init__(self, model: torch.nn.Module, steps: int, after: int) -> None:
         if steps < 1 or after < 0:
             raise ValueError(f"average over steps >= 1 after >= 0 updates, got {steps} after {after}")
         self.steps, self.after = steps, after

@@ -17,10 +17,10 @@ import math
 
 import numpy as np
 
-#: Standstill, as the wheels report it: both wheel speeds below STILL_SPEED [m/s]. The gyro-bias
+#: Standstill, as the wheels report it: both wheel speeds at most STILL_SPEED [m/s]. The gyro-bias
 #: estimator takes such samples as bias measurements; the learned odometry does not move on them.
 STILL_SPEED = 1e-3
-#: ...and the (bias-compensated) gyro below STILL_RATE [rad/s]: a differential drive cannot turn with
+#: ...and the (bias-compensated) gyro at most STILL_RATE [rad/s]: a differential drive cannot turn with
 #: both wheels still, so a gyro that says otherwise means the wheel data are stuck, not the robot.
 STILL_RATE = 0.05
 
