@@ -51,6 +51,10 @@ labels:                           # optional: inference runs without, training a
   #                               # into base_link's (extrinsic yaw must be 0 with it)
   # mirror: false                 # true for label poses in a left-handed frame (y and yaw negated):
   #                               # mirrored back first, then scale, extrinsic and rotation apply
+  # gnss:                         # sensor_msgs/msg/NavSatFix labels (recordings only; extrinsic = the
+  #   half_window_s: 1.0          # antenna's x, y): heading = the chord between the fixes this far
+  #   min_chord_m: null           # before and after each fix; no label for a shorter chord than this
+  #   max_heading_sigma_rad: 0.05 # (null: the one whose heading error is this for the fixes' covariance)
 
 fusion:
   label_gap_s: 0.2                # labels further apart than this are invalid in between (never bridged)

@@ -3,7 +3,8 @@
 For each defect a real recording had — a gyro in deg/s; a JointState velocity field 0.007× the rate
 of its positions (a TurtleBot3's); labels that are a camera optical frame's poses; IMU stamps 150 ms
 late; a robot whose wheels are only its controller's nav_msgs/Odometry, with a deg/s gyro, with its
-twist in the parent frame, or in a mirrored (left-handed) frame; another robot's description for a
+twist in the parent frame, in a mirrored (left-handed) frame, or a rolling mean 0.4 s behind its pose
+(a Husky's: blamed on the IMU's clock before); another robot's description for a
 bag that has its URDF — an example bag with exactly that defect
 (common/sim/example_bag.py DEFECTS) is imported with the map a user would have written. Every fix
 printed (the refusal's line and the CHECK warnings) is parsed back from the printed text
@@ -39,6 +40,7 @@ CASES = {
     "odometry-gyro-deg": ({"imu.gyro_scale": None}, "jackal", "imu.gyro_units", "refuse", {"imu.gyro_scale"}),
     "odometry-parent-twist": ({"wheels.field": None}, "jackal", "wheels.field", "refuse", {"wheels.field"}),
     "odometry-mirrored": ({"wheels.mirror": None}, "jackal", "wheels.sides", "refuse", {"wheels.mirror"}),
+    "odometry-twist-lag": ({"wheels.field": None}, "jackal", "wheels.field", "refuse", {"wheels.field"}),
     "urdf": (
         {"wheels.radius": None},
         "turtlebot3_burger",
@@ -174,6 +176,7 @@ MARKERS = {
     "odometry-gyro-deg": "deg/s",
     "odometry-parent-twist": "parent frame",
     "odometry-mirrored": "turn against the gyro",
+    "odometry-twist-lag": "lags its own pose",
     "urdf": "is not this robot's",
 }
 

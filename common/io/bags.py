@@ -33,6 +33,7 @@ from odomlearn.common.io.topic_map import (  # noqa: F401 (the names bag users i
     LABEL_TYPES,
     ODOMETRY_TYPE,
     POSE_TYPES,
+    RECORDING_LABEL_TYPES,
     WHEEL_TYPES,
     BagError,
     ExtractStats,
@@ -285,7 +286,7 @@ def _open_file(p: Path) -> Bag:
 def check_topics(bag: Bag, tm: TopicMap) -> None:
     want = [("imu", tm.imu.topic, (IMU_TYPE,)), ("wheels", tm.wheels.topic, WHEEL_TYPES)]
     if tm.labels is not None:
-        want.append(("labels", tm.labels.topic, LABEL_TYPES))
+        want.append(("labels", tm.labels.topic, RECORDING_LABEL_TYPES))
     for role, topic, types in want:
         if topic not in bag.topics:
             have = ", ".join(f"{t} [{i.msgtype}]" for t, i in sorted(bag.topics.items())) or "nothing"
@@ -443,6 +444,11 @@ def fuse_bag(
     log_summary(fused.summary, logger)
     if len(fused) == 0:
         raise BagError(f"{path}: no sample could be fused (see the gaps above)")
+    if stats.gnss is not None and stats.gnss.labelled == 0:
+        logger.warning(
+            "labels: no GNSS fix gave a heading (above: why); training and metrics need labels: a receiver "
+            "this coarse for the robot's speeds gives none (labels.gnss.half_window_s, min_chord_m: docs/bags.md)"
+        )
     if check:
         check_fused(fused, tm, robot, str(path), logger, stats)
     return fused, tm, desc

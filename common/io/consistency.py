@@ -75,6 +75,8 @@ log = logging.getLogger(__name__)
 TILT_WARN, TILT_REFUSE = 5.0, 25.0  # gravity off base_link z [deg]
 YAW_WARN, YAW_REFUSE = 5.0, 30.0  # IMU forward axis off base_link x [deg]
 OFFSET_WARN = 0.02  # s
+TWIST_LAG_WARN = 0.05  # s: an odometry twist this far behind its own pose is filtered (a rolling window) …
+TWIST_LAG_REFUSE = 0.15  # s: … and this far, a network window (10 samples) sees the wheels 4+ samples late
 
 
 class ConsistencyError(Exception):
@@ -228,13 +230,23 @@ def analyze(
         labels = label_frame.check(a, corrected(sig_m, mount), _yaw_rate(sig_m, mount, robot), ev, tm)
     if labels:
         mount = estimate_mount(sig_m, robot)
-    _check_yaw(a, sig_m, robot, labels, tm)
+    _check_yaw(a, sig_m, robot, labels, tm, ev.label_heading)
     a.mount = mount
     _check_mount(a, mount, rotation, tm)
     use = mount if mount is not None and not a.refusals else None
     offsets = _measure_offsets(a, corrected(sig, use), robot, labels)
     scales.check(a, corrected(sig_m, use), robot, tm, ev, labels)
     for role, lag_s, se in offsets:
+        twist = a.estimates.get("twist_lag_s")
+        if twist is not None and abs(lag_s + twist) <= max(3 * se, TWIST_LAG_WARN):
+            # The wheels are late, not the IMU early: the twist's own lag (its fix is wheels.field).
+            a.add(
+                "info",
+                f"{role}.time_offset",
+                f"the {'IMU' if role == 'imu' else 'label'} stamps lead the wheels by {-lag_s * 1e3:.0f} ms: the "
+                "odometry twist's lag behind its pose, not a clock offset",
+            )
+            continue
         _offset_finding(a, role, lag_s, se, tm)
     return a
 
@@ -293,6 +305,19 @@ def _check_wheel_field(a: Analysis, ev: Evidence) -> bool:
         return False
     if abs(c.ratio - 1) > AGREE:
         a.add("warn", "wheels.field", f"{text}: the {rate} is filtered or scaled", {"wheels.field": "position"})
+    elif odom and ev.twist_lag is not None and ev.twist_lag[0] > TWIST_LAG_WARN:
+        lag_s, r = ev.twist_lag
+        a.estimates["twist_lag_s"] = lag_s
+        level = "refuse" if lag_s > TWIST_LAG_REFUSE else "warn"
+        a.add(
+            level,
+            "wheels.field",
+            f"wheels: the odometry twist lags its own pose by {lag_s * 1e3:.0f} ms (yaw rates, r = {r:+.2f}): "
+            "a controller's rolling-window average",
+            {"wheels.field": "position"},
+            "the speeds are then the poses differentiated on the message stamps, on time",
+        )
+        return level != "refuse"
     else:
         a.add("info", "wheels.field", f"wheels: speeds from the {kind} {rate} ({c.line()})")
     return True
@@ -330,7 +355,9 @@ def _odometry_mirror(tm: TopicMap | None) -> dict | None:
     return {"wheels.mirror": not tm.wheels.mirror}
 
 
-def _check_yaw(a: Analysis, sig: Signals, robot: RobotDescription, has_labels: bool, tm: TopicMap | None) -> None:
+def _check_yaw(
+    a: Analysis, sig: Signals, robot: RobotDescription, has_labels: bool, tm: TopicMap | None, heading: str = "sensor"
+) -> None:
     r_gw, r_gl, r_wl, r_v = _yaw_correlations(sig, robot, has_labels)
     for k, r in (("r_gyro_wheels", r_gw), ("r_gyro_labels", r_gl), ("r_wheels_labels", r_wl), ("r_speed", r_v)):
         if r is not None:
@@ -372,6 +399,21 @@ def _check_yaw(a: Analysis, sig: Signals, robot: RobotDescription, has_labels: b
             "imu.yaw_axis",
             f"imu/wheels: the gyro's yaw rate runs against the wheels' ({pairs}) and there are no labels to tell "
             "which is wrong",
+        )
+    elif heading == "track" and r_gw >= R_CLEAR:
+        a.add(
+            "info",
+            "yaw",
+            f"yaw rates: {pairs}; the labels' heading is a GNSS track's (differentiated positions): "
+            "it follows the gyro loosely, and is not used for the gyro's scale",
+        )
+    elif r_gw >= R_CLEAR and r_gl is not None and r_wl is not None and max(r_gl, r_wl) < R_CLEAR:
+        # The gyro and the wheels agree: the labels' yaw is the weak one, not the mount or the joints.
+        a.add(
+            "warn",
+            "yaw",
+            f"labels: their yaw rate follows neither the gyro nor the wheels ({pairs}), which agree: noisy label "
+            "headings (a GNSS track's, a jittery VIO) or a rotated label frame (labels.rotation)",
         )
     elif r_gw < R_CLEAR or (r_gl is not None and r_gl < R_CLEAR):
         a.add("warn", "yaw", f"yaw rates agree only weakly ({pairs}): check the IMU mount and wheel joints")

@@ -42,6 +42,10 @@ class Evidence:
     label_motion: LabelMotion | None = None
     robot_model: RobotModel | None = None
     twist_world: FieldComparison | None = None  # odometry: the twist against the pose's parent-frame velocity
+    twist_lag: tuple[float, float] | None = None  # odometry: (lag [s], r) of its twist's yaw rate behind its pose's
+    # sensor: the label source measures its orientation (VIO, mocap); track: a GNSS track's heading,
+    # derived from positions (common/io/gnss.py), whose yaw rate says nothing about a gyro's scale
+    label_heading: str = "sensor"
 
 
 def _rotvec(R: np.ndarray) -> np.ndarray:

@@ -28,6 +28,7 @@ import yaml
 
 from odomlearn.common.io import consistency, fixes
 from odomlearn.common.io.fusion import FusionError, Streams, fuse
+from odomlearn.common.io.gnss import NAVSATFIX_TYPE
 from odomlearn.common.io.signals import axis_aligned, corr, unit
 from odomlearn.common.io.topic_map import (
     IMU_TYPE,
@@ -228,6 +229,8 @@ def _candidates(topics: dict) -> _Candidates:
         and not (t.rstrip("/").endswith("/odom") and not _has(t, _LABEL_WORDS))
     ]
     label_cands.sort(key=lambda t: (not _has(t, _LABEL_WORDS), topics[t].msgtype != ODOMETRY_TYPE, t))
+    # A GNSS receiver labels a recording when nothing better does (its heading is the track's).
+    label_cands += sorted(by_type.get(NAVSATFIX_TYPE, []), key=lambda t: (-topics[t].count, t))
     return _Candidates(imus, wheel_topic, wheel_kind, label_cands[0] if label_cands else None, label_cands)
 
 
@@ -335,8 +338,8 @@ def _propose_labels(prop: Proposal, c: _Candidates, win: dict, topics: dict):
     """The label topic; returns (stamps, forward speed) of the label motion, for the wheel signs."""
     if not c.label_topic:
         prop.missing.append(
-            "labels: no nav_msgs/Odometry or PoseStamped/PoseWithCovarianceStamped topic that looks "
-            "like VIO, a tracking camera or mocap (inference works without; training and metrics need labels)"
+            "labels: no nav_msgs/Odometry, PoseStamped/PoseWithCovarianceStamped topic that looks like VIO, "
+            "a tracking camera or mocap, and no NavSatFix (inference works without; training and metrics need labels)"
         )
         return None
     lt = c.label_topic
@@ -346,6 +349,13 @@ def _propose_labels(prop: Proposal, c: _Candidates, win: dict, topics: dict):
         n.append(f"check: {lt} was guessed as the label source (its name does not say VIO/mocap)")
     if len(c.label_cands) > 1:
         n.append("other candidates: " + ", ".join(c.label_cands[1:]))
+    if topics[lt].msgtype == NAVSATFIX_TYPE:
+        n.append(
+            "a GNSS receiver: labels are east-north metres, their heading the track's chord over ±1 s "
+            "(labels.gnss; none at a standstill); extrinsic: the antenna's x [m], y [m] in base_link, yaw 0 (check)"
+        )
+        prop.notes["labels"] = n
+        return None
     n.append("extrinsic: pose of the label sensor in base_link, x [m], y [m], yaw [deg] (check)")
     prop.notes["labels"] = n
     msgs = win.get(lt, [])
@@ -504,12 +514,13 @@ def _window_streams(tm: TopicMap, robot: RobotDescription, win: dict, topics: di
         keep_label_poses=True,
     )
     rows: dict[str, tuple[list[int], list]] = {k: ([], []) for k in ("imu", "wheels", "labels")}
-    for role, topic in tm.topics().items():
-        for _, recv, msg in sorted(win.get(topic, []), key=lambda r: r[0]):
-            r = dec.decode(role, msg, recv)
-            if r is not None:
-                rows[role][0].append(r[0])
-                rows[role][1].append(r[1])
+    # In receive order across the roles, as a bag is read (a GNSS label takes the wheels' direction).
+    msgs = [(recv, role, msg) for role, topic in tm.topics().items() for _, recv, msg in win.get(topic, [])]
+    for recv, role, msg in sorted(msgs, key=lambda r: r[0]):
+        r = dec.decode(role, msg, recv)
+        if r is not None:
+            rows[role][0].append(r[0])
+            rows[role][1].append(r[1])
     return streams_from_rows(rows, tm.labels is not None), dec.stats
 
 

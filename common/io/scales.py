@@ -48,6 +48,9 @@ DEG = 180.0 / math.pi  # a gyro in deg/s reads this many times the rad/s
 SCALE_OK, SCALE_PLAUSIBLE = (0.9, 1.11), (0.5, 2.0)  # label/wheel distance ratio
 TRACK_OK, TRACK_PLAUSIBLE = (0.8, 1.25), (0.5, 2.0)  # estimated / described effective track
 GYRO_WARN, GYRO_REFUSE = 1.1, 2.0  # gyro / label yaw-rate factor
+# Below this |correlation| the labels' yaw rate is not the gyro's motion seen twice (a GNSS track's
+# heading, a noisy or rotated label frame): their ratio of magnitudes is then noise, not a scale.
+GYRO_LABEL_MIN_R = 0.5
 SPREAD_MAX = 0.3  # IQR / median of the per-stretch label/wheel ratios below this: one consistent scale
 ACC_BOUNDS = (0.5, 2.0)  # true / wheel speed the accelerometer may report at all
 ACC_CI = 0.15  # ... and, to tell a wheel radius from a track, a 95 % half-interval within ±15 %
@@ -232,8 +235,17 @@ def _check_rates(
     if track <= 0:
         return False  # the yaw checks have refused
     rho = track / robot.track_eff  # the wheels' yaw rate / the gyro's
-    gl = gyro_label_ratio(sig) if labels else None
+    # A GNSS track's heading is differentiated positions: its rate is no measure of the gyro's scale.
+    gl = gyro_label_ratio(sig) if labels and ev.label_heading == "sensor" else None
     gyro_scale = tm.imu.gyro_scale if tm is not None else 1.0
+    if gl is not None and abs(gl[1]) < GYRO_LABEL_MIN_R:
+        a.add(
+            "info",
+            "imu.gyro_scale",
+            f"imu: the labels' yaw rate does not follow the gyro's (r = {gl[1]:+.2f}): they cannot tell the "
+            "gyro's scale, so it is checked against the wheels' only",
+        )
+        gl = None
     if gl is not None:
         a.estimates["gyro_label_ratio"] = gl[0]
         g, against = gl[0], f"the labels' (r = {gl[1]:+.2f})"

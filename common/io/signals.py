@@ -158,6 +158,14 @@ def lag_spread(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None, blo
     return float(np.sqrt((blocks - 1) / blocks * np.sum((e - e.mean()) ** 2)))
 
 
+def delay(a: np.ndarray, b: np.ndarray, max_lag_s: float = 1.0, upsample: int = 16) -> tuple[float, float]:
+    """Group delay [s] of a behind b and their correlation at it: the peak of the cross-correlation
+    of the signals themselves. For a filtered copy (a rolling mean: a boxcar of b) the changes that
+    lag() correlates match over the whole window, a flat peak anywhere in it; the levels peak at the
+    window's middle, which is the delay."""
+    return _xcorr_peak(np.asarray(a, dtype=float), np.asarray(b, dtype=float), max_lag_s, upsample)
+
+
 def _xcorr_peak(a: np.ndarray, b: np.ndarray, max_lag_s: float, upsample: int) -> tuple[float, float]:
     a, b = a - a.mean(), b - b.mean()  # changes have mean ≈ 0: the masked zeros stay ≈ 0
     n = len(a)

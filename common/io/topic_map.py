@@ -22,6 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from odomlearn.common.io.evidence import Evidence, label_motion
 from odomlearn.common.io.fusion import FusionConfig, Streams
+from odomlearn.common.io.gnss import NAVSATFIX_TYPE, GnssStats, GnssTrack, horizontal_sigma
 from odomlearn.common.io.urdf import RobotModel
 from odomlearn.common.io.wheel_fields import BASELINE_S, FieldComparison, JointDerivative, OdometryDerivative
 from odomlearn.common.odometry import se2
@@ -34,6 +35,9 @@ JOINT_STATE_TYPE = "sensor_msgs/msg/JointState"
 ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
 POSE_TYPES = ("geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped")
 LABEL_TYPES = (ODOMETRY_TYPE, *POSE_TYPES)
+# Recordings may also be labelled by a GNSS receiver (common/io/gnss.py). Not live: its headings
+# come half a window late, after the fusion has already decided those samples.
+RECORDING_LABEL_TYPES = (*LABEL_TYPES, NAVSATFIX_TYPE)
 WHEEL_TYPES = (JOINT_STATE_TYPE, ODOMETRY_TYPE)
 ROLE_TYPES = {"imu": (IMU_TYPE,), "wheels": WHEEL_TYPES, "labels": LABEL_TYPES}
 
@@ -109,8 +113,21 @@ class WheelMap(_Model):
         return self
 
 
+class GnssMap(_Model):
+    """sensor_msgs/NavSatFix labels (common/io/gnss.py): the heading is the track's chord between the
+    fixes half_window_s before and after each fix; a chord too short for the fixes' noise gives no
+    label: shorter than min_chord_m when given, else than the one whose heading error is
+    max_heading_sigma_rad for the fixes' reported covariance (0.5 m when they report none)."""
+
+    half_window_s: float = Field(1.0, gt=0, le=30)
+    min_chord_m: float | None = Field(None, gt=0, le=100)
+    max_heading_sigma_rad: float = Field(0.05, gt=0, le=1)
+
+
 class LabelMap(_Model):
     topic: str
+    # NavSatFix labels only: how their heading is taken from the track (extrinsic = the antenna's x, y).
+    gnss: GnssMap = GnssMap()
     # Pose of the label sensor (camera, mocap marker) in base_link: x [m], y [m], yaw [deg].
     extrinsic: tuple[float, float, float] = (0.0, 0.0, 0.0)
     # The label's length unit against metres: positions are divided by it (a VIO whose map is 1.34×
@@ -258,6 +275,8 @@ class ExtractStats:
     # (stamp [ns], [x, y, z, rotation matrix row by row]) of each label (MessageDecoder keep_label_poses)
     label_poses: list[tuple[int, np.ndarray]] = field(default_factory=list)
     wheel_type: str | None = None  # joint_state | odometry: what the wheel topic is
+    gnss: GnssStats | None = None  # NavSatFix labels: fixes read, dropped and not labelled
+    odometry: OdometryDerivative | None = None  # wheel odometry: its twist against its pose (the twist's lag)
     robot_model: RobotModel | None = None  # the recording's URDF and /tf_static (common/io/urdf.py)
 
     def lines(self) -> list[str]:
@@ -278,6 +297,8 @@ class ExtractStats:
         if self.position_out_of_order and self.wheel_field == "position":
             n = self.position_out_of_order
             out.append(f"wheels: {n} JointState messages duplicated or older than the previous one dropped")
+        if self.gnss is not None:
+            out.append(self.gnss.line())
         return out
 
     def field_line(self) -> str:
@@ -352,10 +373,25 @@ class MessageDecoder:
             self.label_scale = tm.labels.scale
             if tm.labels.rotation is not None:
                 self.label_R, self.label_t = tm.labels.rotation.matrix(), np.array([ex, ey, 0.0])
-        self.keep_label_poses = keep_label_poses
+        self.gnss: GnssTrack | None = None
+        if label_type == NAVSATFIX_TYPE and tm.labels is not None:
+            if tm.labels.rotation is not None or tm.labels.mirror or tm.labels.extrinsic[2] != 0:
+                raise BagError(
+                    f"labels: {tm.labels.topic} is a NavSatFix (east-north-up, no orientation): "
+                    "labels.rotation, labels.mirror and the extrinsic's yaw do not apply; give the antenna's x, y only"
+                )
+            g, ext = tm.labels.gnss, tm.labels.extrinsic
+            self.gnss = GnssTrack(g.half_window_s, g.min_chord_m, g.max_heading_sigma_rad, (ext[0], ext[1]))
+        # The wheels' latest forward speed [m/s] and yaw rate [rad/s]: how a GNSS antenna moves.
+        self._forward, self._yaw_rate = 0.0, 0.0
+        self.keep_label_poses = keep_label_poses and self.gnss is None  # a fix has no 3D orientation
         self.stats = ExtractStats()
         self.stats.wheel_type = "joint_state" if wheel_type == JOINT_STATE_TYPE else "odometry"
         self.stats.wheel_field = tm.wheels.field
+        if wheel_type == ODOMETRY_TYPE:
+            self.stats.odometry = self.odom_deriv
+        if self.gnss is not None:
+            self.stats.gnss = self.gnss.stats
 
     def _stamp(self, role: str, msg, recv: int) -> int:
         t, hdr = header_stamp(msg, recv, self.use_header)
@@ -382,6 +418,7 @@ class MessageDecoder:
                 if d is None:
                     return None
                 t, (v, om) = d
+            self._forward, self._yaw_rate = v, om
             return t, np.array(wheel_speeds(v, om, self.track))
         names = msg.name
         if names != self._names:  # the layout of a driver's messages rarely changes: map it once
@@ -417,7 +454,9 @@ class MessageDecoder:
         if not counts[0] or not counts[1]:
             self.stats.incomplete += 1
             return None
-        return t, np.array([sums[0] / counts[0], sums[1] / counts[1]])
+        speeds = np.array([sums[0] / counts[0], sums[1] / counts[1]])
+        self._forward, self._yaw_rate = float(speeds.mean()), float(speeds[1] - speeds[0]) / self.track
+        return t, speeds
 
     def _odometry(self, msg) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
         """An odometry's pose (x, y, ψ) and body-frame twist (forward, yaw rate, lateral): mirrored
@@ -436,6 +475,15 @@ class MessageDecoder:
 
     def label(self, msg, recv: int) -> tuple[int, np.ndarray] | None:
         t = self._stamp("labels", msg, recv)
+        if self.gnss is not None:
+            sigma = horizontal_sigma(msg.position_covariance, int(msg.position_covariance_type))
+            fix = float(msg.latitude), float(msg.longitude), int(msg.status.status)
+            got = self.gnss.add(t, *fix, sigma, self._forward, self._yaw_rate)
+            if got is None:
+                return None
+            t, (e, n, heading) = got
+            pose = np.array([e / self.label_scale, n / self.label_scale, heading])
+            return t, se2.compose(pose, self.ext)  # antenna pose ⊞ (antenna → base)
         msgtype = self.label_type or ODOMETRY_TYPE
         if self.keep_label_poses or self.label_R is not None:
             pose3 = pose_3d(msg, msgtype)
@@ -479,7 +527,17 @@ def evidence(stats: ExtractStats, stamps_ns: np.ndarray, tm: TopicMap) -> Eviden
     motion = None
     if stats.label_poses:
         motion = label_motion(stats.label_poses, stamps_ns, tm.fusion.label_gap_s)
-    return Evidence(stats.wheel_type, stats.wheel_field, stats.fields, motion, stats.robot_model, stats.twist_world)
+    twist_lag = stats.odometry.twist_lag() if stats.odometry is not None else None
+    return Evidence(
+        stats.wheel_type,
+        stats.wheel_field,
+        stats.fields,
+        motion,
+        stats.robot_model,
+        stats.twist_world,
+        twist_lag,
+        "track" if stats.gnss is not None else "sensor",
+    )
 
 
 def streams_from_rows(rows: dict[str, tuple[list[int], list[Any]]], has_labels: bool) -> Streams:

@@ -29,12 +29,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from odomlearn.common.io.fusion import GRID_NS
+from odomlearn.common.io.signals import R_CLEAR, delay
+from odomlearn.common.wire.channels import DT
 
 BASELINE_S = 0.035  # shortest span a position difference is taken over [s]
 MOVING = 0.1  # rad/s: joint rates below this are left out of the comparison (rest, creep)
 MIN_COMPARED = 50  # joint samples the comparison needs
 AGREE, PLAUSIBLE = 0.03, 0.10  # |velocity / d(position)/dt − 1| below: same unit; above PLAUSIBLE: another unit
 R_AGREE = 0.9  # correlation of the two fields needed to call them the same signal
+MAX_SERIES = 200_000  # odometry yaw rates kept for the twist's lag (over 5 h at 10 Hz)
+MIN_TURN_SAMPLES = 250  # grid samples of turning the lag needs (10 s)
 
 
 @dataclass
@@ -152,6 +156,22 @@ class OdometryDerivative(_Spans):
         super().__init__(max_gap_s)
         self.world = _Spans(max_gap_s)
         self.world.of = "the pose's velocity in the odometry's parent frame"
+        self._yaw: list[tuple[int, float, float]] = []  # (stamp, the pose's yaw rate, the twist's)
+
+    def twist_lag(self) -> tuple[float, float] | None:
+        """(lag [s] by which the twist's yaw rate follows its pose's, their correlation at it), from
+        the cross-correlation of the two on the 25 Hz grid; None without enough turning. A
+        controller's rolling-window twist lags its pose (on a real Husky, by about 0.4 s)."""
+        if len(self._yaw) < 20:
+            return None
+        a = np.array(self._yaw)
+        t = (a[:, 0] - a[0, 0]) * 1e-9
+        grid = np.arange(0.0, t[-1], DT)
+        pose_w, twist_w = np.interp(grid, t, a[:, 1]), np.interp(grid, t, a[:, 2])
+        if (np.abs(pose_w) > MOVING).sum() < MIN_TURN_SAMPLES:
+            return None
+        lag_s, r = delay(twist_w, pose_w)
+        return (lag_s, r) if r > R_CLEAR else None
 
     def add(self, t_ns: int, pose: list[float], twist: list[float]) -> tuple[int, list[float]] | None:
         """pose (x, y, yaw), twist (linear.x, angular.z, linear.y) → (stamp, [v, ω]) or None."""
@@ -169,4 +189,6 @@ class OdometryDerivative(_Spans):
             mean = [0.5 * (a + b) for a, b in zip(twist, tw_j)]
             self._compare(rate, mean[:2])
             self.world._compare([dx / dt, dy / dt], [mean[0], mean[2]])
+            if len(self._yaw) < MAX_SERIES:
+                self._yaw.append(((t_ns + t_j) // 2, rate[1], mean[1]))
         return (t_ns + t_j) // 2 + GRID_NS // 2, rate

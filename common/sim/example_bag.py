@@ -72,6 +72,12 @@ class Quirks:
     # twist's y and ω), as robot_localization's 2014 test bag has them.
     odom_mirrored: bool = False
     label_mirrored: bool = False
+    # The controller's odometry twist is a rolling-window mean of the true twist that lags its pose by
+    # this much (its window is twice as long), as a real Husky's does by ~0.4 s.
+    odom_twist_lag_s: float = 0.0
+    # Labels from a GNSS receiver instead of VIO: sensor_msgs/NavSatFix at 5 Hz of the antenna (at the
+    # label extrinsic) with this white east/north noise σ [m] (0.01: an RTK fix; 1: a plain GPS).
+    gnss_sigma_m: float | None = None
     urdf: bool = False  # record /robot_description (the URDF, std_msgs/String) and /tf_static (the IMU joint)
     chi: float | None = None  # one floor everywhere with this skid-steer track factor (None: the room's floors)
     stamp_jitter: bool = True  # header-stamp jitter (IMU σ 0.2 ms, wheels and labels σ 1 ms)
@@ -109,7 +115,18 @@ DEFECTS: dict[str, tuple[Quirks, str]] = {
         "wheels only as nav_msgs/Odometry in a mirrored (left-handed) frame: its y, yaw and yaw rate negated",
     ),
     "urdf": (Quirks(urdf=True), "the robot's URDF on /robot_description and its IMU joint on /tf_static"),
+    "odometry-twist-lag": (
+        Quirks(wheels="odometry", odom_twist_lag_s=0.4),
+        "wheels only as nav_msgs/Odometry whose twist is a rolling mean 0.4 s behind its pose (a Husky's)",
+    ),
+    "gnss-labels": (
+        Quirks(gnss_sigma_m=0.01),
+        "labels from an RTK GNSS receiver (sensor_msgs/NavSatFix at 5 Hz, 1 cm): positions, no orientation",
+    ),
 }
+GNSS_TOPIC, GNSS_TYPE = "/gps/fix", "sensor_msgs/msg/NavSatFix"
+GNSS_DATUM = (43.5600, 1.4690, 150.0)  # lat [deg], lon [deg], altitude [m] of the simulated world's origin
+GNSS_HZ = 5.0
 
 
 def with_defects(names: list[str], q: Quirks = Quirks()) -> Quirks:
@@ -145,6 +162,20 @@ class _Msgs:
         if self.ros1:
             return T["std_msgs/msg/Header"](seq=seq, stamp=stamp, frame_id=frame)
         return T["std_msgs/msg/Header"](stamp=stamp, frame_id=frame)
+
+    def navsatfix(self, stamp_ns: int, seq: int, lat: float, lon: float, alt: float, sigma: float):
+        T = self.T
+        status = T["sensor_msgs/msg/NavSatStatus"](status=0, service=1)  # STATUS_FIX, SERVICE_GPS
+        cov = np.diag([sigma**2, sigma**2, (2 * sigma) ** 2]).ravel()
+        return T["sensor_msgs/msg/NavSatFix"](
+            header=self.header(stamp_ns, "gps", seq),
+            status=status,
+            latitude=lat,
+            longitude=lon,
+            altitude=alt,
+            position_covariance=cov,
+            position_covariance_type=2,  # COVARIANCE_TYPE_DIAGONAL_KNOWN
+        )
 
     def vec(self, v):
         return self.T["geometry_msgs/msg/Vector3"](x=float(v[0]), y=float(v[1]), z=float(v[2]))
@@ -265,6 +296,12 @@ def _wheel_messages(m: _Msgs, raw, rng, params, q: Quirks) -> list:
     signs = np.array(JOINT_SIGNS)
     odom_pose = np.zeros(3)
     out = []
+    twist = np.stack([raw.wheel_speed[wk].mean(axis=1), (raw.wheel_speed[wk, 1] - raw.wheel_speed[wk, 0]) / track], 1)
+    if q.odom_twist_lag_s:  # a rolling mean over 2·lag: its output lags the twist by lag
+        n = max(1, int(round(2 * q.odom_twist_lag_s / dt)) + 1)
+        c = np.cumsum(np.vstack([np.zeros((1, 2)), twist]), axis=0)
+        idx = np.arange(1, len(twist) + 1)
+        twist = (c[idx] - c[np.maximum(idx - n, 0)]) / np.minimum(idx, n)[:, None]
     for j, k in enumerate(wk.tolist()):
         vl, vr = raw.wheel_speed[k]
         al, ar = raw.wheel_angle[k]
@@ -278,6 +315,7 @@ def _wheel_messages(m: _Msgs, raw, rng, params, q: Quirks) -> list:
         v, om = 0.5 * (vl + vr), (vr - vl) / track
         odom_pose = se2.compose(odom_pose, np.array([v * dt, 0.0, om * dt]))
         pose = m.pose(odom_pose[0], odom_pose[1], 0, odom_pose[2])
+        v, om = twist[j]  # what the controller reports (the pose above integrates the true twist)
         vx, vy = v, 0.0
         if q.odom_twist_in_parent:  # the twist's linear part in odom, not base_link (REP-105 says child)
             vx, vy = v * math.cos(odom_pose[2]), v * math.sin(odom_pose[2])
@@ -319,6 +357,8 @@ def _label_messages(m: _Msgs, raw, trace, rng, q: Quirks, label_type: str, label
             )
             for j in np.flatnonzero(keep)
         ]
+    if q.gnss_sigma_m is not None:
+        return _gnss_messages(m, se2.compose(truth, ext), stamp, recv, keep, rng, q.gnss_sigma_m)
     world = se2.compose(np.array(EXAMPLE_WORLD), se2.compose(base, ext))
     world[:, :2] *= q.label_scale
     if q.label_mirrored:
@@ -414,6 +454,24 @@ def _urdf_messages(m: _Msgs, params, q: Quirks, t0_ns: int) -> list:
     ]
 
 
+def _gnss_messages(m: _Msgs, antenna, stamp, recv, keep, rng, sigma: float) -> list:
+    """NavSatFix of the antenna's true position plus white noise, every 1/GNSS_HZ s of the label times
+    (30 Hz): east = the simulated world's x, north = its y, about GNSS_DATUM."""
+    from odomlearn.common.io.gnss import tangent_plane
+
+    lat0, lon0, alt0 = GNSS_DATUM
+    m_lat, m_lon = tangent_plane(lat0)
+    every = int(round(30.0 / GNSS_HZ))
+    out = []
+    for j in np.flatnonzero(keep):
+        if j % every:
+            continue
+        e, n = antenna[j, :2] + rng.normal(0.0, sigma, 2)
+        lat, lon = lat0 + math.degrees(n / m_lat), lon0 + math.degrees(e / m_lon)
+        out.append((int(recv[j]), GNSS_TOPIC, m.navsatfix(int(stamp[j]), int(j // every), lat, lon, alt0, sigma)))
+    return out
+
+
 def true_topic_map(fmt: str, params, q: Quirks = Quirks()) -> dict:
     """The mapping a correct topic map gives for an example bag (plain topic-map data)."""
     label_topic = LABEL_TOPICS[fmt][0]
@@ -433,6 +491,10 @@ def true_topic_map(fmt: str, params, q: Quirks = Quirks()) -> dict:
         labels["time_offset_s"] = -q.label_time_offset_s
     if q.label_mirrored:
         labels["mirror"] = True
+    label_gap = 0.2
+    if q.gnss_sigma_m is not None:
+        labels = {"topic": GNSS_TOPIC, "extrinsic": list(EXAMPLE_LABEL_EXTRINSIC)}
+        label_gap = round(3 / GNSS_HZ, 2)
     wheel_gap = max(0.2, round(3 * q.wheel_every / 200.0, 2))
     imu_gap = max(0.1, round(3 * q.imu_every / 200.0, 2))
     wheels: dict = {
@@ -446,7 +508,7 @@ def true_topic_map(fmt: str, params, q: Quirks = Quirks()) -> dict:
     }
     if q.wheels == "odometry":
         wheels = {"topic": ODOM_TOPIC, "type": "odometry", "track": round(params.track_nominal, 6)}
-        if q.odom_twist_in_parent:
+        if q.odom_twist_in_parent or q.odom_twist_lag_s:
             wheels["field"] = "position"
         if q.odom_mirrored:
             wheels["mirror"] = True
@@ -454,7 +516,7 @@ def true_topic_map(fmt: str, params, q: Quirks = Quirks()) -> dict:
         "imu": imu,
         "wheels": wheels,
         "labels": labels,
-        "fusion": {"label_gap_s": 0.2, "wheel_gap_s": wheel_gap, "imu_gap_s": imu_gap},
+        "fusion": {"label_gap_s": label_gap, "wheel_gap_s": wheel_gap, "imu_gap_s": imu_gap},
         "stamps": "header",
     }
 
@@ -492,7 +554,7 @@ def make_example_bag(
     rng = np.random.default_rng(seed + 1000)
     ts = get_typestore(Stores.ROS1_NOETIC if fmt == "bag" else Stores.ROS2_HUMBLE)
     m = _Msgs(ts, fmt == "bag")
-    label_topic, label_type = LABEL_TOPICS[fmt]
+    label_topic, label_type = (GNSS_TOPIC, GNSS_TYPE) if quirks.gnss_sigma_m is not None else LABEL_TOPICS[fmt]
     gap0 = 0.4 * duration_s if label_gap_at is None else label_gap_at
     out = _imu_messages(m, trace.raw, rng, quirks, seed)
     out += _wheel_messages(m, trace.raw, rng, params, quirks)

@@ -236,7 +236,10 @@ def main(argv: list[str] | None = None) -> int:
         if stage is load_data and (args.train or args.test):
             load_given(run)
         else:
-            stage(run)
+            try:
+                stage(run)
+            except methods.NothingLearned as exc:
+                cli.fail(f"{run.train_path}: {exc}")
         run.timings[stage.__name__] = time.monotonic() - t0
     run.timings["total"] = time.monotonic() - t_wall
     run.load = (load_start, os.getloadavg()[0])

@@ -68,7 +68,7 @@ from odomlearn.common.odometry import se2
 from odomlearn.common.odometry.ekf import STATE, EkfNoise, PlanarEkf, tune_ekf
 from odomlearn.common.odometry.gyro_bias import WZ, BiasTrack, GyroBiasConfig, GyroBiasEstimator, estimate_bias
 from odomlearn.common.odometry.kinematics import wheel_twist
-from odomlearn.common.odometry.label_check import LabelCheckConfig, LabelMasks, label_masks
+from odomlearn.common.odometry.label_check import OK, UNKNOWN, LabelCheckConfig, LabelMasks, label_masks
 from odomlearn.common.odometry.robot import RobotDescription
 from odomlearn.common.wire.channels import DT
 from odomlearn.common.wire.messages import FusedSample, WeightSnapshot
@@ -131,6 +131,10 @@ def start_index(valid: np.ndarray) -> int:
     if len(idx) == 0:
         raise ValueError("sequence has no valid label")
     return int(idx[0])
+
+
+class NothingLearned(ValueError):
+    """A training stream from which the online learner could not learn (a user's data: one line)."""
 
 
 @dataclass
@@ -360,7 +364,18 @@ def train_online(
     train_s += time.perf_counter() - t0
     bar.close()
     if learner.norm is None:
-        raise ValueError("the training stream has fewer labelled windows than the warm-up: nothing learned")
+        counts = learner.intake.check.counts
+        refused = {k: n for k, n in counts.items() if k not in (OK, UNKNOWN) and n}
+        why = ""
+        if refused:
+            judged = sum(counts.values())
+            why = (
+                f": the label check refused {sum(refused.values()):,} of {judged:,} labels ("
+                + ", ".join(f"{k} {n:,}" for k, n in sorted(refused.items(), key=lambda kv: -kv[1]))
+                + "; docs/fused.md): labels that disagree with the robot's own wheels and gyro this much "
+                "(a GNSS track's heading, a jittery VIO) cannot teach a step's motion"
+            )
+        raise NothingLearned(f"the training stream has fewer taught windows than the warm-up: nothing learned{why}")
     version += 1
     snap = learner.snapshot("eval", version)
     predictor = batch_predictor(snap, model_cfg)
