@@ -22,7 +22,7 @@ Standstill: on the training drive, every sample whose newest wheel reading is st
 the learned steps' translation is compared with the truth's over the same samples, with the
 predictor's standstill rule (what inference publishes) and without it (the network alone).
 
-    python benchmarks/learner_steadiness.py [--seeds 1 2 3 4 5] [--horizons 200 400 800] [--json FILE]
+    python benchmarks/learner_steadiness.py [--seeds 1 2 3 4 5] [--horizons 200 800 800@0 poly3] [--json FILE]
 
 About 3 minutes a seed on the shared 2-core machine. Results: docs/model.md.
 """
@@ -97,7 +97,22 @@ def predictor_of(learner: OnlineLearner, model) -> Predictor:
     return Predictor.from_torch(m, cfg, norm)
 
 
-def run_seed(seed: int, horizons: list[int], minutes: float, hold_minutes: float) -> dict:
+def variants_of(specs: list[str]) -> list[str]:
+    """Averages to compare: N (an exponential average over N steps after the learner's default
+    warm-up), N@A (after A steps), polyE (polynomial-decay averaging with eta E, capped at the
+    learner's default N)."""
+    return [s if s.startswith("poly") else f"ema{s}" for s in specs]
+
+
+def average_of(variant: str, model) -> WeightAverage:
+    cfg = OnlineConfig()
+    if variant.startswith("poly"):
+        return WeightAverage(model, cfg.average_steps, 0, eta=float(variant[4:]))
+    steps, _, after = variant[3:].partition("@")
+    return WeightAverage(model, int(steps), int(after) if after else cfg.average_after)
+
+
+def run_seed(seed: int, horizons: list[str], minutes: float, hold_minutes: float) -> dict:
     robot = default_robot()
     cfg = ModelConfig.for_robot(robot)
     T = cfg.T
@@ -106,9 +121,8 @@ def run_seed(seed: int, horizons: list[int], minutes: float, hold_minutes: float
     hb = estimate_bias(held.u, held.label[:, 2], held.label_valid)
     hw = make_windows(hb.compensated(held.u), T)
     learner = OnlineLearner(cfg, OnlineConfig(seed=seed, average_steps=0))  # the raw weights; averages below
-    after = OnlineConfig().average_after  # the learner's default warm-up before the average starts
-    averages = {h: WeightAverage(learner.model, h, after) for h in horizons}
-    variants = ["raw"] + [f"ema{h}" for h in horizons]
+    averages = {v: average_of(v, learner.model) for v in variants_of(horizons)}
+    variants = ["raw", *averages]
     snaps: dict[str, list[dict]] = {v: [] for v in variants}
     times: list[float] = []
     rows = np.empty_like(tr.u, dtype=np.float32)
@@ -127,7 +141,7 @@ def run_seed(seed: int, horizons: list[int], minutes: float, hold_minutes: float
             if learner.steps % PUBLISH_EVERY == 0:
                 times.append(i * DT)
                 for v in variants:
-                    model = learner.model if v == "raw" else averages[int(v[3:])].model
+                    model = learner.model if v == "raw" else averages[v].model
                     p = predictor_of(learner, model)
                     live[v].append(p)
                     snaps[v].append(score(p, hw, held.truth, T))
@@ -172,14 +186,19 @@ def run_seed(seed: int, horizons: list[int], minutes: float, hold_minutes: float
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5])
-    ap.add_argument("--horizons", type=int, nargs="+", default=[200, OnlineConfig().average_steps, 800])
+    ap.add_argument(
+        "--horizons",
+        nargs="+",
+        default=["200", str(OnlineConfig().average_steps)],
+        help="averages: N (over N steps after the default warm-up), N@A (after A steps), polyE (eta E)",
+    )
     ap.add_argument("--minutes", type=float, default=30.0, help="training drive [min] (the demo's)")
     ap.add_argument("--hold-minutes", type=float, default=10.0, help="held-out drive [min]")
     ap.add_argument("--json", help="write every figure here")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     results = [run_seed(s, args.horizons, args.minutes, args.hold_minutes) for s in args.seeds]
-    variants = ["raw"] + [f"ema{h}" for h in args.horizons]
+    variants = ["raw", *variants_of(args.horizons)]
     print(f"\nsnapshots after the first {SETTLE_S / 60:g} min, each held fixed over a held-out drive (vs truth):")
     head = ("seed", "weights", "n", "scale", "±%", "crab", "±mm/m", "SE_xy", "60 s")
     print(" ".join(f"{h:>{w}}" for h, w in zip(head, (4, 8, 3, 7, 6, 7, 6, 7, 6))))

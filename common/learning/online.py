@@ -70,6 +70,7 @@ class OnlineConfig:
     max_pending: int = 50_000  # pairs kept waiting when training lags; the oldest are dropped
     average_steps: int = 800  # horizon [optimiser steps] of the published weights' EMA; 0: the raw weights
     average_after: int = 200  # optimiser steps before the average starts (the raw weights are published)
+    average_eta: float | None = None  # polynomial-decay averaging (weights ∝ step^eta) instead of the warm-up
 
 
 class WeightAverage:
@@ -83,10 +84,10 @@ class WeightAverage:
     weights after each update until ``steps`` of them have been averaged, then an exponential
     average with decay 1 − 1/steps (800: about 17 minutes of labels)."""
 
-    def __init__(self, model: torch.nn.Module, steps: int, after: int) -> None:
-        if steps < 1 or after < 0:
-            raise ValueError(f"average over steps >= 1 after >= 0 updates, got {steps} after {after}")
-        self.steps, self.after = steps, after
+    def __init__(self, model: torch.nn.Module, steps: int, after: int, eta: float | None = None) -> None:
+        if steps < 1 or after < 0 or (eta is not None and eta < 0):
+            raise ValueError(f"average over steps >= 1 after >= 0 updates (eta >= 0), got {steps} after {after}")
+        self.steps, self.after, self.eta = steps, after, eta
         self.model = copy.deepcopy(model).eval()
         for p in self.model.parameters():
             p.requires_grad_(False)
@@ -97,7 +98,10 @@ class WeightAverage:
         self.updates += 1
         if self.updates > self.after:
             self.n += 1
-        w = 1.0 / min(self.n, self.steps) if self.n else 1.0  # weight of the new weights: 1 − decay
+        if self.eta is not None:  # polynomial-decay averaging: weights ∝ k^eta, then the exponential tail
+            w = max((self.eta + 1.0) / (self.updates + self.eta), 1.0 / self.steps)
+        else:
+            w = 1.0 / min(self.n, self.steps) if self.n else 1.0  # weight of the new weights: 1 − decay
         with torch.no_grad():
             mine = list(self.model.parameters()) + list(self.model.buffers())
             theirs = list(model.parameters()) + list(model.buffers())
@@ -273,7 +277,9 @@ class OnlineLearner:
         self.loss_fn = CorrectionLoss(self.model_cfg)
         self.heading = HeadingChoice() if self.model_cfg.heading == "auto" else None
         c = self.cfg
-        self.average = WeightAverage(self.model, c.average_steps, c.average_after) if c.average_steps else None
+        self.average = (
+            WeightAverage(self.model, c.average_steps, c.average_after, c.average_eta) if c.average_steps else None
+        )
         self.pending: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque()
         self.norm: Normalizer | None = None
         self.steps = 0
@@ -458,7 +464,8 @@ class OnlineLearner:
             raise CheckpointError("inconsistent", f"{type(exc).__name__}: {str(exc)[:200]}") from None
         average = None
         if self.cfg.average_steps:
-            average = WeightAverage(model, self.cfg.average_steps, self.cfg.average_after)  # older ones: its weights
+            # Older checkpoints have no average: it starts from their weights.
+            average = WeightAverage(model, self.cfg.average_steps, self.cfg.average_after, self.cfg.average_eta)
             if state.get("average"):
                 try:
                     average.restore(state["average"])
