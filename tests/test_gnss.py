@@ -81,6 +81,9 @@ def test_standstill_no_fix_reversing_spinning_and_coarse_fixes():
     assert still.stats.short_chord > 30
     nofix = GnssTrack()
     assert _fixes(nofix, t, 0.5 * t, 0 * t, status=-1) == [] and nofix.stats.no_fix == len(t)
+    for lat, lon in ((math.nan, 0.0), (91.0, 0.0), (0.0, math.inf)):
+        assert nofix.add(0, lat, lon, 0, None, 1.0, 0.0) is None
+    assert nofix.stats.no_fix == len(t) + 3
     spin = GnssTrack(lever_arm=(0.5, 0.0))  # turning on the spot: the antenna circles the base
     th = 1.0 * t
     assert _fixes(spin, t, 0.5 * np.cos(th), 0.5 * np.sin(th), v=0.0, w=1.0) == [] and spin.stats.turning > 30

@@ -18,7 +18,7 @@ heading. Too short is ``min_chord_m`` when given; else the length whose heading 
 1 m plain GPS 28 m, i.e. it gives no heading at a robot's speeds), and DEFAULT_CHORD_M for a
 receiver that reports no covariance.
 
-Fixes without a fix (status −1) or with non-finite coordinates are dropped and counted.
+Fixes without a fix (status −1) or with impossible or non-finite coordinates are dropped and counted.
 """
 
 from __future__ import annotations
@@ -60,7 +60,7 @@ def tangent_plane(lat0_deg: float) -> tuple[float, float]:
 @dataclass
 class GnssStats:
     fixes: int = 0  # messages read
-    no_fix: int = 0  # status −1 or non-finite coordinates: dropped
+    no_fix: int = 0  # status −1, or coordinates off the globe or non-finite: dropped
     short_chord: int = 0  # no label: the chord about the fix was too short for the receiver's noise
     one_sided: int = 0  # no label: no fix about half_window_s on one side (a hole in the fixes)
     turning: int = 0  # no label: the antenna circled the base (lever-arm angle over max_lever_angle)
@@ -115,7 +115,7 @@ class GnssTrack:
         latest forward speed and yaw rate); returns the label of the oldest pending fix whose later
         chord end has arrived."""
         self.stats.fixes += 1
-        if status <= STATUS_NO_FIX or not (math.isfinite(lat) and math.isfinite(lon)):
+        if status <= STATUS_NO_FIX or not (abs(lat) <= 90.0 and abs(lon) <= 180.0):  # NaN fails too
             self.stats.no_fix += 1
             return None
         if self._origin is None:
