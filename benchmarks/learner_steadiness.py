@@ -112,7 +112,7 @@ def average_of(variant: str, model) -> WeightAverage:
     return WeightAverage(model, int(steps), int(after) if after else cfg.average_after)
 
 
-def run_seed(seed: int, horizons: list[str], minutes: float, hold_minutes: float, replay: int = 0) -> dict:
+def run_seed(seed: int, horizons: list[str], minutes: float, hold_minutes: float) -> dict:
     robot = default_robot()
     cfg = ModelConfig.for_robot(robot)
     T = cfg.T
@@ -120,8 +120,7 @@ def run_seed(seed: int, horizons: list[str], minutes: float, hold_minutes: float
     held = JackalSimulator("teleop", seed + 1000).run(hold_minutes * 60.0)
     hb = estimate_bias(held.u, held.label[:, 2], held.label_valid)
     hw = make_windows(hb.compensated(held.u), T)
-    # The raw weights; the averages below (replay: that learner option, common/learning/online.py).
-    learner = OnlineLearner(cfg, OnlineConfig(seed=seed, average_steps=0, replay=replay))
+    learner = OnlineLearner(cfg, OnlineConfig(seed=seed, average_steps=0))  # the raw weights; averages below
     averages = {v: average_of(v, learner.model) for v in variants_of(horizons)}
     variants = ["raw", *averages]
     snaps: dict[str, list[dict]] = {v: [] for v in variants}
@@ -195,11 +194,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--minutes", type=float, default=30.0, help="training drive [min] (the demo's)")
     ap.add_argument("--hold-minutes", type=float, default=10.0, help="held-out drive [min]")
-    ap.add_argument("--replay", type=int, default=0, help="the learner's replay buffer [pairs] (0: arrival order)")
     ap.add_argument("--json", help="write every figure here")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    results = [run_seed(s, args.horizons, args.minutes, args.hold_minutes, args.replay) for s in args.seeds]
+    results = [run_seed(s, args.horizons, args.minutes, args.hold_minutes) for s in args.seeds]
     variants = ["raw", *variants_of(args.horizons)]
     print(f"\nsnapshots after the first {SETTLE_S / 60:g} min, each held fixed over a held-out drive (vs truth):")
     head = ("seed", "weights", "n", "scale", "±%", "crab", "±mm/m", "SE_xy", "60 s")

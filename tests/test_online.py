@@ -1,14 +1,16 @@
 """The online learner: arrival-order mini-batches, frozen normalisation, learning, checkpoint resume."""
 
 import copy
+import math
 import os
 import tempfile
 
 import numpy as np
+import pytest
 import torch
 
 from odomlearn.common.learning.model import ModelConfig
-from odomlearn.common.learning.online import OnlineConfig, OnlineLearner
+from odomlearn.common.learning.online import OnlineConfig, OnlineLearner, WeightAverage
 from odomlearn.common.learning.snapshot import from_snapshot
 from odomlearn.common.odometry import se2
 from odomlearn.common.wire.messages import FusedSample, Pose2D
@@ -135,3 +137,30 @@ def test_weight_average_is_an_ema_of_the_trained_weights():
         assert again.average.n == avg.average.n
         for p, q in zip(again.published_model().parameters(), avg.published_model().parameters()):
             assert torch.equal(p, q)
+
+
+def test_polynomial_decay_average_weights_steps_by_their_power():
+    """average_eta: after k updates the average weighs update j by ∏ of the later decays, which for
+    w_k = (eta + 1) / (k + eta) is proportional to (j)(j+1)…(j+eta−1) ~ j^eta (Shamir & Zhang 2013);
+    with eta 0 it is the plain mean, and the exponential tail (1/steps) takes over once it is larger."""
+    lin = torch.nn.Linear(1, 1, bias=False)
+    k_total = 12
+    for eta, steps in ((0.0, 1000), (2.0, 1000), (2.0, 5)):
+        with torch.no_grad():
+            lin.weight.fill_(1.0)
+        avg = WeightAverage(lin, steps, 0, eta=eta)
+        weights = []
+        for k in range(1, k_total + 1):
+            with torch.no_grad():
+                lin.weight.fill_(float(k))  # update k's weight is k: the average is Σ c_j·j
+            avg.update(lin)
+            weights.append(max((eta + 1) / (k + eta), 1 / steps))
+        c = [w * math.prod(1 - v for v in weights[j:]) for j, w in enumerate(weights, start=1)]
+        assert math.isclose(sum(c), 1.0, rel_tol=1e-9)  # the first update's weight is 1: no start value left
+        expected = sum(cj * j for j, cj in enumerate(c, start=1))
+        assert float(avg.model.weight) == pytest.approx(expected, rel=1e-6)
+        if eta == 0.0:
+            assert expected == pytest.approx(sum(range(1, k_total + 1)) / k_total)  # the plain mean
+        if eta == 2.0 and steps == 1000:  # ∝ j(j+1): the closed form of the product
+            ref = [j * (j + 1) for j in range(1, k_total + 1)]
+            assert [round(v / c[0] * ref[0], 6) for v in c] == pytest.approx(ref)

@@ -71,7 +71,6 @@ class OnlineConfig:
     average_steps: int = 800  # horizon [optimiser steps] of the published weights' EMA; 0: the raw weights
     average_after: int = 200  # optimiser steps before the average starts (the raw weights are published)
     average_eta: float | None = None  # polynomial-decay averaging (weights ∝ step^eta) instead of the warm-up
-    replay: int = 0  # > 0: each step learns a batch drawn from the last `replay` pairs (0: arrival order, the paper's)
 
 
 class WeightAverage:
@@ -282,9 +281,6 @@ class OnlineLearner:
             WeightAverage(self.model, c.average_steps, c.average_after, c.average_eta) if c.average_steps else None
         )
         self.pending: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque()
-        # replay > 0: the pairs learned so far (the newest `replay`), and the draws among them
-        self.replayed: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque(maxlen=max(1, c.replay))
-        self._draw = np.random.default_rng(c.seed)
         self.norm: Normalizer | None = None
         self.steps = 0
         self.samples_seen = 0  # samples offered
@@ -322,12 +318,7 @@ class OnlineLearner:
     def step(self) -> float:
         """One optimiser step on the oldest full mini-batch (arrival order); returns the loss."""
         assert self.ready() and self.norm is not None  # ready() implies a normaliser
-        fresh = [self.pending.popleft() for _ in range(self.cfg.batch_size)]
-        batch = fresh
-        if self.cfg.replay:
-            self.replayed.extend(fresh)
-            idx = self._draw.choice(len(self.replayed), self.cfg.batch_size, replace=False)
-            batch = [self.replayed[int(i)] for i in idx]
+        batch = [self.pending.popleft() for _ in range(self.cfg.batch_size)]
         w = np.stack([b[0] for b in batch])
         x = torch.from_numpy(self.norm.inputs(w))
         correction = np.stack([b[1] for b in batch]) - prior_of(self.model_cfg, w)
@@ -336,16 +327,8 @@ class OnlineLearner:
         self.opt.zero_grad(set_to_none=True)
         out = self.model(x)
         if self.heading is not None:  # scored before it is learned from: each pair is unseen here
-            if batch is fresh:
-                d_th = out.detach()[:, 2].numpy() * self.norm.target_std[2] + self.norm.target_mean[2]
-                fresh_corr = correction
-            else:
-                fw = np.stack([b[0] for b in fresh])
-                fresh_corr = np.stack([b[1] for b in fresh]) - prior_of(self.model_cfg, fw)
-                with torch.no_grad():
-                    fo = self.model(torch.from_numpy(self.norm.inputs(fw)))
-                d_th = fo[:, 2].numpy() * self.norm.target_std[2] + self.norm.target_mean[2]
-            self.heading.add(-fresh_corr[:, 2], d_th - fresh_corr[:, 2])
+            d_th = out.detach()[:, 2].numpy() * self.norm.target_std[2] + self.norm.target_mean[2]
+            self.heading.add(-correction[:, 2], d_th - correction[:, 2])
         loss = self.loss_fn(out, y)
         loss.backward()
         self.opt.step()

@@ -256,6 +256,13 @@ def _steps(text: str) -> int:
     return n
 
 
+def _eta(text: str) -> float:
+    x = float(text)
+    if not 0 <= x <= 100:  # NaN fails too
+        raise argparse.ArgumentTypeError(f"must be between 0 and 100, got {text}")
+    return x
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = cli.parser("odomlearn trainer", "Train the odometry model online and publish weight snapshots.")
     p.add_argument("--publish-every", type=int, default=50, help="optimiser steps between snapshots")
@@ -293,6 +300,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=OnlineConfig.average_after,
         help="optimiser steps before the average starts (until then the raw weights are published)",
     )
+    p.add_argument(
+        "--average-eta",
+        type=_eta,
+        default=OnlineConfig.average_eta,
+        help="instead of --average-after: polynomial-decay averaging from the first step, step k weighted "
+        "∝ k^eta (docs/model.md: better on a 64-step real recording, worse on the simulator's crab)",
+    )
     p.add_argument("--seed", type=int, default=0, help="weight initialisation seed")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     cli.add_robot_description(p)
@@ -325,6 +339,7 @@ def main(argv: list[str] | None = None) -> int:
             seed=args.seed,
             average_steps=args.average_steps,
             average_after=args.average_after,
+            average_eta=args.average_eta,
         ),
         limits=None if lim is None else (lim.v_max, lim.w_max),
     )
