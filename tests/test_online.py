@@ -164,3 +164,42 @@ def test_polynomial_decay_average_weights_steps_by_their_power():
         if eta == 2.0 and steps == 1000:  # ∝ j(j+1): the closed form of the product
             ref = [j * (j + 1) for j in range(1, k_total + 1)]
             assert [round(v / c[0] * ref[0], 6) for v in c] == pytest.approx(ref)
+
+
+def test_init_from_takes_the_published_weights_and_nothing_of_the_robot(tmp_path):
+    """A fleet prior: the donor's published weights and normalisation; this robot's optimiser,
+    counters, lineage, bias estimator, label check and heading choice start afresh; another
+    architecture or a donor that never trained is refused and changes nothing."""
+    from odomlearn.common.learning.online import CheckpointError
+
+    donor = OnlineLearner(ModelConfig(), OnlineConfig(warmup=64))
+    for s in kinematic_stream(900):
+        donor.add(s)
+        donor.train_available()
+    path = str(tmp_path / "donor.ckpt")
+    donor.save_checkpoint(path, version=7)
+    new = OnlineLearner(ModelConfig(), OnlineConfig(warmup=64, seed=3))
+    lineage = new.lineage
+    new.init_from(path)
+    for p, q in zip(new.published_model().state_dict().values(), donor.published_model().state_dict().values()):
+        assert torch.equal(p, q)
+    assert new.norm is not None and new.norm.to_message() == donor.norm.to_message()
+    assert (new.steps, new.samples_seen, new.lineage, new.init_source) == (0, 0, lineage, path)
+    assert new.bias is not None and new.bias.n_still == 0 and new.intake.check.counts.get("ok", 0) == 0
+    assert new.heading is not None and not new.heading.errors
+    before = [p.detach().clone() for p in new.model.parameters()]
+    for s in kinematic_stream(300):  # the labels judged (5 s), then every 32 pairs a batch
+        new.add(s)
+    assert new.train_available() >= 1  # no warm-up of its own (64 pairs here)
+    assert any(
+        not torch.equal(a, b.detach()) for a, b in zip(before, new.model.parameters())
+    )  # the optimiser holds these
+    with pytest.raises(CheckpointError) as e:
+        OnlineLearner(ModelConfig(F=32), OnlineConfig()).init_from(path)
+    assert e.value.reason == "other_architecture"
+    never = OnlineLearner(ModelConfig(), OnlineConfig())
+    never.save_checkpoint(str(tmp_path / "never.ckpt"), version=0)
+    fresh = OnlineLearner(ModelConfig(), OnlineConfig())
+    with pytest.raises(CheckpointError):
+        fresh.init_from(str(tmp_path / "never.ckpt"))
+    assert fresh.norm is None

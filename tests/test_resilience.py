@@ -259,3 +259,42 @@ def test_invalid_outgoing_value_is_counted_not_raised(peer):
     )
     assert not ok and c.snapshot()["odom/model:dropped:invalid"] == 1
     pub.undeclare()
+
+
+def test_a_new_robot_starts_from_a_fleet_prior_at_once(trained, tmp_path, peer):
+    """--init-from: a trainer with no checkpoint of its own publishes the other robot's published
+    weights as v1 of a new lineage before any sample arrives, then trains on; a damaged prior is said
+    in one line and counted, and the robot trains from scratch; its own checkpoint wins over a prior."""
+    lr, good = trained
+    signer = signing.Signer.generate()
+    got: list[WeightSnapshot] = []
+    sub = peer.declare_subscriber(
+        Keys(robot="nr").weights, lambda s: got.append(codec.decode(s.payload.to_bytes(), None, WeightSnapshot))
+    )
+    t = resume(peer, signer, str(tmp_path / "new.ckpt"), robot="nr", init_from=good)
+    try:
+        wait_for(lambda: [s.version for s in got] == [1], 5, what="the fleet prior published at start")
+        snap = got[0]
+        assert snap.lineage == t.learner.lineage != lr.lineage and t.learner.steps == 0
+        donor = lr.snapshot("nr", 1)
+        assert snap.tensors == donor.tensors and snap.norm == donor.norm
+        for s in kinematic_stream(300):  # labels judged (5 s), then 32 pairs are a batch: no warm-up of its own
+            t.learner.add(s)
+        assert t.learner.ready()
+    finally:
+        t.close()
+        sub.undeclare()
+    bad = damaged(good, str(tmp_path / "bad.ckpt"), "truncated")
+    t2 = resume(peer, signer, str(tmp_path / "new2.ckpt"), robot="nr2", init_from=bad)
+    try:
+        assert t2.version == 0 and t2.learner.norm is None
+        assert t2.counters.snapshot()["init_from:rejected:corrupt"] == 1
+    finally:
+        t2.close()
+    own = str(tmp_path / "own.ckpt")
+    os.link(good, own)
+    t3 = resume(peer, signer, own, robot="nr3", init_from=bad)  # resumed: the prior is not even read
+    try:
+        assert t3.learner.lineage == lr.lineage and "init_from:rejected:corrupt" not in t3.counters.snapshot()
+    finally:
+        t3.close()

@@ -288,6 +288,7 @@ class OnlineLearner:
         self.dropped = 0  # pairs dropped because training lagged
         self.last_loss = float("nan")
         self.lineage = new_lineage()  # this training run; a resumed checkpoint brings its own
+        self.init_source: str | None = None  # the fleet prior this learner started from (init_from)
 
     # -- data in ---------------------------------------------------------------------------
     def add(self, sample: FusedSample) -> bool:
@@ -417,11 +418,8 @@ class OnlineLearner:
         finally:
             os.close(dfd)
 
-    def load_checkpoint(self, path: str) -> int:
-        """Restores model, optimiser, normalisation, counters and lineage; returns the snapshot
-        version. CheckpointError (nothing changed) if the file is not a usable checkpoint."""
-        from odomlearn.common.wire.messages import Normalization
-
+    def _read_checkpoint(self, path: str) -> dict[str, Any]:
+        """A checkpoint's verified state, for this learner's architecture (CheckpointError if not)."""
         try:
             with open(path, "rb") as f:
                 data = f.read()
@@ -446,6 +444,50 @@ class OnlineLearner:
             raise CheckpointError("unloadable", f"{type(exc).__name__}: {str(exc)[:200]}") from None
         if cfg != self.model_cfg:
             raise CheckpointError("other_architecture", f"checkpoint has {cfg}, this trainer {self.model_cfg}")
+        return state
+
+    def init_from(self, path: str) -> None:
+        """Starts this learner from another robot's checkpoint (a fleet prior of the same robot
+        description and architecture): its published weights (the average) and its normalisation, so
+        the first snapshot is a trained model before this robot's first label. Everything that is
+        this robot's own starts afresh: the optimiser, the counters, the lineage, the gyro-bias
+        estimator (another IMU), the label check and the heading choice (another gyro). Raises
+        CheckpointError (nothing changed) for an unusable file or another architecture."""
+        from odomlearn.common.wire.messages import Normalization
+
+        state = self._read_checkpoint(path)
+        model = build_model(self.model_cfg, seed=None)
+        try:
+            avg = state.get("average")
+            model.load_state_dict(avg["model"] if avg else state["model"])
+            if state["norm"] is None:
+                raise ValueError("no normalisation: the donor never trained")
+            norm = Normalizer.from_message(Normalization(**state["norm"]))
+        except Exception as exc:
+            raise CheckpointError("inconsistent", f"{type(exc).__name__}: {str(exc)[:200]}") from None
+        with torch.no_grad():
+            for mine, theirs in zip(self.model.state_dict().values(), model.state_dict().values()):
+                mine.copy_(theirs)  # in place: the optimiser keeps its (fresh) hold on these tensors
+        self.norm = norm
+        if self.cfg.average_steps:
+            # The donor's average goes on (its count too): what is published moves from the prior at the
+            # averaging horizon while the raw weights specialise, instead of publishing raw weights that
+            # a fresh optimiser swings for the first average_after steps.
+            c = self.cfg
+            self.average = WeightAverage(self.model, c.average_steps, c.average_after, c.average_eta)
+            if avg:
+                try:
+                    self.average.restore(avg)
+                except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+                    log.warning("fleet prior %s: its weight average not restored, restarted (%s)", path, exc)
+        self.init_source = path
+
+    def load_checkpoint(self, path: str) -> int:
+        """Restores model, optimiser, normalisation, counters and lineage; returns the snapshot
+        version. CheckpointError (nothing changed) if the file is not a usable checkpoint."""
+        from odomlearn.common.wire.messages import Normalization
+
+        state = self._read_checkpoint(path)
         model = build_model(self.model_cfg, seed=None)
         opt = torch.optim.Adam(
             model.parameters(), lr=self.cfg.lr, betas=(self.cfg.beta1, self.cfg.beta2), eps=self.cfg.eps

@@ -66,6 +66,7 @@ class Trainer:
         shutdown_budget: float = 5.0,
         stream_key: StreamKey | None = None,
         resume_query_timeout: float = 1.0,
+        init_from: str | None = None,
     ) -> None:
         self.session, self.keys, self.learner, self.signer = session, keys, learner, signer
         self.publish_every, self.checkpoint, self.checkpoint_every = publish_every, checkpoint, checkpoint_every
@@ -76,6 +77,7 @@ class Trainer:
         self.version = 0  # the highest version of this lineage that can be out
         self.latest: bytes | None = None  # the newest snapshot, encoded once for publishing and queries
         resumed = self._resume(checkpoint) if checkpoint else False
+        prior = bool(init_from) and not resumed and self._init_from(init_from or "")
         log.info("signing snapshots as trainer %s, lineage %s", signer.key_id, learner.lineage)
         self.inbox = Inbox(
             FusedSample, self.counters, "fused", maxsize=max_inbox, robot=keys.robot, guard=self.guard, auth=stream_key
@@ -90,8 +92,20 @@ class Trainer:
         self.last_published_step = learner.steps
         self._log = Every(10.0, self._log_status)
         self._ckpt = Every(checkpoint_every, self._save)
-        if resumed:  # the resumed state, at once, under a version that was never out
+        if resumed or prior:  # the resumed state (or the fleet prior), at once, under a version never out
             self.publish()
+
+    def _init_from(self, path: str) -> bool:
+        """A new robot's start from another robot's checkpoint (OnlineLearner.init_from); False, with
+        one line, if it cannot be used (the robot then trains from scratch)."""
+        try:
+            self.learner.init_from(path)
+        except CheckpointError as exc:
+            self.counters.add(f"init_from:rejected:{exc.reason}")
+            log.error("--init-from %s is unusable (%s): training from scratch", path, exc)
+            return False
+        log.info("started from %s (a fleet prior): its weights and normalisation, a new lineage", path)
+        return True
 
     def _resume(self, path: str) -> bool:
         """Loads the checkpoint, else the previous one, and sets the version to continue above (see the
@@ -272,6 +286,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="checkpoint file: resumed from at start, written periodically and at exit",
     )
     p.add_argument(
+        "--init-from",
+        metavar="FILE",
+        help="a new robot starts from this checkpoint of another robot of the same description (a fleet "
+        "prior: its weights and normalisation; optimiser, bias, label check and heading choice afresh); "
+        "ignored when --checkpoint resumes this robot's own",
+    )
+    p.add_argument(
         "--checkpoint-every",
         type=float,
         default=30.0,
@@ -353,6 +374,7 @@ def main(argv: list[str] | None = None) -> int:
             publish_every=args.publish_every,
             checkpoint=args.checkpoint,
             checkpoint_every=args.checkpoint_every,
+            init_from=args.init_from,
             max_inbox=args.max_inbox,
             stream_key=stream_key,
         ),
