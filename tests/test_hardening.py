@@ -160,6 +160,14 @@ def test_attacks_and_faults(services, client, tmp_path, capsys):
     for service in ("trainer", "inference", "metrics", "recorder", "sensor_bridge"):
         assert f"  {service} " in screen, screen
     assert "fused.jump=" in screen and "sensors/fused" in screen and "odom/corrected" in screen, screen
+    # … and the fleet's, one line per robot (this one): all four services, the model, its SE_xy.
+    wait_for(lambda: status(client, keys, "metrics").get("se_xy", {}).get("model") is not None, 30, what="SE_xy")
+    assert status_tool.main(["--connect", services.endpoint, "--robot", "*", "--window", "0"]) == 0
+    fleet = capsys.readouterr().out.splitlines()
+    assert fleet[0].split()[:3] == ["robot", "alive", "model"], fleet
+    (line,) = [x for x in fleet[1:] if x.split()[0] == services.robot]
+    cells = line.split()
+    assert cells[1] == "4/4" and cells[2].startswith("v") and float(cells[-3]) >= 0, line
 
     # 5. The recorder killed with SIGKILL: its folder is recovered for rosbags.
     services.procs["recorder"].send_signal(signal.SIGKILL)
@@ -173,3 +181,29 @@ def test_attacks_and_faults(services, client, tmp_path, capsys):
     del services.procs["recorder"]
     codes = services.stop_all()
     assert all(c == 0 for c in codes.values()), codes
+
+
+def test_the_fleet_view_puts_the_worst_robot_first():
+    """status --robot '*': a robot missing a service before one that sheds, before one with a higher
+    SE_xy; a robot whose metrics have not reported shows "-"."""
+
+    def robot(missing=(), shed=0, se=None):
+        services = {
+            n: {"alive": True, "status": {"counters": {f"{n}:shed": shed} if n == "inference" else {}}}
+            for n in status_tool.SERVICES
+            if n not in missing
+        }
+        if "metrics" in services and se is not None:
+            services["metrics"]["status"].update(se_xy={"model": se, "fused": se / 2}, outage_s=12.5)
+        return services
+
+    state = {
+        "ok": robot(se=0.01),
+        "worse": robot(se=0.05),
+        "shedding": robot(shed=7, se=0.01),
+        "down": robot(("trainer",)),
+    }
+    assert [r["robot"] for r in status_tool.fleet_rows(state)] == ["down", "shedding", "worse", "ok"]
+    lines = status_tool.render_fleet(state).splitlines()
+    assert "3/4 (no trainer)" in lines[1] and lines[1].rstrip().endswith("-")
+    assert lines[2].split()[3] == "7" and lines[4].split()[-2:] == ["12.5", "s"]

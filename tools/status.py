@@ -2,7 +2,9 @@
 
 Which services are alive (liveliness tokens), what each has counted (accepted, rejected by reason,
 shed, gaps), the snapshot each runs and its latency — `ros2 node list` — and, measured for
---window seconds, the rate of every stream — `ros2 topic hz`.
+--window seconds, the rate of every stream — `ros2 topic hz`. For a wildcard (`--robot '*'`): one
+line per robot first (services alive, the model inference runs, samples shed, model latency, the
+corrected and fused SE_xy, time in outage), the worst first; `--detail` adds every robot's table.
 """
 
 from __future__ import annotations
@@ -136,10 +138,70 @@ def render(state: dict, hz: dict[tuple[str, str], float], window: float) -> str:
     return "\n".join(lines) if lines else "no odomlearn service answered"
 
 
+SERVICES = ("sensor_bridge", "trainer", "inference", "metrics")  # a robot's four; a recorder is optional
+
+
+def _num(x) -> float | None:
+    return float(x) if isinstance(x, (int, float)) and x == x else None
+
+
+def fleet_rows(state: dict) -> list[dict]:
+    """One row per robot, the worst first: fewest services alive, then most samples shed, then the
+    highest corrected SE_xy."""
+    rows = []
+    for robot, services in state.items():
+        alive = [n for n in SERVICES if services.get(n, {}).get("alive")]
+        shed = sum(int(summarize((e.get("status") or {}).get("counters", {}))["shed"]) for e in services.values())
+        inf = services.get("inference", {}).get("status") or {}
+        met = services.get("metrics", {}).get("status") or {}
+        se_all = met.get("se_xy")
+        se: dict = se_all if isinstance(se_all, dict) else {}
+        rows.append(
+            {
+                "robot": robot,
+                "alive": alive,
+                "missing": [n for n in SERVICES if n not in alive],
+                "model": snapshot_of(inf).split(" ")[0] if inf else "-",
+                "shed": shed,
+                "latency": latency_of(inf),
+                "se_corrected": _num(se.get("model")),  # the corrected odometry's source name (keys.ODOM_NAMES)
+                "se_fused": _num(se.get("fused")),
+                "outage_s": _num(met.get("outage_s")),
+            }
+        )
+    rows.sort(key=lambda r: (-len(r["missing"]), -r["shed"], -(r["se_corrected"] or 0.0), r["robot"]))
+    return rows
+
+
+def render_fleet(state: dict) -> str:
+    def f(x: float | None, fmt: str) -> str:
+        return "-" if x is None else format(x, fmt)
+
+    head = ("robot", "alive", "model", "shed", "model p50/p99", "SE_xy corrected", "SE_xy fused", "outage")
+    rows = [head]
+    for r in fleet_rows(state):
+        alive = f"{len(r['alive'])}/{len(SERVICES)}" + (f" (no {', '.join(r['missing'])})" if r["missing"] else "")
+        rows.append(
+            (
+                r["robot"],
+                alive,
+                r["model"],
+                str(r["shed"]),
+                r["latency"],
+                f(r["se_corrected"], ".3f"),
+                f(r["se_fused"], ".3f"),
+                "-" if r["outage_s"] is None else f"{r['outage_s']:.1f} s",
+            )
+        )
+    widths = [max(len(row[i]) for row in rows) for i in range(len(head))]
+    return "\n".join("  ".join(v.ljust(w) for v, w in zip(row, widths)).rstrip() for row in rows)
+
+
 def build_parser():
     p = cli.parser("odomlearn status", __doc__.splitlines()[0].split(": ", 1)[1])
     p.add_argument("--window", type=float, default=2.0, help="seconds to measure stream rates (0: skip)")
     p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for answers")
+    p.add_argument("--detail", action="store_true", help="with a wildcard --robot: every robot's table too")
     return p
 
 
@@ -148,7 +210,12 @@ def main(argv: list[str] | None = None) -> int:
     with cli.connect(zconf.config(args.mode, connect=args.connect, file=args.config, wait_for_router=False)) as s:
         state = gather(s, args.prefix, args.robot, args.timeout)
         hz = rates(s, args.prefix, args.robot, args.window) if args.window > 0 else {}
-    print(render(state, hz, args.window))
+    if "*" in args.robot and state:
+        print(render_fleet(state))
+        if args.detail:
+            print("\n" + render(state, hz, args.window))
+    else:
+        print(render(state, hz, args.window))
     return 0 if state else 1
 
 

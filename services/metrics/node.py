@@ -243,6 +243,7 @@ class Metrics:
                     **{f"odom/{s}": g.seq for s, g in self.odom_guards.items()},
                 },
                 "report_seq": self.report_seq,
+                **self._summary(),
             },
         )
         self.report_seq = 0
@@ -308,6 +309,17 @@ class Metrics:
         for t in self.tracks.values():
             t.trim(self.newest_stamp, window_ns)
         return n
+
+    def _summary(self) -> dict:
+        """The last report in brief, for an operator's fleet view (`odomlearn status --robot '*'`)."""
+        rep = getattr(self, "last_report", None)
+        if rep is None:
+            return {}
+        return {
+            "se_xy": {s: m.se_xy for s, m in rep.sources.items()},
+            "outage_s": rep.outage_s,
+            "n_outages": rep.n_outages,
+        }
 
     def report(self) -> MetricsReport:
         self.report_seq += 1
