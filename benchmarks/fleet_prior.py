@@ -25,9 +25,10 @@ import sys
 import tempfile
 
 import numpy as np
+from learner_steadiness import predictor_of  # the published model with its chosen heading, in one place
 
 from odomlearn.common.learning.config import ModelConfig
-from odomlearn.common.learning.online import OnlineConfig, OnlineLearner, with_heading
+from odomlearn.common.learning.online import OnlineConfig, OnlineLearner
 from odomlearn.common.learning.predictor import Predictor
 from odomlearn.common.learning.prior import prior_of
 from odomlearn.common.odometry import se2
@@ -43,11 +44,7 @@ DONOR_SEED = 500  # donors are seeds 500 + k: never a new robot's
 
 
 def _published(learner: OnlineLearner) -> Predictor:
-    assert learner.norm is not None
-    choice = learner.heading.choice() if learner.heading is not None else learner.model_cfg.heading
-    m, cfg, norm = with_heading(learner.published_model(), learner.model_cfg, learner.norm, choice)
-    m.eval()
-    return Predictor.from_torch(m, cfg, norm)
+    return predictor_of(learner, learner.published_model())  # what a snapshot of it predicts
 
 
 def _sample(i: int, u: np.ndarray, label: np.ndarray, valid: bool) -> FusedSample:
