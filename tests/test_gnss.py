@@ -17,7 +17,7 @@ import yaml
 
 from odomlearn.common.io.gnss import GnssTrack, tangent_plane
 from odomlearn.common.odometry import se2
-from odomlearn.common.sim.example_bag import DEFECTS, EXAMPLE_LABEL_EXTRINSIC, GNSS_DATUM, Quirks, make_example_bag
+from odomlearn.common.sim.example_bag import DEFECTS, EXAMPLE_LABEL_EXTRINSIC, Quirks, make_example_bag
 
 LAT0, LON0 = 43.56, 1.469
 
@@ -109,21 +109,27 @@ def test_rtk_fixes_import_as_labels_of_the_base(rtk_bag):
     from odomlearn.common.io import bags
     from odomlearn.common.odometry.robot import default_robot
 
-    tm = dict(rtk_bag.topic_map)
-    tm["labels"] = {**tm["labels"], "gnss": {"half_window_s": 2.0}}  # a slow robot (0.14 m/s median): ±2 s
-    fused, stats, _ = bags.import_bag(rtk_bag.path, bags.parse_topic_map(tm), default_robot())
+    def import_with(extrinsic):
+        tm = dict(rtk_bag.topic_map)  # a slow robot (0.14 m/s median): chords over ±2 s
+        tm["labels"] = {**tm["labels"], "extrinsic": extrinsic, "gnss": {"half_window_s": 2.0}}
+        fused, stats, _ = bags.import_bag(rtk_bag.path, bags.parse_topic_map(tm), default_robot())
+        i = (fused.stamp_ns - rtk_bag.epoch_ns) // 40_000_000
+        ok = fused.valid
+        first = int(np.flatnonzero(ok)[0])
+        truth = se2.relative(rtk_bag.trace.truth[i[first]], rtk_bag.trace.truth[i[ok]])
+        return stats, ok, se2.relative(truth, fused.label[ok])
+
+    stats, ok, err = import_with(list(EXAMPLE_LABEL_EXTRINSIC))
     assert stats.gnss is not None and stats.gnss.labelled > 50 and stats.gnss.no_fix == 0
-    i = (fused.stamp_ns - rtk_bag.epoch_ns) // 40_000_000
-    ok = fused.valid
     assert ok.sum() > 500, ok.sum()
-    first = int(np.flatnonzero(ok)[0])
-    truth = se2.relative(rtk_bag.trace.truth[i[first]], rtk_bag.trace.truth[i[ok]])
-    err = se2.relative(truth, fused.label[ok])
-    assert np.percentile(np.hypot(err[:, 0], err[:, 1]), 95) < 0.05
+    p95_xy = np.percentile(np.hypot(err[:, 0], err[:, 1]), 95)
+    assert p95_xy < 0.05
     # A track's heading on a slow (0.16 m/s median), turning skid-steer: a few hundredths of a radian,
     # a few tenths at worst (the chord's curvature changes within ±2 s); the label check takes it from there.
     assert np.median(np.abs(err[:, 2])) < 0.05 and np.percentile(np.abs(err[:, 2]), 95) < 0.3
-    assert EXAMPLE_LABEL_EXTRINSIC[0] > 0 and GNSS_DATUM[0] > 0  # an antenna ahead of base_link, north of 0
+    # The antenna is 0.15 m ahead of base_link: taken for base_link, its positions are off by more.
+    _, _, err0 = import_with([0.0, 0.0, 0.0])
+    assert np.percentile(np.hypot(err0[:, 0], err0[:, 1]), 95) > 2 * p95_xy
 
 
 def test_the_proposal_takes_a_navsatfix_when_nothing_else_labels(rtk_bag, tmp_path, capsys):

@@ -167,7 +167,9 @@ def test_attacks_and_faults(services, client, tmp_path, capsys):
     assert fleet[0].split()[:3] == ["robot", "alive", "model"], fleet
     (line,) = [x for x in fleet[1:] if x.split()[0] == services.robot]
     cells = line.split()
-    assert cells[1] == "4/4" and cells[2].startswith("v") and float(cells[-3]) >= 0, line
+    assert cells[1] == "4/4" and cells[2].startswith("v"), line
+    col = fleet[0].index("SE_xy corrected")  # the column, whatever the widths before it
+    assert float(line[col:].split()[0]) >= 0, line
 
     # 5. The recorder killed with SIGKILL: its folder is recovered for rosbags.
     services.procs["recorder"].send_signal(signal.SIGKILL)

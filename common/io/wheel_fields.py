@@ -161,7 +161,7 @@ class OdometryDerivative(_Spans):
     def twist_lag(self) -> tuple[float, float] | None:
         """(lag [s] by which the twist's yaw rate follows its pose's, their correlation at it), from
         the cross-correlation of the two on the 25 Hz grid; None without enough turning. A
-        controller's rolling-window twist lags its pose (on a real Husky, by about 0.4 s)."""
+        controller's rolling-window twist lags its pose (on a real Husky's recording, by 0.5 s)."""
         if len(self._yaw) < 20:
             return None
         a = np.array(self._yaw)

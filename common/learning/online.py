@@ -82,7 +82,13 @@ class WeightAverage:
     learning fast then, and a mean over that stretch lags it (on a real recording of 64 steps, an
     average from the first step cost 21 % of m-ATE_xy). From then on it is the plain mean of the
     weights after each update until ``steps`` of them have been averaged, then an exponential
-    average with decay 1 − 1/steps (800: about 17 minutes of labels)."""
+    average with decay 1 − 1/steps (800: about 17 minutes of labels). With ``eta``, instead of the
+    warm-up: polynomial-decay averaging from the first update (update k weighted ∝ k^eta, Shamir &
+    Zhang 2013) until its weight falls below 1/steps, then the same exponential tail."""
+
+    @classmethod
+    def configured(cls, model: torch.nn.Module, cfg: OnlineConfig) -> WeightAverage:
+        return cls(model, cfg.average_steps, cfg.average_after, cfg.average_eta)
 
     def __init__(self, model: torch.nn.Module, steps: int, after: int, eta: float | None = None) -> None:
         if steps < 1 or after < 0 or (eta is not None and eta < 0):
@@ -276,10 +282,7 @@ class OnlineLearner:
         )
         self.loss_fn = CorrectionLoss(self.model_cfg)
         self.heading = HeadingChoice() if self.model_cfg.heading == "auto" else None
-        c = self.cfg
-        self.average = (
-            WeightAverage(self.model, c.average_steps, c.average_after, c.average_eta) if c.average_steps else None
-        )
+        self.average = WeightAverage.configured(self.model, self.cfg) if self.cfg.average_steps else None
         self.pending: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque()
         self.norm: Normalizer | None = None
         self.steps = 0
@@ -446,6 +449,19 @@ class OnlineLearner:
             raise CheckpointError("other_architecture", f"checkpoint has {cfg}, this trainer {self.model_cfg}")
         return state
 
+    def _average_of(self, model: torch.nn.Module, saved: dict | None, what: str) -> WeightAverage | None:
+        """The configured average of ``model``, restored from ``saved`` when there is one (an older
+        checkpoint has none: the average then starts from the model's weights)."""
+        if not self.cfg.average_steps:
+            return None
+        average = WeightAverage.configured(model, self.cfg)
+        if saved:
+            try:
+                average.restore(saved)
+            except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+                log.warning("%s: weight average not restored, restarted (%s)", what, exc)
+        return average
+
     def init_from(self, path: str) -> None:
         """Starts this learner from another robot's checkpoint (a fleet prior of the same robot
         description and architecture): its published weights (the average) and its normalisation, so
@@ -469,17 +485,10 @@ class OnlineLearner:
             for mine, theirs in zip(self.model.state_dict().values(), model.state_dict().values()):
                 mine.copy_(theirs)  # in place: the optimiser keeps its (fresh) hold on these tensors
         self.norm = norm
-        if self.cfg.average_steps:
-            # The donor's average goes on (its count too): what is published moves from the prior at the
-            # averaging horizon while the raw weights specialise, instead of publishing raw weights that
-            # a fresh optimiser swings for the first average_after steps.
-            c = self.cfg
-            self.average = WeightAverage(self.model, c.average_steps, c.average_after, c.average_eta)
-            if avg:
-                try:
-                    self.average.restore(avg)
-                except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-                    log.warning("fleet prior %s: its weight average not restored, restarted (%s)", path, exc)
+        # The donor's average goes on (its count too): what is published moves from the prior at the
+        # averaging horizon while the raw weights specialise, instead of publishing raw weights that a
+        # fresh optimiser swings for the first average_after steps.
+        self.average = self._average_of(self.model, avg, f"fleet prior {path}")
         self.init_source = path
 
     def load_checkpoint(self, path: str) -> int:
@@ -504,15 +513,7 @@ class OnlineLearner:
                 pending = list(zip(w, t))
         except Exception as exc:
             raise CheckpointError("inconsistent", f"{type(exc).__name__}: {str(exc)[:200]}") from None
-        average = None
-        if self.cfg.average_steps:
-            # Older checkpoints have no average: it starts from their weights.
-            average = WeightAverage(model, self.cfg.average_steps, self.cfg.average_after, self.cfg.average_eta)
-            if state.get("average"):
-                try:
-                    average.restore(state["average"])
-                except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-                    log.warning("checkpoint %s: weight average not restored, restarted (%s)", path, exc)
+        average = self._average_of(model, state.get("average"), f"checkpoint {path}")
         self.model, self.opt, self.norm, self.average = model, opt, norm, average
         self.steps, self.samples_seen, self.pairs_seen = counters
         self.lineage = str(state.get("lineage") or new_lineage())

@@ -232,6 +232,8 @@ class Metrics:
         self.subs += [session.declare_subscriber(keys.odom(s), self.odom[s]) for s in ODOM_SOURCES]
         self.pub = Publisher(session, keys.metrics, MetricsReport, self.counters, "metrics")
         self.token = session.liveliness().declare_token(keys.alive("metrics"))
+        self.report_seq = 0
+        self.last_report: MetricsReport | None = None
         self.status = StatusResponder(
             session,
             keys.status("metrics"),
@@ -246,8 +248,6 @@ class Metrics:
                 **self._summary(),
             },
         )
-        self.report_seq = 0
-        self.last_report: MetricsReport | None = None
         self.model_version = -1
         self._table = Every(table_every, self.log_table)
         self._publish = Every(1.0 / rate, self.publish)
@@ -312,7 +312,7 @@ class Metrics:
 
     def _summary(self) -> dict:
         """The last report in brief, for an operator's fleet view (`odomlearn status --robot '*'`)."""
-        rep = getattr(self, "last_report", None)
+        rep = self.last_report
         if rep is None:
             return {}
         return {

@@ -77,7 +77,7 @@ class Trainer:
         self.version = 0  # the highest version of this lineage that can be out
         self.latest: bytes | None = None  # the newest snapshot, encoded once for publishing and queries
         resumed = self._resume(checkpoint) if checkpoint else False
-        prior = bool(init_from) and not resumed and self._init_from(init_from or "")
+        prior = self._init_from(init_from) if init_from and not resumed else False
         log.info("signing snapshots as trainer %s, lineage %s", signer.key_id, learner.lineage)
         self.inbox = Inbox(
             FusedSample, self.counters, "fused", maxsize=max_inbox, robot=keys.robot, guard=self.guard, auth=stream_key
@@ -204,6 +204,7 @@ class Trainer:
     def _status_extra(self) -> dict:
         lr = self.learner
         return {
+            "init_from": lr.init_source,  # the fleet prior this robot started from (None: its own or scratch)
             "steps": lr.steps,
             "samples_seen": lr.samples_seen,
             "pairs_seen": lr.pairs_seen,
